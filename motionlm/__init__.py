@@ -1,0 +1,7 @@
+"""motionlm: MotionLM-style multi-agent motion language models for driving.
+
+The core (`motionlm.scene`, `motionlm.features`, `motionlm.aggregate`, `motionlm.inference`)
+imports only numpy, so an exported model runs without torch or highway-env.
+"""
+
+__version__ = "0.1.0"

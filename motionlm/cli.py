@@ -1,0 +1,78 @@
+"""The `motionlm` command. One subcommand per job; each lives in its own module.
+
+    motionlm collect --env highway --scenes 200 --out data/highway --workers 2 --seed 0
+    motionlm data info data/highway
+    motionlm tokenizer stats --data data/highway
+    motionlm pretrain --data data/highway --out runs/pre
+    motionlm finetune --init runs/pre --data data/highway --out runs/ft
+    motionlm dagger --init runs/ft --data data/highway --rounds 2 --episodes 8 --out runs/dagger
+    motionlm eval --model runs/ft --episodes 20 --seed 1000 --out runs/eval
+    motionlm export --model runs/ft --format onnx --out runs/export
+    motionlm demo --out runs/demo
+
+Modules are imported only when their command runs, so `motionlm data info` does not pay
+for importing torch. Each module provides `add_cli(parser)` and `run_cli(args) -> int`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import sys
+
+COMMANDS: dict[str, tuple[str, str]] = {
+    "collect": ("motionlm.train.collect", "simulate highway-env scenes and log every actor"),
+    "data": ("motionlm.dataset", "inspect a dataset (data info DIR)"),
+    "tokenizer": ("motionlm.tokenizer.cli", "fit a k-disks vocabulary, tokenizer stats"),
+    "pretrain": ("motionlm.train.pretrain", "pre-train encoder + decoder on all actors"),
+    "finetune": ("motionlm.train.finetune", "fine-tune on good driving (optionally CAT-K)"),
+    "dagger": ("motionlm.eval.dagger", "DAgger / HG-DAgger rounds in closed loop"),
+    "eval": ("motionlm.eval.cli", "closed-loop / open-loop evaluation, scenario replay"),
+    "viz": ("motionlm.eval.viz", "record a dataset scene to a rerun file"),
+    "export": ("motionlm.export", "export a checkpoint to ONNX or torch.export"),
+    "demo": ("motionlm.eval.demo", "the whole pipeline end to end"),
+}
+
+
+class CliError(RuntimeError):
+    """A user-facing error: printed without a traceback, exit code 2."""
+
+
+def _usage() -> str:
+    lines = ["usage: motionlm <command> [options]", "", "commands:"]
+    lines += [f"  {name:<10} {help_}" for name, (_, help_) in COMMANDS.items()]
+    lines += ["", "`motionlm <command> --help` for a command's options."]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in ("-h", "--help"):
+        print(_usage())
+        return 0
+    if argv[0] in ("-V", "--version"):
+        from motionlm import __version__
+
+        print(__version__)
+        return 0
+    name, rest = argv[0], argv[1:]
+    if name not in COMMANDS:
+        print(f"motionlm: unknown command {name!r}\n\n{_usage()}", file=sys.stderr)
+        return 2
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    module = importlib.import_module(COMMANDS[name][0])
+    parser = argparse.ArgumentParser(prog=f"motionlm {name}", description=COMMANDS[name][1])
+    module.add_cli(parser)
+    args = parser.parse_args(rest)
+    try:
+        return int(module.run_cli(args) or 0)
+    except (CliError, ValueError, FileNotFoundError, KeyError) as e:
+        if logging.getLogger().isEnabledFor(logging.DEBUG):
+            raise
+        print(f"motionlm {name}: error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

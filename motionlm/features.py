@@ -1,0 +1,247 @@
+"""Scene -> model inputs: one `Window` per (scene, current step t0, centre agent).
+
+This is the single place where a scene becomes what the model sees, used by training
+(windows from logged scenes), closed-loop evaluation (a live scene of recent history) and the
+exported runtime. Only numpy here, so the runtime needs neither torch nor highway-env.
+
+Frame choice: everything is expressed in the *centre agent's* frame at t0 (origin at its
+position, x along its heading). The centre agent is the ego in closed loop and any actor in
+pre-training. One shared frame per scene (rather than one per modeled agent, as MotionLM's
+encoder does) lets the joint decoder compare agents directly and costs one encoder pass per
+scene instead of A; the tokenizer still encodes each agent's motion in its own frame.
+
+Shapes: N context agents (the first A are the modeled, jointly decoded agents, slot 0 is the
+centre agent), H = history_steps + 1 (the current step last), M polylines, P points,
+T = future_tokens.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from motionlm.scene import MAP_KINDS, Scene, wrap_angle
+
+AGENT_FEATURES = 8  # x, y, cos h, sin h, vx, vy, length, width
+MAP_FEATURES = 4 + len(MAP_KINDS) + 1  # x, y, dir_x, dir_y, kind one-hot, speed_limit / 30
+
+
+@dataclass(frozen=True)
+class FeatureConfig:
+    """How windows are cut from scenes. Saved with every checkpoint."""
+
+    dt: float = 0.1  # seconds between scene steps (collected data is 10 Hz)
+    token_dt: float = 0.5  # seconds per motion token (MotionLM: 2 Hz)
+    history_steps: int = 10  # past scene steps before t0 seen by the encoder (1 s)
+    future_tokens: int = 16  # tokens per agent (8 s at 2 Hz, as MotionLM)
+    num_modeled: int = 4  # A: agents decoded jointly; slot 0 is the centre agent
+    num_context: int = 16  # N >= A: agents the encoder sees (modeled ones first)
+    num_polylines: int = 48  # M: map polylines nearest the centre agent
+    agent_radius: float = 120.0  # metres: farther agents are not context
+
+    @property
+    def steps_per_token(self) -> int:
+        k = round(self.token_dt / self.dt)
+        if k < 1 or abs(k * self.dt - self.token_dt) > 1e-6:
+            raise ValueError(f"token_dt={self.token_dt} must be a multiple of dt={self.dt}")
+        return k
+
+    @property
+    def future_steps(self) -> int:
+        """Scene steps covered by the future (t0 excluded)."""
+        return self.future_tokens * self.steps_per_token
+
+    def __post_init__(self) -> None:
+        if self.num_context < self.num_modeled:
+            raise ValueError(
+                f"FeatureConfig: num_context={self.num_context} < num_modeled={self.num_modeled}"
+            )
+        if (
+            min(self.num_modeled, self.future_tokens, self.num_polylines) < 1
+            or self.history_steps < 0
+        ):
+            raise ValueError("FeatureConfig: counts must be positive")
+        _ = self.steps_per_token
+
+
+@dataclass(frozen=True)
+class Window:
+    """Model inputs and targets for one scene at one step, in the centre agent's frame."""
+
+    agent_feat: np.ndarray  # (N, H, AGENT_FEATURES) float32
+    agent_valid: np.ndarray  # (N, H) bool
+    map_feat: np.ndarray  # (M, P, MAP_FEATURES) float32
+    map_valid: np.ndarray  # (M, P) bool
+    agent_index: np.ndarray  # (N,) int64, index into scene.tracks, -1 for padding
+    start_xy: np.ndarray  # (N, 2) float32, position at t0
+    start_heading: np.ndarray  # (N,) float32, heading at t0
+    prev_xy: (
+        np.ndarray
+    )  # (N, 2) float32, position one token step before t0 (extrapolated if unseen)
+    start_valid: np.ndarray  # (N,) bool, agent valid at t0
+    future_xy: np.ndarray  # (A, T, 2) float32, positions at t0 + k * token_dt, k = 1..T
+    future_heading: np.ndarray  # (A, T) float32
+    future_valid: np.ndarray  # (A, T) bool
+    origin: np.ndarray  # (3,) float64: world x, y, heading of the window frame
+
+
+def to_frame(xy: np.ndarray, origin: np.ndarray) -> np.ndarray:
+    """World (..., 2) -> frame of `origin` = (x, y, heading)."""
+    c, s = np.cos(origin[2]), np.sin(origin[2])
+    d = xy - origin[:2]
+    return np.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]], axis=-1)
+
+
+def from_frame(xy: np.ndarray, origin: np.ndarray) -> np.ndarray:
+    """Frame of `origin` (..., 2) -> world."""
+    c, s = np.cos(origin[2]), np.sin(origin[2])
+    return np.stack(
+        [c * xy[..., 0] - s * xy[..., 1] + origin[0], s * xy[..., 0] + c * xy[..., 1] + origin[1]],
+        axis=-1,
+    )
+
+
+def select_agents(scene: Scene, t0: int, centre: int, cfg: FeatureConfig) -> np.ndarray:
+    """(N,) indices of the centre agent, its A-1 nearest neighbours, then context; -1 pads."""
+    tr = scene.tracks
+    here = tr.valid[:, t0]
+    d = np.linalg.norm(tr.xy[:, t0] - tr.xy[centre, t0], axis=-1)
+    d = np.where(here & (d <= cfg.agent_radius), d, np.inf)
+    d[centre] = -1.0
+    order = np.argsort(d, kind="stable")
+    order = order[np.isfinite(d[order])][: cfg.num_context]
+    out = np.full(cfg.num_context, -1, dtype=np.int64)
+    out[: len(order)] = order
+    return out
+
+
+def map_features(
+    scene: Scene, origin: np.ndarray, num_polylines: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """The `num_polylines` polylines nearest the origin, as (M, P, F) features and (M, P) mask."""
+    road = scene.road
+    P = road.points.shape[1] if road.points.ndim == 3 else 1
+    feat = np.zeros((num_polylines, P, MAP_FEATURES), np.float32)
+    valid = np.zeros((num_polylines, P), bool)
+    if road.num_polylines == 0:
+        return feat, valid
+    pts = to_frame(road.points.astype(np.float64), origin)  # (M0, P, 2)
+    dist = np.where(road.valid, np.linalg.norm(pts, axis=-1), np.inf).min(axis=1)
+    order = np.argsort(dist, kind="stable")[:num_polylines]
+    order = order[np.isfinite(dist[order])]
+    sel, sel_valid = pts[order], road.valid[order]
+    nxt = np.concatenate([sel[:, 1:] - sel[:, :-1], sel[:, -1:] - sel[:, -2:-1]], axis=1)
+    last = np.maximum(sel_valid.sum(axis=1) - 1, 0)
+    # The last valid point has no successor: reuse the segment before it.
+    idx = np.arange(len(order))
+    if P > 1:
+        nxt[idx, last] = sel[idx, last] - sel[idx, np.maximum(last - 1, 0)]
+    norm = np.linalg.norm(nxt, axis=-1, keepdims=True)
+    direction = np.where(norm > 1e-6, nxt / np.maximum(norm, 1e-6), 0.0)
+    m = len(order)
+    feat[:m, :, 0:2] = sel
+    feat[:m, :, 2:4] = direction
+    feat[:m, :, 4 + road.kind[order].astype(np.int64)] = 1.0  # one-hot over the row's points
+    feat[:m, :, 4 + len(MAP_KINDS)] = road.speed_limit[order, None] / 30.0
+    valid[:m] = sel_valid
+    feat[~valid] = 0.0
+    return feat, valid
+
+
+def make_window(scene: Scene, t0: int, centre: int, cfg: FeatureConfig) -> Window:
+    """Cut one window. Future steps past the scene's end are masked, not an error."""
+    tr = scene.tracks
+    if abs(scene.dt - cfg.dt) > 1e-6:
+        raise ValueError(
+            f"scene {scene.scene_id!r}: dt={scene.dt} does not match the feature config dt={cfg.dt}"
+        )
+    if not (0 <= t0 < tr.num_steps) or not tr.valid[centre, t0]:
+        raise ValueError(
+            f"scene {scene.scene_id!r}: centre agent {centre} is not valid at step {t0}"
+        )
+    H, k, T, A = cfg.history_steps + 1, cfg.steps_per_token, cfg.future_tokens, cfg.num_modeled
+    origin = np.array([*tr.xy[centre, t0].astype(np.float64), float(tr.heading[centre, t0])])
+    idx = select_agents(scene, t0, centre, cfg)
+    present = idx >= 0
+    safe = np.where(present, idx, 0)
+
+    # History: steps t0-H+1 .. t0 (clamped at 0 and masked there).
+    hist_t = np.arange(t0 - H + 1, t0 + 1)
+    hist_ok = hist_t >= 0
+    ht = np.clip(hist_t, 0, None)
+    xy = to_frame(tr.xy[safe][:, ht].astype(np.float64), origin)  # (N, H, 2)
+    hd = tr.heading[safe][:, ht].astype(np.float64) - origin[2]
+    sp = tr.speed[safe][:, ht].astype(np.float64)
+    hval = tr.valid[safe][:, ht] & hist_ok[None] & present[:, None]
+    feat = np.zeros((cfg.num_context, H, AGENT_FEATURES), np.float32)
+    feat[..., 0:2] = xy
+    feat[..., 2] = np.cos(hd)
+    feat[..., 3] = np.sin(hd)
+    feat[..., 4] = sp * np.cos(hd)
+    feat[..., 5] = sp * np.sin(hd)
+    feat[..., 6] = tr.length[safe][:, None]
+    feat[..., 7] = tr.width[safe][:, None]
+    feat[~hval] = 0.0
+
+    # Tokenizer start state: current pose and the position one token step earlier.
+    start_xy = xy[:, -1]
+    start_h = wrap_angle(hd[:, -1])
+    start_valid = hval[:, -1]
+    tp = t0 - k
+    if tp >= 0:
+        prev = to_frame(tr.xy[safe, tp].astype(np.float64), origin)
+        prev_ok = tr.valid[safe, tp]
+    else:
+        prev, prev_ok = np.zeros_like(start_xy), np.zeros(len(idx), bool)
+    back = start_xy - cfg.token_dt * np.stack(
+        [sp[:, -1] * np.cos(hd[:, -1]), sp[:, -1] * np.sin(hd[:, -1])], -1
+    )
+    prev_xy = np.where(prev_ok[:, None], prev, back)
+
+    # Future at the token rate for the modeled agents.
+    fut_t = t0 + k * np.arange(1, T + 1)
+    fut_ok = fut_t < tr.num_steps
+    ft = np.clip(fut_t, 0, tr.num_steps - 1)
+    m = safe[:A]
+    fxy = to_frame(tr.xy[m][:, ft].astype(np.float64), origin)
+    fh = wrap_angle(tr.heading[m][:, ft].astype(np.float64) - origin[2])
+    fval = tr.valid[m][:, ft] & fut_ok[None] & present[:A, None]
+    # An agent that disappears stays masked afterwards (no resurrection mid-future).
+    fval = np.cumprod(fval, axis=1).astype(bool) & start_valid[:A, None]
+
+    mfeat, mvalid = map_features(scene, origin, cfg.num_polylines)
+    return Window(
+        agent_feat=feat,
+        agent_valid=hval,
+        map_feat=mfeat,
+        map_valid=mvalid,
+        agent_index=idx,
+        start_xy=start_xy.astype(np.float32) * start_valid[:, None],
+        start_heading=(start_h * start_valid).astype(np.float32),
+        prev_xy=(prev_xy * start_valid[:, None]).astype(np.float32),
+        start_valid=start_valid,
+        future_xy=(fxy * fval[..., None]).astype(np.float32),
+        future_heading=(fh * fval).astype(np.float32),
+        future_valid=fval,
+        origin=origin,
+    )
+
+
+WINDOW_FIELDS: tuple[str, ...] = tuple(Window.__dataclass_fields__)
+
+
+def stack_windows(windows: list[Window]) -> dict[str, np.ndarray]:
+    """Stack windows along a new leading batch axis B. Map P is padded to the largest."""
+    if not windows:
+        raise ValueError("stack_windows: no windows")
+    P = max(w.map_feat.shape[1] for w in windows)
+    out: dict[str, np.ndarray] = {}
+    for name in WINDOW_FIELDS:
+        arrs = [getattr(w, name) for w in windows]
+        if name in ("map_feat", "map_valid"):
+            arrs = [
+                np.pad(a, [(0, 0), (0, P - a.shape[1])] + [(0, 0)] * (a.ndim - 2)) for a in arrs
+            ]
+        out[name] = np.stack(arrs)
+    return out

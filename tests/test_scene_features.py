@@ -1,0 +1,135 @@
+"""Scene schema validation and window cutting on hand-built scenes."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from motionlm.features import FeatureConfig, from_frame, make_window, stack_windows, to_frame
+from motionlm.scene import AgentTracks, RoadMap, Scene, SceneError, wrap_angle
+
+
+def straight_scene(A: int = 3, T: int = 120, speed: float = 20.0, dt: float = 0.1) -> Scene:
+    t = np.arange(T) * dt
+    xy = np.zeros((A, T, 2), np.float32)
+    for a in range(A):
+        xy[a, :, 0] = 10.0 * a + speed * t
+        xy[a, :, 1] = 4.0 * (a % 2)
+    pts = (
+        np.stack([np.linspace(0, 300, 10), np.zeros(10)], -1)[None].repeat(2, 0).astype(np.float32)
+    )
+    pts[1, :, 1] = 4.0
+    return Scene(
+        scene_id="hand-0",
+        env="hand",
+        seed=0,
+        dt=dt,
+        ego=0,
+        tracks=AgentTracks(
+            xy=xy,
+            heading=np.zeros((A, T), np.float32),
+            speed=np.full((A, T), speed, np.float32),
+            valid=np.ones((A, T), bool),
+            crashed=np.zeros((A, T), bool),
+            on_road=np.ones((A, T), bool),
+            length=np.full(A, 5.0, np.float32),
+            width=np.full(A, 2.0, np.float32),
+            agent_type=np.zeros(A, np.int8),
+            driver=np.zeros(A, np.int8),
+            track_id=np.arange(A, dtype=np.int32),
+        ),
+        road=RoadMap(
+            points=pts,
+            valid=np.ones((2, 10), bool),
+            kind=np.zeros(2, np.int8),
+            speed_limit=np.full(2, 30.0, np.float32),
+        ),
+    )
+
+
+def test_valid_scene_passes():
+    straight_scene().validate()
+
+
+@pytest.mark.parametrize(
+    "field,mutate,message",
+    [
+        ("xy", lambda a: a.__setitem__((0, 5, 0), np.nan), "tracks.xy has a non-finite value"),
+        ("heading", lambda a: a.__setitem__((1, 3), 4.0), "tracks.heading is not wrapped"),
+        ("speed", lambda a: a.__setitem__((0, 0), np.inf), "tracks.speed has a non-finite"),
+    ],
+)
+def test_invalid_values_are_named(field, mutate, message):
+    s = straight_scene()
+    arr = getattr(s.tracks, field).copy()
+    mutate(arr)
+    bad = s.replace(tracks=s.tracks.__class__(**{**s.tracks.__dict__, field: arr}))
+    with pytest.raises(SceneError, match=message) as e:
+        bad.validate()
+    assert "hand-0" in str(e.value)
+
+
+def test_wrong_shape_and_mask_dtype_are_named():
+    s = straight_scene()
+    bad = s.replace(
+        tracks=s.tracks.__class__(**{**s.tracks.__dict__, "speed": s.tracks.speed[:, :-1]})
+    )
+    with pytest.raises(SceneError, match=r"tracks.speed has shape"):
+        bad.validate()
+    bad = s.replace(
+        tracks=s.tracks.__class__(**{**s.tracks.__dict__, "valid": s.tracks.valid.astype(np.int8)})
+    )
+    with pytest.raises(SceneError, match=r"tracks.valid has dtype"):
+        bad.validate()
+    mv = s.road.valid.copy()
+    mv[0, 0] = False
+    bad = s.replace(road=s.road.__class__(**{**s.road.__dict__, "valid": mv}))
+    with pytest.raises(SceneError, match=r"road.valid must be a prefix"):
+        bad.validate()
+
+
+def test_wrap_angle_range():
+    a = np.linspace(-20, 20, 1001)
+    w = wrap_angle(a)
+    assert w.max() <= np.pi and w.min() > -np.pi
+    np.testing.assert_allclose(np.cos(w), np.cos(a), atol=1e-9)
+    assert wrap_angle(np.array([-np.pi]))[0] == np.pi
+
+
+def test_frame_round_trip():
+    rng = np.random.default_rng(0)
+    xy = rng.normal(size=(5, 7, 2)) * 50
+    origin = np.array([12.0, -3.0, 0.7])
+    np.testing.assert_allclose(from_frame(to_frame(xy, origin), origin), xy, atol=1e-9)
+
+
+def test_window_contents_on_straight_road():
+    cfg = FeatureConfig(num_modeled=2, num_context=3, num_polylines=4, future_tokens=4)
+    w = make_window(straight_scene(), t0=20, centre=1, cfg=cfg)
+    # Centre agent at the origin, nearest other agent next (agent 0 and 2 are both 10.8 m away;
+    # ties keep index order).
+    assert w.agent_index.tolist() == [1, 0, 2]
+    np.testing.assert_allclose(w.start_xy[0], [0, 0], atol=1e-6)
+    np.testing.assert_allclose(w.start_xy[1], [-10, -4], atol=1e-5)
+    # Future at 2 Hz: 10 m per token at 20 m/s.
+    np.testing.assert_allclose(w.future_xy[0, :, 0], [10, 20, 30, 40], atol=1e-4)
+    np.testing.assert_allclose(w.prev_xy[0], [-10, 0], atol=1e-5)
+    assert w.agent_valid.shape == (3, 11) and w.agent_valid.all()
+    np.testing.assert_allclose(w.agent_feat[0, -1, 4], 20.0, atol=1e-5)  # vx
+    assert w.map_valid[:2].all() and not w.map_valid[2:].any()
+
+
+def test_window_masks_future_past_the_end_and_early_history():
+    cfg = FeatureConfig(num_modeled=2, num_context=3, future_tokens=16)
+    s = straight_scene(T=60)
+    w = make_window(s, t0=3, centre=0, cfg=cfg)
+    assert not w.agent_valid[0, :7].any() and w.agent_valid[0, 7:].all()
+    # t0=3: future steps 8, 13, ..., valid while < 60 -> 11 tokens.
+    assert w.future_valid[0].sum() == 11
+    b = stack_windows([w, w])
+    assert b["future_xy"].shape == (2, 2, 16, 2)
+
+
+def test_window_rejects_wrong_dt():
+    with pytest.raises(ValueError, match="dt"):
+        make_window(straight_scene(dt=0.2), 20, 0, FeatureConfig())
