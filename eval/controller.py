@@ -1,0 +1,208 @@
+"""Track a planned trajectory with the exact inverse of highway-env's kinematic bicycle.
+
+highway-env's `Vehicle.step(dt)` (highway_env/vehicle/kinematics.py) integrates, per frame:
+
+    beta     = atan(tan(delta) / 2)                      # slip angle at the centre
+    position += v * [cos(h + beta), sin(h + beta)] * dt  # uses the speed *before* the update
+    heading  += v * sin(beta) / (L / 2) * dt
+    speed    += a * dt
+
+So the direction of motion over the next frame is chosen *now* by the steering (through beta),
+while the acceleration only changes the distance covered one frame later. The controller
+inverts both:
+
+- steering: the direction of motion is set to the plan's own chord direction for the next
+  frame (exact feed-forward: on the plan it lands on the plan), corrected by the lateral
+  error, which decays with the time constant `lookahead_s` (0.4 s: a deadbeat correction
+  makes the heading oscillate, a long one drifts on curves);
+- acceleration: the speed of the next frame is chosen so the frame after lands on the plan
+  along the track (exact inverse of `speed += a dt`), with along-track errors corrected over
+  `speed_time_constant_s`.
+
+Plans come at the token rate (0.5 s apart) in the world frame; `interpolate_plan` resamples
+them to the 10 Hz simulation rate with a cubic Hermite spline that starts at the vehicle's
+current position and velocity (so the speed implied by the plan is continuous).
+
+    cfg = ControllerConfig()
+    dense = interpolate_plan(plan_xy, start_xy, start_velocity, token_dt=0.5, dt=cfg.dt)
+    acc, steer = track(state, dense, step=i, cfg=cfg)       # i frames since the replan
+    env.step(to_env_action(acc, steer))
+
+Only numpy here (no highway-env import): the same functions drive the exported runtime.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+ACC_RANGE: tuple[float, float] = (-6.0, 6.0)  # m/s^2, as motionlm.sim.make_env sets it
+STEER_RANGE: tuple[float, float] = (-math.pi / 3, math.pi / 3)  # rad, as make_env sets it
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """Tracking parameters. Defaults match highway-env's cars and motionlm.sim.make_env."""
+
+    dt: float = 0.1  # seconds per simulation frame (make_env runs 10 Hz)
+    vehicle_length: float = 5.0  # metres: highway-env Vehicle.LENGTH (the bicycle's wheelbase)
+    lookahead_s: float = 0.4  # lateral error time constant (0.3-0.5 s avoids oscillation)
+    speed_time_constant_s: float = 0.3  # along-track error time constant
+    acc_range: tuple[float, float] = ACC_RANGE
+    steer_range: tuple[float, float] = STEER_RANGE
+    min_plan_speed: float = 0.3  # m/s: below it the plan is "stop" and steering is held at 0
+
+    def __post_init__(self) -> None:
+        if self.dt <= 0 or self.vehicle_length <= 0:
+            raise ValueError("ControllerConfig: dt and vehicle_length must be positive")
+        if self.lookahead_s < self.dt or self.speed_time_constant_s < self.dt:
+            raise ValueError(
+                f"ControllerConfig: lookahead_s={self.lookahead_s} and speed_time_constant_s="
+                f"{self.speed_time_constant_s} must be >= dt={self.dt}"
+            )
+
+
+@dataclass(frozen=True)
+class VehicleState:
+    """A bicycle state in the world frame."""
+
+    xy: np.ndarray  # (2,) float64, metres
+    heading: float  # radians
+    speed: float  # m/s
+
+
+def bicycle_step(
+    state: VehicleState, acc: float, steer: float, dt: float = 0.1, length: float = 5.0
+) -> VehicleState:
+    """One frame of highway-env's `Vehicle.step` (without clipping or crashes)."""
+    beta = math.atan(0.5 * math.tan(steer))
+    h = state.heading
+    xy = np.asarray(state.xy, np.float64) + state.speed * dt * np.array(
+        [math.cos(h + beta), math.sin(h + beta)]
+    )
+    heading = h + state.speed * math.sin(beta) / (length / 2) * dt
+    return VehicleState(xy=xy, heading=heading, speed=state.speed + acc * dt)
+
+
+def interpolate_plan(
+    plan_xy: np.ndarray,
+    start_xy: np.ndarray,
+    start_velocity: np.ndarray | None = None,
+    token_dt: float = 0.5,
+    dt: float = 0.1,
+) -> np.ndarray:
+    """Resample a plan to the simulation rate with a cubic Hermite (Catmull-Rom) spline.
+
+    plan_xy: (T, 2) waypoints at times token_dt * (1..T) after the start, world frame.
+    start_xy: (2,) the position at time 0; start_velocity: (2,) the velocity there (m/s),
+    used as the spline's first tangent (None: a finite difference).
+    Returns (T * k + 1, 2) positions at times 0, dt, 2 dt, ... with k = token_dt / dt.
+    """
+    plan_xy = np.asarray(plan_xy, np.float64)
+    if plan_xy.ndim != 2 or plan_xy.shape[1] != 2 or len(plan_xy) < 1:
+        raise ValueError(f"interpolate_plan: plan_xy must be (T, 2), got {plan_xy.shape}")
+    k = round(token_dt / dt)
+    if k < 1 or abs(k * dt - token_dt) > 1e-6:
+        raise ValueError(f"interpolate_plan: token_dt={token_dt} must be a multiple of dt={dt}")
+    pts = np.concatenate([np.asarray(start_xy, np.float64)[None], plan_xy])  # (T+1, 2)
+    # Tangents in metres per token step: central differences, one-sided at the ends.
+    tan = np.empty_like(pts)
+    if len(pts) > 2:
+        tan[1:-1] = 0.5 * (pts[2:] - pts[:-2])
+    tan[-1] = pts[-1] - pts[-2]
+    tan[0] = (
+        np.asarray(start_velocity, np.float64) * token_dt
+        if start_velocity is not None
+        else pts[1] - pts[0]
+    )
+    s = np.arange(1, k + 1) / k  # (k,) fractions of a segment, the segment end included
+    h00 = 2 * s**3 - 3 * s**2 + 1
+    h10 = s**3 - 2 * s**2 + s
+    h01 = -2 * s**3 + 3 * s**2
+    h11 = s**3 - s**2
+    p0, p1, m0, m1 = pts[:-1, None], pts[1:, None], tan[:-1, None], tan[1:, None]  # (T, 1, 2)
+    seg = h00[:, None] * p0 + h10[:, None] * m0 + h01[:, None] * p1 + h11[:, None] * m1
+    return np.concatenate([pts[:1], seg.reshape(-1, 2)])  # (T * k + 1, 2)
+
+
+def track(
+    state: VehicleState, dense_plan: np.ndarray, step: int, cfg: ControllerConfig | None = None
+) -> tuple[float, float]:
+    """(acceleration m/s^2, steering rad) that keep the vehicle on `dense_plan`.
+
+    dense_plan: (S, 2) positions at the simulation rate, index 0 = the replan time (from
+    `interpolate_plan`); step: frames elapsed since the replan (the vehicle should now be
+    near dense_plan[step]). Past the plan's end the last segment is extrapolated.
+    Outputs are clipped to cfg.acc_range / cfg.steer_range.
+    """
+    cfg = cfg or ControllerConfig()
+    q = np.asarray(dense_plan, np.float64)
+    if q.ndim != 2 or q.shape[1] != 2 or len(q) < 2:
+        raise ValueError(f"track: dense_plan must be (S >= 2, 2), got {q.shape}")
+    # Extrapolate linearly past the end so late steps still have targets.
+    i = int(step)
+    need = i + 3 - len(q)
+    if need > 0:
+        q = np.concatenate([q, q[-1] + (q[-1] - q[-2]) * np.arange(1, need + 1)[:, None]])
+    dt = cfg.dt
+    p, h, v = np.asarray(state.xy, np.float64), float(state.heading), float(state.speed)
+
+    chord = q[i + 1] - q[i]  # plan displacement over the next frame
+    chord2 = q[i + 2] - q[i + 1]  # and the one after
+    n1, n2 = float(np.hypot(*chord)), float(np.hypot(*chord2))
+    beta_max = math.atan(0.5 * math.tan(cfg.steer_range[1]))
+    if n1 < cfg.min_plan_speed * dt or v <= 0:
+        beta = 0.0
+        u = np.array([math.cos(h), math.sin(h)])
+    else:
+        u = chord / n1
+        e = p - q[i]
+        e_perp = e - (e @ u) * u
+        d = chord - (dt / cfg.lookahead_s) * e_perp
+        beta = _wrap(math.atan2(d[1], d[0]) - h)
+        beta = min(max(beta, -beta_max), beta_max)
+    steer = math.atan(2.0 * math.tan(beta))
+
+    # Where the vehicle will be after this frame (speed is fixed for it), then the speed that
+    # reaches the plan one frame later along the track.
+    p1 = p + v * dt * np.array([math.cos(h + beta), math.sin(h + beta)])
+    u2 = chord2 / n2 if n2 > 1e-9 else u
+    along_err = float((p1 - q[i + 1]) @ u2)  # > 0: ahead of the plan
+    v1 = max(n2 / dt - along_err / cfg.speed_time_constant_s, 0.0)  # plans never reverse
+    acc = (v1 - v) / dt
+    acc = min(max(acc, cfg.acc_range[0]), cfg.acc_range[1])
+    steer = min(max(steer, cfg.steer_range[0]), cfg.steer_range[1])
+    return float(acc), float(steer)
+
+
+def to_env_action(
+    acc: float,
+    steer: float,
+    acc_range: tuple[float, float] = ACC_RANGE,
+    steer_range: tuple[float, float] = STEER_RANGE,
+) -> np.ndarray:
+    """(2,) float32 action in [-1, 1] for highway-env's ContinuousAction (inverse of its lmap)."""
+    a = 2.0 * (acc - acc_range[0]) / (acc_range[1] - acc_range[0]) - 1.0
+    s = 2.0 * (steer - steer_range[0]) / (steer_range[1] - steer_range[0]) - 1.0
+    return np.clip(np.array([a, s], np.float32), -1.0, 1.0)
+
+
+def from_env_action(
+    action: np.ndarray,
+    acc_range: tuple[float, float] = ACC_RANGE,
+    steer_range: tuple[float, float] = STEER_RANGE,
+) -> np.ndarray:
+    """(2,) [acc m/s^2, steer rad] from a normalised ContinuousAction (highway-env's lmap)."""
+    a = np.clip(np.asarray(action, np.float64), -1.0, 1.0)
+    return np.array(
+        [
+            acc_range[0] + (a[0] + 1.0) * (acc_range[1] - acc_range[0]) / 2.0,
+            steer_range[0] + (a[1] + 1.0) * (steer_range[1] - steer_range[0]) / 2.0,
+        ]
+    )
+
+
+def _wrap(a: float) -> float:
+    return (a + math.pi) % (2 * math.pi) - math.pi
