@@ -1,0 +1,700 @@
+"""Run an exported motionlm model with numpy + onnxruntime only (no torch, no highway-env).
+
+An export directory (written by `motionlm export`, see `motionlm.export`) holds three graphs —
+the scene encoder, ONE decoder step with an explicit KV cache, and the tokenizer decode — plus
+`export.json`, which states every graph's inputs and outputs (names, dtypes, symbolic shapes),
+the model / tokenizer / feature configs and the sha256 of every file. This module loads it,
+checks it, and runs the autoregressive sampling loop in numpy::
+
+    import numpy as np
+    from motionlm.features import make_window, stack_windows
+    from motionlm.inference import load_exported
+
+    model = load_exported("runs/export")           # checks export.json, versions, sha256
+    batch = stack_windows([make_window(scene, t0, centre, model.feature_config)])
+    pred = model.predict(batch, num_rollouts=16, seed=0, top_p=0.95)
+    pred.tokens.shape, pred.xy.shape               # (B, R, A, T), (B, R, A, T, 2), window frame
+    modes = model.joint_futures(scene, t0, centre, num_rollouts=32, num_modes=6, seed=0)
+    modes.xy.shape, modes.prob                     # (K, A, T, 2) world frame, (K,) sums to 1
+
+    greedy = model.predict(batch, num_rollouts=1, greedy=True)  # deterministic, = eager argmax
+
+Closed loop: `plan_fn_for(model, ...)` gives the `plan_fn(batch) -> (xy (R, A, T, 2), tokens
+(R, A, T))` that `motionlm.eval.policy` calls at every replan.
+
+The tokenizer decode is an exported graph too (not re-implemented here): whatever tokenizer kind
+the checkpoint uses (Verlet deltas or k-disks), the runtime decodes with the same arithmetic as
+the training code, checked for parity at export time, and this file never has to follow changes
+to the tokenizer maths.
+
+Sampling (temperature, top-k, nucleus top-p) runs in numpy with an explicit
+`np.random.Generator`: the same seed gives the same tokens; the random stream differs from
+torch's, so only greedy decoding is token-identical to the eager model.
+
+Only numpy, onnxruntime and the numpy-only core (`motionlm.scene`, `motionlm.features`,
+`motionlm.aggregate`) are imported here; `tests/test_inference_env.py` checks that in a fresh
+environment without torch.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+from collections.abc import Callable, Iterator, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from motionlm import __version__
+from motionlm.features import FeatureConfig, from_frame, make_window, stack_windows
+from motionlm.scene import Scene
+
+if TYPE_CHECKING:
+    from motionlm.aggregate import Modes
+
+log = logging.getLogger(__name__)
+
+EXPORT_FORMAT = "motionlm-export"
+FORMAT_VERSION = 1
+SPEC_FILE = "export.json"
+GRAPH_NAMES: tuple[str, ...] = ("encoder", "decoder_step", "tokenizer_decode")
+# Decoder-step inputs the runtime makes itself; every other decoder input is an encoder output.
+STEP_INPUTS: tuple[str, ...] = ("step_tokens", "step", "k_cache", "v_cache")
+DTYPES: dict[str, np.dtype] = {
+    "float32": np.dtype(np.float32),
+    "int64": np.dtype(np.int64),
+    "bool": np.dtype(np.bool_),
+}
+
+
+class ExportError(ValueError):
+    """An export directory is missing, malformed, of another version, or fails its checksums."""
+
+
+class InputSpecError(ExportError):
+    """An input array does not match the export spec; the message names the graph and input."""
+
+
+# --------------------------------------------------------------------------------------------
+# The spec: what export.json says about every graph
+
+
+@dataclass(frozen=True)
+class TensorSpec:
+    """One graph input or output: dims are ints (fixed) or names (symbolic, e.g. "B", "S")."""
+
+    name: str
+    dtype: str  # a key of DTYPES
+    shape: tuple[int | str, ...]
+
+    @staticmethod
+    def from_json(d: Mapping[str, Any], where: str) -> TensorSpec:
+        try:
+            name, dtype, shape = d["name"], d["dtype"], d["shape"]
+        except (KeyError, TypeError):
+            raise ExportError(
+                f"{where}: a tensor entry needs name, dtype and shape: {d!r}"
+            ) from None
+        if dtype not in DTYPES:
+            raise ExportError(f"{where}: tensor {name!r} has unknown dtype {dtype!r}")
+        return TensorSpec(str(name), str(dtype), tuple(shape))
+
+    def to_json(self) -> dict[str, Any]:
+        return {"name": self.name, "dtype": self.dtype, "shape": list(self.shape)}
+
+
+@dataclass(frozen=True)
+class GraphSpec:
+    """One exported graph: its file and its ordered inputs and outputs."""
+
+    name: str
+    file: str
+    inputs: tuple[TensorSpec, ...]
+    outputs: tuple[TensorSpec, ...]
+
+    @staticmethod
+    def from_json(name: str, d: Mapping[str, Any], where: str) -> GraphSpec:
+        w = f"{where}: graphs.{name}"
+        if not isinstance(d, Mapping) or "file" not in d:
+            raise ExportError(f"{w} needs a 'file' entry")
+        return GraphSpec(
+            name=name,
+            file=str(d["file"]),
+            inputs=tuple(TensorSpec.from_json(t, f"{w}.inputs") for t in d.get("inputs", ())),
+            outputs=tuple(TensorSpec.from_json(t, f"{w}.outputs") for t in d.get("outputs", ())),
+        )
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "file": self.file,
+            "inputs": [t.to_json() for t in self.inputs],
+            "outputs": [t.to_json() for t in self.outputs],
+        }
+
+    def output(self, name: str) -> TensorSpec:
+        for t in self.outputs:
+            if t.name == name:
+                return t
+        raise ExportError(f"graph {self.name!r} has no output {name!r}")
+
+
+@dataclass(frozen=True)
+class DecodingSpec:
+    """What the sampling loop needs to know about the decoder."""
+
+    vocab_size: int  # V: logits width
+    bos_token: int  # step token fed at t = 0
+    num_layers: int  # L of the KV cache (L, B, H, S, dh)
+    num_heads: int  # H
+    head_dim: int  # dh
+    num_modeled: int  # A
+    future_tokens: int  # T
+
+
+@dataclass(frozen=True)
+class ExportSpec:
+    """The parsed export.json."""
+
+    backend: str  # "onnx" | "pt2"
+    motionlm_version: str
+    graphs: dict[str, GraphSpec]
+    decoding: DecodingSpec
+    model_config: dict[str, Any]
+    tokenizer_config: dict[str, Any]
+    tokenizer_tensors: dict[str, str]  # name -> .npy file relative to the export dir
+    feature_config: FeatureConfig
+    files: dict[str, str]  # relative path -> sha256 hex
+    raw: dict[str, Any] = field(repr=False, compare=False)
+
+
+def parse_spec(data: Mapping[str, Any], where: str = SPEC_FILE) -> ExportSpec:
+    """Validate the export.json mapping; raises ExportError naming the key."""
+    if not isinstance(data, Mapping):
+        raise ExportError(f"{where}: expected a JSON object")
+    if data.get("format") != EXPORT_FORMAT:
+        raise ExportError(
+            f"{where}: key 'format' is {data.get('format')!r}, expected {EXPORT_FORMAT!r}"
+        )
+    version = data.get("format_version")
+    if version != FORMAT_VERSION:
+        raise ExportError(
+            f"{where}: format_version {version!r} is not supported by this runtime "
+            f"(motionlm {__version__} reads format_version {FORMAT_VERSION}); re-export the "
+            "checkpoint with this version of motionlm"
+        )
+    for key in ("backend", "graphs", "decoding", "feature_config", "files", "tokenizer"):
+        if key not in data:
+            raise ExportError(f"{where}: missing key {key!r}")
+    graphs = data["graphs"]
+    if not isinstance(graphs, Mapping):
+        raise ExportError(f"{where}: key 'graphs' must be an object")
+    missing = [g for g in GRAPH_NAMES if g not in graphs]
+    if missing:
+        raise ExportError(f"{where}: graphs is missing {missing}")
+    try:
+        decoding = DecodingSpec(**{k: int(v) for k, v in data["decoding"].items()})
+    except (TypeError, ValueError) as e:
+        raise ExportError(f"{where}: key 'decoding' is malformed: {e}") from None
+    try:
+        fcfg = FeatureConfig(**data["feature_config"])
+    except (TypeError, ValueError) as e:
+        raise ExportError(f"{where}: key 'feature_config' is malformed: {e}") from None
+    files = data["files"]
+    if not isinstance(files, Mapping):
+        raise ExportError(f"{where}: key 'files' must be an object of path -> sha256")
+    tok = data["tokenizer"]
+    return ExportSpec(
+        backend=str(data["backend"]),
+        motionlm_version=str(data.get("motionlm_version", "?")),
+        graphs={g: GraphSpec.from_json(g, graphs[g], where) for g in GRAPH_NAMES},
+        decoding=decoding,
+        model_config=dict(data.get("model_config", {})),
+        tokenizer_config=dict(tok.get("config", {})),
+        tokenizer_tensors=dict(tok.get("tensors", {})),
+        feature_config=fcfg,
+        files={str(k): str(v["sha256"] if isinstance(v, Mapping) else v) for k, v in files.items()},
+        raw=dict(data),
+    )
+
+
+def sha256_file(path: str | Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def read_spec(export_dir: str | Path, verify: bool = True) -> ExportSpec:
+    """Read and check DIR/export.json (and, with verify, every listed file's sha256)."""
+    d = Path(export_dir)
+    if not d.is_dir():
+        raise ExportError(f"{d} is not a directory (expected a motionlm export directory)")
+    p = d / SPEC_FILE
+    if not p.is_file():
+        raise ExportError(
+            f"{d} is not a motionlm export: no {SPEC_FILE} (create one with `motionlm export "
+            "--model CKPT --format onnx --out DIR`)"
+        )
+    try:
+        data = json.loads(p.read_text())
+    except json.JSONDecodeError as e:
+        raise ExportError(f"{p} is not valid JSON: {e}") from None
+    spec = parse_spec(data, str(p))
+    needed = {g.file for g in spec.graphs.values()} | set(spec.tokenizer_tensors.values())
+    unlisted = sorted(needed - set(spec.files))
+    if unlisted:
+        raise ExportError(f"{p}: files {unlisted} are used but not listed under 'files'")
+    for rel, digest in spec.files.items():
+        f = d / rel
+        if not f.is_file():
+            raise ExportError(f"{p}: listed file {rel!r} is missing from {d}")
+        if verify and sha256_file(f) != digest:
+            raise ExportError(
+                f"{f}: sha256 does not match {SPEC_FILE} (the file was changed or truncated "
+                "after export)"
+            )
+    return spec
+
+
+# --------------------------------------------------------------------------------------------
+# Input checking against the spec (before any backend sees the arrays)
+
+
+def check_feeds(
+    graph: GraphSpec, feeds: Mapping[str, Any], dims: dict[str, int] | None = None
+) -> dict[str, np.ndarray]:
+    """Arrays for `graph`'s inputs, cast to the spec dtype; symbolic dims must agree.
+
+    Floats of another width are cast to float32 and integers to int64; a value of the wrong
+    kind (a float mask, a bool feature), a wrong rank or a wrong fixed / inconsistent symbolic
+    dim raises InputSpecError naming the graph, the input and the axis. `dims` collects the
+    symbol bindings (pass a dict to see them).
+    """
+    dims = {} if dims is None else dims
+    out: dict[str, np.ndarray] = {}
+    for spec in graph.inputs:
+        where = f"graph {graph.name!r} input {spec.name!r}"
+        if spec.name not in feeds:
+            raise InputSpecError(f"{where} is missing (have {sorted(feeds)})")
+        arr = np.asarray(feeds[spec.name])
+        want = DTYPES[spec.dtype]
+        kind_ok = {
+            "f": arr.dtype.kind == "f",
+            "i": arr.dtype.kind in "iu",
+            "b": arr.dtype.kind == "b",
+        }[want.kind]
+        if not kind_ok:
+            raise InputSpecError(f"{where} has dtype {arr.dtype}, expected {spec.dtype}")
+        if arr.ndim != len(spec.shape):
+            raise InputSpecError(
+                f"{where} has shape {arr.shape}, expected rank {len(spec.shape)} "
+                f"({', '.join(map(str, spec.shape))})"
+            )
+        for axis, (n, sym) in enumerate(zip(arr.shape, spec.shape)):
+            if isinstance(sym, int):
+                if n != sym:
+                    raise InputSpecError(
+                        f"{where} has shape {arr.shape}: axis {axis} must be {sym}, got {n}"
+                    )
+            elif dims.setdefault(sym, n) != n:
+                raise InputSpecError(
+                    f"{where} has shape {arr.shape}: axis {axis} ({sym}) is {n} but {sym} "
+                    f"is {dims[sym]} in the other inputs"
+                )
+        out[spec.name] = np.asarray(arr, dtype=want, order="C")  # keeps 0-d arrays 0-d
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# Sampling from logits (numpy)
+
+
+def filter_logits(
+    logits: np.ndarray, temperature: float = 1.0, top_k: int = 0, top_p: float = 1.0
+) -> np.ndarray:
+    """(N, V) logits -> (N, V) float64 probabilities after temperature, top-k and top-p.
+
+    top_k keeps the k largest logits (0 = all); top_p keeps the smallest set of most likely
+    tokens whose mass reaches top_p (the most likely token is always kept).
+    """
+    if temperature <= 0:
+        raise ValueError(f"temperature must be > 0 for sampling, got {temperature}")
+    if not 0.0 < top_p <= 1.0:
+        raise ValueError(f"top_p must be in (0, 1], got {top_p}")
+    if top_k < 0:
+        raise ValueError(f"top_k must be >= 0, got {top_k}")
+    z = logits.astype(np.float64) / temperature  # (N, V)
+    V = z.shape[-1]
+    if 0 < top_k < V:
+        kth = np.partition(z, V - top_k, axis=-1)[:, V - top_k : V - top_k + 1]  # (N, 1)
+        z = np.where(z < kth, -np.inf, z)
+    z = z - z.max(axis=-1, keepdims=True)
+    p = np.exp(z)
+    p /= p.sum(axis=-1, keepdims=True)
+    if top_p < 1.0:
+        order = np.argsort(-p, axis=-1, kind="stable")  # (N, V) most likely first
+        ps = np.take_along_axis(p, order, axis=-1)
+        before = np.cumsum(ps, axis=-1) - ps  # mass of the more likely tokens
+        keep_sorted = before < top_p  # the first token always has before == 0
+        keep = np.zeros_like(keep_sorted)
+        np.put_along_axis(keep, order, keep_sorted, axis=-1)
+        p = np.where(keep, p, 0.0)
+        p /= p.sum(axis=-1, keepdims=True)
+    return p
+
+
+def sample_tokens(
+    logits: np.ndarray,
+    rng: np.random.Generator,
+    temperature: float = 1.0,
+    top_k: int = 0,
+    top_p: float = 1.0,
+    greedy: bool = False,
+) -> np.ndarray:
+    """(..., V) logits -> (...) int64 tokens; greedy (or temperature 0) takes the argmax."""
+    shape = logits.shape[:-1]
+    flat = logits.reshape(-1, logits.shape[-1])  # (N, V)
+    if greedy or temperature == 0:
+        return flat.argmax(axis=-1).astype(np.int64).reshape(shape)
+    p = filter_logits(flat, temperature, top_k, top_p)
+    cdf = np.cumsum(p, axis=-1)  # (N, V)
+    u = rng.random((flat.shape[0], 1)) * cdf[:, -1:]
+    # Index of the first cdf entry > u: never a zero-probability token (its cdf step is flat).
+    tok = (cdf <= u).sum(axis=-1)
+    return np.minimum(tok, flat.shape[-1] - 1).astype(np.int64).reshape(shape)
+
+
+def as_generator(seed: int | np.random.Generator | None) -> np.random.Generator:
+    if isinstance(seed, np.random.Generator):
+        return seed
+    return np.random.default_rng(seed)
+
+
+# --------------------------------------------------------------------------------------------
+# Backends: a graph is a callable from input arrays to output arrays
+
+GraphFn = Callable[[dict[str, np.ndarray]], dict[str, np.ndarray]]
+
+
+def onnx_session_options(threads: int = 2) -> Any:
+    """Session options tuned for small-batch CPU inference (sequential, `threads` intra-op)."""
+    import onnxruntime as ort
+
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = threads
+    so.inter_op_num_threads = 1
+    so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    so.log_severity_level = 3
+    return so
+
+
+def onnx_graph_fn(path: Path, spec: GraphSpec, threads: int = 2) -> GraphFn:
+    """An onnxruntime session wrapped as a GraphFn (CPU provider)."""
+    try:
+        import onnxruntime as ort
+    except ImportError:  # pragma: no cover - depends on the environment
+        raise ExportError(
+            "running an ONNX export needs onnxruntime: pip install onnxruntime "
+            "(or motionlm[export])"
+        ) from None
+    sess = ort.InferenceSession(
+        str(path), sess_options=onnx_session_options(threads), providers=["CPUExecutionProvider"]
+    )
+    have = {i.name for i in sess.get_inputs()}
+    want = {t.name for t in spec.inputs}
+    if have != want:
+        raise ExportError(
+            f"{path}: graph inputs {sorted(have)} do not match export.json {sorted(want)}"
+        )
+    names = [t.name for t in spec.outputs]
+
+    def run(feeds: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        return dict(zip(names, sess.run(names, feeds)))
+
+    return run
+
+
+# --------------------------------------------------------------------------------------------
+# The model
+
+
+@dataclass(frozen=True)
+class Prediction:
+    """Sampled futures in the window frame; unpacks as (tokens, xy, heading)."""
+
+    tokens: np.ndarray  # (B, R, A, T) int64
+    xy: np.ndarray  # (B, R, A, T, 2) float32
+    heading: np.ndarray  # (B, R, A, T) float32
+
+    def __iter__(self) -> Iterator[np.ndarray]:
+        return iter((self.tokens, self.xy, self.heading))
+
+
+class ExportedModel:
+    """An exported motionlm model: encoder + decoder step + tokenizer decode behind GraphFns.
+
+    Build it with `load_exported(dir)` (onnxruntime) or `motionlm.export.load_pt2(dir)`
+    (torch.export programs, same loop).
+    """
+
+    def __init__(self, spec: ExportSpec, graphs: Mapping[str, GraphFn], path: Path | None = None):
+        self.spec = spec
+        self.path = path
+        self._graphs = dict(graphs)
+        enc, dec = spec.graphs["encoder"], spec.graphs["decoder_step"]
+        enc_out = {t.name for t in enc.outputs}
+        self._scene_inputs = [t.name for t in dec.inputs if t.name not in STEP_INPUTS]
+        lacking = sorted(set(self._scene_inputs) - enc_out)
+        if lacking:
+            raise ExportError(f"decoder_step inputs {lacking} are not encoder outputs")
+        # Batch axis of each scene tensor, to repeat it for the rollouts.
+        self._batch_axis = {}
+        for name in self._scene_inputs:
+            shape = enc.output(name).shape
+            if "B" not in shape:
+                raise ExportError(f"encoder output {name!r} has no batch axis 'B': {shape}")
+            self._batch_axis[name] = shape.index("B")
+
+    # ---- properties
+
+    @property
+    def feature_config(self) -> FeatureConfig:
+        return self.spec.feature_config
+
+    @property
+    def decoding(self) -> DecodingSpec:
+        return self.spec.decoding
+
+    def __repr__(self) -> str:
+        d = self.decoding
+        return (
+            f"ExportedModel(backend={self.spec.backend!r}, V={d.vocab_size}, A={d.num_modeled}, "
+            f"T={d.future_tokens}, layers={d.num_layers}, path={str(self.path)!r})"
+        )
+
+    # ---- graph calls (checked against the spec)
+
+    def run_graph(self, name: str, feeds: Mapping[str, Any]) -> dict[str, np.ndarray]:
+        """Run one graph after checking its inputs against export.json."""
+        g = self.spec.graphs[name]
+        return self._graphs[name](check_feeds(g, feeds))
+
+    def encode(self, batch: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """stack_windows dict -> encoder outputs (memory, memory_valid, agent_emb, ...)."""
+        return self.run_graph("encoder", batch)
+
+    def decode_step(
+        self,
+        step_tokens: np.ndarray,
+        step: int,
+        scene: Mapping[str, np.ndarray],
+        k_cache: np.ndarray,
+        v_cache: np.ndarray,
+    ) -> dict[str, np.ndarray]:
+        """One decoder step: logits (B, A, V), new_k / new_v (L, B, H, S + A, dh)."""
+        feeds = {
+            "step_tokens": step_tokens,
+            "step": np.asarray(step, np.int64),
+            "k_cache": k_cache,
+            "v_cache": v_cache,
+            **{n: scene[n] for n in self._scene_inputs},
+        }
+        return self.run_graph("decoder_step", feeds)
+
+    def decode_tokens(
+        self,
+        tokens: np.ndarray,
+        start_xy: np.ndarray,
+        start_heading: np.ndarray,
+        prev_xy: np.ndarray,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Tokens (..., T) + start state (..., 2) / (...) -> xy (..., T, 2), heading (..., T)."""
+        lead = tokens.shape[:-1]
+        out = self.run_graph(
+            "tokenizer_decode",
+            {
+                "tokens": tokens.reshape(-1, tokens.shape[-1]),
+                "start_xy": start_xy.reshape(-1, 2),
+                "start_heading": start_heading.reshape(-1),
+                "prev_xy": prev_xy.reshape(-1, 2),
+            },
+        )
+        T = tokens.shape[-1]
+        return out["xy"].reshape(*lead, T, 2), out["heading"].reshape(*lead, T)
+
+    # ---- sampling
+
+    def sample(
+        self,
+        batch: Mapping[str, np.ndarray],
+        num_rollouts: int = 1,
+        seed: int | np.random.Generator | None = None,
+        temperature: float = 1.0,
+        top_k: int = 0,
+        top_p: float = 1.0,
+        greedy: bool = False,
+    ) -> np.ndarray:
+        """Joint autoregressive sampling: tokens (B, R, A, T) int64.
+
+        The scene is encoded once and repeated R times (scene b's rollouts are rows
+        b*R .. b*R+R-1); then T decoder steps with the KV cache, all A agents of a step sampled
+        at once.
+        """
+        if num_rollouts < 1:
+            raise ValueError(f"num_rollouts must be >= 1, got {num_rollouts}")
+        rng = as_generator(seed)
+        d = self.decoding
+        enc = self.encode(batch)
+        first = self._scene_inputs[0]
+        B = enc[first].shape[self._batch_axis[first]]
+        R, A, T = num_rollouts, d.num_modeled, d.future_tokens
+        scene = {n: np.repeat(enc[n], R, axis=self._batch_axis[n]) for n in self._scene_inputs}
+        cache = np.zeros((d.num_layers, B * R, d.num_heads, 0, d.head_dim), np.float32)
+        k_cache, v_cache = cache, cache
+        prev = np.full((B * R, A), d.bos_token, np.int64)  # (BR, A)
+        out = np.empty((B * R, A, T), np.int64)
+        for t in range(T):
+            res = self.decode_step(prev, t, scene, k_cache, v_cache)
+            prev = sample_tokens(res["logits"], rng, temperature, top_k, top_p, greedy)
+            out[:, :, t] = prev
+            k_cache, v_cache = res["new_k"], res["new_v"]
+        return out.reshape(B, R, A, T)
+
+    def predict(
+        self,
+        batch: Mapping[str, np.ndarray],
+        num_rollouts: int = 1,
+        seed: int | np.random.Generator | None = None,
+        temperature: float = 1.0,
+        top_k: int = 0,
+        top_p: float = 1.0,
+        greedy: bool = False,
+    ) -> Prediction:
+        """Sample and decode: tokens (B, R, A, T), xy (B, R, A, T, 2), heading (window frame)."""
+        tokens = self.sample(batch, num_rollouts, seed, temperature, top_k, top_p, greedy)
+        A = self.decoding.num_modeled
+        B, R = tokens.shape[:2]
+
+        def start(name: str) -> np.ndarray:
+            if name not in batch:
+                raise InputSpecError(f"predict: batch has no {name!r} (a stack_windows dict)")
+            a = np.asarray(batch[name], np.float32)[:, :A]  # (B, A, ...)
+            return np.broadcast_to(a[:, None], (B, R, *a.shape[1:]))
+
+        xy, heading = self.decode_tokens(
+            tokens, start("start_xy"), start("start_heading"), start("prev_xy")
+        )
+        return Prediction(tokens=tokens, xy=xy.astype(np.float32), heading=heading)
+
+    def joint_futures(
+        self,
+        scene: Scene,
+        t0: int,
+        centre: int,
+        num_rollouts: int = 32,
+        num_modes: int = 6,
+        seed: int | np.random.Generator | None = None,
+        temperature: float = 1.0,
+        top_k: int = 0,
+        top_p: float = 1.0,
+        **aggregate_kwargs: Any,
+    ) -> Modes:
+        """K joint futures of the A modeled agents around `centre` at step t0, world frame.
+
+        Returns `motionlm.aggregate.Modes` with xy (K, A, T, 2) in the scene's world frame,
+        prob (K,) (share of rollouts) and assignment (R,).
+        """
+        from motionlm.aggregate import aggregate_modes  # numpy only; imported when used
+
+        w = make_window(scene, t0, centre, self.feature_config)
+        batch = stack_windows([w])
+        pred = self.predict(batch, num_rollouts, seed, temperature, top_k, top_p)
+        A = self.decoding.num_modeled
+        modes = aggregate_modes(
+            pred.xy[0], w.start_valid[:A], num_modes=num_modes, **aggregate_kwargs
+        )
+        world = from_frame(modes.xy.astype(np.float64), w.origin).astype(np.float32)
+        return _replace_xy(modes, world)
+
+
+def _replace_xy(modes: Modes, xy: np.ndarray) -> Modes:
+    import dataclasses
+
+    if dataclasses.is_dataclass(modes):
+        return dataclasses.replace(modes, xy=xy)
+    return modes._replace(xy=xy)  # type: ignore[attr-defined]  # a NamedTuple Modes
+
+
+def load_exported(export_dir: str | Path, threads: int = 2, verify: bool = True) -> ExportedModel:
+    """Load an ONNX export directory for onnxruntime (checks version, files and sha256)."""
+    d = Path(export_dir)
+    spec = read_spec(d, verify=verify)
+    if spec.backend != "onnx":
+        raise ExportError(
+            f"{d / SPEC_FILE}: backend is {spec.backend!r}; load_exported runs 'onnx' exports "
+            "(load torch.export 'pt2' exports with motionlm.export.load_pt2)"
+        )
+    graphs = {n: onnx_graph_fn(d / g.file, g, threads) for n, g in spec.graphs.items()}
+    log.info("loaded export %s (motionlm %s)", d, spec.motionlm_version)
+    return ExportedModel(spec, graphs, d)
+
+
+def load_tokenizer_tensors(model: ExportedModel) -> dict[str, np.ndarray]:
+    """The tokenizer vocabulary tensors saved with the export (numpy arrays)."""
+    if model.path is None:
+        raise ExportError("this ExportedModel was not loaded from a directory")
+    return {n: np.load(model.path / f) for n, f in model.spec.tokenizer_tensors.items()}
+
+
+# --------------------------------------------------------------------------------------------
+# Closed loop
+
+
+def plan_fn_for(
+    model: ExportedModel,
+    num_rollouts: int = 16,
+    seed: int | np.random.Generator | None = 0,
+    temperature: float = 1.0,
+    top_k: int = 0,
+    top_p: float = 1.0,
+    greedy: bool = False,
+) -> Callable[[Mapping[str, np.ndarray]], tuple[np.ndarray, np.ndarray]]:
+    """`plan_fn(batch) -> (xy (R, A, T, 2), tokens (R, A, T))` for `motionlm.eval.policy`.
+
+    `batch` is a one-window stack_windows dict (B = 1); futures are in the window frame. One
+    numpy Generator is drawn from for every call, so an episode's replans are reproducible
+    from `seed`.
+    """
+    rng = as_generator(seed)
+
+    def plan_fn(batch: Mapping[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+        pred = model.predict(batch, num_rollouts, rng, temperature, top_k, top_p, greedy)
+        return pred.xy[0], pred.tokens[0]
+
+    return plan_fn
+
+
+__all__ = [
+    "EXPORT_FORMAT",
+    "FORMAT_VERSION",
+    "DecodingSpec",
+    "ExportError",
+    "ExportSpec",
+    "ExportedModel",
+    "GraphSpec",
+    "InputSpecError",
+    "Prediction",
+    "TensorSpec",
+    "check_feeds",
+    "filter_logits",
+    "load_exported",
+    "load_tokenizer_tensors",
+    "plan_fn_for",
+    "read_spec",
+    "sample_tokens",
+]

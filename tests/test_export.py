@@ -1,0 +1,290 @@
+"""Export and the numpy runtime: sampling maths, the spec checks, the loop, parity with eager."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from motionlm.features import FeatureConfig
+from motionlm.inference import (
+    EXPORT_FORMAT,
+    FORMAT_VERSION,
+    ExportedModel,
+    ExportError,
+    InputSpecError,
+    check_feeds,
+    filter_logits,
+    parse_spec,
+    read_spec,
+    sample_tokens,
+    sha256_file,
+)
+
+# ------------------------------------------------------------------ sampling from logits
+
+
+def test_greedy_is_argmax_and_temperature_zero_is_greedy():
+    rng = np.random.default_rng(0)
+    logits = rng.normal(size=(5, 7, 11)).astype(np.float32)
+    want = logits.argmax(-1)
+    assert np.array_equal(sample_tokens(logits, rng, greedy=True), want)
+    assert np.array_equal(sample_tokens(logits, rng, temperature=0.0), want)
+    assert sample_tokens(logits, rng).shape == (5, 7)
+
+
+def test_top_k_and_top_p_never_sample_outside_the_kept_set():
+    logits = np.log(np.array([[0.5, 0.3, 0.15, 0.05]] * 4000))
+    rng = np.random.default_rng(1)
+    tok = sample_tokens(logits, rng, top_p=0.78)  # nucleus = {0, 1}: 0.5 + 0.3 >= 0.78
+    assert set(np.unique(tok)) == {0, 1}
+    assert abs((tok == 0).mean() - 0.5 / 0.8) < 0.03
+    tok = sample_tokens(logits, rng, top_k=3)
+    assert set(np.unique(tok)) == {0, 1, 2}
+    assert abs((tok == 2).mean() - 0.15 / 0.95) < 0.03
+    p = filter_logits(logits[:1], top_p=0.81)
+    np.testing.assert_allclose(p[0], [0.5 / 0.95, 0.3 / 0.95, 0.15 / 0.95, 0.0])
+    p = filter_logits(logits[:1], top_p=1e-6)  # the most likely token is always kept
+    np.testing.assert_allclose(p[0], [1.0, 0, 0, 0])
+
+
+def test_sampling_frequencies_follow_the_temperature():
+    logits = np.log(np.array([[0.6, 0.4]] * 20000))
+    tok = sample_tokens(logits, np.random.default_rng(2), temperature=0.5)
+    # p^(1/T) renormalised: 0.36 / (0.36 + 0.16)
+    assert abs((tok == 0).mean() - 0.36 / 0.52) < 0.015
+
+
+def test_sampling_is_reproducible_from_the_seed():
+    logits = np.random.default_rng(3).normal(size=(64, 32))
+    a = sample_tokens(logits, np.random.default_rng(7), top_p=0.9)
+    b = sample_tokens(logits, np.random.default_rng(7), top_p=0.9)
+    c = sample_tokens(logits, np.random.default_rng(8), top_p=0.9)
+    assert np.array_equal(a, b) and not np.array_equal(a, c)
+
+
+@pytest.mark.parametrize(
+    "kwargs,message",
+    [({"temperature": -1.0}, "temperature"), ({"top_p": 0.0}, "top_p"), ({"top_k": -2}, "top_k")],
+)
+def test_bad_sampling_arguments_are_named(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        filter_logits(np.zeros((1, 4)), **kwargs)
+
+
+# ------------------------------------------------------------------ a fake export (numpy graphs)
+
+L_, H_, DH, D, V, A, T = 2, 2, 3, 4, 9, 3, 5
+
+
+def _t(name, dtype, *shape):
+    return {"name": name, "dtype": dtype, "shape": list(shape)}
+
+
+def fake_spec_dict() -> dict:
+    fcfg = FeatureConfig(num_modeled=A, num_context=4, future_tokens=T, num_polylines=2)
+    return {
+        "format": EXPORT_FORMAT,
+        "format_version": FORMAT_VERSION,
+        "motionlm_version": "test",
+        "backend": "numpy",
+        "decoding": {
+            "vocab_size": V,
+            "bos_token": V,
+            "num_layers": L_,
+            "num_heads": H_,
+            "head_dim": DH,
+            "num_modeled": A,
+            "future_tokens": T,
+        },
+        "feature_config": {k: getattr(fcfg, k) for k in fcfg.__dataclass_fields__},
+        "tokenizer": {"config": {}, "tensors": {}},
+        "files": {},
+        "graphs": {
+            "encoder": {
+                "file": "enc",
+                "inputs": [_t("agent_feat", "float32", "B", "N", "H", 8)],
+                "outputs": [
+                    _t("memory", "float32", "B", 2, D),
+                    _t("agent_emb", "float32", "B", A, D),
+                ],
+            },
+            "decoder_step": {
+                "file": "dec",
+                "inputs": [
+                    _t("step_tokens", "int64", "B", "A"),
+                    _t("step", "int64"),
+                    _t("memory", "float32", "B", 2, D),
+                    _t("agent_emb", "float32", "B", "A", D),
+                    _t("k_cache", "float32", L_, "B", H_, "S", DH),
+                    _t("v_cache", "float32", L_, "B", H_, "S", DH),
+                ],
+                "outputs": [
+                    _t("logits", "float32", "B", "A", V),
+                    _t("new_k", "float32", L_, "B", H_, "S1", DH),
+                    _t("new_v", "float32", L_, "B", H_, "S1", DH),
+                ],
+            },
+            "tokenizer_decode": {
+                "file": "tok",
+                "inputs": [
+                    _t("tokens", "int64", "N", T),
+                    _t("start_xy", "float32", "N", 2),
+                    _t("start_heading", "float32", "N"),
+                    _t("prev_xy", "float32", "N", 2),
+                ],
+                "outputs": [_t("xy", "float32", "N", T, 2), _t("heading", "float32", "N", T)],
+            },
+        },
+    }
+
+
+def fake_model(seen: list | None = None) -> ExportedModel:
+    """Graphs in numpy: logits depend on the scene, the previous tokens, the step and S."""
+
+    def enc(f):
+        x = f["agent_feat"].sum(axis=(1, 2, 3))  # (B,)
+        return {
+            "memory": np.tile(x[:, None, None], (1, 2, D)).astype(np.float32),
+            "agent_emb": np.tile(x[:, None, None], (1, A, D)).astype(np.float32),
+        }
+
+    def dec(f):
+        if seen is not None:
+            seen.append((int(f["step"]), f["k_cache"].shape))
+        B = f["step_tokens"].shape[0]
+        S = f["k_cache"].shape[3]
+        score = (
+            f["memory"][:, 0, 0, None, None] * 0.37
+            + f["step_tokens"][..., None] * 1.3
+            + np.arange(V)[None, None] * (int(f["step"]) + 1)
+            + np.arange(A)[None, :, None] * 2.1
+            + S * 0.11
+        )
+        logits = np.sin(score).astype(np.float32)
+        new = np.ones((L_, B, H_, A, DH), np.float32)
+        return {
+            "logits": logits,
+            "new_k": np.concatenate([f["k_cache"], new], axis=3),
+            "new_v": np.concatenate([f["v_cache"], new], axis=3),
+        }
+
+    def tok(f):
+        xy = f["start_xy"][:, None] + np.cumsum(f["tokens"], axis=1)[..., None].astype(np.float32)
+        return {"xy": xy, "heading": np.zeros(f["tokens"].shape, np.float32)}
+
+    spec = parse_spec(fake_spec_dict(), "fake")
+    return ExportedModel(spec, {"encoder": enc, "decoder_step": dec, "tokenizer_decode": tok})
+
+
+def fake_batch(B: int = 2, seed: int = 0) -> dict[str, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    return {
+        "agent_feat": rng.normal(size=(B, 4, 11, 8)).astype(np.float32),
+        "start_xy": rng.normal(size=(B, 4, 2)).astype(np.float32),
+        "start_heading": rng.normal(size=(B, 4)).astype(np.float32),
+        "prev_xy": rng.normal(size=(B, 4, 2)).astype(np.float32),
+    }
+
+
+def test_loop_grows_the_cache_by_a_per_step_and_repeats_scenes_per_rollout():
+    seen: list = []
+    m = fake_model(seen)
+    batch = fake_batch(B=2)
+    pred = m.predict(batch, num_rollouts=3, greedy=True)
+    assert pred.tokens.shape == (2, 3, A, T) and pred.xy.shape == (2, 3, A, T, 2)
+    assert [s for s, _ in seen] == list(range(T))
+    assert [shape[3] for _, shape in seen] == [A * t for t in range(T)]
+    assert all(shape[1] == 6 for _, shape in seen)  # B * R rows
+    # Greedy: every rollout of a scene is the same, and equal to a one-scene run.
+    assert (pred.tokens == pred.tokens[:, :1]).all()
+    one = m.predict({k: v[1:] for k, v in batch.items()}, num_rollouts=1, greedy=True)
+    assert np.array_equal(one.tokens[0, 0], pred.tokens[1, 0])
+    # Decoded from each agent's own start.
+    want = batch["start_xy"][:, None, :A, None] + np.cumsum(pred.tokens, -1)[..., None]
+    np.testing.assert_allclose(pred.xy, want, rtol=1e-6)
+
+
+def test_sampled_rollouts_differ_and_repeat_with_the_seed():
+    m = fake_model()
+    batch = fake_batch(B=1)
+    a = m.predict(batch, num_rollouts=8, seed=5).tokens
+    b = m.predict(batch, num_rollouts=8, seed=np.random.default_rng(5)).tokens
+    assert np.array_equal(a, b)
+    assert len({r.tobytes() for r in a[0]}) > 1
+    assert a.min() >= 0 and a.max() < V
+
+
+# ------------------------------------------------------------------ spec checks
+
+
+def test_wrong_input_shape_and_dtype_name_the_input():
+    m = fake_model()
+    bad = fake_batch()
+    bad["agent_feat"] = bad["agent_feat"][..., :7]
+    with pytest.raises(InputSpecError, match=r"'encoder' input 'agent_feat'.*axis 3 must be 8"):
+        m.predict(bad)
+    bad = fake_batch()
+    bad["agent_feat"] = bad["agent_feat"][0]
+    with pytest.raises(InputSpecError, match=r"input 'agent_feat'.*expected rank 4"):
+        m.predict(bad)
+    with pytest.raises(InputSpecError, match=r"input 'agent_feat' is missing"):
+        m.predict({"start_xy": np.zeros((1, 4, 2))})
+    g = m.spec.graphs["decoder_step"]
+    with pytest.raises(InputSpecError, match=r"input 'step_tokens' has dtype float32"):
+        check_feeds(g, {"step_tokens": np.zeros((2, A), np.float32)})
+    feeds = {
+        "step_tokens": np.zeros((2, A), np.int64),
+        "step": np.int64(0),
+        "memory": np.zeros((3, 2, D), np.float32),
+        "agent_emb": np.zeros((2, A, D), np.float32),
+        "k_cache": np.zeros((L_, 2, H_, 0, DH), np.float32),
+        "v_cache": np.zeros((L_, 2, H_, 0, DH), np.float32),
+    }
+    with pytest.raises(InputSpecError, match=r"input 'memory'.*axis 0 \(B\) is 3 but B is 2"):
+        check_feeds(g, feeds)
+    feeds["memory"] = np.zeros((2, 2, D), np.float64)  # float64 is cast, not rejected
+    assert check_feeds(g, feeds)["memory"].dtype == np.float32
+
+
+def _write_export_dir(tmp_path: Path) -> Path:
+    d = tmp_path / "exp"
+    d.mkdir()
+    spec = fake_spec_dict()
+    for name in ("enc", "dec", "tok"):
+        (d / name).write_bytes(name.encode() * 10)
+        spec["files"][name] = {"sha256": sha256_file(d / name), "bytes": 30}
+    (d / "export.json").write_text(json.dumps(spec))
+    return d
+
+
+def test_export_dir_errors(tmp_path):
+    with pytest.raises(ExportError, match="not a directory"):
+        read_spec(tmp_path / "nope")
+    with pytest.raises(ExportError, match=r"not a motionlm export: no export.json"):
+        read_spec(tmp_path)
+    d = _write_export_dir(tmp_path)
+    assert read_spec(d).decoding.vocab_size == V
+    data = json.loads((d / "export.json").read_text())
+    (d / "export.json").write_text(json.dumps({**data, "format_version": 99}))
+    with pytest.raises(ExportError, match=r"format_version 99 is not supported"):
+        read_spec(d)
+    (d / "export.json").write_text(json.dumps({**data, "format": "other"}))
+    with pytest.raises(ExportError, match=r"key 'format'"):
+        read_spec(d)
+    (d / "export.json").write_text("{not json")
+    with pytest.raises(ExportError, match="not valid JSON"):
+        read_spec(d)
+    (d / "export.json").write_text(json.dumps(data))
+    (d / "dec").write_bytes(b"changed")
+    with pytest.raises(ExportError, match=r"dec: sha256 does not match"):
+        read_spec(d)
+    (d / "dec").unlink()
+    with pytest.raises(ExportError, match=r"listed file 'dec' is missing"):
+        read_spec(d)
+    del data["files"]["tok"]
+    (d / "export.json").write_text(json.dumps(data))
+    with pytest.raises(ExportError, match=r"\['tok'\] are used but not listed"):
+        read_spec(d)
