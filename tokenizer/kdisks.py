@@ -1,0 +1,300 @@
+"""k-disks tokenizer (Trajeglish / SMART), kind "kdisks".
+
+The vocabulary is V actions (dx, dy, dheading) per token step, expressed in the agent's
+*current* frame (its previous decoded pose). It is fitted on data with k-disks: repeatedly pick
+a random not-yet-covered sample, call every sample within radius r of it covered, and make it a
+token; r is searched (bisection) so that V tokens cover the data.
+
+    samples = local_actions(...)                       # (S, 3) from ground-truth windows
+    vocab, r = fit_kdisks(samples, size=1024, seed=0)  # (V, 3)
+    tok = KDisksTokenizer(vocab)
+    enc = tok.encode(future_xy, future_valid, start, future_heading=future_heading)
+
+Greedy encode from the decoded state: each step picks the token minimising
+|position error|^2 + (heading_weight * heading error)^2; without a target heading, the heading
+target is the direction of motion (held below `heading_min_step`). Decoding applies the
+vocabulary's heading change, so the decoded heading is exact up to the token.
+
+`clipped` marks steps whose chosen token still misses the target by more than
+`clip_distance` metres (the target is out of the vocabulary's reach).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+
+from motionlm.config import from_dict, to_dict
+from motionlm.tokenizer.base import (
+    MotionTokenizer,
+    StartState,
+    TokenizerError,
+    TokenizerMismatchError,
+    TokState,
+    check_future,
+    rotate,
+    rotate_back,
+    wrap_angle,
+)
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class KDisksConfig:
+    """k-disks settings (the vocabulary itself is a tensor, saved in tokenizer.safetensors)."""
+
+    token_dt: float = 0.5  # seconds per token (SMART: 0.5 s segments)
+    size: int = 1024  # V: tokens in the vocabulary
+    heading_weight: float = 1.0  # metres per radian in the fit metric and the encode cost
+    clip_distance: float = 1.0  # metres: a chosen token farther than this marks `clipped`
+    heading_min_step: float = 0.5  # metres: heading-from-motion is held below this step
+
+    def __post_init__(self) -> None:
+        if self.size < 1:
+            raise TokenizerError(f"KDisksConfig: size={self.size} must be >= 1")
+        if not self.token_dt > 0:
+            raise TokenizerError(f"KDisksConfig: token_dt={self.token_dt} must be > 0")
+        if self.heading_weight < 0:
+            raise TokenizerError(f"KDisksConfig: heading_weight={self.heading_weight} must be >= 0")
+
+
+def vocab_sha256(vocab: torch.Tensor) -> str:
+    """Fingerprint of a (V, 3) vocabulary (float32 bytes): a model must match its vocabulary."""
+    return hashlib.sha256(vocab.to(torch.float32).contiguous().numpy().tobytes()).hexdigest()
+
+
+def motion_heading(
+    xy: torch.Tensor, valid: torch.Tensor, start: StartState, min_step: float
+) -> torch.Tensor:
+    """(..., T) heading of each waypoint from its direction of motion; held below `min_step`."""
+    prev = torch.cat([start.xy[..., None, :], xy[..., :-1, :]], -2)
+    d = xy - prev  # (..., T, 2)
+    moving = (torch.linalg.vector_norm(d, dim=-1) >= min_step) & valid
+    h = torch.atan2(d[..., 1], d[..., 0])
+    out, last = [], start.heading
+    for k in range(xy.shape[-2]):
+        last = torch.where(moving[..., k], h[..., k], last)
+        out.append(last)
+    return torch.stack(out, -1) if out else torch.zeros_like(xy[..., 0])
+
+
+def _scaled(samples: torch.Tensor, heading_weight: float) -> torch.Tensor:
+    return samples * samples.new_tensor([1.0, 1.0, heading_weight])
+
+
+def _cover(
+    pts: torch.Tensor, radius: float, size: int, gen: torch.Generator
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """One k-disks pass: (chosen sample indices (<= size,), covered-by index per sample (S,))."""
+    S = pts.shape[0]
+    owner = torch.full((S,), -1, dtype=torch.int64)
+    chosen: list[int] = []
+    r2 = radius * radius
+    for i in range(size):
+        free = torch.nonzero(owner < 0).squeeze(-1)
+        if free.numel() == 0:
+            break
+        c = int(free[torch.randint(free.numel(), (1,), generator=gen)])
+        d2 = ((pts - pts[c]) ** 2).sum(-1)
+        owner = torch.where((owner < 0) & (d2 <= r2), i, owner)
+        chosen.append(c)
+    return torch.tensor(chosen, dtype=torch.int64), owner
+
+
+def fit_kdisks(
+    samples: torch.Tensor,
+    size: int,
+    seed: int = 0,
+    heading_weight: float = 1.0,
+    coverage: float = 0.999,
+    refine: bool = False,
+    max_samples: int = 100_000,
+    search_steps: int = 14,
+) -> tuple[torch.Tensor, float]:
+    """Fit a k-disks vocabulary. Returns (vocab (size, 3) float32, radius r in metres).
+
+    samples: (S, 3) local actions (dx, dy, dheading) in the previous frame. The metric is
+    Euclidean over (dx, dy, heading_weight * dheading). r is bisected to the smallest value
+    for which `size` disks cover at least `coverage` of the samples; tokens left over once
+    everything is covered go to the samples farthest from the vocabulary. With `refine`, each
+    token becomes the mean of the samples its disk covered (tightens dense regions; the cover
+    guarantee within r then holds only approximately).
+    """
+    if samples.dim() != 2 or samples.shape[1] != 3:
+        raise TokenizerError(f"fit_kdisks: samples must be (S, 3), got {tuple(samples.shape)}")
+    if samples.shape[0] < 1 or size < 1:
+        raise TokenizerError(f"fit_kdisks: need samples and size >= 1 (S={samples.shape[0]})")
+    if not bool(torch.isfinite(samples).all()):
+        raise TokenizerError("fit_kdisks: samples have non-finite values")
+    if not heading_weight > 0:
+        raise TokenizerError(f"fit_kdisks: heading_weight={heading_weight} must be > 0")
+    gen = torch.Generator().manual_seed(seed)
+    x = samples.to(torch.float64)
+    if x.shape[0] > max_samples:
+        x = x[torch.randperm(x.shape[0], generator=gen)[:max_samples]]
+    pts = _scaled(x, heading_weight)
+    S = pts.shape[0]
+    need = max(1, round(coverage * S) if coverage < 1 else S)
+    lo, hi = 0.0, float(torch.cdist(pts, pts.mean(0, keepdim=True)).max()) * 2 + 1e-6
+    best = None
+    for _ in range(search_steps):
+        mid = 0.5 * (lo + hi)
+        chosen, owner = _cover(pts, mid, size, torch.Generator().manual_seed(seed))
+        if int((owner >= 0).sum()) >= need:
+            hi, best = mid, (chosen, owner)
+        else:
+            lo = mid
+    if best is None:
+        best = _cover(pts, hi, size, torch.Generator().manual_seed(seed))
+    chosen, owner = best
+    centres = pts[chosen]
+    if refine:
+        sums = torch.zeros_like(centres).index_add_(
+            0, owner.clamp_min(0), pts * (owner >= 0)[:, None]
+        )
+        cnt = torch.bincount(
+            owner.clamp_min(0), weights=(owner >= 0).double(), minlength=len(chosen)
+        )
+        centres = torch.where(cnt[:, None] > 0, sums / cnt.clamp_min(1)[:, None], centres)
+    # Fill the remaining tokens farthest-point first (outliers: crashes, sharp manoeuvres).
+    extra: list[torch.Tensor] = []
+    if len(chosen) < size:
+        dmin = torch.cdist(pts, centres).min(1).values
+        for _ in range(size - len(chosen)):
+            j = int(dmin.argmax())
+            extra.append(pts[j])
+            dmin = torch.minimum(dmin, torch.linalg.vector_norm(pts - pts[j], dim=-1))
+    if extra:
+        centres = torch.cat([centres, torch.stack(extra)], 0)
+    vocab = centres / centres.new_tensor([1.0, 1.0, heading_weight])
+    logger.info("k-disks: %d tokens, radius %.4f, from %d samples", size, hi, S)
+    return vocab.to(torch.float32), hi
+
+
+class KDisksTokenizer(MotionTokenizer):
+    """k-disks tokenizer over a fitted (V, 3) vocabulary. See the module docstring."""
+
+    kind = "kdisks"
+
+    def __init__(self, vocab: torch.Tensor, cfg: KDisksConfig | None = None) -> None:
+        if not isinstance(vocab, torch.Tensor) or vocab.dim() != 2 or vocab.shape[1] != 3:
+            got = tuple(vocab.shape) if isinstance(vocab, torch.Tensor) else type(vocab).__name__
+            raise TokenizerError(f"kdisks: vocab must be a (V, 3) tensor, got {got}")
+        if not bool(torch.isfinite(vocab).all()):
+            raise TokenizerError("kdisks: vocab has non-finite values")
+        self.cfg = cfg or KDisksConfig(size=vocab.shape[0])
+        if self.cfg.size != vocab.shape[0]:
+            raise TokenizerMismatchError(
+                f"kdisks: config size={self.cfg.size} but the vocab has {vocab.shape[0]} tokens"
+            )
+        self.vocab = vocab.to(torch.float32)  # (V, 3) dx, dy, dheading in the current frame
+        self._sha = vocab_sha256(self.vocab)
+
+    @property
+    def vocab_size(self) -> int:
+        return int(self.vocab.shape[0])
+
+    @property
+    def token_dt(self) -> float:
+        return self.cfg.token_dt
+
+    def config_dict(self) -> dict[str, Any]:
+        return {**to_dict(self.cfg), "vocab_sha256": self._sha}
+
+    def tensors(self) -> dict[str, torch.Tensor]:
+        """{'vocab': (V, 3) float32}."""
+        return {"vocab": self.vocab.clone()}
+
+    @classmethod
+    def from_dict(
+        cls, cfg: dict[str, Any], tensors: dict[str, torch.Tensor] | None = None
+    ) -> KDisksTokenizer:
+        if not tensors or "vocab" not in tensors:
+            raise TokenizerError(
+                "kdisks tokenizer needs tensors['vocab'] (V, 3): load tokenizer.safetensors or "
+                "fit one with `motionlm tokenizer fit --kind kdisks`"
+            )
+        cfg = dict(cfg)
+        sha = cfg.pop("vocab_sha256", None)
+        tok = cls(tensors["vocab"], from_dict(KDisksConfig, cfg))
+        if sha is not None and sha != tok._sha:
+            raise TokenizerMismatchError(
+                "kdisks tokenizer: tensor 'vocab' does not match the config's vocab_sha256"
+            )
+        return tok
+
+    # ---- single-step API ------------------------------------------------------------------
+    def init_state(self, start: StartState) -> TokState:
+        start.check()
+        c, s = torch.cos(start.heading), torch.sin(start.heading)
+        return TokState(
+            xy=start.xy,
+            heading=wrap_angle(start.heading),
+            delta=rotate_back(start.xy - start.prev_xy, c, s),
+            local_xy=torch.zeros_like(start.xy),
+            local_heading=torch.zeros_like(start.heading),
+            delta_idx=torch.zeros(start.xy.shape, dtype=torch.int64, device=start.xy.device),
+            origin_xy=start.xy,
+            origin_cos=c,
+            origin_sin=s,
+        )
+
+    def _local_candidates(self, state: TokState) -> tuple[torch.Tensor, torch.Tensor]:
+        """(..., V, 2) next local positions and (..., V) next local headings."""
+        v = self.vocab.to(device=state.xy.device, dtype=state.xy.dtype)
+        c = torch.cos(state.local_heading)[..., None]
+        s = torch.sin(state.local_heading)[..., None]
+        step = rotate(v[:, :2], c, s)  # (..., V, 2)
+        return state.local_xy[..., None, :] + step, state.local_heading[..., None] + v[:, 2]
+
+    def _apply(self, state: TokState, token: torch.Tensor) -> TokState:
+        a = self.vocab.to(device=state.xy.device, dtype=state.xy.dtype)[token]  # (..., 3)
+        step = rotate(a[..., :2], torch.cos(state.local_heading), torch.sin(state.local_heading))
+        local = state.local_xy + step
+        lh = state.local_heading + a[..., 2]
+        h0 = torch.atan2(state.origin_sin, state.origin_cos)
+        return state.replace(
+            xy=state.origin_xy + rotate(local, state.origin_cos, state.origin_sin),
+            heading=wrap_angle(h0 + lh),
+            delta=step,
+            local_xy=local,
+            local_heading=lh,
+        )
+
+    def _best(
+        self, state: TokState, target_xy: torch.Tensor, target_heading: torch.Tensor | None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        want = rotate_back(target_xy - state.origin_xy, state.origin_cos, state.origin_sin)
+        cand, cand_h = self._local_candidates(state)
+        pos2 = ((cand - want[..., None, :]) ** 2).sum(-1)  # (..., V)
+        cost = pos2
+        if target_heading is not None and self.cfg.heading_weight > 0:
+            h0 = torch.atan2(state.origin_sin, state.origin_cos)
+            dh = wrap_angle(cand_h - (target_heading - h0)[..., None])
+            cost = pos2 + (self.cfg.heading_weight * dh) ** 2
+        token = cost.argmin(-1)
+        err = pos2.gather(-1, token[..., None]).squeeze(-1).sqrt()
+        return token, err > self.cfg.clip_distance
+
+    def candidates_xy(self, state: TokState) -> torch.Tensor:
+        cand, _ = self._local_candidates(state)
+        c, s = state.origin_cos[..., None], state.origin_sin[..., None]
+        return state.origin_xy[..., None, :] + rotate(cand, c, s)
+
+    def encode(
+        self,
+        future_xy: torch.Tensor,
+        future_valid: torch.Tensor,
+        start: StartState,
+        future_heading: torch.Tensor | None = None,
+    ):
+        """Greedy tokens; the heading target defaults to the direction of motion."""
+        if future_heading is None and self.cfg.heading_weight > 0:
+            xy, valid = check_future(future_xy, future_valid, start)
+            future_heading = motion_heading(xy, valid, start, self.cfg.heading_min_step)
+        return super().encode(future_xy, future_valid, start, future_heading)
