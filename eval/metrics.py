@@ -1,0 +1,311 @@
+"""Episode metrics for closed-loop evaluation: a registry of functions of an `EpisodeLog`.
+
+Every metric is a plain function `EpisodeLog -> float`, registered once under its name
+(registering a name twice raises). `compute_metrics` runs them on one episode;
+`aggregate_metrics` turns per-episode rows into the keys of `metrics.json`.
+
+    @register_metric("lane_changes", aggregate="mean")
+    def lane_changes(log: EpisodeLog) -> float: ...
+
+    row = compute_metrics(log)               # {"collision": 0.0, "progress_m": 412.3, ...}
+    summary = aggregate_metrics([row, ...])  # {"episodes": 2, "collision_rate": 0.0, ...}
+
+Definitions (ego only; 0.1 s steps; "active" steps are the valid steps before the ego is
+first flagged crashed, because afterwards highway-env brakes the wreck itself and its
+kinematics are not the policy's):
+
+- collision: the ego is flagged crashed at any step (highway-env's SAT check). Rate.
+- offroad: the ego's centre is off every lane at any valid step (`on_road`). Rate.
+- progress_m: distance travelled along the road: each step's displacement projected on the
+  direction of the nearest lane-centre segment, summed (on highway-v0 this is the x
+  displacement). Without centre lines: projected on the ego's initial heading. Mean.
+- mean_speed: mean logged ego speed over valid steps (m/s). Mean.
+- hard_brake: any active step with acceleration (logged speed difference / dt) below
+  HARD_BRAKE_MPS2 = -4 m/s^2 (about 0.4 g, the usual telematics hard-braking threshold;
+  highway-env's IDM brakes down to -5 m/s^2 when it must, -6 when the action range clips). Rate.
+- mean_abs_jerk: mean |d acc / dt| over active steps, acc from logged speed differences
+  (m/s^3). Mean.
+- kinematic_infeasibility: Waymax's test on the logged trajectory: |acceleration| >
+  10.4 m/s^2 or |curvature| > 0.3 1/m at any active step, acceleration from the position-
+  derived speed, curvature = heading change / distance travelled (steps shorter than
+  0.1 m are skipped: curvature is undefined at a standstill). Rate.
+- ttc_violation: any active step where the time to collision with the lead vehicle is below
+  TTC_THRESHOLD_S = 1.5 s. Lead vehicle = the nearest agent ahead in the ego's heading frame
+  whose lateral offset is below LANE_HALF_WIDTH_M = 2 m (half a 4 m highway-env lane: the
+  scene stores no lane ids); TTC = bumper gap / closing speed along the ego heading. Rate.
+- policy_ms_per_replan: mean wall time of one policy call that produced a new plan. Mean.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+
+from motionlm.scene import MAP_KINDS, Scene, wrap_angle
+
+HARD_BRAKE_MPS2 = -4.0
+TTC_THRESHOLD_S = 1.5
+LANE_HALF_WIDTH_M = 2.0
+MAX_ACC_MPS2 = 10.4  # Waymax kinematic infeasibility thresholds
+MAX_CURVATURE = 0.3  # 1/m
+MIN_STEP_M = 0.1  # curvature is skipped on shorter steps
+
+
+class MetricError(ValueError):
+    """A metric is registered twice, unknown, or given an unusable episode log."""
+
+
+@dataclass(frozen=True)
+class EpisodeLog:
+    """What one closed-loop episode produced; the input of every metric."""
+
+    scene: Scene  # the whole episode (SceneRecorder.scene()), ego at scene.ego
+    controls: np.ndarray  # (T, 2) float: ego [acc m/s^2, steer rad] applied after step t
+    replan_ms: np.ndarray  # (R,) float: wall ms of each policy call that made a new plan
+    policy_ms: np.ndarray  # (T,) float: wall ms of every policy call (replans included)
+    policy: str = ""
+    seed: int = 0
+    wall_s: float = 0.0  # wall time of the whole episode
+    plans: tuple[dict, ...] = field(default=(), repr=False)  # policy.last_plan per replan
+
+    @property
+    def num_steps(self) -> int:
+        return self.scene.tracks.num_steps
+
+
+MetricFn = Callable[[EpisodeLog], float]
+
+
+@dataclass(frozen=True)
+class MetricSpec:
+    name: str
+    fn: MetricFn
+    aggregate: Literal["rate", "mean"]  # rate: fraction of episodes where value > 0
+    key: str  # the aggregated key in metrics.json
+
+
+METRICS: dict[str, MetricSpec] = {}
+
+
+def register_metric(
+    name: str, aggregate: Literal["rate", "mean"] = "mean", key: str | None = None
+) -> Callable[[MetricFn], MetricFn]:
+    """Decorator: register `fn(log) -> float` as metric `name` (a second `name` raises)."""
+    if aggregate not in ("rate", "mean"):
+        raise MetricError(f"metric {name!r}: aggregate must be 'rate' or 'mean', got {aggregate!r}")
+
+    def deco(fn: MetricFn) -> MetricFn:
+        if name in METRICS:
+            raise MetricError(f"metric {name!r} is already registered")
+        k = key or (f"{name}_rate" if aggregate == "rate" else name)
+        METRICS[name] = MetricSpec(name=name, fn=fn, aggregate=aggregate, key=k)
+        return fn
+
+    return deco
+
+
+def compute_metrics(log: EpisodeLog, names: list[str] | None = None) -> dict[str, float]:
+    """{metric name: value} for one episode, for all registered metrics or `names`."""
+    names = list(METRICS) if names is None else names
+    unknown = [n for n in names if n not in METRICS]
+    if unknown:
+        raise MetricError(f"unknown metric(s) {unknown}; registered: {sorted(METRICS)}")
+    return {n: float(METRICS[n].fn(log)) for n in names}
+
+
+def aggregate_metrics(rows: list[dict[str, Any]]) -> dict[str, float | int]:
+    """Per-episode rows -> {"episodes": N, "<name>_rate" | "<name>": value, ...}.
+
+    Rates are the fraction of episodes whose value is > 0; means ignore NaN (e.g. a policy
+    that never replans has no policy_ms_per_replan).
+    """
+    out: dict[str, float | int] = {"episodes": len(rows)}
+    for spec in METRICS.values():
+        vals = np.array([r[spec.name] for r in rows if spec.name in r], np.float64)
+        if vals.size == 0:
+            continue
+        if spec.aggregate == "rate":
+            out[spec.key] = float(np.mean(vals > 0))
+        else:
+            finite = vals[np.isfinite(vals)]
+            out[spec.key] = float(finite.mean()) if finite.size else math.nan
+    return out
+
+
+# ---------------------------------------------------------------- ego arrays
+
+
+@dataclass(frozen=True)
+class _Ego:
+    xy: np.ndarray  # (T, 2) float64
+    heading: np.ndarray  # (T,)
+    speed: np.ndarray  # (T,)
+    valid: np.ndarray  # (T,) bool
+    active: np.ndarray  # (T,) bool: valid and not crashed yet
+    dt: float
+
+
+def _ego(log: EpisodeLog) -> _Ego:
+    s = log.scene
+    tr, e = s.tracks, s.ego
+    valid = tr.valid[e].astype(bool)
+    return _Ego(
+        xy=tr.xy[e].astype(np.float64),
+        heading=tr.heading[e].astype(np.float64),
+        speed=tr.speed[e].astype(np.float64),
+        valid=valid,
+        active=valid & ~np.maximum.accumulate(tr.crashed[e] & valid),
+        dt=float(s.dt),
+    )
+
+
+def ego_acceleration(log: EpisodeLog) -> tuple[np.ndarray, np.ndarray]:
+    """(T-1,) acceleration from logged speed differences and its (T-1,) active mask."""
+    g = _ego(log)
+    return np.diff(g.speed) / g.dt, g.active[1:] & g.active[:-1]
+
+
+def ego_jerk(log: EpisodeLog) -> tuple[np.ndarray, np.ndarray]:
+    """(T-2,) jerk from logged speed (second differences) and its (T-2,) active mask."""
+    acc, ok = ego_acceleration(log)
+    return np.diff(acc) / log.scene.dt, ok[1:] & ok[:-1]
+
+
+def lead_ttc(log: EpisodeLog) -> np.ndarray:
+    """(T,) time to collision with the lead vehicle in the ego's lane; inf where none closes."""
+    s = log.scene
+    tr, e = s.tracks, s.ego
+    g = _ego(log)
+    c, sn = np.cos(g.heading), np.sin(g.heading)  # (T,)
+    d = tr.xy.astype(np.float64) - g.xy[None]  # (A, T, 2)
+    lon = c * d[..., 0] + sn * d[..., 1]  # (A, T)
+    lat = -sn * d[..., 0] + c * d[..., 1]
+    others = tr.valid & g.valid[None]
+    others[e] = False
+    ahead = others & (lon > 0) & (np.abs(lat) < LANE_HALF_WIDTH_M)
+    lon_lead = np.where(ahead, lon, np.inf)
+    lead = np.argmin(lon_lead, axis=0)  # (T,)
+    t = np.arange(tr.num_steps)
+    has = np.isfinite(lon_lead[lead, t])
+    gap = lon_lead[lead, t] - 0.5 * (tr.length[e] + tr.length[lead])
+    v_lead = tr.speed[lead, t] * np.cos(tr.heading[lead, t] - g.heading)
+    closing = g.speed - v_lead
+    ttc = np.full(tr.num_steps, np.inf)
+    close = has & (closing > 1e-6)
+    ttc[close] = np.maximum(gap[close], 0.0) / closing[close]
+    return ttc
+
+
+# ---------------------------------------------------------------- registered metrics
+
+
+@register_metric("collision", aggregate="rate")
+def collision(log: EpisodeLog) -> float:
+    tr, e = log.scene.tracks, log.scene.ego
+    return float(np.any(tr.crashed[e] & tr.valid[e]))
+
+
+@register_metric("offroad", aggregate="rate")
+def offroad(log: EpisodeLog) -> float:
+    tr, e = log.scene.tracks, log.scene.ego
+    return float(np.any(~tr.on_road[e] & tr.valid[e]))
+
+
+@register_metric("progress_m")
+def progress_m(log: EpisodeLog) -> float:
+    g = _ego(log)
+    ok = g.valid[1:] & g.valid[:-1]
+    disp = np.diff(g.xy, axis=0)[ok]  # (S, 2)
+    if disp.size == 0:
+        return 0.0
+    start = g.xy[:-1][ok]  # (S, 2)
+    road = log.scene.road
+    centre = road.kind == MAP_KINDS.index("centre")
+    a, b = road.points[centre, :-1].astype(np.float64), road.points[centre, 1:].astype(np.float64)
+    seg_ok = road.valid[centre, :-1] & road.valid[centre, 1:]
+    a, b = a[seg_ok], b[seg_ok]  # (G, 2) lane-centre segments
+    seg = b - a
+    seg_len = np.linalg.norm(seg, axis=-1)
+    keep = seg_len > 1e-6
+    a, seg, seg_len = a[keep], seg[keep], seg_len[keep]
+    if len(a) == 0:
+        h0 = g.heading[np.argmax(g.valid)]
+        return float(disp @ np.array([math.cos(h0), math.sin(h0)]))
+    u = seg / seg_len[:, None]  # (G, 2)
+    rel = start[:, None] - a[None]  # (S, G, 2)
+    s = np.clip((rel * u[None]).sum(-1), 0.0, seg_len[None])  # (S, G)
+    dist = np.linalg.norm(rel - s[..., None] * u[None], axis=-1)
+    nearest = np.argmin(dist, axis=1)  # (S,)
+    return float((disp * u[nearest]).sum())
+
+
+@register_metric("mean_speed")
+def mean_speed(log: EpisodeLog) -> float:
+    g = _ego(log)
+    return float(g.speed[g.valid].mean()) if g.valid.any() else 0.0
+
+
+@register_metric("hard_brake", aggregate="rate")
+def hard_brake(log: EpisodeLog) -> float:
+    acc, ok = ego_acceleration(log)
+    return float(np.any(ok & (acc < HARD_BRAKE_MPS2)))
+
+
+@register_metric("mean_abs_jerk")
+def mean_abs_jerk(log: EpisodeLog) -> float:
+    jerk, ok = ego_jerk(log)
+    return float(np.abs(jerk[ok]).mean()) if ok.any() else 0.0
+
+
+@register_metric("kinematic_infeasibility", aggregate="rate")
+def kinematic_infeasibility(log: EpisodeLog) -> float:
+    g = _ego(log)
+    step = np.linalg.norm(np.diff(g.xy, axis=0), axis=-1)  # (T-1,) metres per step
+    ok = g.active[1:] & g.active[:-1]
+    speed = step / g.dt  # position-derived speed over step t -> t+1
+    acc = np.diff(speed) / g.dt  # (T-2,)
+    acc_bad = ok[1:] & ok[:-1] & (np.abs(acc) > MAX_ACC_MPS2)
+    dh = wrap_angle(np.diff(g.heading))  # (T-1,)
+    moving = ok & (step > MIN_STEP_M)
+    curv = np.abs(dh[moving]) / step[moving]
+    return float(acc_bad.any() or np.any(curv > MAX_CURVATURE))
+
+
+@register_metric("ttc_violation", aggregate="rate")
+def ttc_violation(log: EpisodeLog) -> float:
+    g = _ego(log)
+    return float(np.any(g.active & (lead_ttc(log) < TTC_THRESHOLD_S)))
+
+
+@register_metric("policy_ms_per_replan")
+def policy_ms_per_replan(log: EpisodeLog) -> float:
+    r = np.asarray(log.replan_ms, np.float64)
+    return float(r.mean()) if r.size else math.nan
+
+
+def metric_series(log: EpisodeLog) -> dict[str, np.ndarray]:
+    """(T,) per-step series for plots and rerun: speed, acceleration, jerk, lead TTC (capped
+    at 10 s), progress along x. NaN where undefined."""
+    g = _ego(log)
+    T = len(g.speed)
+    acc, ok = ego_acceleration(log)
+    jerk, jok = ego_jerk(log)
+    acc_s = np.full(T, np.nan)
+    acc_s[1:] = np.where(ok, acc, np.nan)
+    jerk_s = np.full(T, np.nan)
+    jerk_s[2:] = np.where(jok, jerk, np.nan)
+    ttc = np.minimum(lead_ttc(log), 10.0)
+    pms = np.full(T, np.nan)
+    n = min(T, len(log.policy_ms))
+    pms[:n] = np.asarray(log.policy_ms, np.float64)[:n]
+    return {
+        "speed": np.where(g.valid, g.speed, np.nan),
+        "acceleration": acc_s,
+        "jerk": jerk_s,
+        "lead_ttc": np.where(g.valid, ttc, np.nan),
+        "policy_ms": pms,
+    }

@@ -1,0 +1,245 @@
+"""Episode metrics on hand-built scenes with known answers."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from motionlm.eval.metrics import (
+    METRICS,
+    EpisodeLog,
+    MetricError,
+    aggregate_metrics,
+    compute_metrics,
+    lead_ttc,
+    metric_series,
+    register_metric,
+)
+from motionlm.scene import AgentTracks, RoadMap, Scene
+
+DT = 0.1
+REQUIRED_KEYS = {
+    "episodes",
+    "collision_rate",
+    "offroad_rate",
+    "progress_m",
+    "mean_speed",
+    "hard_brake_rate",
+    "mean_abs_jerk",
+    "kinematic_infeasibility_rate",
+    "ttc_violation_rate",
+    "policy_ms_per_replan",
+}
+
+
+def integrate(acc: np.ndarray, v0: float) -> tuple[np.ndarray, np.ndarray]:
+    """Speeds (T,) and x (T,) for per-step accelerations (T-1,), highway-env update order."""
+    v = np.concatenate([[v0], v0 + np.cumsum(acc) * DT])
+    x = np.concatenate([[0.0], np.cumsum(v[:-1]) * DT])
+    return v, x
+
+
+def make_log(
+    ego_xy: np.ndarray,
+    ego_speed: np.ndarray,
+    ego_heading: np.ndarray | None = None,
+    others: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = (),  # (xy (T, 2), speed, heading)
+    crashed_from: int | None = None,
+    offroad_at: int | None = None,
+    road_points: np.ndarray | None = None,
+    replan_ms: tuple[float, ...] = (),
+) -> EpisodeLog:
+    T = len(ego_speed)
+    A = 1 + len(others)
+    xy = np.zeros((A, T, 2), np.float32)
+    sp = np.zeros((A, T), np.float32)
+    hd = np.zeros((A, T), np.float32)
+    xy[0], sp[0] = ego_xy, ego_speed
+    if ego_heading is not None:
+        hd[0] = ego_heading
+    for i, (oxy, osp, ohd) in enumerate(others, start=1):
+        xy[i], sp[i], hd[i] = oxy, osp, ohd
+    crashed = np.zeros((A, T), bool)
+    if crashed_from is not None:
+        crashed[0, crashed_from:] = True
+    on_road = np.ones((A, T), bool)
+    if offroad_at is not None:
+        on_road[0, offroad_at] = False
+    if road_points is None:
+        road_points = np.stack([np.linspace(-50, 2000, 50), np.zeros(50)], -1)[None]
+    M, P = road_points.shape[:2]
+    scene = Scene(
+        scene_id="m",
+        env="hand",
+        seed=0,
+        dt=DT,
+        ego=0,
+        tracks=AgentTracks(
+            xy=xy,
+            heading=hd,
+            speed=sp,
+            valid=np.ones((A, T), bool),
+            crashed=crashed,
+            on_road=on_road,
+            length=np.full(A, 5.0, np.float32),
+            width=np.full(A, 2.0, np.float32),
+            agent_type=np.zeros(A, np.int8),
+            driver=np.zeros(A, np.int8),
+            track_id=np.arange(A, dtype=np.int32),
+        ),
+        road=RoadMap(
+            points=road_points.astype(np.float32),
+            valid=np.ones((M, P), bool),
+            kind=np.zeros(M, np.int8),
+            speed_limit=np.full(M, 30.0, np.float32),
+        ),
+    ).validate()
+    return EpisodeLog(
+        scene=scene,
+        controls=np.zeros((T, 2)),
+        replan_ms=np.array(replan_ms, np.float64),
+        policy_ms=np.zeros(T),
+    )
+
+
+def cruise(T: int = 50, v: float = 20.0) -> EpisodeLog:
+    speed, x = integrate(np.zeros(T - 1), v)
+    return make_log(np.stack([x, np.zeros(T)], -1), speed)
+
+
+def test_clean_cruise():
+    m = compute_metrics(cruise())
+    assert m["collision"] == 0 and m["offroad"] == 0 and m["hard_brake"] == 0
+    assert m["kinematic_infeasibility"] == 0 and m["ttc_violation"] == 0
+    assert m["mean_speed"] == pytest.approx(20.0)
+    assert m["progress_m"] == pytest.approx(49 * 2.0, rel=1e-5)
+    assert m["mean_abs_jerk"] == pytest.approx(0.0, abs=1e-3)
+    assert math.isnan(m["policy_ms_per_replan"])
+
+
+def test_known_crash_excludes_wreck_kinematics():
+    # Crash at step 30, then highway-env's wreck braking a = -speed (-20 m/s^2).
+    acc = np.zeros(49)
+    acc[30:] = -20.0 * 0.9 ** np.arange(19)
+    speed, x = integrate(acc, 20.0)
+    log = make_log(np.stack([x, np.zeros(50)], -1), speed, crashed_from=30)
+    m = compute_metrics(log)
+    assert m["collision"] == 1.0
+    assert m["hard_brake"] == 0.0  # the wreck's braking is not the policy's
+    assert m["kinematic_infeasibility"] == 0.0
+
+
+def test_known_offroad():
+    log = cruise()
+    assert compute_metrics(log)["offroad"] == 0.0
+    speed, x = integrate(np.zeros(49), 20.0)
+    assert compute_metrics(make_log(np.stack([x, np.zeros(50)], -1), speed, offroad_at=12))[
+        "offroad"
+    ] == pytest.approx(1.0)
+
+
+def test_known_jerk_and_hard_brake():
+    # +2 m/s^2 for 20 steps then -2 for 19: one jump of -4 m/s^2 in 0.1 s = -40 m/s^3
+    # among 38 jerk samples.
+    acc = np.r_[np.full(20, 2.0), np.full(19, -2.0)]
+    speed, x = integrate(acc, 15.0)
+    m = compute_metrics(make_log(np.stack([x, np.zeros(40)], -1), speed))
+    assert m["mean_abs_jerk"] == pytest.approx(40.0 / 38.0, rel=1e-3)  # float32 speeds
+    assert m["hard_brake"] == 0.0
+    acc[25] = -4.5
+    speed, x = integrate(acc, 15.0)
+    assert compute_metrics(make_log(np.stack([x, np.zeros(40)], -1), speed))["hard_brake"] == 1.0
+
+
+def test_known_ttc():
+    T = 20
+    t = np.arange(T) * DT
+    ego = np.stack([25.0 * t, np.zeros(T)], -1)
+    lead = np.stack([30.0 + 10.0 * t, np.zeros(T)], -1)  # bumper gap 25 m, closing 15 m/s
+    side = np.stack([8.0 + 10.0 * t, np.full(T, 4.0)], -1)  # next lane: not the lead
+    z = np.zeros(T)
+    log = make_log(
+        ego, np.full(T, 25.0), others=[(lead, np.full(T, 10.0), z), (side, np.full(T, 10.0), z)]
+    )
+    ttc = lead_ttc(log)
+    np.testing.assert_allclose(ttc, np.maximum(25.0 - 15.0 * t, 0.0) / 15.0, rtol=1e-5, atol=1e-6)
+    assert compute_metrics(log)["ttc_violation"] == 1.0  # 1.5 s is crossed at t = 0.17 s
+    # A lead 60 m ahead at the same closing speed: at t = 1.9 s the gap is 55 - 28.5 m,
+    # TTC 1.77 s, no violation.
+    far = np.stack([60.0 + 10.0 * t, np.zeros(T)], -1)
+    log2 = make_log(ego, np.full(T, 25.0), others=[(far, np.full(T, 10.0), z)])
+    assert lead_ttc(log2).min() == pytest.approx((55.0 - 15.0 * 1.9) / 15.0, rel=1e-5)
+    assert compute_metrics(log2)["ttc_violation"] == 0.0
+    # A faster lead never closes.
+    log3 = make_log(ego, np.full(T, 25.0), others=[(lead, np.full(T, 30.0), z)])
+    assert np.all(np.isinf(lead_ttc(log3)))
+
+
+def test_progress_follows_a_curved_lane():
+    R, T = 100.0, 60
+    arc = np.linspace(0, math.pi / 2, 200)
+    road = np.stack([R * np.sin(arc), R - R * np.cos(arc)], -1)[None]  # quarter circle
+    theta = np.arange(T) * 2.0 / R  # 2 m per 0.1 s step along the arc
+    ego = np.stack([R * np.sin(theta), R - R * np.cos(theta)], -1)
+    log = make_log(ego, np.full(T, 20.0), ego_heading=theta, road_points=road)
+    m = compute_metrics(log)
+    assert m["progress_m"] == pytest.approx((T - 1) * 2.0, rel=1e-3)  # arc length, not x
+    assert m["kinematic_infeasibility"] == 0.0  # curvature 0.01 1/m
+
+
+def test_kinematic_infeasibility_from_curvature_and_acceleration():
+    T = 30
+    # 1 m steps turning 0.4 rad each: curvature 0.4 1/m > 0.3.
+    h = np.arange(T) * 0.4
+    steps = np.stack([np.cos(h), np.sin(h)], -1)
+    xy = np.concatenate([np.zeros((1, 2)), np.cumsum(steps[:-1], 0)])
+    heading = (h + np.pi) % (2 * np.pi) - np.pi
+    assert compute_metrics(make_log(xy, np.full(T, 10.0), heading))["kinematic_infeasibility"]
+    # 0.25 rad per 1 m step is feasible.
+    h = np.arange(T) * 0.25
+    xy = np.concatenate([np.zeros((1, 2)), np.cumsum(np.stack([np.cos(h), np.sin(h)], -1)[:-1], 0)])
+    heading = (h + np.pi) % (2 * np.pi) - np.pi
+    assert not compute_metrics(make_log(xy, np.full(T, 10.0), heading))["kinematic_infeasibility"]
+    # Straight, step length growing by 0.12 m per step: 12 m/s^2 > 10.4.
+    x = np.cumsum(np.r_[0.0, 1.0 + 0.12 * np.arange(T - 1)])
+    log = make_log(np.stack([x, np.zeros(T)], -1), np.full(T, 10.0))
+    assert compute_metrics(log)["kinematic_infeasibility"] == 1.0
+
+
+def test_aggregation_keys_and_values():
+    rows = [compute_metrics(cruise())]
+    speed, x = integrate(np.zeros(49), 10.0)
+    rows.append(
+        compute_metrics(
+            make_log(np.stack([x, np.zeros(50)], -1), speed, crashed_from=40, replan_ms=(2.0, 4.0))
+        )
+    )
+    agg = aggregate_metrics(rows)
+    assert REQUIRED_KEYS <= set(agg)
+    assert agg["episodes"] == 2
+    assert agg["collision_rate"] == 0.5
+    assert agg["mean_speed"] == pytest.approx(15.0)
+    assert agg["policy_ms_per_replan"] == pytest.approx(3.0)  # NaN of the first ignored
+
+
+def test_registry_rejects_duplicates_and_unknown_names():
+    with pytest.raises(MetricError, match="already registered"):
+        register_metric("collision")(lambda log: 0.0)
+    with pytest.raises(MetricError, match="unknown metric"):
+        compute_metrics(cruise(), ["nope"])
+    name = "test_only_lane_changes"
+    try:
+        register_metric(name, aggregate="rate")(lambda log: 1.0)
+        assert compute_metrics(cruise(), [name]) == {name: 1.0}
+        assert aggregate_metrics([{name: 1.0}, {name: 0.0}])[f"{name}_rate"] == 0.5
+    finally:
+        METRICS.pop(name, None)
+
+
+def test_series_shapes():
+    s = metric_series(cruise(T=30))
+    assert set(s) >= {"speed", "acceleration", "jerk", "lead_ttc"}
+    assert all(v.shape == (30,) for v in s.values())
+    assert np.isnan(s["acceleration"][0]) and s["acceleration"][5] == pytest.approx(0.0, abs=1e-3)
