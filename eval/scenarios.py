@@ -1,0 +1,330 @@
+"""Interventions become regression tests: replayable scenario files and their evaluation.
+
+Every HG-DAgger intervention (and every learner crash in a DAgger rollout) is a moment where
+the learner needed rescue. We keep it as a scenario: the env name and config, the reset seed,
+the exact env actions applied before the moment (the *action prefix*), the step at which the
+model under test takes over, and the expected outcome (no ego crash within ``horizon_s``).
+highway-env is deterministic given the seed and the actions, so no simulator snapshot is needed:
+replaying the prefix reproduces the state bit for bit. The suite in RUN/scenarios/ grows with
+every DAgger round.
+
+File format (RUN/scenarios/<name>.json, one scenario per file)::
+
+    {"format": "motionlm-scenario", "version": 1, "name": "r001-s200017-t0142-ttc",
+     "env": "highway-v0", "env_overrides": {...}, "seed": 200017,
+     "start_step": 142,               # the model drives from this step on
+     "actions": [[a, s], ...],        # env actions (normalised, as passed to env.step) 0..start-1
+     "horizon_s": 5.0, "expected": "no_crash",
+     "source": {"round": 1, "reason": "ttc", "event_step": 152, "time_s": 15.2,
+                "ego": {"x": ..., "y": ..., "heading": ..., "speed": ...}}}
+
+Replay against any model (`load_policy` spec: a checkpoint, an export dir, "expert", ...)::
+
+    motionlm eval --scenarios runs/dagger/scenarios --model runs/dagger/rounds/002/train --out /tmp/s
+    results = evaluate_scenarios("expert", "runs/dagger/scenarios", out_dir=None)
+
+During the prefix the policy is shown every frame (`policy.observe(env)` when it has one, else
+`policy.act(env)` with the result discarded) so a model with a history recorder has its full
+history when it takes over.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import re
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from motionlm.config import atomic_write_text, save_json
+
+log = logging.getLogger(__name__)
+
+SCENARIO_FORMAT = "motionlm-scenario"
+SCENARIO_VERSION = 1
+EXPECTED_OUTCOMES: tuple[str, ...] = ("no_crash",)
+
+
+class ScenarioError(ValueError):
+    """A scenario file is missing, malformed or from another version (names the file/field)."""
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """One replayable situation. See the module docstring for the file format."""
+
+    name: str
+    env: str
+    seed: int
+    start_step: int
+    actions: np.ndarray  # (start_step, 2) float64, env-normalised actions of the prefix
+    horizon_s: float = 5.0
+    expected: str = "no_crash"
+    env_overrides: dict[str, Any] = field(default_factory=dict)
+    source: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        a = np.asarray(self.actions, np.float64).reshape(-1, 2)
+        object.__setattr__(self, "actions", a)
+        if self.start_step != len(a):
+            raise ScenarioError(
+                f"scenario {self.name!r}: field start_step={self.start_step} but "
+                f"{len(a)} prefix actions"
+            )
+        if self.expected not in EXPECTED_OUTCOMES:
+            raise ScenarioError(
+                f"scenario {self.name!r}: field expected={self.expected!r} not in {EXPECTED_OUTCOMES}"
+            )
+        if not self.horizon_s > 0:
+            raise ScenarioError(f"scenario {self.name!r}: field horizon_s must be > 0")
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "format": SCENARIO_FORMAT,
+            "version": SCENARIO_VERSION,
+            "name": self.name,
+            "env": self.env,
+            "env_overrides": self.env_overrides,
+            "seed": int(self.seed),
+            "start_step": int(self.start_step),
+            # float() repr round-trips exactly through JSON, so the replay is bit-identical.
+            "actions": [[float(a), float(s)] for a, s in self.actions],
+            "horizon_s": float(self.horizon_s),
+            "expected": self.expected,
+            "source": self.source,
+        }
+
+
+def scenario_name(round_index: int, seed: int, event_step: int, reason: str) -> str:
+    """Stable file stem, e.g. ``r001-s200017-t0142-ttc``."""
+    reason = re.sub(r"[^a-z0-9]+", "_", reason.lower()).strip("_") or "event"
+    return f"r{round_index:03d}-s{seed}-t{event_step:04d}-{reason}"
+
+
+def make_scenario(
+    *,
+    round_index: int,
+    env: str,
+    env_overrides: dict[str, Any],
+    seed: int,
+    actions: np.ndarray,  # (S, 2) every env action of the episode so far
+    event_step: int,
+    reason: str,
+    lead_s: float,
+    dt: float,
+    horizon_s: float,
+    ego: dict[str, float] | None = None,
+) -> Scenario:
+    """A scenario whose model takes over ``lead_s`` before the event (clamped at step 0)."""
+    start = max(0, int(event_step) - round(lead_s / dt))
+    return Scenario(
+        name=scenario_name(round_index, seed, event_step, reason),
+        env=env,
+        seed=int(seed),
+        start_step=start,
+        actions=np.asarray(actions, np.float64)[:start],
+        horizon_s=float(horizon_s),
+        env_overrides=dict(env_overrides),
+        source={
+            "round": int(round_index),
+            "reason": reason,
+            "event_step": int(event_step),
+            "time_s": round(event_step * dt, 3),
+            "ego": ego or {},
+        },
+    )
+
+
+def write_scenario(directory: str | Path, scenario: Scenario) -> Path:
+    """Write ``DIR/<name>.json`` atomically; an existing file with the same name is kept."""
+    path = Path(directory) / f"{scenario.name}.json"
+    if path.exists():
+        return path
+    atomic_write_text(path, json.dumps(scenario.to_json(), indent=1) + "\n")
+    return path
+
+
+def load_scenario(path: str | Path) -> Scenario:
+    p = Path(path)
+    try:
+        d = json.loads(p.read_text())
+    except FileNotFoundError:
+        raise ScenarioError(f"scenario file {p} does not exist") from None
+    except json.JSONDecodeError as e:
+        raise ScenarioError(f"scenario file {p} is not valid JSON: {e}") from None
+    if not isinstance(d, dict) or d.get("format") != SCENARIO_FORMAT:
+        raise ScenarioError(f"scenario file {p}: field format is not {SCENARIO_FORMAT!r}")
+    if d.get("version") != SCENARIO_VERSION:
+        raise ScenarioError(
+            f"scenario file {p}: field version={d.get('version')!r}, this code reads {SCENARIO_VERSION}"
+        )
+    try:
+        return Scenario(
+            name=str(d["name"]),
+            env=str(d["env"]),
+            seed=int(d["seed"]),
+            start_step=int(d["start_step"]),
+            actions=np.asarray(d["actions"], np.float64).reshape(-1, 2),
+            horizon_s=float(d.get("horizon_s", 5.0)),
+            expected=str(d.get("expected", "no_crash")),
+            env_overrides=dict(d.get("env_overrides") or {}),
+            source=dict(d.get("source") or {}),
+        )
+    except KeyError as e:
+        raise ScenarioError(f"scenario file {p}: missing field {e.args[0]!r}") from None
+    except ScenarioError as e:
+        raise ScenarioError(f"scenario file {p}: {e}") from None
+
+
+def load_scenarios(directory: str | Path) -> list[Scenario]:
+    """All ``*.json`` scenarios of a directory, sorted by name. Empty or missing -> error."""
+    d = Path(directory)
+    if not d.is_dir():
+        raise ScenarioError(f"scenario directory {d} does not exist")
+    files = sorted(d.glob("*.json"))
+    if not files:
+        raise ScenarioError(f"scenario directory {d} has no *.json scenario files")
+    return [load_scenario(f) for f in files]
+
+
+def to_env_action(env: Any, control: np.ndarray) -> np.ndarray:
+    """Physical [acc m/s^2, steer rad] -> the env's normalised [-1, 1] ContinuousAction."""
+    at = env.unwrapped.action_type
+    lo_a, hi_a = at.acceleration_range
+    lo_s, hi_s = at.steering_range
+    c = np.asarray(control, np.float64)
+    out = np.array(
+        [
+            2.0 * (c[0] - lo_a) / (hi_a - lo_a) - 1.0,
+            2.0 * (c[1] - lo_s) / (hi_s - lo_s) - 1.0,
+        ]
+    )
+    return np.clip(out, -1.0, 1.0)
+
+
+def ego_crashed(env: Any) -> bool:
+    return bool(getattr(env.unwrapped.vehicle, "crashed", False))
+
+
+def observe(policy: Any, env: Any) -> None:
+    """Let a policy see the current frame without driving (history for the model)."""
+    if hasattr(policy, "observe"):
+        policy.observe(env)
+    else:
+        policy.act(env)
+
+
+@dataclass(frozen=True)
+class ScenarioResult:
+    name: str
+    passed: bool
+    crashed: bool
+    crash_time_s: float | None  # seconds after the model took over
+    steps_driven: int
+    prefix_matches: bool  # the ego pose at the start matches the recorded one (if recorded)
+
+    def to_json(self) -> dict[str, Any]:
+        return dict(self.__dict__)
+
+
+def replay_scenario(
+    scenario: Scenario, policy: Any, make_env: Callable[..., Any] | None = None
+) -> ScenarioResult:
+    """Re-run the seed with the recorded prefix, hand control to ``policy``, judge the outcome."""
+    if make_env is None:
+        from motionlm.sim import make_env as make_env  # lazy: highway-env only when replaying
+    env = make_env(scenario.env, scenario.env_overrides or None)
+    try:
+        env.reset(seed=scenario.seed)
+        policy.reset(env, scenario.seed)
+        dt = 1.0 / float(env.unwrapped.config.get("policy_frequency", 10))
+        for a in scenario.actions:
+            observe(policy, env)
+            _, _, terminated, truncated, _ = env.step(a)
+            if terminated or truncated:
+                break
+        prefix_ok = True
+        ego0 = scenario.source.get("ego_at_start")
+        if ego0:
+            pos = np.asarray(env.unwrapped.vehicle.position, np.float64)
+            prefix_ok = bool(np.allclose(pos, [ego0["x"], ego0["y"]], atol=1e-6))
+        if ego_crashed(env):
+            return ScenarioResult(scenario.name, False, True, 0.0, 0, prefix_ok)
+        steps = math.ceil(scenario.horizon_s / dt - 1e-9)
+        for i in range(steps):
+            control = policy.act(env)
+            _, _, terminated, truncated, _ = env.step(to_env_action(env, control))
+            if ego_crashed(env):
+                return ScenarioResult(scenario.name, False, True, (i + 1) * dt, i + 1, prefix_ok)
+            if terminated or truncated:
+                return ScenarioResult(scenario.name, True, False, None, i + 1, prefix_ok)
+        return ScenarioResult(scenario.name, True, False, None, steps, prefix_ok)
+    finally:
+        env.close()
+
+
+def evaluate_scenarios(
+    policy_spec: Any,
+    scenarios_dir: str | Path,
+    out_dir: str | Path | None = None,
+    make_env: Callable[..., Any] | None = None,
+    policy_kwargs: dict[str, Any] | None = None,
+) -> dict[str, Any]:
+    """Replay every scenario of a directory against a policy; returns (and writes) a summary.
+
+    ``policy_spec``: a `load_policy` spec (str / path) or an already built policy object.
+    Writes OUT/scenarios.json (summary + per-scenario rows) and OUT/scenarios.md when
+    ``out_dir`` is given.
+    """
+    scenarios = load_scenarios(scenarios_dir)
+    if isinstance(policy_spec, str | Path):
+        from motionlm.eval.policy import load_policy
+
+        policy = load_policy(str(policy_spec), **(policy_kwargs or {}))
+        spec_name = str(policy_spec)
+    else:
+        policy = policy_spec
+        spec_name = str(getattr(policy, "name", type(policy).__name__))
+    rows = [replay_scenario(s, policy, make_env=make_env) for s in scenarios]
+    passed = sum(r.passed for r in rows)
+    summary: dict[str, Any] = {
+        "policy": spec_name,
+        "scenarios_dir": str(scenarios_dir),
+        "num_scenarios": len(rows),
+        "passed": passed,
+        "failed": len(rows) - passed,
+        "pass_rate": passed / len(rows),
+        "results": [r.to_json() for r in rows],
+    }
+    log.info("scenarios: %d/%d passed (%s)", passed, len(rows), spec_name)
+    if out_dir is not None:
+        out = Path(out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        save_json(summary, out / "scenarios.json")
+        atomic_write_text(out / "scenarios.md", scenarios_markdown(summary))
+    return summary
+
+
+def scenarios_markdown(summary: dict[str, Any]) -> str:
+    lines = [
+        f"# Scenario suite: {summary['passed']}/{summary['num_scenarios']} passed",
+        "",
+        f"Policy `{summary['policy']}` on `{summary['scenarios_dir']}`.",
+        "",
+        "| scenario | result | crash after (s) |",
+        "|---|---|---|",
+    ]
+    for r in summary["results"]:
+        t = "" if r["crash_time_s"] is None else f"{r['crash_time_s']:.1f}"
+        lines.append(f"| {r['name']} | {'pass' if r['passed'] else 'FAIL'} | {t} |")
+    return "\n".join(lines) + "\n"
+
+
+def scenario_stems(directory: str | Path) -> Sequence[str]:
+    d = Path(directory)
+    return sorted(p.stem for p in d.glob("*.json")) if d.is_dir() else []
