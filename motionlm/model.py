@@ -1,0 +1,824 @@
+"""MotionLM: a scene encoder and a joint autoregressive decoder over discrete motion tokens.
+
+Read top to bottom: config, inputs, attention helpers, scene encoder, joint decoder, model.
+
+    cfg = ModelConfig.preset("default", vocab_size=tokenizer.vocab_size)
+    model = MotionLM(cfg)
+    inputs = ModelInputs.from_batch(stack_windows(windows), device)
+    logits, loss = model(inputs, tokens, token_valid)  # (B, A, T, V), scalar
+    samples = model.sample(inputs, num_rollouts=16, generator=torch.Generator().manual_seed(0))
+
+Scene encoder (Wayformer-style early fusion with latent queries):
+  * each context agent's history (N, H, F) goes through a per-step MLP plus a learned step
+    embedding and is max-pooled over its valid steps to ONE token per agent. Pooling per agent
+    (N tokens instead of N*H) makes the latent cross-attention H times cheaper, which matters on
+    a 2-core CPU; the step embedding keeps the order of the history inside the pooled token.
+  * each map polyline (P points) goes through a two-stage PointNet (MLP, masked max-pool,
+    concatenate the pooled vector to every point, MLP, masked max-pool) to one token.
+  * agent and map tokens get a type embedding, are concatenated with their validity mask and
+    read by `num_latents` learned queries (one masked cross-attention block), followed by
+    `enc_layers` self-attention blocks over the latents -> memory (B, L, D).
+  * per-modeled-agent embeddings (B, A, D): the first A agent tokens plus an MLP of the
+    agent's current pose, refined by one cross-attention block into the memory. They tell the
+    decoder which agent (and where) each token column belongs to.
+  Masked agents and polylines are removed by the attention masks and the masked pooling, so
+  they cannot change any output (tested).
+
+Joint decoder: the sequence of A*T tokens in step-major order (t, a). The input at (a, t) is
+the embedding of agent a's token at step t-1 (a learned BOS id `vocab_size` at t=0) + a learned
+time embedding(t) + a learned slot embedding(a) + the encoder's agent embedding(a). The
+self-attention mask is MotionLM's "blocked staircase": (a, t) attends (a', t') iff t' <= t, so
+every agent sees all agents' tokens up to the previous step and agents are conditionally
+independent within a step; with `marginal=True` also a' == a (no interaction). Keys of invalid
+agents (and, in teacher forcing, of positions whose input token is invalid) are masked.
+
+KV cache (for sampling and export): `encode(inputs)` returns pure tensors, and
+`decode_step(step_tokens, t, agent_emb, memory, memory_valid, k_cache, v_cache, agent_valid)`
+runs ONE step for all A agents with a self-attention cache of shape
+(dec_layers, B, num_heads, S, head_dim), S = t * A, and returns the grown cache (S + A),
+built by concatenation (no in-place writes, no data-dependent Python control flow), so
+torch.export / ONNX can trace it with dynamic B, A and S. Cross-attention keys/values of the
+memory are recomputed inside `decode_step` (L is small: 32-92 latents); `sample` precomputes
+them once per rollout batch through `decoder.cross_kv` and the same internal step.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from einops import rearrange
+from torch import Tensor, nn
+
+from motionlm.config import from_dict
+from motionlm.device import autocast
+from motionlm.features import AGENT_FEATURES, MAP_FEATURES
+
+log = logging.getLogger(__name__)
+
+# Fixed input scales (metres, m/s, metres of box size) so the first layers see O(1) values.
+_XY_SCALE = 20.0
+_SPEED_SCALE = 20.0
+_SIZE_SCALE = 5.0
+
+
+class ModelInputError(ValueError):
+    """Model inputs or tokens are malformed. The message names the field."""
+
+
+# --------------------------------------------------------------------------------------------
+# Config
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Sizes of the model. Saved with every checkpoint; the model rebuilds from it alone."""
+
+    vocab_size: int = 169  # V: motion tokens of the tokenizer (verlet 13 x 13); checked
+    num_modeled: int = 4  # A: jointly decoded agents (slot 0 = centre / ego)
+    future_tokens: int = 16  # T: tokens per agent (size of the time embedding)
+    history_len: int = 11  # H = FeatureConfig.history_steps + 1 (size of the step embedding)
+    agent_features: int = AGENT_FEATURES  # per-step agent feature width
+    map_features: int = MAP_FEATURES  # per-point map feature width
+    d_model: int = 128  # D
+    num_heads: int = 4
+    enc_layers: int = 2  # latent self-attention blocks after the scene cross-attention
+    dec_layers: int = 2  # decoder blocks (self-attn, cross-attn, FFN)
+    ffn_mult: int = 4  # FFN hidden width = ffn_mult * d_model
+    num_latents: int = 32  # L: latent queries of the scene encoder
+    dropout: float = 0.0  # 0 for minutes-long CPU runs (underfitting regime); paper uses 0.1
+    marginal: bool = False  # True: no cross-agent attention in the decoder (marginal model)
+    max_agents: int = 8  # size of the slot embedding: decode_step accepts any A <= max_agents
+
+    def __post_init__(self) -> None:
+        positive = (
+            "vocab_size",
+            "num_modeled",
+            "future_tokens",
+            "history_len",
+            "agent_features",
+            "map_features",
+            "d_model",
+            "num_heads",
+            "dec_layers",
+            "ffn_mult",
+            "num_latents",
+            "max_agents",
+        )
+        for name in positive:
+            if getattr(self, name) < 1:
+                raise ModelInputError(f"ModelConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if self.enc_layers < 0:
+            raise ModelInputError(f"ModelConfig.enc_layers must be >= 0, got {self.enc_layers}")
+        if self.d_model % self.num_heads:
+            raise ModelInputError(
+                f"ModelConfig.d_model={self.d_model} is not divisible by num_heads={self.num_heads}"
+            )
+        if self.num_modeled > self.max_agents:
+            raise ModelInputError(
+                f"ModelConfig.num_modeled={self.num_modeled} > max_agents={self.max_agents}"
+            )
+        if not 0.0 <= self.dropout < 1.0:
+            raise ModelInputError(f"ModelConfig.dropout must be in [0, 1), got {self.dropout}")
+
+    @staticmethod
+    def preset(name: str = "default", **overrides: Any) -> ModelConfig:
+        """`default`: ~1.3M params, trains in minutes on 2 CPU cores. `paper`: MotionLM sizes
+        (4 + 4 layers, width 256, FFN 1024, 4 heads, 92 latents). Overrides are strict keys."""
+        presets: dict[str, dict[str, Any]] = {
+            "default": {},
+            "paper": {
+                "d_model": 256,
+                "num_heads": 4,
+                "enc_layers": 4,
+                "dec_layers": 4,
+                "ffn_mult": 4,
+                "num_latents": 92,
+                "dropout": 0.1,
+            },
+        }
+        if name not in presets:
+            raise ModelInputError(f"unknown model preset {name!r}; known: {sorted(presets)}")
+        return from_dict(ModelConfig, {**presets[name], **overrides})
+
+    @staticmethod
+    def for_features(features: Any, vocab_size: int, preset: str = "default", **kw: Any):
+        """A preset whose A / T / H match a `motionlm.features.FeatureConfig`."""
+        return ModelConfig.preset(
+            preset,
+            vocab_size=vocab_size,
+            num_modeled=features.num_modeled,
+            future_tokens=features.future_tokens,
+            history_len=features.history_steps + 1,
+            max_agents=max(kw.pop("max_agents", 8), features.num_modeled),
+            **kw,
+        )
+
+    def check_vocab(self, vocab_size: int) -> None:
+        """Raise if the tokenizer's vocabulary does not match the model's."""
+        if int(vocab_size) != self.vocab_size:
+            raise ModelInputError(
+                f"tokenizer vocab_size={vocab_size} does not match ModelConfig.vocab_size="
+                f"{self.vocab_size}"
+            )
+
+
+# --------------------------------------------------------------------------------------------
+# Inputs
+# --------------------------------------------------------------------------------------------
+
+_INPUT_KEYS = (
+    "agent_feat",
+    "agent_valid",
+    "map_feat",
+    "map_valid",
+    "start_xy",
+    "start_heading",
+    "start_valid",
+)
+
+
+@dataclass(frozen=True)
+class ModelInputs:
+    """What the encoder reads, as tensors on one device (a subset of `stack_windows` output)."""
+
+    agent_feat: Tensor  # (B, N, H, AGENT_FEATURES) float32
+    agent_valid: Tensor  # (B, N, H) bool
+    map_feat: Tensor  # (B, M, P, MAP_FEATURES) float32
+    map_valid: Tensor  # (B, M, P) bool
+    start_xy: Tensor  # (B, N, 2) float32, pose at t0 in the window frame
+    start_heading: Tensor  # (B, N) float32
+    start_valid: Tensor  # (B, N) bool
+
+    @staticmethod
+    def from_batch(batch: dict[str, Any], device: torch.device | str = "cpu") -> ModelInputs:
+        """Tensors from a `stack_windows` dict (numpy arrays or tensors); extra keys ignored."""
+        missing = [k for k in _INPUT_KEYS if k not in batch]
+        if missing:
+            raise ModelInputError(f"model inputs: batch has no key {missing[0]!r}")
+        out = {}
+        for k in _INPUT_KEYS:
+            v = torch.as_tensor(batch[k], device=device)
+            is_mask = k.endswith("_valid")
+            out[k] = v.to(torch.bool) if is_mask else v.to(torch.float32)
+        inputs = ModelInputs(**out)
+        inputs.check()
+        return inputs
+
+    @property
+    def batch_size(self) -> int:
+        return int(self.agent_feat.shape[0])
+
+    def check(self, cfg: ModelConfig | None = None) -> None:
+        """Raise ModelInputError on inconsistent shapes (and, with cfg, widths and counts)."""
+        af, mf = self.agent_feat, self.map_feat
+        if af.ndim != 4:
+            raise ModelInputError(f"agent_feat must be (B, N, H, F), got shape {tuple(af.shape)}")
+        if mf.ndim != 4:
+            raise ModelInputError(f"map_feat must be (B, M, P, F), got shape {tuple(mf.shape)}")
+        B, N, H, _ = af.shape
+        want = {
+            "agent_valid": (B, N, H),
+            "map_valid": tuple(mf.shape[:3]),
+            "start_xy": (B, N, 2),
+            "start_heading": (B, N),
+            "start_valid": (B, N),
+        }
+        for name, shape in want.items():
+            got = tuple(getattr(self, name).shape)
+            if got != shape:
+                raise ModelInputError(f"{name} must have shape {shape}, got {got}")
+        if mf.shape[0] != B:
+            raise ModelInputError(f"map_feat batch {mf.shape[0]} != agent_feat batch {B}")
+        if cfg is None:
+            return
+        if af.shape[-1] != cfg.agent_features:
+            raise ModelInputError(
+                f"agent_feat width {af.shape[-1]} != ModelConfig.agent_features {cfg.agent_features}"
+            )
+        if mf.shape[-1] != cfg.map_features:
+            raise ModelInputError(
+                f"map_feat width {mf.shape[-1]} != ModelConfig.map_features {cfg.map_features}"
+            )
+        if N < cfg.num_modeled:
+            raise ModelInputError(
+                f"agent_feat has N={N} agents, fewer than num_modeled A={cfg.num_modeled}"
+            )
+        if H > cfg.history_len:
+            raise ModelInputError(
+                f"agent_feat has H={H} history steps > ModelConfig.history_len={cfg.history_len}"
+            )
+
+    def repeat(self, r: int) -> ModelInputs:
+        """Each scene repeated r times along B (b * r + i order)."""
+        return ModelInputs(
+            **{
+                f.name: getattr(self, f.name).repeat_interleave(r, dim=0)
+                for f in dataclasses.fields(self)
+            }
+        )
+
+
+# --------------------------------------------------------------------------------------------
+# Attention building blocks
+# --------------------------------------------------------------------------------------------
+
+
+def masked_sdpa(q: Tensor, k: Tensor, v: Tensor, mask: Tensor, dropout_p: float = 0.0) -> Tensor:
+    """Attention with a boolean mask (True = attend) that is safe for fully-masked rows.
+
+    q (B, h, Sq, dh), k/v (B, h, Sk, dh), mask broadcastable to (B, h, Sq, Sk). A row with no
+    valid key attends everything and its output is zeroed (instead of NaN).
+    """
+    row_ok = mask.any(dim=-1, keepdim=True)  # (B, 1|h, Sq, 1)
+    safe = mask | ~row_ok
+    out = F.scaled_dot_product_attention(q, k, v, attn_mask=safe, dropout_p=dropout_p)
+    return out * row_ok.to(out.dtype)
+
+
+class MLP(nn.Module):
+    """Linear -> GELU -> Linear (optionally with a LayerNorm on the hidden layer)."""
+
+    def __init__(self, d_in: int, d_hidden: int, d_out: int, norm: bool = False):
+        super().__init__()
+        self.fc1 = nn.Linear(d_in, d_hidden)
+        self.norm = nn.LayerNorm(d_hidden) if norm else nn.Identity()
+        self.fc2 = nn.Linear(d_hidden, d_out)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.fc2(F.gelu(self.norm(self.fc1(x))))
+
+
+class Attention(nn.Module):
+    """Multi-head attention projections. Self-attention: `qkv(x)`; cross: `q(x)`, `kv(m)`."""
+
+    def __init__(self, d: int, heads: int, dropout: float):
+        super().__init__()
+        self.heads = heads
+        self.dropout = dropout
+        self.q_proj = nn.Linear(d, d)
+        self.kv_proj = nn.Linear(d, 2 * d)
+        self.out_proj = nn.Linear(d, d)
+
+    def q(self, x: Tensor) -> Tensor:
+        return rearrange(self.q_proj(x), "b s (h e) -> b h s e", h=self.heads)  # (B, h, S, dh)
+
+    def kv(self, m: Tensor) -> tuple[Tensor, Tensor]:
+        k, v = rearrange(self.kv_proj(m), "b s (two h e) -> two b h s e", two=2, h=self.heads)
+        return k, v  # (B, h, S, dh) each
+
+    def attend(self, q: Tensor, k: Tensor, v: Tensor, mask: Tensor) -> Tensor:
+        p = self.dropout if self.training else 0.0
+        out = masked_sdpa(q, k, v, mask, p)  # (B, h, Sq, dh)
+        return self.out_proj(rearrange(out, "b h s e -> b s (h e)"))
+
+    def forward(self, x: Tensor, m: Tensor, mask: Tensor) -> Tensor:
+        k, v = self.kv(m)
+        return self.attend(self.q(x), k, v, mask)
+
+
+class Block(nn.Module):
+    """Pre-LN transformer block: attention (self or cross) + FFN."""
+
+    def __init__(self, cfg: ModelConfig, cross: bool):
+        super().__init__()
+        d = cfg.d_model
+        self.cross = cross
+        self.ln_q = nn.LayerNorm(d)
+        self.ln_kv = nn.LayerNorm(d) if cross else None
+        self.attn = Attention(d, cfg.num_heads, cfg.dropout)
+        self.ln_ffn = nn.LayerNorm(d)
+        self.ffn = MLP(d, cfg.ffn_mult * d, d)
+        self.drop = nn.Dropout(cfg.dropout)
+
+    def forward(self, x: Tensor, mask: Tensor, m: Tensor | None = None) -> Tensor:
+        h = self.ln_q(x)
+        src = self.ln_kv(m) if self.ln_kv is not None and m is not None else h
+        x = x + self.drop(self.attn(h, src, mask))
+        return x + self.drop(self.ffn(self.ln_ffn(x)))
+
+
+def _masked_max(x: Tensor, valid: Tensor, dim: int) -> Tensor:
+    """Max over `dim` of the valid entries; 0 where none is valid. valid has x's shape[:-1]."""
+    filled = x.masked_fill(~valid.unsqueeze(-1), float("-inf"))
+    pooled = filled.amax(dim=dim)
+    return torch.where(valid.any(dim=dim).unsqueeze(-1), pooled, torch.zeros_like(pooled))
+
+
+# --------------------------------------------------------------------------------------------
+# Scene encoder
+# --------------------------------------------------------------------------------------------
+
+
+class SceneEncoder(nn.Module):
+    """Agents + map -> latent memory (B, L, D) and modeled-agent embeddings (B, A, D)."""
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        d = cfg.d_model
+        self.cfg = cfg
+        self.agent_mlp = MLP(cfg.agent_features, d, d, norm=True)
+        self.step_emb = nn.Embedding(cfg.history_len, d)
+        self.agent_out = MLP(d, d, d)
+        self.map_mlp1 = MLP(cfg.map_features, d, d, norm=True)
+        self.map_mlp2 = MLP(2 * d, d, d, norm=True)
+        self.type_emb = nn.Embedding(3, d)  # 0 context agent, 1 modeled agent, 2 map polyline
+        self.latents = nn.Parameter(torch.randn(cfg.num_latents, d) * 0.02)
+        self.read = Block(cfg, cross=True)
+        self.layers = nn.ModuleList(Block(cfg, cross=False) for _ in range(cfg.enc_layers))
+        self.ln_mem = nn.LayerNorm(d)
+        self.pose_mlp = MLP(4, d, d)
+        self.fuse = Block(cfg, cross=True)
+        self.ln_agent = nn.LayerNorm(d)
+        scale = torch.tensor(
+            [_XY_SCALE, _XY_SCALE, 1, 1, _SPEED_SCALE, _SPEED_SCALE, _SIZE_SCALE, _SIZE_SCALE]
+        )
+        a_scale = torch.ones(cfg.agent_features)
+        a_scale[: min(8, cfg.agent_features)] = scale[: min(8, cfg.agent_features)]
+        m_scale = torch.ones(cfg.map_features)
+        m_scale[: min(2, cfg.map_features)] = _XY_SCALE
+        self.register_buffer("agent_scale", a_scale, persistent=False)
+        self.register_buffer("map_scale", m_scale, persistent=False)
+
+    def forward(self, inputs: ModelInputs) -> tuple[Tensor, Tensor, Tensor]:
+        """-> memory (B, L, D), memory_valid (B, L) bool, agent_emb (B, A, D)."""
+        cfg = self.cfg
+        A = cfg.num_modeled
+        B, N, H, _ = inputs.agent_feat.shape
+        dev = inputs.agent_feat.device
+
+        # Agents: per-step MLP + step embedding, max-pooled over valid steps -> (B, N, D).
+        steps = torch.arange(cfg.history_len - H, cfg.history_len, device=dev)  # current last
+        a = self.agent_mlp(inputs.agent_feat / self.agent_scale) + self.step_emb(steps)
+        a = self.agent_out(_masked_max(a, inputs.agent_valid, dim=2))  # (B, N, D)
+        agent_ok = inputs.agent_valid.any(dim=2)  # (B, N)
+        kind = (torch.arange(N, device=dev) < A).long()  # (N,) 1 for the modeled slots
+        a = a + self.type_emb(kind)
+
+        # Map: two-stage PointNet over the valid points -> (B, M, D).
+        p = self.map_mlp1(inputs.map_feat / self.map_scale)  # (B, M, P, D)
+        g = _masked_max(p, inputs.map_valid, dim=2)  # (B, M, D)
+        p = self.map_mlp2(torch.cat([p, g.unsqueeze(2).expand_as(p)], dim=-1))
+        poly = _masked_max(p, inputs.map_valid, dim=2) + self.type_emb.weight[2]  # (B, M, D)
+        poly_ok = inputs.map_valid.any(dim=2)  # (B, M)
+
+        tokens = torch.cat([a, poly], dim=1)  # (B, N + M, D)
+        tokens_ok = torch.cat([agent_ok, poly_ok], dim=1)  # (B, N + M)
+        tokens = tokens * tokens_ok.unsqueeze(-1).to(tokens.dtype)
+
+        lat = self.latents.unsqueeze(0).expand(B, -1, -1)  # (B, L, D)
+        lat = self.read(lat, tokens_ok[:, None, None, :], tokens)
+        all_ok = torch.ones(B, 1, 1, lat.shape[1], dtype=torch.bool, device=dev)
+        for layer in self.layers:
+            lat = layer(lat, all_ok)
+        memory = self.ln_mem(lat)  # (B, L, D)
+        memory_valid = torch.ones(memory.shape[:2], dtype=torch.bool, device=dev)  # (B, L)
+
+        # Modeled agents: their token + current pose, refined by one read of the memory.
+        mod_ok = inputs.start_valid[:, :A]  # (B, A)
+        h = inputs.start_heading[:, :A]
+        pose = torch.cat(
+            [inputs.start_xy[:, :A] / _XY_SCALE, torch.cos(h)[..., None], torch.sin(h)[..., None]],
+            dim=-1,
+        )  # (B, A, 4)
+        q = (a[:, :A] + self.pose_mlp(pose)) * mod_ok.unsqueeze(-1).to(a.dtype)
+        agent_emb = self.ln_agent(self.fuse(q, memory_valid[:, None, None, :], memory))
+        return memory, memory_valid, agent_emb
+
+
+# --------------------------------------------------------------------------------------------
+# Joint decoder
+# --------------------------------------------------------------------------------------------
+
+
+class DecoderBlock(nn.Module):
+    """Pre-LN: causal self-attention (with an optional KV prefix), cross-attention, FFN."""
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        d = cfg.d_model
+        self.ln_self = nn.LayerNorm(d)
+        self.self_attn = Attention(d, cfg.num_heads, cfg.dropout)
+        self.ln_cross = nn.LayerNorm(d)
+        self.cross_attn = Attention(d, cfg.num_heads, cfg.dropout)
+        self.ln_ffn = nn.LayerNorm(d)
+        self.ffn = MLP(d, cfg.ffn_mult * d, d)
+        self.drop = nn.Dropout(cfg.dropout)
+
+    def forward(
+        self,
+        x: Tensor,  # (B, Sq, D)
+        self_mask: Tensor,  # (B, 1, Sq, S + Sq) bool
+        k_past: Tensor,  # (B, h, S, dh)
+        v_past: Tensor,  # (B, h, S, dh)
+        cross_k: Tensor,  # (B, h, L, dh)
+        cross_v: Tensor,  # (B, h, L, dh)
+        mem_mask: Tensor,  # (B, 1, 1, L) bool
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        h = self.ln_self(x)
+        k_new, v_new = self.self_attn.kv(h)
+        k = torch.cat([k_past, k_new], dim=2)  # (B, h, S + Sq, dh)
+        v = torch.cat([v_past, v_new], dim=2)
+        x = x + self.drop(self.self_attn.attend(self.self_attn.q(h), k, v, self_mask))
+        h = self.ln_cross(x)
+        x = x + self.drop(self.cross_attn.attend(self.cross_attn.q(h), cross_k, cross_v, mem_mask))
+        x = x + self.drop(self.ffn(self.ln_ffn(x)))
+        return x, k, v
+
+
+class JointDecoder(nn.Module):
+    """Token + time + agent embeddings -> blocked-staircase transformer -> logits."""
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        d = cfg.d_model
+        self.cfg = cfg
+        self.tok_emb = nn.Embedding(cfg.vocab_size + 1, d)  # last row = BOS
+        self.time_emb = nn.Embedding(cfg.future_tokens, d)
+        self.slot_emb = nn.Embedding(cfg.max_agents, d)
+        self.layers = nn.ModuleList(DecoderBlock(cfg) for _ in range(cfg.dec_layers))
+        self.ln_out = nn.LayerNorm(d)
+        self.head = nn.Linear(d, cfg.vocab_size)
+
+    def cross_kv(self, memory: Tensor) -> tuple[Tensor, Tensor]:
+        """Per-layer cross-attention K/V of the memory: (layers, B, h, L, dh) each."""
+        kv = [blk.cross_attn.kv(memory) for blk in self.layers]
+        return torch.stack([k for k, _ in kv]), torch.stack([v for _, v in kv])
+
+    def empty_cache(self, batch: int, device: torch.device, dtype: torch.dtype):
+        """An S = 0 self-attention cache: (layers, B, h, 0, dh) twice."""
+        cfg = self.cfg
+        shape = (cfg.dec_layers, batch, cfg.num_heads, 0, cfg.d_model // cfg.num_heads)
+        z = torch.zeros(shape, device=device, dtype=dtype)
+        return z, z
+
+    def run(
+        self,
+        in_tokens: Tensor,  # (B, A, t) int64: inputs of steps t0 .. t0 + t - 1
+        t0: Tensor,  # () int64: step index of the first input column
+        agent_emb: Tensor,  # (B, A, D)
+        agent_valid: Tensor,  # (B, A) bool
+        in_valid: Tensor | None,  # (B, A, t) bool: input token valid (teacher forcing) or None
+        cross_k: Tensor,  # (layers, B, h, L, dh)
+        cross_v: Tensor,
+        memory_valid: Tensor,  # (B, L) bool
+        k_cache: Tensor,  # (layers, B, h, S, dh), S = t0 * A
+        v_cache: Tensor,
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        """-> logits (B, A, t, V) float32, k (layers, B, h, S + t*A, dh), v. Pure tensor ops."""
+        A, t = in_tokens.shape[1:]
+        dev = in_tokens.device
+        steps = t0 + torch.arange(t, device=dev)  # (t,)
+        agent_term = agent_emb + self.slot_emb.weight[:A]  # (B, A, D)
+        x = (
+            self.tok_emb(in_tokens) + self.time_emb(steps)[None, None] + agent_term[:, :, None, :]
+        )  # (B, A, t, D)
+        x = rearrange(x, "b a t d -> b (t a) d")  # step-major: position = t * A + a
+
+        # Blocked staircase mask over [cache | new]: key step <= query step (+ same agent).
+        S = k_cache.shape[3]
+        kpos = torch.arange(S + t * A, device=dev)  # (Sk,)
+        qpos = S + torch.arange(t * A, device=dev)  # (Sq,)
+        allowed = (kpos // A)[None, :] <= (qpos // A)[:, None]  # (Sq, Sk)
+        if self.cfg.marginal:
+            allowed = allowed & ((kpos % A)[None, :] == (qpos % A)[:, None])
+        key_ok = agent_valid[:, kpos % A]  # (B, Sk)
+        if in_valid is not None:
+            new_ok = rearrange(in_valid, "b a t -> b (t a)")
+            key_ok = key_ok & torch.cat([torch.ones_like(key_ok[:, :S]), new_ok], dim=1)
+        self_mask = (allowed[None] & key_ok[:, None, :]).unsqueeze(1)  # (B, 1, Sq, Sk)
+        mem_mask = memory_valid[:, None, None, :]  # (B, 1, 1, L)
+
+        ks, vs = [], []
+        for i, blk in enumerate(self.layers):
+            x, k, v = blk(x, self_mask, k_cache[i], v_cache[i], cross_k[i], cross_v[i], mem_mask)
+            ks.append(k)
+            vs.append(v)
+        logits = self.head(self.ln_out(x)).float()  # (B, t*A, V)
+        logits = rearrange(logits, "b (t a) v -> b a t v", a=A)
+        return logits, torch.stack(ks), torch.stack(vs)
+
+
+# --------------------------------------------------------------------------------------------
+# Model
+# --------------------------------------------------------------------------------------------
+
+
+class MotionLM(nn.Module):
+    """Scene encoder + joint decoder. `forward` for teacher-forced training, `sample` for
+    rollouts, `encode` / `decode_step` as the pure-tensor pieces export traces."""
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.encoder = SceneEncoder(cfg)
+        self.decoder = JointDecoder(cfg)
+        self.apply(self._init_weights)
+        log.info("MotionLM: %.2fM parameters (%s)", self.num_parameters() / 1e6, cfg)
+
+    @staticmethod
+    def _init_weights(m: nn.Module) -> None:
+        if isinstance(m, nn.Linear):
+            nn.init.normal_(m.weight, std=0.02)
+            if m.bias is not None:
+                nn.init.zeros_(m.bias)
+        elif isinstance(m, nn.Embedding):
+            nn.init.normal_(m.weight, std=0.02)
+
+    @property
+    def bos_id(self) -> int:
+        """The input id of step 0 (one past the motion vocabulary)."""
+        return self.cfg.vocab_size
+
+    @property
+    def device(self) -> torch.device:
+        return next(self.parameters()).device
+
+    def num_parameters(self, trainable_only: bool = False) -> int:
+        return sum(p.numel() for p in self.parameters() if p.requires_grad or not trainable_only)
+
+    # ---- pure-tensor pieces (export) ----------------------------------------------------
+
+    def encode(self, inputs: ModelInputs) -> tuple[Tensor, Tensor, Tensor]:
+        """-> memory (B, L, D), memory_valid (B, L) bool, agent_emb (B, A, D)."""
+        inputs.check(self.cfg)
+        with autocast(inputs.agent_feat.device):
+            return self.encoder(inputs)
+
+    def decode_step(
+        self,
+        step_tokens: Tensor,  # (B, A) int64: previous step's tokens, or bos_id at t = 0
+        t: Tensor | int,  # step index (S = t * A)
+        agent_emb: Tensor,  # (B, A, D)
+        memory: Tensor,  # (B, L, D)
+        memory_valid: Tensor,  # (B, L) bool
+        k_cache: Tensor,  # (layers, B, h, S, dh)
+        v_cache: Tensor,  # (layers, B, h, S, dh)
+        agent_valid: Tensor | None = None,  # (B, A) bool; None = all valid
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        """One decoding step for all A agents -> logits (B, A, V) float32, new_k, new_v
+        (layers, B, h, S + A, dh). Cross K/V are recomputed from `memory` here."""
+        ck, cv = self.decoder.cross_kv(memory)
+        if agent_valid is None:
+            agent_valid = torch.ones(step_tokens.shape, dtype=torch.bool, device=memory.device)
+        t0 = torch.as_tensor(t, dtype=torch.long, device=step_tokens.device).reshape(())
+        logits, k, v = self.decoder.run(
+            step_tokens[:, :, None],
+            t0,
+            agent_emb,
+            agent_valid,
+            None,
+            ck,
+            cv,
+            memory_valid,
+            k_cache,
+            v_cache,
+        )
+        return logits[:, :, 0], k, v
+
+    # ---- training -----------------------------------------------------------------------
+
+    def _check_tokens(self, tokens: Tensor, token_valid: Tensor, B: int) -> None:
+        cfg = self.cfg
+        if tokens.ndim != 3 or tokens.shape[0] != B or tokens.shape[1] != cfg.num_modeled:
+            raise ModelInputError(
+                f"tokens must be (B={B}, A={cfg.num_modeled}, T), got {tuple(tokens.shape)}"
+            )
+        if tokens.shape[2] > cfg.future_tokens:
+            raise ModelInputError(
+                f"tokens has T={tokens.shape[2]} > ModelConfig.future_tokens={cfg.future_tokens}"
+            )
+        if tuple(token_valid.shape) != tuple(tokens.shape):
+            raise ModelInputError(
+                f"token_valid shape {tuple(token_valid.shape)} != tokens shape "
+                f"{tuple(tokens.shape)}"
+            )
+        bad = token_valid & ((tokens < 0) | (tokens >= cfg.vocab_size))
+        if bool(bad.any()):
+            raise ModelInputError(
+                f"tokens: valid token ids must be in [0, vocab_size={cfg.vocab_size}), "
+                f"got min {int(tokens[token_valid].min())} max {int(tokens[token_valid].max())}"
+            )
+
+    def forward(
+        self,
+        inputs: ModelInputs,
+        tokens: Tensor,  # (B, A, T) int64: targets (and, shifted, the inputs)
+        token_valid: Tensor,  # (B, A, T) bool
+        label_smoothing: float = 0.0,
+        loss_weight: Tensor | None = None,  # (B, A) per-agent loss weight
+        target_tokens: Tensor | None = None,  # (B, A, T): targets != inputs (CAT-K), optional
+    ) -> tuple[Tensor, Tensor]:
+        """Teacher-forced logits (B, A, T, V) float32 and the mean next-token cross-entropy
+        over valid targets (weighted per agent if `loss_weight` is given)."""
+        B = inputs.batch_size
+        token_valid = token_valid.to(torch.bool)
+        self._check_tokens(tokens, token_valid, B)
+        targets = tokens if target_tokens is None else target_tokens
+        if target_tokens is not None:
+            self._check_tokens(target_tokens, token_valid, B)
+        A = tokens.shape[1]
+        dev = tokens.device
+        memory, memory_valid, agent_emb = self.encode(inputs)
+        safe = torch.where(token_valid, tokens, torch.zeros_like(tokens)).long()
+        bos = torch.full((B, A, 1), self.bos_id, dtype=torch.long, device=dev)
+        in_tokens = torch.cat([bos, safe[:, :, :-1]], dim=2)  # (B, A, T)
+        in_valid = torch.cat(
+            [torch.ones_like(token_valid[:, :, :1]), token_valid[:, :, :-1]], dim=2
+        )
+        agent_valid = inputs.start_valid[:, :A]
+        with autocast(dev):
+            ck, cv = self.decoder.cross_kv(memory)
+            k0, v0 = self.decoder.empty_cache(B, dev, ck.dtype)
+            logits, _, _ = self.decoder.run(
+                in_tokens,
+                torch.zeros((), dtype=torch.long, device=dev),
+                agent_emb,
+                agent_valid,
+                in_valid,
+                ck,
+                cv,
+                memory_valid,
+                k0,
+                v0,
+            )
+        safe_t = torch.where(token_valid, targets, torch.zeros_like(targets)).long()
+        ce = F.cross_entropy(
+            rearrange(logits, "b a t v -> b v a t"),
+            safe_t,
+            reduction="none",
+            label_smoothing=label_smoothing,
+        )  # (B, A, T)
+        w = token_valid.to(ce.dtype)
+        if loss_weight is not None:
+            if tuple(loss_weight.shape) != (B, A):
+                raise ModelInputError(
+                    f"loss_weight must be (B={B}, A={A}), got {tuple(loss_weight.shape)}"
+                )
+            w = w * loss_weight.to(ce.dtype)[:, :, None]
+        loss = (ce * w).sum() / w.sum().clamp_min(1e-8)
+        return logits, loss
+
+    # ---- sampling -----------------------------------------------------------------------
+
+    @torch.no_grad()
+    def sample(
+        self,
+        inputs: ModelInputs,
+        num_rollouts: int,
+        generator: torch.Generator,
+        temperature: float = 1.0,
+        top_k: int = 0,
+        top_p: float = 1.0,
+        use_cache: bool = True,
+        num_steps: int | None = None,
+    ) -> Tensor:
+        """Joint rollouts -> tokens (B, R, A, T) int64. The scene is encoded once and its
+        memory repeated R times; T steps of the decoder sample all A agents of a step at once
+        (Gumbel-max with the explicit generator, so the same seed gives the same tokens on the
+        cached and uncached paths). temperature == 0 is greedy. `use_cache=False` recomputes
+        the whole sequence every step (reference path for tests and benchmarks)."""
+        if num_rollouts < 1:
+            raise ModelInputError(f"num_rollouts must be >= 1, got {num_rollouts}")
+        if temperature < 0 or top_k < 0 or not 0.0 < top_p <= 1.0:
+            raise ModelInputError(
+                f"sampling: need temperature >= 0, top_k >= 0, 0 < top_p <= 1; got "
+                f"{temperature}, {top_k}, {top_p}"
+            )
+        cfg = self.cfg
+        T = cfg.future_tokens if num_steps is None else int(num_steps)
+        if not 1 <= T <= cfg.future_tokens:
+            raise ModelInputError(f"num_steps must be in [1, {cfg.future_tokens}], got {T}")
+        was_training = self.training
+        self.eval()
+        try:
+            B, R, A = inputs.batch_size, num_rollouts, cfg.num_modeled
+            dev = inputs.agent_feat.device
+            memory, memory_valid, agent_emb = self.encode(inputs)
+            rep = lambda x: x.repeat_interleave(R, dim=0)  # noqa: E731  (B*R, ...), b*R + r
+            memory_valid, agent_emb = rep(memory_valid), rep(agent_emb)
+            agent_valid = rep(inputs.start_valid[:, :A])
+            with autocast(dev):
+                ck, cv = self.decoder.cross_kv(memory)  # (layers, B, h, L, dh)
+                ck, cv = ck.repeat_interleave(R, dim=1), cv.repeat_interleave(R, dim=1)
+                k, v = self.decoder.empty_cache(B * R, dev, ck.dtype)
+                bos = torch.full((B * R, A), self.bos_id, dtype=torch.long, device=dev)
+                seq = bos[:, :, None]  # (B*R, A, 1) inputs so far
+                out = []
+                for t in range(T):
+                    if use_cache:
+                        logits, k, v = self.decoder.run(
+                            seq[:, :, -1:],
+                            torch.tensor(t, device=dev),
+                            agent_emb,
+                            agent_valid,
+                            None,
+                            ck,
+                            cv,
+                            memory_valid,
+                            k,
+                            v,
+                        )
+                    else:
+                        k0, v0 = self.decoder.empty_cache(B * R, dev, ck.dtype)
+                        logits, _, _ = self.decoder.run(
+                            seq,
+                            torch.tensor(0, device=dev),
+                            agent_emb,
+                            agent_valid,
+                            None,
+                            ck,
+                            cv,
+                            memory_valid,
+                            k0,
+                            v0,
+                        )
+                    tok = sample_logits(
+                        logits[:, :, -1], generator, temperature, top_k, top_p
+                    )  # (B*R, A)
+                    out.append(tok)
+                    seq = torch.cat([seq, tok[:, :, None]], dim=2)
+            tokens = torch.stack(out, dim=-1)  # (B*R, A, T)
+            return rearrange(tokens, "(b r) a t -> b r a t", r=R)
+        finally:
+            self.train(was_training)
+
+
+def filter_logits(logits: Tensor, top_k: int = 0, top_p: float = 1.0) -> Tensor:
+    """Set logits outside the top-k and outside the nucleus (smallest set with probability
+    >= top_p, the top token always kept) to -inf. logits (..., V) float32."""
+    V = logits.shape[-1]
+    if 0 < top_k < V:
+        kth = torch.topk(logits, top_k, dim=-1).values[..., -1:]
+        logits = logits.masked_fill(logits < kth, float("-inf"))
+    if top_p < 1.0:
+        sorted_logits, order = torch.sort(logits, dim=-1, descending=True)
+        probs = torch.softmax(sorted_logits, dim=-1)
+        before = torch.cumsum(probs, dim=-1) - probs  # mass strictly above each token
+        drop_sorted = before >= top_p
+        drop = torch.zeros_like(drop_sorted).scatter(-1, order, drop_sorted)
+        logits = logits.masked_fill(drop, float("-inf"))
+    return logits
+
+
+def sample_logits(
+    logits: Tensor,  # (..., V) float32
+    generator: torch.Generator,
+    temperature: float = 1.0,
+    top_k: int = 0,
+    top_p: float = 1.0,
+) -> Tensor:
+    """Token ids (...) int64: argmax when temperature == 0, else Gumbel-max over the filtered,
+    tempered logits with noise drawn from `generator` (which must live on logits' device)."""
+    logits = logits.float()
+    if temperature == 0:
+        return logits.argmax(dim=-1)
+    logits = filter_logits(logits / temperature, top_k, top_p)
+    u = torch.rand(logits.shape, generator=generator, device=logits.device)
+    gumbel = -torch.log(-torch.log(u.clamp(1e-10, 1.0 - 1e-7)))
+    return (logits + gumbel).argmax(dim=-1)

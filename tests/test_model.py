@@ -1,0 +1,331 @@
+"""MotionLM model: causality, KV cache, masking, sampling, errors, a tiny overfit."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from motionlm.config import ConfigError
+from motionlm.features import AGENT_FEATURES, MAP_FEATURES
+from motionlm.model import (
+    ModelConfig,
+    ModelInputError,
+    ModelInputs,
+    MotionLM,
+    filter_logits,
+    sample_logits,
+)
+
+V, A, T, H = 11, 3, 5, 4
+
+
+def tiny_cfg(**kw) -> ModelConfig:
+    base = dict(
+        vocab_size=V,
+        num_modeled=A,
+        future_tokens=T,
+        history_len=H,
+        d_model=32,
+        num_heads=2,
+        enc_layers=1,
+        dec_layers=2,
+        ffn_mult=2,
+        num_latents=8,
+        max_agents=4,
+    )
+    base.update(kw)
+    return ModelConfig.preset("default", **base)
+
+
+def make_batch(seed: int = 0, B: int = 2, N: int = 5, M: int = 4, P: int = 6) -> dict:
+    g = np.random.default_rng(seed)
+    agent_valid = g.random((B, N, H)) > 0.2
+    agent_valid[:, :, -1] = True
+    return dict(
+        agent_feat=g.normal(size=(B, N, H, AGENT_FEATURES)).astype(np.float32),
+        agent_valid=agent_valid,
+        map_feat=g.normal(size=(B, M, P, MAP_FEATURES)).astype(np.float32),
+        map_valid=g.random((B, M, P)) > 0.3,
+        start_xy=g.normal(size=(B, N, 2)).astype(np.float32),
+        start_heading=g.normal(size=(B, N)).astype(np.float32),
+        start_valid=np.ones((B, N), bool),
+    )
+
+
+def make_model(seed: int = 0, **kw) -> MotionLM:
+    torch.manual_seed(seed)
+    return MotionLM(tiny_cfg(**kw)).eval()
+
+
+def rand_tokens(seed: int, B: int = 2) -> torch.Tensor:
+    return torch.randint(0, V, (B, A, T), generator=torch.Generator().manual_seed(seed))
+
+
+def all_valid(B: int = 2) -> torch.Tensor:
+    return torch.ones(B, A, T, dtype=torch.bool)
+
+
+def logits_of(model, batch, tokens, valid=None):
+    inputs = ModelInputs.from_batch(batch)
+    with torch.no_grad():
+        logits, _ = model(inputs, tokens, all_valid(tokens.shape[0]) if valid is None else valid)
+    return logits
+
+
+# ---- config -----------------------------------------------------------------------------
+
+
+def test_presets_sizes_and_strictness():
+    assert 0.5e6 < MotionLM(ModelConfig.preset("default")).num_parameters() < 3e6
+    assert 8e6 < MotionLM(ModelConfig.preset("paper")).num_parameters() < 11e6
+    with pytest.raises(ConfigError, match="d_modle"):
+        ModelConfig.preset("default", d_modle=64)
+    with pytest.raises(ValueError, match="divisible"):
+        ModelConfig.preset("default", d_model=30, num_heads=4)
+    with pytest.raises(ValueError, match="unknown model preset"):
+        ModelConfig.preset("huge")
+    with pytest.raises(ValueError, match="vocab_size"):
+        tiny_cfg().check_vocab(V + 1)
+
+
+# ---- causality --------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("t", [0, 2, T - 1])
+def test_joint_staircase_causality(t):
+    model, batch = make_model(), make_batch()
+    tok = rand_tokens(1)
+    base = logits_of(model, batch, tok)
+    changed = tok.clone()
+    changed[:, 1, t] = (changed[:, 1, t] + 3) % V  # agent 1's token at step t
+    out = logits_of(model, batch, changed)
+    # No logit of any agent at steps <= t moves (agents independent within a step).
+    assert torch.equal(out[:, :, : t + 1], base[:, :, : t + 1])
+    if t < T - 1:
+        # ... and every agent, the others included, sees it at step t + 1 (joint model).
+        diff = (out[:, :, t + 1] - base[:, :, t + 1]).abs().amax(dim=(0, 2))
+        assert bool((diff > 1e-6).all()), diff
+
+
+def test_marginal_mode_has_no_cross_agent_attention():
+    model, batch = make_model(marginal=True), make_batch()
+    tok = rand_tokens(2)
+    base = logits_of(model, batch, tok)
+    changed = tok.clone()
+    changed[:, 0] = (changed[:, 0] + 5) % V  # every token of agent 0
+    out = logits_of(model, batch, changed)
+    assert torch.equal(out[:, 1:], base[:, 1:])
+    assert (out[:, 0, 1:] - base[:, 0, 1:]).abs().max() > 1e-6
+    assert torch.equal(out[:, 0, 0], base[:, 0, 0])
+
+
+# ---- KV cache ---------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("marginal", [False, True])
+def test_decode_step_with_cache_equals_full_forward(marginal):
+    model, batch = make_model(marginal=marginal), make_batch()
+    tok = rand_tokens(3)
+    full = logits_of(model, batch, tok)  # (B, A, T, V)
+    inputs = ModelInputs.from_batch(batch)
+    with torch.no_grad():
+        memory, memory_valid, agent_emb = model.encode(inputs)
+        k, v = model.decoder.empty_cache(2, memory.device, memory.dtype)
+        prev = torch.full((2, A), model.bos_id, dtype=torch.long)
+        for t in range(T):
+            logits, k, v = model.decode_step(prev, t, agent_emb, memory, memory_valid, k, v)
+            assert k.shape == (2, 2, 2, (t + 1) * A, 16)
+            torch.testing.assert_close(logits, full[:, :, t], atol=1e-5, rtol=0)
+            prev = tok[:, :, t]
+
+
+def test_cached_and_uncached_sampling_agree_and_are_deterministic():
+    model = make_model()
+    inputs = ModelInputs.from_batch(make_batch())
+
+    def draw(seed, **kw):
+        return model.sample(inputs, 6, torch.Generator().manual_seed(seed), **kw)
+
+    cached = draw(7)
+    assert cached.shape == (2, 6, A, T) and cached.dtype == torch.long
+    assert torch.equal(cached, draw(7, use_cache=False))
+    assert torch.equal(cached, draw(7))
+    assert not torch.equal(cached, draw(8))
+    assert int(cached.min()) >= 0 and int(cached.max()) < V
+    # Rollouts of one scene differ from each other (they are samples, not copies).
+    assert len({tuple(r.flatten().tolist()) for r in cached[0]}) > 1
+
+
+def test_greedy_equals_top1_and_is_identical_across_rollouts():
+    model = make_model()
+    inputs = ModelInputs.from_batch(make_batch())
+    greedy = model.sample(inputs, 3, torch.Generator().manual_seed(0), temperature=0.0)
+    top1 = model.sample(inputs, 3, torch.Generator().manual_seed(5), top_k=1)
+    assert torch.equal(greedy, top1)
+    assert torch.equal(greedy[:, 0], greedy[:, 2])
+
+
+# ---- masking ----------------------------------------------------------------------------
+
+
+def test_masked_agents_and_polylines_do_not_change_outputs():
+    model, batch = make_model(), make_batch()
+    batch["agent_valid"][:, 4] = False  # a context agent that is absent
+    batch["map_valid"][:, 2] = False  # an absent polyline
+    tok = rand_tokens(4)
+    base = logits_of(model, batch, tok)
+    g = np.random.default_rng(9)
+    noisy = {k: v.copy() for k, v in batch.items()}
+    for feat, valid in (("agent_feat", "agent_valid"), ("map_feat", "map_valid")):
+        noise = g.normal(scale=50.0, size=noisy[feat].shape).astype(np.float32)
+        noisy[feat] = np.where(noisy[valid][..., None], noisy[feat], noise)
+    assert not np.array_equal(noisy["agent_feat"], batch["agent_feat"])
+    out = logits_of(model, noisy, tok)
+    torch.testing.assert_close(out, base, atol=1e-5, rtol=0)
+    # Control: changing a valid feature does change the logits.
+    noisy["agent_feat"][:, 0, -1, 0] += 5.0
+    assert (logits_of(model, noisy, tok) - base).abs().max() > 1e-4
+
+
+def test_padded_modeled_agent_does_not_influence_others():
+    model, batch = make_model(), make_batch()
+    batch["start_valid"][:, 2] = False
+    batch["agent_valid"][:, 2] = False
+    tok = rand_tokens(5)
+    valid = all_valid()
+    valid[:, 2] = False
+    base = logits_of(model, batch, tok, valid)
+    changed = tok.clone()
+    changed[:, 2] = (changed[:, 2] + 4) % V
+    batch["start_xy"][:, 2] += 30.0
+    out = logits_of(model, batch, changed, valid)
+    torch.testing.assert_close(out[:, :2], base[:, :2], atol=1e-5, rtol=0)
+
+
+def test_fully_masked_scene_is_finite():
+    model, batch = make_model(), make_batch()
+    for k in ("agent_valid", "map_valid", "start_valid"):
+        batch[k][:] = False
+    inputs = ModelInputs.from_batch(batch)
+    logits, loss = model(inputs, rand_tokens(6), torch.zeros(2, A, T, dtype=torch.bool))
+    assert torch.isfinite(logits).all() and torch.isfinite(loss) and float(loss.detach()) == 0.0
+    assert torch.isfinite(model.sample(inputs, 2, torch.Generator().manual_seed(0))).all()
+
+
+# ---- loss -------------------------------------------------------------------------------
+
+
+def test_loss_is_masked_mean_and_weighted_per_agent():
+    model, batch = make_model(), make_batch()
+    inputs = ModelInputs.from_batch(batch)
+    tok = rand_tokens(7)
+    valid = all_valid()
+    valid[:, :, 3:] = False
+    with torch.no_grad():
+        logits, loss = model(inputs, tok, valid)
+        ce = torch.nn.functional.cross_entropy(
+            logits.reshape(-1, V), tok.reshape(-1), reduction="none"
+        ).reshape(2, A, T)
+        assert float(loss) == pytest.approx(float(ce[valid].mean()), rel=1e-5)
+        w = torch.tensor([[1.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
+        _, loss_w = model(inputs, tok, valid, loss_weight=w)
+        assert float(loss_w) == pytest.approx(float(ce[:, 0][valid[:, 0]].mean()), rel=1e-5)
+        _, loss_ls = model(inputs, tok, valid, label_smoothing=0.1)
+        assert float(loss_ls) != pytest.approx(float(loss), rel=1e-4)
+
+
+# ---- errors -----------------------------------------------------------------------------
+
+
+def test_bad_inputs_raise_clear_errors():
+    model, batch = make_model(), make_batch()
+    tok, valid = rand_tokens(0), all_valid()
+    with pytest.raises(ModelInputError, match="map_valid"):
+        ModelInputs.from_batch({**batch, "map_valid": batch["map_valid"][:, :, :3]})
+    with pytest.raises(ModelInputError, match="no key 'start_xy'"):
+        ModelInputs.from_batch({k: v for k, v in batch.items() if k != "start_xy"})
+    few = make_batch(N=2)
+    with pytest.raises(ModelInputError, match="fewer than num_modeled"):
+        model(ModelInputs.from_batch(few), tok, valid)
+    wide = {**batch, "agent_feat": np.zeros((2, 5, H, AGENT_FEATURES + 1), np.float32)}
+    with pytest.raises(ModelInputError, match="agent_feat width"):
+        model(ModelInputs.from_batch(wide), tok, valid)
+    inputs = ModelInputs.from_batch(batch)
+    bad = tok.clone()
+    bad[0, 0, 0] = V
+    with pytest.raises(ModelInputError, match="vocab_size"):
+        model(inputs, bad, valid)
+    bad_valid = valid.clone()
+    bad_valid[0, 0, 0] = False  # an invalid out-of-range id is fine (masked)
+    model(inputs, bad, bad_valid)
+    with pytest.raises(ModelInputError, match="token_valid shape"):
+        model(inputs, tok, valid[:, :, :2])
+    with pytest.raises(ModelInputError, match="tokens must be"):
+        model(inputs, tok[:, :2], valid[:, :2])
+    with pytest.raises(ModelInputError, match="top_p"):
+        model.sample(inputs, 2, torch.Generator(), top_p=0.0)
+
+
+# ---- top-k / top-p ----------------------------------------------------------------------
+
+
+def test_filter_logits_top_k_and_nucleus():
+    probs = torch.tensor([[0.5, 0.25, 0.15, 0.06, 0.04]])
+    logits = probs.log()
+    keep_k = torch.isfinite(filter_logits(logits, top_k=2))
+    assert keep_k.tolist() == [[True, True, False, False, False]]
+    keep_p = torch.isfinite(filter_logits(logits, top_p=0.8))  # 0.5 + 0.25 < 0.8 -> 3 tokens
+    assert keep_p.tolist() == [[True, True, True, False, False]]
+    keep_p = torch.isfinite(filter_logits(logits, top_p=0.1))  # the top token always kept
+    assert keep_p.tolist() == [[True, False, False, False, False]]
+
+
+def test_sampled_tokens_stay_inside_the_nucleus_and_follow_probabilities():
+    probs = torch.tensor([0.05, 0.5, 0.04, 0.3, 0.11])
+    logits = probs.log().expand(20000, 5)
+    g = torch.Generator().manual_seed(0)
+    draws = sample_logits(logits, g, top_p=0.85)  # nucleus = {1, 3, 4}
+    counts = torch.bincount(draws, minlength=5).float() / len(draws)
+    assert counts[0] == 0 and counts[2] == 0
+    torch.testing.assert_close(
+        counts[[1, 3, 4]], torch.tensor([0.5, 0.3, 0.11]) / 0.91, atol=0.015, rtol=0
+    )
+    draws_k = sample_logits(logits, g, top_k=2)
+    assert set(draws_k.unique().tolist()) == {1, 3}
+    model = make_model()
+    inputs = ModelInputs.from_batch(make_batch())
+    for top_k in (1, 3):
+        out = model.sample(inputs, 8, torch.Generator().manual_seed(1), top_k=top_k)
+        with torch.no_grad():
+            full = logits_of(model, make_batch(), out[:, 0])  # teacher-force rollout 0
+        allowed = torch.topk(full, top_k, dim=-1).indices  # (B, A, T, k)
+        assert bool((allowed == out[:, 0, ..., None]).any(-1).all())
+
+
+# ---- learning ---------------------------------------------------------------------------
+
+
+def test_tiny_model_overfits_synthetic_tokens():
+    torch.manual_seed(0)
+    model = MotionLM(tiny_cfg())
+    batch = make_batch(seed=3, B=4)
+    inputs = ModelInputs.from_batch(batch)
+    # Each agent's tokens follow its own simple rule: tokens depend on the agent and step.
+    steps = torch.arange(T)
+    tok = ((torch.arange(4)[:, None, None] * 3 + torch.arange(A)[None, :, None] + steps) % V).long()
+    valid = all_valid(4)
+    opt = torch.optim.AdamW(model.parameters(), lr=3e-3)
+    losses = []
+    for _ in range(80):
+        _, loss = model(inputs, tok, valid)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(float(loss))
+    assert losses[0] > 2.0
+    assert losses[-1] < 0.2 * losses[0], losses[::10]
+    model.eval()
+    with torch.no_grad():
+        logits, _ = model(inputs, tok, valid)
+    assert float((logits.argmax(-1) == tok).float().mean()) > 0.95
