@@ -1,0 +1,123 @@
+"""Rerun recordings read back with RrdReader: entity paths, row counts, static map, y flip."""
+
+from __future__ import annotations
+
+from collections import Counter
+
+import numpy as np
+
+from motionlm.eval.metrics import EpisodeLog
+from motionlm.eval.viz import box_corners, flip_y, new_recording, prob_colors, record_episode
+from motionlm.scene import AgentTracks, RoadMap, Scene
+
+
+def episode(T: int = 12, A: int = 3) -> EpisodeLog:
+    t = np.arange(T) * 0.1
+    xy = np.zeros((A, T, 2), np.float32)
+    xy[:, :, 0] = 20.0 * t + 15.0 * np.arange(A)[:, None]
+    xy[:, :, 1] = 4.0 * np.arange(A)[:, None]
+    valid = np.ones((A, T), bool)
+    valid[2, 8:] = False  # one agent leaves
+    crashed = np.zeros((A, T), bool)
+    crashed[0, 9:] = True
+    on_road = np.ones((A, T), bool)
+    on_road[0, 5] = False
+    pts = np.stack([np.linspace(0, 100, 6), np.zeros(6)], -1)[None].repeat(3, 0)
+    pts[1, :, 1], pts[2, :, 1] = 2.0, -2.0
+    scene = Scene(
+        scene_id="v",
+        env="hand",
+        seed=0,
+        dt=0.1,
+        ego=0,
+        tracks=AgentTracks(
+            xy=xy,
+            heading=np.zeros((A, T), np.float32),
+            speed=np.full((A, T), 20.0, np.float32),
+            valid=valid,
+            crashed=crashed,
+            on_road=on_road,
+            length=np.full(A, 5.0, np.float32),
+            width=np.full(A, 2.0, np.float32),
+            agent_type=np.zeros(A, np.int8),
+            driver=np.array([6, 1, 5], np.int8),
+            track_id=np.arange(A, dtype=np.int32) + 7,
+        ),
+        road=RoadMap(
+            points=pts.astype(np.float32),
+            valid=np.ones((3, 6), bool),
+            kind=np.array([0, 1, 2], np.int8),
+            speed_limit=np.full(3, 30.0, np.float32),
+        ),
+    ).validate()
+    rng = np.random.default_rng(0)
+    plans = tuple(
+        {
+            "step": s,
+            "futures": xy[0, s] + rng.normal(size=(8, 4, 2)) + np.arange(1, 5)[:, None] * [10, 0],
+            "assignment": np.arange(8) % 3,
+            "mode_prob": np.array([0.5, 0.3, 0.2]),
+            "chosen": xy[0, s] + np.arange(1, 5)[:, None] * np.array([10.0, 0.0]),
+        }
+        for s in (0, 5, 10)
+    )
+    return EpisodeLog(
+        scene=scene,
+        controls=np.zeros((T, 2)),
+        replan_ms=np.ones(3),
+        policy_ms=np.ones(T),
+        policy="test",
+        seed=1,
+        plans=plans,
+    )
+
+
+def read_rows(path) -> tuple[Counter, dict[str, bool]]:
+    from rerun.chunk import RrdReader
+
+    rows: Counter = Counter()
+    static: dict[str, bool] = {}
+    for c in RrdReader(str(path)).stream().to_chunks():
+        rows[c.entity_path] += c.num_rows
+        static[c.entity_path] = c.is_static
+    return rows, static
+
+
+def test_episode_recording_layout(tmp_path):
+    log = episode()
+    path = tmp_path / "ep.rrd"
+    rec = new_recording("ep-1", path)
+    record_episode(rec, log)
+    rec.disconnect()
+    rows, static = read_rows(path)
+    T = log.num_steps
+    assert rows["/world/agents"] == T
+    assert rows["/world/ego/history"] == T - 1  # needs two points
+    assert rows["/world/plan/futures"] == 3 and rows["/world/plan/chosen"] == 3
+    for kind in ("centre", "boundary_solid", "boundary_striped"):
+        assert static[f"/world/map/{kind}"] and rows[f"/world/map/{kind}"] == 1
+    assert rows["/metrics/speed"] == T
+    assert rows["/metrics/acceleration"] == 8  # steps 1..8: the crash at step 9 ends it
+    assert rows["/events"] == 2  # one crash, one off-road onset
+    assert not static["/world/agents"]
+
+
+def test_recording_is_deterministic(tmp_path):
+    log = episode()
+    paths = [tmp_path / "a.rrd", tmp_path / "b.rrd"]
+    for p in paths:
+        rec = new_recording("same", p)
+        record_episode(rec, log)
+        rec.disconnect()
+    assert read_rows(paths[0]) == read_rows(paths[1])
+
+
+def test_geometry_helpers():
+    c = box_corners(np.array([10.0, 2.0]), np.array(np.pi / 2), np.array(4.0), np.array(2.0))
+    assert c.shape == (5, 2)
+    np.testing.assert_allclose(c[0], c[-1])
+    np.testing.assert_allclose(c[:4].mean(0), [10.0, 2.0], atol=1e-12)
+    np.testing.assert_allclose(np.ptp(c[:, 1]), 4.0)  # length along y when heading is pi/2
+    np.testing.assert_allclose(flip_y(np.array([[1.0, 2.0]])), [[1.0, -2.0]])
+    col = prob_colors(np.array([0.1, 0.5]))
+    assert col.shape == (2, 4) and col[1, 0] > col[0, 0] and col[1, 3] == 255
