@@ -1,0 +1,603 @@
+"""On-disk scene datasets: safetensors shards + a validated `meta/info.json`.
+
+    from motionlm.dataset import Dataset, write_dataset
+    write_dataset("data/highway", scenes, info_extra={"collect": {...}}, shard_size=64)
+    ds = Dataset("data/highway")
+    len(ds), ds[3]                     # a motionlm.scene.Scene, trimmed to its true A and T
+    ds.index.num_steps                 # (S,) per-scene arrays, no scene loaded
+    ds.scene_good_agents(3)            # (A,) bool, motionlm.scene.good_agents
+
+    motionlm data info data/highway [--json]
+
+Layout (self-contained per directory, so DAgger rounds `DIR/rounds/NNN/` open the same way):
+
+    DIR/
+      meta/info.json              format, schema_version, created_by, counts, dt, envs,
+                                  drivers, crashes, offroad, seeds, shards[{file, scenes,
+                                  sha256, bytes}], index{file, sha256}, extra
+      meta/index.safetensors      per-scene small arrays (shard, row, num_agents, ...)
+      shards/000000.safetensors   a block of scenes padded to [S, A_max, T_max, ...] and
+                                  [S, M_max, P, ...], scene ids/envs in the metadata
+
+Reading is lazy: a shard is opened with `safe_open` (memory-mapped) and one scene is read
+with `get_slice(name)[row]`; open handles are cached per process. Each shard's sha256 is
+checked the first time this process opens it; a corrupted or truncated shard raises
+DatasetError naming the file, other shards stay readable. Files are written to a temporary
+name and renamed; info.json is written last, so a directory without it is not a dataset.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import logging
+import os
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from motionlm.config import atomic_write_text
+from motionlm.scene import (
+    DRIVER_LABELS,
+    GOOD_DRIVERS,
+    SCHEMA_VERSION,
+    AgentTracks,
+    RoadMap,
+    Scene,
+    good_agents,
+)
+
+log = logging.getLogger(__name__)
+
+FORMAT_NAME = "motionlm-scenes"
+FORMAT_VERSION = 1  # bump on any change of the layout below; readers refuse other versions
+INFO_KEYS: tuple[str, ...] = (
+    "format",
+    "schema_version",
+    "format_version",
+    "created_by",
+    "counts",
+    "dt",
+    "envs",
+    "drivers",
+    "crashes",
+    "offroad",
+    "seeds",
+    "shards",
+    "index",
+    "extra",
+)
+COUNT_KEYS = ("scenes", "agents", "steps", "agent_steps")
+SHARD_KEYS = ("file", "scenes", "sha256", "bytes")
+
+# Shard tensors: name -> (scene field path, padded axes after S)
+_TRACK_FIELDS = (
+    "xy",
+    "heading",
+    "speed",
+    "valid",
+    "crashed",
+    "on_road",
+    "length",
+    "width",
+    "agent_type",
+    "driver",
+    "track_id",
+)
+_MAP_FIELDS = ("points", "valid", "kind", "speed_limit")
+_INDEX_FIELDS = (
+    "shard",
+    "row",
+    "num_agents",
+    "num_steps",
+    "num_polylines",
+    "ego",
+    "seed",
+    "ego_crashed",
+    "num_crashed",
+    "num_offroad",
+    "num_good",
+)
+
+
+class DatasetError(ValueError):
+    """A dataset file is missing, corrupted or inconsistent. The message names the file."""
+
+
+# --------------------------------------------------------------------------- index
+
+
+@dataclass(frozen=True)
+class SceneIndex:
+    """Per-scene small arrays, read from meta/index.safetensors (no scene is loaded)."""
+
+    scene_id: np.ndarray  # (S,) str
+    env: np.ndarray  # (S,) str
+    shard: np.ndarray  # (S,) int32, index into info["shards"]
+    row: np.ndarray  # (S,) int32, row inside the shard
+    num_agents: np.ndarray  # (S,) int32
+    num_steps: np.ndarray  # (S,) int32
+    num_polylines: np.ndarray  # (S,) int32
+    ego: np.ndarray  # (S,) int32
+    seed: np.ndarray  # (S,) int64
+    ego_crashed: np.ndarray  # (S,) bool
+    num_crashed: np.ndarray  # (S,) int32 agents that crash at some step
+    num_offroad: np.ndarray  # (S,) int32 agents off road at some step
+    num_good: np.ndarray  # (S,) int32 good_agents() with the default GOOD_DRIVERS
+
+    def __len__(self) -> int:
+        return int(self.shard.shape[0])
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        return getattr(self, name)
+
+
+def _scene_stats(sc: Scene) -> dict[str, Any]:
+    tr = sc.tracks
+    crashed = (tr.crashed & tr.valid).any(axis=1)  # (A,)
+    offroad = (~tr.on_road & tr.valid).any(axis=1)  # (A,)
+    return {
+        "num_agents": tr.num_agents,
+        "num_steps": tr.num_steps,
+        "num_polylines": sc.road.num_polylines,
+        "ego": int(sc.ego),
+        "seed": int(sc.seed),
+        "ego_crashed": bool(crashed[sc.ego]),
+        "num_crashed": int(crashed.sum()),
+        "num_offroad": int(offroad.sum()),
+        "num_good": int(good_agents(sc).sum()),
+        "crashed": crashed,
+        "offroad": offroad,
+    }
+
+
+# --------------------------------------------------------------------------- writing
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _atomic_save(tensors: dict[str, np.ndarray], metadata: dict[str, str], path: Path) -> None:
+    from safetensors.numpy import save_file
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        save_file(tensors, str(tmp), metadata=metadata)
+        os.chmod(tmp, 0o644)  # safetensors writes 0600; datasets are shared read-only data
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def _pad_stack(arrs: list[np.ndarray], shape: tuple[int, ...], dtype: Any) -> np.ndarray:
+    out = np.zeros((len(arrs), *shape), dtype=dtype)
+    for i, a in enumerate(arrs):
+        out[(i, *tuple(slice(0, n) for n in a.shape))] = a
+    return out
+
+
+def _shard_tensors(scenes: list[Scene]) -> tuple[dict[str, np.ndarray], dict[str, str]]:
+    A = max(s.tracks.num_agents for s in scenes)
+    T = max(s.tracks.num_steps for s in scenes)
+    M = max(s.road.num_polylines for s in scenes)
+    P = max(s.road.points.shape[1] for s in scenes)
+    out: dict[str, np.ndarray] = {}
+    for name in _TRACK_FIELDS:
+        arrs = [np.asarray(getattr(s.tracks, name)) for s in scenes]
+        a0 = arrs[0]
+        dims = (A, T, 2) if name == "xy" else (A, T) if a0.ndim == 2 else (A,)
+        dtype = {"f": np.float32, "b": np.bool_}.get(a0.dtype.kind, a0.dtype)
+        if name == "track_id":
+            dtype = np.int32
+        elif name in ("agent_type", "driver"):
+            dtype = np.int8
+        out[f"tracks.{name}"] = _pad_stack(arrs, dims, dtype)
+    for name in _MAP_FIELDS:
+        arrs = [np.asarray(getattr(s.road, name)) for s in scenes]
+        dims = (M, P, 2) if name == "points" else (M, P) if name == "valid" else (M,)
+        dtype = {"points": np.float32, "valid": np.bool_, "kind": np.int8}.get(name, np.float32)
+        out[f"road.{name}"] = _pad_stack(arrs, dims, dtype)
+    out["num_agents"] = np.array([s.tracks.num_agents for s in scenes], np.int32)
+    out["num_steps"] = np.array([s.tracks.num_steps for s in scenes], np.int32)
+    out["num_polylines"] = np.array([s.road.num_polylines for s in scenes], np.int32)
+    out["num_points"] = np.array([s.road.points.shape[1] for s in scenes], np.int32)
+    out["ego"] = np.array([s.ego for s in scenes], np.int32)
+    out["seed"] = np.array([s.seed for s in scenes], np.int64)
+    out["dt"] = np.array([s.dt for s in scenes], np.float64)
+    meta = {
+        "format": FORMAT_NAME,
+        "format_version": str(FORMAT_VERSION),
+        "schema_version": str(SCHEMA_VERSION),
+        "scene_ids": json.dumps([s.scene_id for s in scenes]),
+        "envs": json.dumps([s.env for s in scenes]),
+    }
+    return out, meta
+
+
+def _version() -> str:
+    from motionlm import __version__
+
+    return f"motionlm {__version__}"
+
+
+def write_dataset(
+    out_dir: str | os.PathLike,
+    scenes_iter: Iterable[Scene],
+    info_extra: dict[str, Any] | None = None,
+    shard_size: int = 64,
+    overwrite: bool = False,
+    validate: bool = True,
+) -> Path:
+    """Write scenes (any iterable, consumed once, in order) as a dataset; returns the dir.
+
+    Shards hold `shard_size` scenes each. `info_extra` (JSON-ready) is stored as
+    info["extra"] (e.g. the collect config). Refuses an existing dataset unless `overwrite`.
+    Output bytes depend only on the scenes and `info_extra` (no timestamps).
+    """
+    root = Path(out_dir)
+    info_path = root / "meta" / "info.json"
+    if info_path.exists() and not overwrite:
+        raise DatasetError(f"{info_path} exists: refusing to overwrite a dataset (overwrite=True)")
+    if shard_size < 1:
+        raise DatasetError(f"write_dataset: shard_size must be >= 1, got {shard_size}")
+    if info_extra is not None:
+        json.dumps(info_extra)  # fail early if not JSON-ready
+    (root / "shards").mkdir(parents=True, exist_ok=True)
+    shards: list[dict[str, Any]] = []
+    idx: dict[str, list[Any]] = {k: [] for k in _INDEX_FIELDS}
+    ids: list[str] = []
+    envs_list: list[str] = []
+    envs: dict[str, int] = {}
+    drivers = dict.fromkeys(DRIVER_LABELS, 0)
+    crash_by = dict.fromkeys(DRIVER_LABELS, 0)
+    off_by = dict.fromkeys(DRIVER_LABELS, 0)
+    dts: set[float] = set()
+    seeds: list[int] = []
+    counts = dict.fromkeys(COUNT_KEYS, 0)
+    ego_crashes = ego_off = 0
+    buf: list[Scene] = []
+
+    def flush() -> None:
+        if not buf:
+            return
+        k = len(shards)
+        rel = f"shards/{k:06d}.safetensors"
+        tensors, meta = _shard_tensors(buf)
+        _atomic_save(tensors, meta, root / rel)
+        shards.append(
+            {
+                "file": rel,
+                "scenes": len(buf),
+                "sha256": _sha256(root / rel),
+                "bytes": (root / rel).stat().st_size,
+            }
+        )
+        for r in range(len(buf)):
+            idx["shard"].append(k)
+            idx["row"].append(r)
+        buf.clear()
+
+    seen: set[str] = set()
+    for sc in scenes_iter:
+        if validate:
+            sc.validate()
+        if sc.scene_id in seen:
+            raise DatasetError(f"write_dataset: duplicate scene_id {sc.scene_id!r}")
+        seen.add(sc.scene_id)
+        st = _scene_stats(sc)
+        for k in _INDEX_FIELDS[2:]:
+            idx[k].append(st[k])
+        ids.append(sc.scene_id)
+        envs_list.append(sc.env)
+        envs[sc.env] = envs.get(sc.env, 0) + 1
+        dts.add(float(sc.dt))
+        seeds.append(int(sc.seed))
+        tr = sc.tracks
+        counts["scenes"] += 1
+        counts["agents"] += tr.num_agents
+        counts["steps"] += tr.num_steps
+        counts["agent_steps"] += int(tr.valid.sum())
+        dcount = np.bincount(tr.driver, minlength=len(DRIVER_LABELS))
+        ccount = np.bincount(tr.driver[st["crashed"]], minlength=len(DRIVER_LABELS))
+        ocount = np.bincount(tr.driver[st["offroad"]], minlength=len(DRIVER_LABELS))
+        for j, lab in enumerate(DRIVER_LABELS):
+            drivers[lab] += int(dcount[j])
+            crash_by[lab] += int(ccount[j])
+            off_by[lab] += int(ocount[j])
+        ego_crashes += int(st["ego_crashed"])
+        ego_off += int(st["offroad"][sc.ego])
+        buf.append(sc)
+        if len(buf) >= shard_size:
+            flush()
+    flush()
+    if counts["scenes"] == 0:
+        raise DatasetError(f"write_dataset: no scenes to write to {root}")
+    if len(dts) != 1:
+        raise DatasetError(f"write_dataset: scenes have different dt values {sorted(dts)}")
+    S = counts["scenes"]
+    index_tensors = {
+        k: np.asarray(v, np.int64 if k == "seed" else np.bool_ if k == "ego_crashed" else np.int32)
+        for k, v in idx.items()
+    }
+    for k, v in index_tensors.items():
+        if v.shape != (S,):
+            raise DatasetError(f"write_dataset: index field {k} has shape {v.shape}, want ({S},)")
+    index_rel = "meta/index.safetensors"
+    _atomic_save(
+        index_tensors,
+        {"scene_ids": json.dumps(ids), "envs": json.dumps(envs_list)},
+        root / index_rel,
+    )
+    info = {
+        "format": FORMAT_NAME,
+        "schema_version": SCHEMA_VERSION,
+        "format_version": FORMAT_VERSION,
+        "created_by": _version(),
+        "counts": counts,
+        "dt": dts.pop(),
+        "envs": dict(sorted(envs.items())),
+        "drivers": drivers,
+        "crashes": {"agents": sum(crash_by.values()), "ego": ego_crashes, "by_driver": crash_by},
+        "offroad": {"agents": sum(off_by.values()), "ego": ego_off, "by_driver": off_by},
+        "seeds": seeds,
+        "shards": shards,
+        "index": {"file": index_rel, "sha256": _sha256(root / index_rel)},
+        "extra": info_extra or {},
+    }
+    atomic_write_text(info_path, json.dumps(info, indent=1, sort_keys=False) + "\n")
+    log.info("wrote %d scenes in %d shards to %s", S, len(shards), root)
+    return root
+
+
+# --------------------------------------------------------------------------- reading
+
+
+def _check_keys(d: Any, keys: tuple[str, ...], where: str, path: Path) -> None:
+    if not isinstance(d, dict):
+        raise DatasetError(f"{path}: {where} must be an object, got {type(d).__name__}")
+    missing = [k for k in keys if k not in d]
+    if missing:
+        raise DatasetError(f"{path}: missing key {where}{missing[0]!r}")
+    unknown = sorted(set(d) - set(keys))
+    if unknown:
+        raise DatasetError(f"{path}: unknown key {where}{unknown[0]!r}")
+
+
+def load_info(root: str | os.PathLike) -> dict[str, Any]:
+    """Read and validate DIR/meta/info.json; DatasetError names the file and key."""
+    path = Path(root) / "meta" / "info.json"
+    if not path.is_file():
+        raise DatasetError(f"{path} not found: {Path(root)} is not a motionlm dataset")
+    try:
+        info = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise DatasetError(f"{path}: not valid JSON ({e})") from None
+    _check_keys(info, INFO_KEYS, "", path)
+    if info["format"] != FORMAT_NAME:
+        raise DatasetError(f"{path}: key 'format' is {info['format']!r}, expected {FORMAT_NAME!r}")
+    for key, want in (("schema_version", SCHEMA_VERSION), ("format_version", FORMAT_VERSION)):
+        if info[key] != want:
+            raise DatasetError(
+                f"{path}: key {key!r} is {info[key]!r}, this motionlm reads version {want}"
+            )
+    _check_keys(info["counts"], COUNT_KEYS, "counts.", path)
+    if not isinstance(info["shards"], list) or not info["shards"]:
+        raise DatasetError(f"{path}: key 'shards' must be a non-empty list")
+    for i, sh in enumerate(info["shards"]):
+        _check_keys(sh, SHARD_KEYS, f"shards[{i}].", path)
+    _check_keys(info["index"], ("file", "sha256"), "index.", path)
+    total = sum(int(sh["scenes"]) for sh in info["shards"])
+    if total != info["counts"]["scenes"]:
+        raise DatasetError(
+            f"{path}: key 'counts.scenes' is {info['counts']['scenes']} but shards hold {total}"
+        )
+    if not isinstance(info["dt"], int | float) or info["dt"] <= 0:
+        raise DatasetError(f"{path}: key 'dt' must be a positive number, got {info['dt']!r}")
+    return info
+
+
+_HANDLES: dict[tuple[int, str], Any] = {}  # (pid, path) -> safe_open handle, per process
+_VERIFIED: dict[tuple[int, str], bool] = {}
+
+
+def _open(path: Path, sha256: str | None) -> Any:
+    from safetensors import safe_open
+
+    key = (os.getpid(), str(path))
+    h = _HANDLES.get(key)
+    if h is not None:
+        return h
+    if not path.is_file():
+        raise DatasetError(f"shard file {path} is missing")
+    if sha256 is not None and not _VERIFIED.get(key):
+        got = _sha256(path)
+        if got != sha256:
+            raise DatasetError(
+                f"shard file {path} is corrupted or truncated (sha256 {got[:12]}... != "
+                f"{sha256[:12]}... in meta/info.json)"
+            )
+        _VERIFIED[key] = True
+    try:
+        h = safe_open(str(path), framework="numpy")
+    except Exception as e:  # safetensors raises its own error types
+        raise DatasetError(f"shard file {path} cannot be read: {e}") from None
+    _HANDLES[key] = h
+    return h
+
+
+class Dataset:
+    """A scene dataset directory (see module docstring). Indexing returns `Scene`s.
+
+    `verify=True` checks each shard's sha256 the first time the process opens it.
+    """
+
+    def __init__(self, root: str | os.PathLike, verify: bool = True) -> None:
+        self.root = Path(root)
+        self.info: dict[str, Any] = load_info(self.root)
+        self.verify = bool(verify)
+        self.index = self._load_index()
+
+    def _load_index(self) -> SceneIndex:
+        rel = self.info["index"]["file"]
+        path = self.root / rel
+        h = _open(path, self.info["index"]["sha256"] if self.verify else None)
+        meta = h.metadata() or {}
+        try:
+            arrays = {k: h.get_tensor(k) for k in _INDEX_FIELDS}
+            ids = np.asarray(json.loads(meta["scene_ids"]), dtype=object)
+            envs = np.asarray(json.loads(meta["envs"]), dtype=object)
+        except (KeyError, json.JSONDecodeError, Exception) as e:
+            raise DatasetError(f"index file {path} is incomplete: {e}") from None
+        S = int(self.info["counts"]["scenes"])
+        if len(ids) != S or any(v.shape != (S,) for v in arrays.values()):
+            raise DatasetError(f"index file {path} does not hold {S} scenes")
+        return SceneIndex(scene_id=ids, env=envs, **arrays)
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def __iter__(self) -> Iterator[Scene]:
+        for i in range(len(self)):
+            yield self[i]
+
+    def __repr__(self) -> str:
+        return f"Dataset({str(self.root)!r}, scenes={len(self)})"
+
+    def _shard(self, k: int) -> Any:
+        sh = self.info["shards"][k]
+        return _open(self.root / sh["file"], sh["sha256"] if self.verify else None)
+
+    def _check(self, i: int) -> int:
+        n = len(self)
+        if not -n <= i < n:
+            raise IndexError(f"scene index {i} out of range for {self.root} ({n} scenes)")
+        return i % n
+
+    def _read(self, h: Any, name: str, row: int, trim: tuple[int, ...], path: Path) -> np.ndarray:
+        try:
+            sl = h.get_slice(name)
+            key = (row, *tuple(slice(0, n) for n in trim))
+            return np.asarray(sl[key])
+        except Exception as e:
+            raise DatasetError(f"shard file {path}: cannot read tensor {name!r}: {e}") from None
+
+    def __getitem__(self, i: int) -> Scene:
+        i = self._check(int(i))
+        ix = self.index
+        k, row = int(ix.shard[i]), int(ix.row[i])
+        A, T, M = int(ix.num_agents[i]), int(ix.num_steps[i]), int(ix.num_polylines[i])
+        path = self.root / self.info["shards"][k]["file"]
+        h = self._shard(k)
+        P = int(self._read(h, "num_points", row, (), path))
+        tr: dict[str, np.ndarray] = {}
+        for name in _TRACK_FIELDS:
+            trim = (
+                (A, T)
+                if name in ("xy", "heading", "speed", "valid", "crashed", "on_road")
+                else (A,)
+            )
+            tr[name] = self._read(h, f"tracks.{name}", row, trim, path)
+        rm: dict[str, np.ndarray] = {}
+        for name in _MAP_FIELDS:
+            trim = (M, P) if name in ("points", "valid") else (M,)
+            rm[name] = self._read(h, f"road.{name}", row, trim, path)
+        return Scene(
+            scene_id=str(ix.scene_id[i]),
+            env=str(ix.env[i]),
+            seed=int(ix.seed[i]),
+            dt=float(self._read(h, "dt", row, (), path)),
+            ego=int(ix.ego[i]),
+            tracks=AgentTracks(**tr),
+            road=RoadMap(**rm),
+        )
+
+    def scene_good_agents(self, i: int, good_labels: tuple[str, ...] = GOOD_DRIVERS) -> np.ndarray:
+        """(A,) bool good agents of scene i, read without the trajectories."""
+        i = self._check(int(i))
+        ix = self.index
+        k, row = int(ix.shard[i]), int(ix.row[i])
+        A, T = int(ix.num_agents[i]), int(ix.num_steps[i])
+        path = self.root / self.info["shards"][k]["file"]
+        h = self._shard(k)
+        driver = self._read(h, "tracks.driver", row, (A,), path)
+        valid = self._read(h, "tracks.valid", row, (A, T), path)
+        crashed = self._read(h, "tracks.crashed", row, (A, T), path)
+        on_road = self._read(h, "tracks.on_road", row, (A, T), path)
+        ids = [DRIVER_LABELS.index(g) for g in good_labels]
+        return (
+            np.isin(driver, ids) & ~(crashed & valid).any(axis=1) & ~(~on_road & valid).any(axis=1)
+        )
+
+    def good_mask(self, good_labels: tuple[str, ...] = GOOD_DRIVERS) -> np.ndarray:
+        """(S,) bool: scenes with at least one good agent (index only for the default labels)."""
+        if tuple(good_labels) == tuple(GOOD_DRIVERS):
+            return self.index.num_good > 0
+        return np.array([self.scene_good_agents(i, good_labels).any() for i in range(len(self))])
+
+
+# --------------------------------------------------------------------------- CLI
+
+
+def dir_size(root: str | os.PathLike) -> int:
+    return sum(p.stat().st_size for p in Path(root).rglob("*") if p.is_file())
+
+
+def summary(ds: Dataset) -> dict[str, Any]:
+    """What `motionlm data info` prints."""
+    info = ds.info
+    dt = float(info["dt"])
+    c = info["counts"]
+    ego_steps = float(np.maximum(ds.index.num_steps - 1, 0).sum())
+    return {
+        "dir": str(ds.root),
+        "scenes": c["scenes"],
+        "agents": c["agents"],
+        "ego_hours": ego_steps * dt / 3600.0,
+        "agent_hours": c["agent_steps"] * dt / 3600.0,
+        "drivers": {k: v for k, v in info["drivers"].items() if v},
+        "crashes": info["crashes"],
+        "offroad": info["offroad"],
+        "envs": info["envs"],
+        "dt": dt,
+        "shards": len(info["shards"]),
+        "size_bytes": dir_size(ds.root),
+    }
+
+
+def add_cli(parser: argparse.ArgumentParser) -> None:
+    sub = parser.add_subparsers(dest="action", required=True)
+    p = sub.add_parser("info", help="summary of a dataset directory")
+    p.add_argument("dir", help="dataset directory (holds meta/info.json)")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+
+
+def run_cli(args: argparse.Namespace) -> int:
+    if args.action != "info":
+        raise DatasetError(f"unknown data action {args.action!r}")
+    ds = Dataset(args.dir)
+    s = summary(ds)
+    if args.json:
+        print(json.dumps(s, indent=1))
+        return 0
+    print(f"dataset      {s['dir']}")
+    print(f"scenes       {s['scenes']}  ({s['shards']} shards, {s['size_bytes'] / 1e6:.1f} MB)")
+    print(f"agents       {s['agents']}")
+    print(f"driving      {s['ego_hours']:.2f} h ego, {s['agent_hours']:.2f} h all agents")
+    print(f"dt           {s['dt']} s")
+    print(f"envs         {', '.join(f'{k}: {v}' for k, v in s['envs'].items())}")
+    print(f"driver mix   {', '.join(f'{k}: {v}' for k, v in s['drivers'].items())}")
+    cr, off = s["crashes"], s["offroad"]
+    print(f"crashes      {cr['agents']} agents ({cr['ego']} ego)")
+    print(f"off-road     {off['agents']} agents ({off['ego']} ego)")
+    return 0
