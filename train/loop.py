@@ -1,0 +1,789 @@
+"""The training loop shared by `motionlm pretrain`, `motionlm finetune` and DAgger rounds.
+
+    cfg = TrainConfig(max_steps=2000)
+    result = train(cfg, "data/highway", "runs/pre")                      # pre-training
+    result = train(TrainConfig.finetune_defaults(), "data/highway", "runs/ft",
+                   init="runs/pre", mode="finetune")                     # good driving only
+    result = train(cfg, "data/highway", "runs/pre", resume=True)          # continue bit-exactly
+
+One step: a batch of windows (tokenised under no_grad, in the loader worker by default) ->
+teacher-forced logits -> next-token cross-entropy over valid targets (optionally only the
+centre agent, slot 0) -> AdamW (no weight decay on biases, norms and embeddings) with linear
+warm-up then cosine / linear decay -> gradient clipping. CPU runs are fp32 and bit-reproducible;
+CUDA runs use bf16 autocast.
+
+Extension points:
+- `sources`: extra (Dataset, centre filter) pairs, concatenated with `data_dir` (DAgger rounds
+  pass their aggregate datasets here; see `motionlm.train.data.Source`).
+- `batch_transform(model, tokenizer, batch) -> (input_tokens, target_tokens, target_valid)`
+  replaces teacher forcing (CAT-K, `motionlm.train.catk`): the model is fed `input_tokens` and
+  the loss is computed here against `target_tokens`.
+
+Distributed: under `torchrun`, the process group comes from the environment (gloo on CPU,
+NCCL on CUDA), each rank gets batch_size / world_size samples of every global batch, the loss
+is normalised by the *global* number of target tokens (so gradients equal a single-process
+step's), and rank 0 alone logs, validates and saves (with barriers around saves).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from motionlm.checkpoint import (
+    CHECKPOINTS,
+    LAST,
+    capture_rng_state,
+    load_pretrained,
+    load_training_state,
+    load_weights,
+    pretrained_dir,
+    resolve_checkpoint,
+    restore_rng_state,
+    save_checkpoint,
+)
+from motionlm.config import ConfigError, save_json, to_dict
+from motionlm.device import autocast, pick_device
+from motionlm.features import WINDOW_FIELDS, FeatureConfig
+from motionlm.model import ModelConfig, ModelInputs, MotionLM
+from motionlm.scene import GOOD_DRIVERS
+from motionlm.train.data import (
+    Source,
+    StepBatchSampler,
+    WindowData,
+    WindowError,
+    WindowIndex,
+    check_good_labels,
+    encode_batch,
+    make_loader,
+    open_sources,
+)
+
+log = logging.getLogger(__name__)
+
+BatchTransform = Callable[
+    [torch.nn.Module, Any, dict], tuple[torch.Tensor, torch.Tensor, torch.Tensor]
+]
+
+
+def _default_model() -> ModelConfig:
+    preset = getattr(ModelConfig, "preset", None)
+    return preset("default") if callable(preset) else ModelConfig()
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Everything a training run depends on; saved as RUN/config.json."""
+
+    model: ModelConfig = field(default_factory=_default_model)
+    """Model size; vocab / agents / horizon are synchronised from `features` and the tokenizer."""
+    features: FeatureConfig = field(default_factory=FeatureConfig)
+    """How windows are cut (saved with every checkpoint)."""
+    tokenizer: dict[str, Any] = field(default_factory=lambda: {"kind": "verlet"})
+    """Tokenizer config for motionlm.tokenizer.build_tokenizer (ignored when starting from a checkpoint)."""
+    seed: int = 0
+    lr: float = 1e-3
+    """Peak learning rate (after warm-up)."""
+    weight_decay: float = 0.05
+    warmup_steps: int = 100
+    max_steps: int = 2000
+    schedule: Literal["cosine", "linear"] = "cosine"
+    min_lr_ratio: float = 0.05
+    """The schedule decays to lr * min_lr_ratio at max_steps."""
+    batch_size: int = 32
+    """Global batch (split across DDP ranks)."""
+    grad_clip: float = 1.0
+    """Max global gradient norm (0 disables clipping)."""
+    label_smoothing: float = 0.0
+    log_every: int = 10
+    eval_every: int = 500
+    """Validate every N steps (and at the end); 0 only at the end."""
+    save_every: int = 500
+    """Checkpoint every N steps (and at the end)."""
+    keep_last: int = 3
+    """Checkpoints to keep (0 keeps all)."""
+    val_fraction: float = 0.1
+    """Share of scenes held out for validation."""
+    val_windows: int = 256
+    """Held-out windows for teacher-forced NLL / accuracy."""
+    val_rollout_windows: int = 32
+    """Held-out windows (full 8 s future of the centre agent) for sampled minADE / minFDE."""
+    val_rollouts: int = 16
+    val_modes: int = 6
+    val_top_p: float = 0.95
+    device: str = "auto"
+    num_workers: int = 1
+    """DataLoader worker processes (0: load in the main process)."""
+    tokenize_in: Literal["worker", "main"] = "worker"
+    window_stride: int = 10
+    """Scene steps between window start times (10 = 1 s)."""
+    min_future_tokens: int = 8
+    good_labels: tuple[str, ...] = GOOD_DRIVERS
+    """Driver labels treated as good driving (fine-tuning centre agents)."""
+    centre_agents: Literal["auto", "all", "good"] = "auto"
+    """Which agents become centre agents; auto = all for pretrain, good for finetune."""
+    loss_agents: Literal["all", "centre"] = "all"
+    """Loss on every modeled agent, or on the centre agent (slot 0) only."""
+    freeze_encoder: bool = False
+    encoder_lr_scale: float = 1.0
+    """Multiplier on the encoder's learning rate (fine-tuning)."""
+    catk: bool = False
+    """Closed-loop CAT-K fine-tuning (motionlm.train.catk provides the batch transform)."""
+    catk_top_k: int = 32
+    progress: bool = True
+    """tqdm progress bar on rank 0."""
+
+    def __post_init__(self) -> None:
+        for name in ("max_steps", "batch_size", "log_every"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"config key {name!r} must be >= 1, got {getattr(self, name)}")
+        for name in ("warmup_steps", "eval_every", "save_every", "keep_last", "num_workers"):
+            if getattr(self, name) < 0:
+                raise ConfigError(f"config key {name!r} must be >= 0, got {getattr(self, name)}")
+        if self.lr <= 0:
+            raise ConfigError(f"config key 'lr' must be positive, got {self.lr}")
+        if not 0.0 <= self.label_smoothing < 1.0:
+            raise ConfigError(
+                f"config key 'label_smoothing' must be in [0, 1), got {self.label_smoothing}"
+            )
+        if self.encoder_lr_scale < 0:
+            raise ConfigError("config key 'encoder_lr_scale' must be >= 0")
+        try:
+            check_good_labels(self.good_labels)
+        except WindowError as e:
+            raise ConfigError(f"config key 'good_labels': {e}") from None
+
+    @classmethod
+    def finetune_defaults(cls) -> TrainConfig:
+        """Defaults of `motionlm finetune`: lower lr, centre-agent loss, encoder at lr x 0.1."""
+        return cls(
+            lr=3e-4,
+            warmup_steps=50,
+            max_steps=1000,
+            loss_agents="centre",
+            encoder_lr_scale=0.1,
+            eval_every=250,
+            save_every=250,
+        )
+
+
+@dataclass(frozen=True)
+class TrainResult:
+    run_dir: Path
+    step: int
+    checkpoint: Path
+    train_loss: float  # mean loss over the last log interval
+    val: dict[str, float]  # the last validation metrics (empty without held-out scenes)
+    num_parameters: int
+
+
+# ----------------------------------------------------------------------------- helpers
+
+
+@dataclass(frozen=True)
+class DistInfo:
+    rank: int = 0
+    world_size: int = 1
+    local_rank: int = 0
+
+    @property
+    def enabled(self) -> bool:
+        return self.world_size > 1
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+
+def init_distributed(device_name: str) -> tuple[DistInfo, torch.device]:
+    """Process group from torchrun's environment (gloo on CPU, NCCL on CUDA); else 1 process."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    device = pick_device(device_name)
+    if world <= 1:
+        return DistInfo(), device
+    import torch.distributed as dist
+
+    rank, local = int(os.environ["RANK"]), int(os.environ.get("LOCAL_RANK", "0"))
+    if device.type == "cuda":
+        device = torch.device("cuda", local)
+        torch.cuda.set_device(device)
+    if not dist.is_initialized():
+        dist.init_process_group(backend="nccl" if device.type == "cuda" else "gloo")
+    return DistInfo(rank, world, local), device
+
+
+def _barrier(d: DistInfo) -> None:
+    if d.enabled:
+        torch.distributed.barrier()
+
+
+def sync_model_config(model: ModelConfig, features: FeatureConfig, tokenizer: Any) -> ModelConfig:
+    """Set the model's vocabulary, agent count, horizon and history from tokenizer + features."""
+    want = {
+        "vocab_size": tokenizer.vocab_size,
+        "num_modeled": features.num_modeled,
+        "future_tokens": features.future_tokens,
+        "history_len": features.history_steps + 1,
+        "max_agents": max(model.max_agents, features.num_modeled),
+    }
+    names = set(getattr(model, "__dataclass_fields__", {}))
+    changes = {k: v for k, v in want.items() if k in names and getattr(model, k) != v}
+    if changes:
+        log.info("model config synchronised with features/tokenizer: %s", changes)
+        model = replace(model, **changes)
+    return model
+
+
+def _is_encoder(name: str) -> bool:
+    return name.split(".", 1)[0] in ("encoder", "scene_encoder")
+
+
+def param_groups(
+    model: torch.nn.Module, lr: float, weight_decay: float, encoder_lr_scale: float
+) -> list[dict[str, Any]]:
+    """AdamW groups: decay on weight matrices only (not biases, norms, embeddings, queries)."""
+    no_decay_types = (torch.nn.LayerNorm, torch.nn.Embedding, torch.nn.GroupNorm)
+    rms = getattr(torch.nn, "RMSNorm", None)
+    if rms is not None:
+        no_decay_types = (*no_decay_types, rms)
+    owner: dict[str, torch.nn.Module] = {}
+    for mname, mod in model.named_modules():
+        for pname, _ in mod.named_parameters(recurse=False):
+            owner[f"{mname}.{pname}" if mname else pname] = mod
+    groups: dict[tuple[bool, bool], list[torch.nn.Parameter]] = {}
+    for name, p in model.named_parameters():
+        if not p.requires_grad:
+            continue
+        leaf = name.rsplit(".", 1)[-1]
+        decay = (
+            p.dim() >= 2
+            and not isinstance(owner.get(name), no_decay_types)
+            and not any(s in leaf for s in ("emb", "query", "queries", "latent", "bos", "pos"))
+        )
+        groups.setdefault((decay, _is_encoder(name)), []).append(p)
+    out = []
+    for (decay, enc), params in sorted(groups.items()):
+        scale = encoder_lr_scale if enc else 1.0
+        out.append(
+            {
+                "params": params,
+                "lr": lr * scale,
+                "weight_decay": weight_decay if decay else 0.0,
+                "name": f"{'encoder' if enc else 'decoder'}/{'decay' if decay else 'no_decay'}",
+            }
+        )
+    return out
+
+
+def lr_lambda(cfg: TrainConfig) -> Callable[[int], float]:
+    """Multiplier of the peak lr at a step: linear warm-up, then cosine / linear decay."""
+    warm, total, floor = cfg.warmup_steps, cfg.max_steps, cfg.min_lr_ratio
+    schedule = cfg.schedule
+
+    def f(step: int) -> float:
+        if warm and step < warm:
+            return (step + 1) / warm
+        frac = min(max((step - warm) / max(total - warm, 1), 0.0), 1.0)
+        if schedule == "cosine":
+            return floor + (1 - floor) * 0.5 * (1 + math.cos(math.pi * frac))
+        return floor + (1 - floor) * (1 - frac)
+
+    return f
+
+
+def token_loss(
+    logits: torch.Tensor,  # (B, A, T, V)
+    targets: torch.Tensor,  # (B, A, T) int64
+    valid: torch.Tensor,  # (B, A, T) bool
+    agent_weight: torch.Tensor | None = None,  # (B, A)
+    label_smoothing: float = 0.0,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(sum of weighted CE over valid targets, weight sum, correct argmax count)."""
+    V = logits.shape[-1]
+    ce = F.cross_entropy(
+        logits.float().reshape(-1, V),
+        targets.reshape(-1).clamp(0, V - 1),
+        reduction="none",
+        label_smoothing=label_smoothing,
+    ).reshape(targets.shape)
+    w = valid.float()
+    if agent_weight is not None:
+        w = w * agent_weight[..., None]
+    correct = ((logits.argmax(-1) == targets).float() * w).sum()
+    return (ce * w).sum(), w.sum(), correct
+
+
+def _centre_weight(B: int, A: int, device: torch.device) -> torch.Tensor:
+    """(B, A) weights selecting the centre agent (slot 0)."""
+    w = torch.zeros(B, A, device=device)
+    w[:, 0] = 1.0
+    return w
+
+
+def _agent_weight(cfg: TrainConfig, B: int, A: int, device: torch.device) -> torch.Tensor | None:
+    return None if cfg.loss_agents == "all" else _centre_weight(B, A, device)
+
+
+def _to_device(batch: dict[str, torch.Tensor], device: torch.device) -> dict[str, torch.Tensor]:
+    return {k: v.to(device, non_blocking=True) for k, v in batch.items()}
+
+
+def model_inputs(batch: dict[str, torch.Tensor], device: torch.device) -> ModelInputs:
+    return ModelInputs.from_batch({k: batch[k] for k in WINDOW_FIELDS if k in batch}, device)
+
+
+class MetricsWriter:
+    """Append-only RUN/metrics.jsonl (rank 0); truncated to `from_step` when resuming."""
+
+    def __init__(self, path: Path, enabled: bool, from_step: int | None = None) -> None:
+        self.path, self.enabled = path, enabled
+        self.history: list[dict[str, Any]] = []
+        if not enabled:
+            return
+        if from_step is not None and path.exists():
+            keep = []
+            for line in path.read_text().splitlines():
+                try:
+                    rec = json.loads(line)
+                except ValueError:
+                    continue
+                if rec.get("step", 0) <= from_step:
+                    keep.append(rec)
+            self.history = keep
+            path.write_text("".join(json.dumps(r) + "\n" for r in keep))
+        elif path.exists():
+            path.unlink()
+
+    def write(self, rec: dict[str, Any]) -> None:
+        if not self.enabled:
+            return
+        self.history.append(rec)
+        with self.path.open("a") as f:
+            f.write(json.dumps(rec) + "\n")
+
+
+def plot_losses(history: list[dict[str, Any]], path: Path) -> None:
+    """Train loss and validation NLL against step, as a PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    tr = [(r["step"], r["loss"]) for r in history if r.get("kind") == "train"]
+    va = [(r["step"], r["val_nll"]) for r in history if r.get("kind") == "val" and "val_nll" in r]
+    fig, ax = plt.subplots(figsize=(6, 4))
+    if tr:
+        ax.plot(*zip(*tr), label="train loss", lw=1)
+    if va:
+        ax.plot(*zip(*va), "o-", label="val NLL")
+    ax.set_xlabel("step")
+    ax.set_ylabel("cross-entropy (nats / token)")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+# ----------------------------------------------------------------------------- validation
+
+
+def constant_velocity(batch: dict[str, torch.Tensor], T: int, token_dt: float) -> torch.Tensor:
+    """(B, A, T, 2) constant-velocity futures of the modeled agents from start / prev position."""
+    A = batch["future_xy"].shape[1]
+    start = batch["start_xy"][:, :A].double()
+    step = start - batch["prev_xy"][:, :A].double()  # displacement per token step
+    k = torch.arange(1, T + 1, dtype=torch.float64)
+    return (start[:, :, None] + step[:, :, None] * k[None, None, :, None]).float()
+
+
+@torch.no_grad()
+def validate(
+    model: torch.nn.Module,
+    tokenizer: Any,
+    batches: list[dict[str, torch.Tensor]],
+    rollout_batches: list[dict[str, torch.Tensor]],
+    cfg: TrainConfig,
+    features: FeatureConfig,
+    device: torch.device,
+    step: int,
+) -> dict[str, float]:
+    """Teacher-forced NLL / accuracy, and minADE/minFDE @ horizon of K aggregated modes."""
+    was_training = model.training
+    model.eval()
+    out: dict[str, float] = {}
+    tot = cnt = cor = 0.0
+    c_tot = c_cnt = 0.0
+    for b in batches:
+        b = _to_device(b, device)
+        with autocast(device):
+            logits, _ = model(model_inputs(b, device), b["tokens"], b["token_valid"])
+        s, n, c = token_loss(logits, b["tokens"], b["token_valid"])
+        tot, cnt, cor = tot + float(s), cnt + float(n), cor + float(c)
+        B, A = b["tokens"].shape[:2]
+        cs, cn, _ = token_loss(logits, b["tokens"], b["token_valid"], _centre_weight(B, A, device))
+        c_tot, c_cnt = c_tot + float(cs), c_cnt + float(cn)
+    if cnt:
+        out.update(val_nll=tot / cnt, val_acc=cor / cnt, val_nll_centre=c_tot / max(c_cnt, 1.0))
+    if rollout_batches:
+        out.update(_rollout_metrics(model, tokenizer, rollout_batches, cfg, features, device, step))
+    model.train(was_training)
+    return out
+
+
+def _rollout_metrics(
+    model: torch.nn.Module,
+    tokenizer: Any,
+    batches: list[dict[str, torch.Tensor]],
+    cfg: TrainConfig,
+    features: FeatureConfig,
+    device: torch.device,
+    step: int,
+) -> dict[str, float]:
+    from motionlm.aggregate import aggregate_modes
+    from motionlm.rollout import predict
+
+    gen = torch.Generator(device=device).manual_seed(cfg.seed * 7919 + 17)
+    ade, fde, cv_ade, cv_fde = [], [], [], []
+    T = features.future_tokens
+    for b in batches:
+        np_batch = {k: v.numpy() for k, v in b.items() if k in WINDOW_FIELDS}
+        with autocast(device):
+            pred = predict(model, tokenizer, np_batch, cfg.val_rollouts, gen, top_p=cfg.val_top_p)
+        xy = torch.as_tensor(pred.xy).float().cpu()[:, :, 0]  # (B, R, T, 2) centre agent
+        gt = b["future_xy"][:, 0].float()  # (B, T, 2)
+        for i in range(xy.shape[0]):
+            modes = aggregate_modes(
+                xy[i][:, None].numpy(), np.ones(1, bool), num_modes=cfg.val_modes
+            )
+            mxy = torch.as_tensor(modes.xy[:, 0]).float()  # (K, T, 2)
+            d = torch.linalg.norm(mxy - gt[i][None], dim=-1)  # (K, T)
+            keep = torch.as_tensor(modes.prob) > 0
+            d = d[keep] if bool(keep.any()) else d
+            ade.append(float(d.mean(-1).min()))
+            fde.append(float(d[:, -1].min()))
+        cv = constant_velocity(b, T, features.token_dt)[:, 0]  # (B, T, 2)
+        dcv = torch.linalg.norm(cv - gt, dim=-1)
+        cv_ade += dcv.mean(-1).tolist()
+        cv_fde += dcv[:, -1].tolist()
+    h = T * features.token_dt
+    return {
+        f"minADE@{h:g}s": float(np.mean(ade)),
+        f"minFDE@{h:g}s": float(np.mean(fde)),
+        f"cv_ADE@{h:g}s": float(np.mean(cv_ade)),
+        f"cv_FDE@{h:g}s": float(np.mean(cv_fde)),
+        "val_rollout_windows": float(len(ade)),
+    }
+
+
+def _val_batches(
+    index: WindowIndex,
+    data: WindowData,
+    tokenizer: Any,
+    cfg: TrainConfig,
+    features: FeatureConfig,
+) -> tuple[list[dict], list[dict]]:
+    """Fixed held-out batches: a seeded subset for NLL and full-horizon centre windows for ADE."""
+    if len(index) == 0:
+        return [], []
+    g = torch.Generator().manual_seed(cfg.seed + 12345)
+    order = torch.randperm(len(index), generator=g).numpy()
+    nll_rows = order[: cfg.val_windows]
+    bs = max(cfg.batch_size, 1)
+    nll = []
+    for lo in range(0, len(nll_rows), bs):
+        b = data[nll_rows[lo : lo + bs].tolist()]
+        if "tokens" not in b:
+            encode_batch(tokenizer, b, features.num_modeled)
+        nll.append(b)
+    roll: list[dict] = []
+    if cfg.val_rollout_windows > 0:
+        picked: list[int] = []
+        for lo in range(0, len(order), bs):
+            rows = order[lo : lo + bs].tolist()
+            full = data.windows(rows)["future_valid"][:, 0].all(-1)
+            picked += [r for r, ok in zip(rows, full) if ok]
+            if len(picked) >= cfg.val_rollout_windows:
+                break
+        picked = picked[: cfg.val_rollout_windows]
+        rb = max(1, min(bs, 16))
+        roll = [data[picked[lo : lo + rb]] for lo in range(0, len(picked), rb)]
+    return nll, roll
+
+
+# ----------------------------------------------------------------------------- train
+
+
+def train(
+    cfg: TrainConfig,
+    data_dir: str | os.PathLike | Sequence[str | os.PathLike] | None,
+    out_dir: str | os.PathLike,
+    init: str | os.PathLike | None = None,
+    resume: bool = False,
+    mode: Literal["pretrain", "finetune"] = "pretrain",
+    sources: Sequence[Source] | None = None,
+    batch_transform: BatchTransform | None = None,
+) -> TrainResult:
+    """Train (or continue) a run in `out_dir`. See the module docstring."""
+    from motionlm.tokenizer import build_tokenizer
+
+    dist_info, device = init_distributed(cfg.device)
+    run = Path(out_dir)
+    if dist_info.main:
+        run.mkdir(parents=True, exist_ok=True)
+    _barrier(dist_info)
+
+    # Model, tokenizer, features: from the run (resume), a checkpoint (init) or the config.
+    start_step, state = 0, None
+    if resume:
+        if not (run / CHECKPOINTS / LAST).is_file():
+            raise WindowError(f"--resume: {run} has no checkpoint ({CHECKPOINTS}/{LAST} missing)")
+        ckpt = resolve_checkpoint(run)
+        pre = load_pretrained(ckpt)
+        state = load_training_state(ckpt)
+        start_step = int(state["step"])
+        tokenizer, features, model_cfg = pre.tokenizer, pre.features, pre.model_cfg
+        weights = pretrained_dir(ckpt) / "model.safetensors"
+        log.info("resuming %s at step %d", run, start_step)
+    elif init is not None:
+        pre = load_pretrained(init)
+        tokenizer, features, model_cfg = pre.tokenizer, pre.features, pre.model_cfg
+        weights = pretrained_dir(init) / "model.safetensors"
+        log.info("initialised from %s", pre.path)
+    else:
+        tokenizer = build_tokenizer(dict(cfg.tokenizer))
+        features = cfg.features
+        model_cfg = sync_model_config(cfg.model, features, tokenizer)
+        weights = None
+    if abs(tokenizer.token_dt - features.token_dt) > 1e-6:
+        raise ConfigError(
+            f"tokenizer token_dt={tokenizer.token_dt} does not match features.token_dt={features.token_dt}"
+        )
+    cfg = replace(cfg, model=model_cfg, features=features, tokenizer=tokenizer.to_dict())
+    if dist_info.main:
+        save_json(
+            {"mode": mode, "init": str(init) if init else None, **to_dict(cfg)}, run / "config.json"
+        )
+
+    # Seeds: one explicit block.
+    import random
+
+    random.seed(cfg.seed)
+    np.random.seed(cfg.seed)  # noqa: NPY002 (libraries may use the global state)
+    torch.manual_seed(cfg.seed)
+
+    # Data.
+    centre = (
+        cfg.centre_agents
+        if cfg.centre_agents != "auto"
+        else ("good" if mode == "finetune" else "all")
+    )
+    dirs = (
+        []
+        if data_dir is None
+        else ([data_dir] if isinstance(data_dir, str | os.PathLike) else list(data_dir))
+    )
+    all_sources = open_sources(dirs, centre, cfg.good_labels) + list(sources or [])
+    if not all_sources:
+        raise WindowError("train: no data (give data_dir or sources)")
+    index = WindowIndex.build(all_sources, features, cfg.window_stride, cfg.min_future_tokens)
+    train_ix, val_ix = index.split(cfg.val_fraction, cfg.seed)
+    log.info(
+        "windows: %d train (%d scenes), %d val (%d scenes)",
+        len(train_ix),
+        train_ix.num_scenes(),
+        len(val_ix),
+        val_ix.num_scenes(),
+    )
+    tok_in_worker = cfg.tokenize_in == "worker" and batch_transform is None
+    data = WindowData(train_ix, features, tokenizer if tok_in_worker else None)
+    sampler = StepBatchSampler(
+        len(data),
+        cfg.batch_size,
+        cfg.seed,
+        start_step,
+        dist_info.rank,
+        dist_info.world_size,
+        max_steps=cfg.max_steps,
+    )
+
+    # Model and optimiser.
+    model = MotionLM(model_cfg)
+    if weights is not None:
+        load_weights(model, weights)
+    model.to(device)
+    if cfg.freeze_encoder:
+        for name, p in model.named_parameters():
+            if _is_encoder(name):
+                p.requires_grad_(False)
+    if cfg.catk:
+        from motionlm.train.catk import CatkConfig, CatkTransform, freeze_for_catk
+
+        catk_cfg = CatkConfig(top_k=cfg.catk_top_k)
+        freeze_for_catk(model, catk_cfg)  # attention layers + head only, as CAT-K
+        if batch_transform is None:
+            batch_transform = CatkTransform(catk_cfg)
+    n_params = sum(p.numel() for p in model.parameters())
+    n_train = sum(p.numel() for p in model.parameters() if p.requires_grad)
+    if dist_info.main:
+        log.info("model: %d parameters (%d trainable)", n_params, n_train)
+    groups = param_groups(model, cfg.lr, cfg.weight_decay, cfg.encoder_lr_scale)
+    opt = torch.optim.AdamW(groups, lr=cfg.lr, betas=(0.9, 0.95))
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_lambda(cfg))
+    if state is not None:
+        opt.load_state_dict(state["optimizer"])
+        sched.load_state_dict(state["scheduler"])
+    net: torch.nn.Module = model
+    if dist_info.enabled:
+        net = torch.nn.parallel.DistributedDataParallel(model)
+
+    val_data = WindowData(val_ix, features, tokenizer)
+    val_nll, val_roll = (
+        _val_batches(val_ix, val_data, tokenizer, cfg, features) if dist_info.main else ([], [])
+    )
+    metrics = MetricsWriter(run / "metrics.jsonl", dist_info.main, start_step if resume else None)
+    if dist_info.main:
+        metrics.write(
+            {
+                "kind": "info",
+                "step": start_step,
+                "num_parameters": n_params,
+                "trainable_parameters": n_train,
+                "train_windows": len(train_ix),
+                "val_windows": len(val_ix),
+                "mode": mode,
+                "world_size": dist_info.world_size,
+            }
+        )
+
+    if state is not None:
+        restore_rng_state(state["rng"])  # last: nothing above may consume RNG after this
+
+    def save(step: int) -> Path:
+        _barrier(dist_info)
+        if dist_info.main:
+            save_checkpoint(
+                run,
+                step,
+                model,
+                tokenizer,
+                features,
+                opt,
+                sched,
+                capture_rng_state(),
+                {
+                    "epoch": sampler.epoch_of(step),
+                    "sample_position": step * cfg.batch_size,
+                    "mode": mode,
+                    "seed": cfg.seed,
+                },
+                keep_last=cfg.keep_last or None,
+            )
+        _barrier(dist_info)
+        return resolve_checkpoint(run)
+
+    loader = make_loader(data, sampler, cfg.num_workers)
+    it = iter(loader)
+    bar = None
+    if cfg.progress and dist_info.main:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=cfg.max_steps, initial=start_step, desc=mode, dynamic_ncols=True)
+
+    last_val: dict[str, float] = {}
+    window_loss = window_tok = window_wait = window_time = 0.0
+    window_steps = 0
+    last_loss = float("nan")
+    ckpt_path: Path | None = None
+    net.train()
+    step = start_step
+    while step < cfg.max_steps:
+        t0 = time.perf_counter()
+        batch = next(it)
+        t1 = time.perf_counter()
+        batch = _to_device(batch, device)
+        if "tokens" not in batch and batch_transform is None:
+            encode_batch(tokenizer, batch, features.num_modeled)
+        inputs = model_inputs(batch, device)
+        if batch_transform is not None:
+            inp_tok, tgt_tok, tgt_valid = batch_transform(model, tokenizer, batch)
+        else:
+            inp_tok, tgt_tok, tgt_valid = batch["tokens"], batch["tokens"], batch["token_valid"]
+        B, A = tgt_tok.shape[:2]
+        with autocast(device):
+            logits, _ = net(inputs, inp_tok, tgt_valid)
+        loss_sum, count, _ = token_loss(
+            logits, tgt_tok, tgt_valid, _agent_weight(cfg, B, A, device), cfg.label_smoothing
+        )
+        stats = torch.stack([loss_sum.detach(), count.detach()])
+        if dist_info.enabled:
+            torch.distributed.all_reduce(stats)
+        global_count = stats[1].clamp_min(1.0)
+        # DDP averages gradients over ranks: scale so the result is sum / global count.
+        loss = loss_sum * dist_info.world_size / global_count
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        if cfg.grad_clip > 0:
+            gnorm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+        else:
+            gnorm = torch.linalg.vector_norm(
+                torch.stack([p.grad.norm() for p in model.parameters() if p.grad is not None])
+            )
+        opt.step()
+        sched.step()
+        step += 1
+        t2 = time.perf_counter()
+        last_loss = float(stats[0] / global_count)
+        window_loss += last_loss
+        window_tok += float(stats[1])
+        window_wait += t1 - t0
+        window_time += t2 - t0
+        window_steps += 1
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix(loss=f"{last_loss:.3f}")
+        if step % cfg.log_every == 0 or step == cfg.max_steps:
+            rec = {
+                "kind": "train",
+                "step": step,
+                "epoch": sampler.epoch_of(step - 1),
+                "loss": window_loss / window_steps,
+                "lr": opt.param_groups[-1]["lr"],
+                "grad_norm": float(gnorm),
+                # Rates over the steps' own time (validation and saving excluded).
+                "tokens_per_s": window_tok / max(window_time, 1e-9),
+                "steps_per_s": window_steps / max(window_time, 1e-9),
+                "data_wait_share": window_wait / max(window_time, 1e-9),
+            }
+            metrics.write(rec)
+            window_loss = window_tok = window_wait = window_time = 0.0
+            window_steps = 0
+        if (
+            dist_info.main
+            and ((cfg.eval_every and step % cfg.eval_every == 0) or step == cfg.max_steps)
+            and (val_nll or val_roll)
+        ):
+            last_val = validate(model, tokenizer, val_nll, val_roll, cfg, features, device, step)
+            metrics.write({"kind": "val", "step": step, **last_val})
+            log.info("step %d validation: %s", step, {k: round(v, 4) for k, v in last_val.items()})
+        if (cfg.save_every and step % cfg.save_every == 0) or step == cfg.max_steps:
+            ckpt_path = save(step)
+    if bar is not None:
+        bar.close()
+    if ckpt_path is None:  # resumed at max_steps: nothing to do
+        ckpt_path = resolve_checkpoint(run)
+    if dist_info.main:
+        plot_losses(metrics.history, run / "loss.png")
+    del it, loader
+    return TrainResult(run, step, ckpt_path, last_loss, last_val, n_params)

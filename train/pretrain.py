@@ -1,0 +1,123 @@
+"""`motionlm pretrain`: pre-train the scene encoder + joint decoder on every actor.
+
+    motionlm pretrain --data data/highway --out runs/pre
+    motionlm pretrain --data data/highway --out runs/pre --config my.json max_steps=3000 model.d_model=192
+    motionlm pretrain --data data/highway --out runs/pre --resume            # continue bit-exactly
+    torchrun --nproc_per_node 2 -m motionlm.train.pretrain --data data/highway --out runs/pre
+
+Overrides are `key=value` or `--key=value` (nested keys with dots, values parsed as JSON);
+a misspelled key is an error that suggests the closest one. RUN/config.json is the resolved
+config. With --resume the run's own config.json is the base (overrides such as a larger
+max_steps still apply).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+from typing import Any
+
+from motionlm.config import ConfigError, apply_overrides, from_dict, to_dict
+
+log = logging.getLogger(__name__)
+
+
+def add_common_cli(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--data",
+        action="append",
+        required=True,
+        metavar="DIR",
+        help="dataset directory (repeat to concatenate several)",
+    )
+    parser.add_argument("--out", required=True, metavar="RUN", help="run directory")
+    parser.add_argument("--config", metavar="FILE", help="JSON file of TrainConfig keys")
+    parser.add_argument("--resume", action="store_true", help="continue from RUN's last checkpoint")
+    parser.add_argument(
+        "overrides", nargs="*", metavar="key=value", help="config overrides, e.g. lr=3e-4"
+    )
+    # `--key=value` overrides: unknown options become overrides instead of argparse errors.
+    parser.parse_args = _parse_with_overrides.__get__(parser)  # type: ignore[method-assign]
+
+
+def _parse_with_overrides(
+    self: argparse.ArgumentParser, args: list[str] | None = None, namespace: Any = None
+) -> argparse.Namespace:
+    ns, extra = argparse.ArgumentParser.parse_known_args(self, args, namespace)
+    bad = [x for x in extra if not (x.startswith("--") and "=" in x)]
+    if bad:
+        self.error(f"unrecognized arguments: {' '.join(bad)} (overrides look like key=value)")
+    ns.overrides = list(ns.overrides or []) + extra
+    return ns
+
+
+def add_cli(parser: argparse.ArgumentParser) -> None:
+    add_common_cli(parser)
+
+
+def _deep_update(base: dict, new: dict) -> None:
+    for k, v in new.items():
+        if isinstance(v, dict) and isinstance(base.get(k), dict):
+            _deep_update(base[k], v)
+        else:
+            base[k] = v
+
+
+def resolve_config(
+    base: Any, config_file: str | None, overrides: list[str], run: Path, resume: bool
+):
+    """base defaults <- RUN/config.json (resume) <- --config FILE <- overrides."""
+    data = to_dict(base)
+    if resume and (run / "config.json").is_file():
+        saved = json.loads((run / "config.json").read_text())
+        saved.pop("mode", None)
+        saved.pop("init", None)
+        _deep_update(data, saved)
+    if config_file:
+        p = Path(config_file)
+        try:
+            _deep_update(data, json.loads(p.read_text()))
+        except FileNotFoundError:
+            raise ConfigError(f"config file {p} does not exist") from None
+        except json.JSONDecodeError as e:
+            raise ConfigError(f"config file {p} is not valid JSON: {e}") from None
+    cfg = from_dict(type(base), data)
+    return apply_overrides(cfg, overrides) if overrides else cfg
+
+
+def print_result(result: Any) -> None:
+    print(f"run: {result.run_dir}  step {result.step}  checkpoint {result.checkpoint}")
+    print(f"parameters: {result.num_parameters:,}  final train loss {result.train_loss:.4f}")
+    for k, v in result.val.items():
+        print(f"  {k}: {v:.4f}")
+
+
+def run_cli(args: argparse.Namespace) -> int:
+    from motionlm.train.loop import TrainConfig, train
+
+    cfg = resolve_config(TrainConfig(), args.config, args.overrides, Path(args.out), args.resume)
+    result = train(cfg, args.data, args.out, resume=args.resume, mode="pretrain")
+    if result is not None and _is_rank0():
+        print_result(result)
+    return 0
+
+
+def _is_rank0() -> bool:
+    import os
+
+    return os.environ.get("RANK", "0") == "0"
+
+
+def main(argv: list[str] | None = None, command: str = "pretrain") -> int:
+    """Entry point for `python -m motionlm.train.pretrain` (torchrun)."""
+    from motionlm.cli import main as cli_main
+
+    return cli_main([command, *(sys.argv[1:] if argv is None else argv)])
+
+
+if __name__ == "__main__":
+    logging.basicConfig(level=logging.INFO)
+    raise SystemExit(main())
