@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numpy as np
 import pytest
 import torch
 
@@ -157,19 +158,127 @@ def test_freeze_for_catk_trains_attention_and_head_only():
         def __init__(self):
             super().__init__()
             self.encoder = torch.nn.Linear(4, 4)
-            self.decoder = torch.nn.ModuleList([Block(), Block()])
-            self.head = torch.nn.Linear(4, 7)
+            self.decoder = torch.nn.Module()
+            self.decoder.layers = torch.nn.ModuleList([Block(), Block()])
+            self.decoder.head = torch.nn.Linear(4, 7)
 
     m = Toy()
     trainable, total = freeze_for_catk(m, CatkConfig())
     on = {n for n, p in m.named_parameters() if p.requires_grad}
     assert on == {
-        f"decoder.{i}.{k}.{w}"
+        f"decoder.layers.{i}.{k}.{w}"
         for i in (0, 1)
         for k in ("self_attn", "cross_attn")
         for w in ("weight", "bias")
-    } | {"head.weight", "head.bias"}
+    } | {"decoder.head.weight", "decoder.head.bias"}
     assert trainable == 2 * 2 * 20 + 35 and total == trainable + 20 + 2 * 20
     with pytest.raises(CatkError, match="matches no parameter"):
         freeze_for_catk(m, CatkConfig(trainable=("nothing*",)))
     assert math.isfinite(trainable / total)
+
+
+# ---------------------------------------------------------------- the real model and tokenizer
+
+
+def _scene(A: int = 5, T: int = 60, dt: float = 0.1):
+    from motionlm.scene import AgentTracks, RoadMap, Scene
+
+    t = np.arange(T) * dt
+    xy = np.zeros((A, T, 2), np.float32)
+    speed = 18.0 + 2.0 * np.arange(A)
+    xy[..., 0] = 12.0 * np.arange(A)[:, None] + speed[:, None] * t
+    xy[..., 1] = 4.0 * (np.arange(A) % 3)[:, None] + 0.3 * np.sin(t)[None]
+    pts = np.stack([np.linspace(-50, 300, 12), np.zeros(12)], -1)[None].repeat(3, 0)
+    pts[:, :, 1] = np.array([0.0, 4.0, 8.0])[:, None]
+    return Scene(
+        scene_id="catk-0",
+        env="hand",
+        seed=0,
+        dt=dt,
+        ego=0,
+        tracks=AgentTracks(
+            xy=xy,
+            heading=np.zeros((A, T), np.float32),
+            speed=np.repeat(speed[:, None], T, 1).astype(np.float32),
+            valid=np.ones((A, T), bool),
+            crashed=np.zeros((A, T), bool),
+            on_road=np.ones((A, T), bool),
+            length=np.full(A, 5.0, np.float32),
+            width=np.full(A, 2.0, np.float32),
+            agent_type=np.zeros(A, np.int8),
+            driver=np.zeros(A, np.int8),
+            track_id=np.arange(A, dtype=np.int32),
+        ),
+        road=RoadMap(
+            points=pts.astype(np.float32),
+            valid=np.ones((3, 12), bool),
+            kind=np.zeros(3, np.int8),
+            speed_limit=np.full(3, 30.0, np.float32),
+        ),
+    )
+
+
+def _real_setup():
+    from motionlm.features import FeatureConfig, make_window, stack_windows
+    from motionlm.model import ModelConfig, MotionLM
+    from motionlm.tokenizer import build_tokenizer
+
+    feat = FeatureConfig(future_tokens=6, num_modeled=3, num_context=5, num_polylines=3)
+    tok = build_tokenizer({"kind": "verlet"})
+    torch.manual_seed(0)
+    cfg = ModelConfig.for_features(feat, tok.vocab_size, d_model=32, num_latents=8)
+    model = MotionLM(cfg)
+    sc = _scene()
+    batch = stack_windows([make_window(sc, t0, 0, feat) for t0 in (10, 20)])
+    return model, tok, {k: torch.from_numpy(v) for k, v in batch.items()}
+
+
+def test_cached_step_logits_match_full_forward():
+    from motionlm.model import ModelInputs
+    from motionlm.train.catk import model_step_logits
+
+    model, tok, batch = _real_setup()
+    model.eval()
+    inputs = ModelInputs.from_batch(batch, "cpu")
+    B, A, T = batch["future_valid"].shape
+    g = torch.Generator().manual_seed(1)
+    tokens = torch.randint(0, tok.vocab_size, (B, A, T), generator=g)
+    valid = torch.ones(B, A, T, dtype=torch.bool)
+    with torch.no_grad():
+        full, _ = model(inputs, tokens, valid)
+        step = model_step_logits(model, inputs)
+        for t in range(T):
+            torch.testing.assert_close(step(t, tokens, valid), full[:, :, t], atol=2e-5, rtol=1e-4)
+
+
+def test_transform_targets_decode_nearest_to_log_with_verlet():
+    from motionlm.tokenizer import StartState
+    from motionlm.train.catk import CatkTransform
+
+    model, tok, batch = _real_setup()
+    tf = CatkTransform(CatkConfig(top_k=8))
+    inp, tgt, valid = tf(model, tok, batch)
+    A = inp.shape[1]
+    assert valid.all()
+    # Re-decode the rolled-out inputs, and at every step compare the target with a brute
+    # force nearest over all V candidates from that rolled-out state.
+    start = StartState(
+        xy=batch["start_xy"][:, :A].float(),
+        heading=batch["start_heading"][:, :A].float(),
+        prev_xy=batch["prev_xy"][:, :A].float(),
+    )
+    state = tok.init_state(start)
+    fut = batch["future_xy"].float()
+    for t in range(inp.shape[2]):
+        cand = tok.candidates_xy(state)  # (B, A, V, 2)
+        d = (cand - fut[:, :, t, None]).norm(dim=-1)
+        got = d.gather(2, tgt[:, :, t, None])[..., 0]
+        assert torch.allclose(got, d.min(-1).values, atol=1e-5)
+        state = tok.step(state, inp[:, :, t])
+    # The rollout stays close to the log (the nearest of the model's top-8 each step).
+    err = (tf.last.rolled_xy - fut).norm(dim=-1)
+    assert float(err.max()) < 5.0
+    # Frozen: only decoder attention and the head train.
+    on = [n for n, p in model.named_parameters() if p.requires_grad]
+    assert on and all(("attn" in n or n.startswith("decoder.head")) for n in on)
+    assert not any(n.startswith("encoder") for n in on)

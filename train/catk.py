@@ -54,8 +54,10 @@ class CatkConfig:
 
     top_k: int = 32  # candidates per step: CAT-16/32/64 scored 0.7604/0.7616/0.7602 realism
     # Parameters trained (fnmatch patterns on `named_parameters` names); the rest is frozen.
-    # Default: attention layers anywhere in the decoder, and the token head.
-    trainable: tuple[str, ...] = ("*decoder*attn*", "*decoder*attention*", "*head*")
+    # Default: the decoder's self- and cross-attention layers and the token head (MotionLM
+    # names: decoder.layers.N.{self,cross}_attn.*, decoder.head.*).
+    trainable: tuple[str, ...] = ("decoder.*attn.*", "decoder.head.*", "head.*")
+    freeze: bool = True  # apply `trainable` on the transform's first call
     lr: float = 5e-5  # the paper's fine-tune lr (pre-train 5e-4)
 
     def __post_init__(self) -> None:
@@ -156,22 +158,37 @@ def _tensor(x: Any, device: torch.device) -> torch.Tensor:
 
 
 def model_step_logits(model: Any, inputs: Any) -> StepLogits:
-    """A `StepLogits` for a MotionLM: one decoder pass per step over the growing prefix.
+    """A `StepLogits` for a MotionLM: the encoder once, then one KV-cached decoder step per call
+    (`MotionLM.encode` / `decode_step`). Models without them get a full teacher-forced forward
+    per step (same logits, T times the work).
 
-    Uses the model's cached incremental decoding when it offers `encode` + `decode_step`
-    (encoder once, one step per call); otherwise a full teacher-forced forward per step
-    (correct, T times the work).
+    The cached path masks whole agents (start_valid) but not single invalid input steps;
+    those only occur after an agent's logged future ends, where no target is trained anyway.
     """
     if hasattr(model, "encode") and hasattr(model, "decode_step"):
         cache: dict[str, Any] = {}
 
         def cached(t: int, tokens: torch.Tensor, token_valid: torch.Tensor) -> torch.Tensor:
+            B, A = tokens.shape[:2]
             if t == 0:
-                cache.clear()
-                cache["enc"] = model.encode(inputs)
-                cache["kv"] = None
-            prev = None if t == 0 else tokens[:, :, t - 1]
-            logits, cache["kv"] = _decode_step(model, cache["enc"], prev, t, cache["kv"])
+                memory, memory_valid, agent_emb = model.encode(inputs)
+                k, v = model.decoder.empty_cache(B, tokens.device, memory.dtype)
+                cache.update(
+                    memory=memory, memory_valid=memory_valid, agent_emb=agent_emb, k=k, v=v
+                )
+                prev = torch.full((B, A), model.bos_id, dtype=torch.long, device=tokens.device)
+            else:
+                prev = tokens[:, :, t - 1]
+            logits, cache["k"], cache["v"] = model.decode_step(
+                prev,
+                t,
+                cache["agent_emb"],
+                cache["memory"],
+                cache["memory_valid"],
+                cache["k"],
+                cache["v"],
+                inputs.start_valid[:, :A],
+            )
             return logits
 
         return cached
@@ -183,22 +200,21 @@ def model_step_logits(model: Any, inputs: Any) -> StepLogits:
     return full
 
 
-def _decode_step(
-    model: Any, enc: Any, prev: torch.Tensor | None, t: int, kv: Any
-) -> tuple[torch.Tensor, Any]:
-    """Adapter to the model's incremental decoding API (see motionlm.model.decode_step)."""
-    out = model.decode_step(enc, prev, t, kv)
-    return out[0], out[1]
-
-
 class CatkTransform:
     """The training loop's `batch_transform`: (model, tokenizer, batch) -> (inputs, targets,
     target_valid), all (B, A, T). The model is put in eval mode for the rollout (no dropout)
-    and its mode restored afterwards."""
+    and its mode restored afterwards.
+
+    Freezing: on the first call (``cfg.freeze``) every parameter outside ``cfg.trainable`` gets
+    ``requires_grad=False``. The loop built its optimizer before, but AdamW skips parameters
+    whose gradient is None (weight decay included), so frozen parameters stay bit-identical
+    to the loaded checkpoint; this keeps CAT-K a pure batch transform of the shared loop.
+    """
 
     def __init__(self, cfg: CatkConfig | None = None) -> None:
         self.cfg = cfg or CatkConfig()
         self.last: CatkRollout | None = None
+        self.frozen: tuple[int, int] | None = None
 
     def __call__(
         self, model: Any, tokenizer: Any, batch: dict[str, Any]
@@ -208,6 +224,8 @@ class CatkTransform:
         for key in ("future_xy", "future_valid", "start_xy", "start_heading", "prev_xy"):
             if key not in batch:
                 raise CatkError(f"catk: batch has no field {key!r} (needs stack_windows output)")
+        if self.cfg.freeze and self.frozen is None:
+            self.frozen = freeze_for_catk(getattr(model, "module", model), self.cfg)
         device = next(model.parameters()).device
         fxy = _tensor(batch["future_xy"], device).float()  # (B, A, T, 2)
         A = fxy.shape[1]
