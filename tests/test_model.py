@@ -322,7 +322,7 @@ def test_tiny_model_overfits_synthetic_tokens():
         opt.zero_grad()
         loss.backward()
         opt.step()
-        losses.append(float(loss))
+        losses.append(float(loss.detach()))
     assert losses[0] > 2.0
     assert losses[-1] < 0.2 * losses[0], losses[::10]
     model.eval()
