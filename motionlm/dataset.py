@@ -71,6 +71,7 @@ INFO_KEYS: tuple[str, ...] = (
     "index",
     "extra",
 )
+META_KEY = "motionlm"  # the single safetensors metadata key (a JSON object)
 COUNT_KEYS = ("scenes", "agents", "steps", "agent_steps")
 SHARD_KEYS = ("file", "scenes", "sha256", "bytes")
 
@@ -166,8 +167,12 @@ def _sha256(path: Path) -> str:
     return h.hexdigest()
 
 
-def _atomic_save(tensors: dict[str, np.ndarray], metadata: dict[str, str], path: Path) -> None:
+def _atomic_save(tensors: dict[str, np.ndarray], metadata: dict[str, Any], path: Path) -> None:
+    """Save with all metadata in ONE key: safetensors orders several metadata keys by a hash
+    map, which differs between processes and would make identical data differ in bytes."""
     from safetensors.numpy import save_file
+
+    metadata = {META_KEY: json.dumps(metadata, sort_keys=True)}
 
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
@@ -217,10 +222,10 @@ def _shard_tensors(scenes: list[Scene]) -> tuple[dict[str, np.ndarray], dict[str
     out["dt"] = np.array([s.dt for s in scenes], np.float64)
     meta = {
         "format": FORMAT_NAME,
-        "format_version": str(FORMAT_VERSION),
-        "schema_version": str(SCHEMA_VERSION),
-        "scene_ids": json.dumps([s.scene_id for s in scenes]),
-        "envs": json.dumps([s.env for s in scenes]),
+        "format_version": FORMAT_VERSION,
+        "schema_version": SCHEMA_VERSION,
+        "scene_ids": [s.scene_id for s in scenes],
+        "envs": [s.env for s in scenes],
     }
     return out, meta
 
@@ -336,7 +341,7 @@ def write_dataset(
     index_rel = "meta/index.safetensors"
     _atomic_save(
         index_tensors,
-        {"scene_ids": json.dumps(ids), "envs": json.dumps(envs_list)},
+        {"scene_ids": ids, "envs": envs_list},
         root / index_rel,
     )
     info = {
@@ -452,12 +457,12 @@ class Dataset:
         rel = self.info["index"]["file"]
         path = self.root / rel
         h = _open(path, self.info["index"]["sha256"] if self.verify else None)
-        meta = h.metadata() or {}
         try:
+            meta = json.loads((h.metadata() or {})[META_KEY])
             arrays = {k: h.get_tensor(k) for k in _INDEX_FIELDS}
-            ids = np.asarray(json.loads(meta["scene_ids"]), dtype=object)
-            envs = np.asarray(json.loads(meta["envs"]), dtype=object)
-        except (KeyError, json.JSONDecodeError, Exception) as e:
+            ids = np.asarray(meta["scene_ids"], dtype=object)
+            envs = np.asarray(meta["envs"], dtype=object)
+        except Exception as e:
             raise DatasetError(f"index file {path} is incomplete: {e}") from None
         S = int(self.info["counts"]["scenes"])
         if len(ids) != S or any(v.shape != (S,) for v in arrays.values()):

@@ -1,0 +1,215 @@
+"""Collect expert-driven highway-env scenes into a dataset (every actor, every 0.1 s frame).
+
+    motionlm collect --env highway --scenes 200 --out data/highway --workers 2 --seed 0
+    motionlm collect --env merge --scenes 20 --out data/merge --duration 15 \\
+        --env-config vehicles_count=10 --mix expert=0.5,reckless=0.5 --shard-size 32
+
+    from motionlm.train.collect import CollectConfig, collect
+    path = collect(CollectConfig(out="data/h", env="highway", scenes=4, duration=3.0))
+
+Scene i is `env.reset(seed=seed + i)` with the NPC population drawn from the mix, the ego
+driven by the IDM+MOBIL expert until the duration or its crash. Workers are separate
+processes ('spawn' context, one env type each) that simulate scenes by index; the parent
+writes them in index order, so the output is byte-identical for any worker count (the
+worker count is not stored; info.json holds no timing fields).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import multiprocessing as mp
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from motionlm.config import from_dict, to_dict
+from motionlm.dataset import write_dataset
+from motionlm.scene import Scene
+from motionlm.sim.drivers import DriverMix, parse_mix
+from motionlm.sim.env import EGO_TARGET_SPEED, canonical_env_name, make_env
+from motionlm.sim.expert import Expert
+from motionlm.sim.recorder import SceneRecorder
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class CollectConfig:
+    """What to simulate. Everything but `out` and `workers` is saved into info.json."""
+
+    out: str = "data/highway"  # dataset directory to create
+    env: str = "highway-v0"  # highway-v0 | merge-v0 | roundabout-v0 (short names work)
+    scenes: int = 100  # number of scenes; scene i uses reset seed `seed + i`
+    seed: int = 0  # first reset seed (evaluation uses 100000+, DAgger 200000+)
+    workers: int = 1  # simulation processes; does not change the output bytes
+    duration: float | None = None  # seconds per scene (None: the env's default duration)
+    env_config: dict[str, Any] = field(default_factory=dict)  # extra highway-env config keys
+    mix: dict[str, float] = field(default_factory=lambda: DriverMix().to_dict())  # NPC labels
+    shard_size: int = 64  # scenes per shard file
+    ego_target_speed: float = EGO_TARGET_SPEED  # m/s desired speed of the expert ego
+
+    def __post_init__(self) -> None:
+        canonical_env_name(self.env)  # raises on unknown names
+        parse_mix(self.mix)  # raises on unknown labels
+        if self.scenes < 1:
+            raise ValueError(f"CollectConfig: scenes must be >= 1, got {self.scenes}")
+        if self.workers < 1:
+            raise ValueError(f"CollectConfig: workers must be >= 1, got {self.workers}")
+        if self.duration is not None and self.duration <= 0:
+            raise ValueError(f"CollectConfig: duration must be > 0, got {self.duration}")
+
+    def env_overrides(self) -> dict[str, Any]:
+        ov = dict(self.env_config)
+        if self.duration is not None:
+            ov["duration"] = float(self.duration)
+        return ov
+
+    def saved(self) -> dict[str, Any]:
+        """The config as stored in info.json (no output path, no worker count)."""
+        d = to_dict(self)
+        d.pop("out")
+        d.pop("workers")
+        d["env"] = canonical_env_name(self.env)
+        return d
+
+
+# ------------------------------------------------------------------ one scene (any process)
+
+_WORKER_ENV: dict[str, Any] = {}  # per process: the env built from one config
+
+
+def _env_for(cfg: CollectConfig) -> Any:
+    key = json.dumps(cfg.saved(), sort_keys=True)
+    env = _WORKER_ENV.get(key)
+    if env is None:
+        _WORKER_ENV.clear()
+        env = make_env(
+            cfg.env,
+            cfg.env_overrides(),
+            mix=parse_mix(cfg.mix),
+            ego_target_speed=cfg.ego_target_speed,
+        )
+        _WORKER_ENV[key] = env
+    return env
+
+
+def collect_scene(cfg: CollectConfig, i: int) -> Scene:
+    """Simulate scene i of `cfg` (reset seed cfg.seed + i) with the expert driving the ego."""
+    env = _env_for(cfg)
+    seed = int(cfg.seed) + int(i)
+    env.reset(seed=seed)
+    expert = Expert(env, target_speed=cfg.ego_target_speed)
+    rec = SceneRecorder(env, ego_label="expert")
+    done = False
+    while not done:
+        _, _, terminated, truncated, _ = expert.step_env(env)
+        rec.record()
+        done = bool(terminated or truncated)
+    name = canonical_env_name(cfg.env)
+    return rec.scene(f"{name.removesuffix('-v0')}-{seed:08d}", seed=seed, env_name=name)
+
+
+def _work(args: tuple[dict[str, Any], int]) -> Scene:
+    cfg_d, i = args
+    return collect_scene(from_dict(CollectConfig, cfg_d), i)
+
+
+def _scenes(cfg: CollectConfig, progress: bool) -> Iterator[Scene]:
+    n = int(cfg.scenes)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=n, unit="scene", desc=f"collect {canonical_env_name(cfg.env)}")
+    try:
+        if cfg.workers == 1:
+            for i in range(n):
+                yield collect_scene(cfg, i)
+                if bar is not None:
+                    bar.update(1)
+            return
+        ctx = mp.get_context("spawn")
+        cfg_d = to_dict(cfg)
+        with ctx.Pool(processes=min(cfg.workers, n)) as pool:
+            # imap keeps the input order: scenes come back by index whatever finishes first.
+            for sc in pool.imap(_work, ((cfg_d, i) for i in range(n)), chunksize=1):
+                yield sc
+                if bar is not None:
+                    bar.update(1)
+    finally:
+        if bar is not None:
+            bar.close()
+
+
+def collect(cfg: CollectConfig, progress: bool = False, overwrite: bool = False) -> Path:
+    """Simulate `cfg.scenes` scenes and write the dataset to `cfg.out`; returns the path."""
+    log.info(
+        "collecting %d %s scenes into %s (%d workers)", cfg.scenes, cfg.env, cfg.out, cfg.workers
+    )
+    return write_dataset(
+        cfg.out,
+        _scenes(cfg, progress),
+        info_extra={"collect": cfg.saved()},
+        shard_size=cfg.shard_size,
+        overwrite=overwrite,
+    )
+
+
+# ------------------------------------------------------------------ CLI
+
+
+def _parse_kv(items: list[str]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for item in items:
+        if "=" not in item:
+            raise ValueError(f"--env-config item {item!r} must look like KEY=VALUE")
+        k, v = item.split("=", 1)
+        try:
+            out[k] = json.loads(v)
+        except json.JSONDecodeError:
+            out[k] = v
+    return out
+
+
+def add_cli(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--env", default="highway-v0", help="highway | merge | roundabout")
+    parser.add_argument("--scenes", type=int, default=100, help="number of scenes")
+    parser.add_argument("--out", required=True, help="dataset directory to create")
+    parser.add_argument("--workers", type=int, default=1, help="simulation processes")
+    parser.add_argument("--seed", type=int, default=0, help="scene i uses reset seed SEED+i")
+    parser.add_argument("--duration", type=float, default=None, help="seconds per scene")
+    parser.add_argument(
+        "--env-config", nargs="*", default=[], metavar="KEY=VALUE", help="highway-env config keys"
+    )
+    parser.add_argument("--mix", default=None, help="NPC driver mix, e.g. expert=0.5,noisy=0.5")
+    parser.add_argument("--shard-size", type=int, default=64, help="scenes per shard")
+    parser.add_argument("--overwrite", action="store_true", help="replace an existing dataset")
+
+
+def run_cli(args: argparse.Namespace) -> int:
+    cfg = CollectConfig(
+        out=args.out,
+        env=args.env,
+        scenes=args.scenes,
+        seed=args.seed,
+        workers=args.workers,
+        duration=args.duration,
+        env_config=_parse_kv(args.env_config),
+        mix=parse_mix(args.mix).to_dict(),
+        shard_size=args.shard_size,
+    )
+    # Validate env config keys in the parent, before spawning workers.
+    make_env(cfg.env, cfg.env_overrides())
+    path = collect(cfg, progress=True, overwrite=args.overwrite)
+    from motionlm.dataset import Dataset, summary
+
+    s = summary(Dataset(path))
+    print(
+        f"wrote {s['scenes']} scenes ({s['agents']} agents, {s['ego_hours']:.2f} h ego driving, "
+        f"{s['crashes']['agents']} crashed agents, {s['crashes']['ego']} ego crashes, "
+        f"{s['size_bytes'] / 1e6:.1f} MB) to {path}"
+    )
+    return 0
