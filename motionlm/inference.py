@@ -1,10 +1,10 @@
 """Run an exported motionlm model with numpy + onnxruntime only (no torch, no highway-env).
 
-An export directory (written by `motionlm export`, see `motionlm.export`) holds three graphs —
-the scene encoder, ONE decoder step with an explicit KV cache, and the tokenizer decode — plus
-`export.json`, which states every graph's inputs and outputs (names, dtypes, symbolic shapes),
-the model / tokenizer / feature configs and the sha256 of every file. This module loads it,
-checks it, and runs the autoregressive sampling loop in numpy::
+An export directory (written by `motionlm export`, see `motionlm.export`) holds two graphs —
+the scene encoder and ONE decoder step with an explicit KV cache — the tokenizer's vocabulary
+tensors as .npy files, and `export.json`, which states every graph's inputs and outputs (names,
+dtypes, symbolic shapes), the model / tokenizer / feature configs and the sha256 of every file.
+This module loads it, checks it, and runs the autoregressive sampling loop in numpy::
 
     import numpy as np
     from motionlm.features import make_window, stack_windows
@@ -22,10 +22,14 @@ checks it, and runs the autoregressive sampling loop in numpy::
 Closed loop: `plan_fn_for(model, ...)` gives the `plan_fn(batch) -> (xy (R, A, T, 2), tokens
 (R, A, T))` that `motionlm.eval.policy` calls at every replan.
 
-The tokenizer decode is an exported graph too (not re-implemented here): whatever tokenizer kind
-the checkpoint uses (Verlet deltas or k-disks), the runtime decodes with the same arithmetic as
-the training code, checked for parity at export time, and this file never has to follow changes
-to the tokenizer maths.
+Tokenizer decode (tokens -> waypoints) is implemented here in numpy (`VerletDecoder`,
+`KDisksDecoder`) rather than exported as a third graph. The tokenizer's torch `decode` validates
+its inputs with data-dependent checks (finite values, token range) that torch.export cannot
+trace, and its arithmetic is tiny (an index walk on a grid, or a rotation walk over a (V, 3)
+table, T steps over the whole batch at once), so numpy is both simpler and faster than an ONNX
+call. It mirrors the torch arithmetic in float32 and reads the exported vocabulary tensors;
+`motionlm export` refuses to write an export whose numpy decode differs from `tokenizer.decode`
+(tests/test_export.py checks both kinds).
 
 Sampling (temperature, top-k, nucleus top-p) runs in numpy with an explicit
 `np.random.Generator`: the same seed gives the same tokens; the random stream differs from
@@ -60,7 +64,7 @@ log = logging.getLogger(__name__)
 EXPORT_FORMAT = "motionlm-export"
 FORMAT_VERSION = 1
 SPEC_FILE = "export.json"
-GRAPH_NAMES: tuple[str, ...] = ("encoder", "decoder_step", "tokenizer_decode")
+GRAPH_NAMES: tuple[str, ...] = ("encoder", "decoder_step")
 # Decoder-step inputs the runtime makes itself; every other decoder input is an encoder output.
 STEP_INPUTS: tuple[str, ...] = ("step_tokens", "step", "k_cache", "v_cache")
 DTYPES: dict[str, np.dtype] = {
@@ -375,6 +379,163 @@ def as_generator(seed: int | np.random.Generator | None) -> np.random.Generator:
 
 
 # --------------------------------------------------------------------------------------------
+# Tokenizer decode in numpy (mirrors motionlm.tokenizer's float32 arithmetic)
+
+
+def _wrap32(a: np.ndarray) -> np.ndarray:
+    """Wrap float32 angles to (-pi, pi] exactly as the torch tokenizer does."""
+    w = np.remainder(a + np.float32(np.pi), np.float32(2 * np.pi)) - np.float32(np.pi)
+    return np.where(w <= -np.float32(np.pi), w + np.float32(2 * np.pi), w)
+
+
+def _rotate(v: np.ndarray, c: np.ndarray, s: np.ndarray) -> np.ndarray:
+    return np.stack([c * v[..., 0] - s * v[..., 1], s * v[..., 0] + c * v[..., 1]], -1)
+
+
+def _rotate_back(v: np.ndarray, c: np.ndarray, s: np.ndarray) -> np.ndarray:
+    return np.stack([c * v[..., 0] + s * v[..., 1], -s * v[..., 0] + c * v[..., 1]], -1)
+
+
+@dataclass(frozen=True)
+class VerletDecoder:
+    """Verlet-wrapped delta tokens -> waypoints (see motionlm.tokenizer.verlet).
+
+    A token (cx + h) * verlet_bins + (cy + h) moves each axis' delta index by (cx, cy) on the
+    grid `centres`; the position walks by the delta in the agent's t0 frame; the heading is the
+    step's direction, held for steps shorter than heading_min_step.
+
+    The initial delta index rounds (start.xy - start.prev_xy) to the grid; on an exact half-bin
+    tie (a grid without a zero bin, like the "motionlm" preset, and exactly zero lateral motion)
+    torch and numpy may round to adjacent bins because their sin / cos differ in the last bit.
+    The default grid has a zero bin, so this never happens there.
+    """
+
+    centres: np.ndarray  # (delta_bins,) float32 grid of per-axis deltas (agent t0 frame)
+    delta_min: float
+    bin_width: float
+    verlet_bins: int
+    heading_min_step: float
+
+    @staticmethod
+    def from_config(cfg: Mapping[str, Any], tensors: Mapping[str, np.ndarray]) -> VerletDecoder:
+        try:
+            lo, hi, n = float(cfg["delta_min"]), float(cfg["delta_max"]), int(cfg["delta_bins"])
+            vb, hmin = int(cfg["verlet_bins"]), float(cfg["heading_min_step"])
+        except KeyError as e:
+            raise ExportError(f"tokenizer config (verlet) has no key {e}") from None
+        if "delta_centres" not in tensors:
+            raise ExportError("tokenizer tensors (verlet) have no 'delta_centres'")
+        centres = np.asarray(tensors["delta_centres"], np.float32)
+        if centres.shape != (n,):
+            raise ExportError(
+                f"tokenizer tensor 'delta_centres' has shape {centres.shape}, config says ({n},)"
+            )
+        return VerletDecoder(centres, lo, (hi - lo) / (n - 1), vb, hmin)
+
+    @property
+    def vocab_size(self) -> int:
+        return self.verlet_bins**2
+
+    def decode(
+        self,
+        tokens: np.ndarray,
+        start_xy: np.ndarray,
+        start_heading: np.ndarray,
+        prev_xy: np.ndarray,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """tokens (..., T) -> xy (..., T, 2), heading (..., T); start state (..., 2) / (...)."""
+        xy0 = start_xy.astype(np.float32)
+        h0 = start_heading.astype(np.float32)
+        c, s = np.cos(h0), np.sin(h0)
+        n, h = len(self.centres), (self.verlet_bins - 1) // 2
+        d0 = _rotate_back(xy0 - prev_xy.astype(np.float32), c, s)  # (..., 2) agent t0 frame
+        idx = np.clip(np.round((d0.astype(np.float64) - self.delta_min) / self.bin_width), 0, n - 1)
+        idx = idx.astype(np.int64)
+        change = np.stack([tokens // self.verlet_bins - h, tokens % self.verlet_bins - h], -1)
+        yaw0 = np.arctan2(s, c)
+        local = np.zeros_like(xy0)
+        lh = np.zeros_like(h0)
+        T = tokens.shape[-1]
+        xy = np.empty((*tokens.shape, 2), np.float32)
+        heading = np.empty(tokens.shape, np.float32)
+        for k in range(T):  # T steps, each over the whole batch (the walk is clamped)
+            idx = np.clip(idx + change[..., k, :], 0, n - 1)
+            delta = self.centres[idx]  # (..., 2)
+            local = local + delta
+            moving = np.sqrt((delta * delta).sum(-1)) >= np.float32(self.heading_min_step)
+            lh = np.where(moving, np.arctan2(delta[..., 1], delta[..., 0]), lh)
+            xy[..., k, :] = xy0 + _rotate(local, c, s)
+            heading[..., k] = _wrap32(yaw0 + lh)
+        return xy, heading
+
+
+@dataclass(frozen=True)
+class KDisksDecoder:
+    """k-disks tokens -> waypoints: each token is (dx, dy, dheading) in the current frame."""
+
+    vocab: np.ndarray  # (V, 3) float32
+
+    @staticmethod
+    def from_config(cfg: Mapping[str, Any], tensors: Mapping[str, np.ndarray]) -> KDisksDecoder:
+        if "vocab" not in tensors:
+            raise ExportError("tokenizer tensors (kdisks) have no 'vocab'")
+        vocab = np.asarray(tensors["vocab"], np.float32)
+        if vocab.ndim != 2 or vocab.shape[1] != 3:
+            raise ExportError(f"tokenizer tensor 'vocab' must be (V, 3), got {vocab.shape}")
+        return KDisksDecoder(vocab)
+
+    @property
+    def vocab_size(self) -> int:
+        return int(self.vocab.shape[0])
+
+    def decode(
+        self,
+        tokens: np.ndarray,
+        start_xy: np.ndarray,
+        start_heading: np.ndarray,
+        prev_xy: np.ndarray,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """tokens (..., T) -> xy (..., T, 2), heading (..., T); prev_xy is not needed."""
+        xy0 = start_xy.astype(np.float32)
+        h0 = start_heading.astype(np.float32)
+        c, s = np.cos(h0), np.sin(h0)
+        yaw0 = np.arctan2(s, c)
+        a = self.vocab[tokens]  # (..., T, 3)
+        local = np.zeros_like(xy0)
+        lh = np.zeros_like(h0)
+        xy = np.empty((*tokens.shape, 2), np.float32)
+        heading = np.empty(tokens.shape, np.float32)
+        for k in range(tokens.shape[-1]):
+            local = local + _rotate(a[..., k, :2], np.cos(lh), np.sin(lh))
+            lh = lh + a[..., k, 2]
+            xy[..., k, :] = xy0 + _rotate(local, c, s)
+            heading[..., k] = _wrap32(yaw0 + lh)
+        return xy, heading
+
+
+TOKEN_DECODERS: dict[str, Any] = {"verlet": VerletDecoder, "kdisks": KDisksDecoder}
+
+
+def make_token_decoder(
+    cfg: Mapping[str, Any], tensors: Mapping[str, np.ndarray]
+) -> VerletDecoder | KDisksDecoder:
+    """The numpy decoder for a tokenizer `to_dict()` config and its tensors (numpy arrays)."""
+    kind = cfg.get("kind")
+    if kind not in TOKEN_DECODERS:
+        raise ExportError(
+            f"tokenizer config key 'kind': {kind!r} has no numpy decoder (known: "
+            f"{sorted(TOKEN_DECODERS)})"
+        )
+    dec = TOKEN_DECODERS[kind].from_config(cfg, tensors)
+    if "vocab_size" in cfg and int(cfg["vocab_size"]) != dec.vocab_size:
+        raise ExportError(
+            f"tokenizer config says vocab_size={cfg['vocab_size']}, its tensors give "
+            f"{dec.vocab_size}"
+        )
+    return dec
+
+
+# --------------------------------------------------------------------------------------------
 # Backends: a graph is a callable from input arrays to output arrays
 
 GraphFn = Callable[[dict[str, np.ndarray]], dict[str, np.ndarray]]
@@ -442,10 +603,22 @@ class ExportedModel:
     (torch.export programs, same loop).
     """
 
-    def __init__(self, spec: ExportSpec, graphs: Mapping[str, GraphFn], path: Path | None = None):
+    def __init__(
+        self,
+        spec: ExportSpec,
+        graphs: Mapping[str, GraphFn],
+        token_decoder: VerletDecoder | KDisksDecoder,
+        path: Path | None = None,
+    ):
         self.spec = spec
         self.path = path
         self._graphs = dict(graphs)
+        self.token_decoder = token_decoder
+        if token_decoder.vocab_size != spec.decoding.vocab_size:
+            raise ExportError(
+                f"tokenizer has {token_decoder.vocab_size} tokens but the decoder's "
+                f"vocab_size is {spec.decoding.vocab_size}"
+            )
         enc, dec = spec.graphs["encoder"], spec.graphs["decoder_step"]
         enc_out = {t.name for t in enc.outputs}
         self._scene_inputs = [t.name for t in dec.inputs if t.name not in STEP_INPUTS]
@@ -514,18 +687,25 @@ class ExportedModel:
         prev_xy: np.ndarray,
     ) -> tuple[np.ndarray, np.ndarray]:
         """Tokens (..., T) + start state (..., 2) / (...) -> xy (..., T, 2), heading (..., T)."""
+        tokens = np.asarray(tokens)
+        if tokens.dtype.kind not in "iu":
+            raise InputSpecError(f"decode_tokens: tokens must be integers, got {tokens.dtype}")
+        V = self.token_decoder.vocab_size
+        if tokens.size and (tokens.min() < 0 or tokens.max() >= V):
+            raise InputSpecError(
+                f"decode_tokens: token ids must be in 0..{V - 1}, got {tokens.min()}..{tokens.max()}"
+            )
         lead = tokens.shape[:-1]
-        out = self.run_graph(
-            "tokenizer_decode",
-            {
-                "tokens": tokens.reshape(-1, tokens.shape[-1]),
-                "start_xy": start_xy.reshape(-1, 2),
-                "start_heading": start_heading.reshape(-1),
-                "prev_xy": prev_xy.reshape(-1, 2),
-            },
-        )
-        T = tokens.shape[-1]
-        return out["xy"].reshape(*lead, T, 2), out["heading"].reshape(*lead, T)
+        for name, arr, tail in (
+            ("start_xy", start_xy, (2,)),
+            ("start_heading", start_heading, ()),
+            ("prev_xy", prev_xy, (2,)),
+        ):
+            if np.shape(arr) != (*lead, *tail):
+                raise InputSpecError(
+                    f"decode_tokens: {name} has shape {np.shape(arr)}, expected {(*lead, *tail)}"
+                )
+        return self.token_decoder.decode(tokens.astype(np.int64), start_xy, start_heading, prev_xy)
 
     # ---- sampling
 
@@ -641,14 +821,18 @@ def load_exported(export_dir: str | Path, threads: int = 2, verify: bool = True)
         )
     graphs = {n: onnx_graph_fn(d / g.file, g, threads) for n, g in spec.graphs.items()}
     log.info("loaded export %s (motionlm %s)", d, spec.motionlm_version)
-    return ExportedModel(spec, graphs, d)
+    return ExportedModel(spec, graphs, token_decoder_for(spec, d), d)
 
 
-def load_tokenizer_tensors(model: ExportedModel) -> dict[str, np.ndarray]:
-    """The tokenizer vocabulary tensors saved with the export (numpy arrays)."""
-    if model.path is None:
-        raise ExportError("this ExportedModel was not loaded from a directory")
-    return {n: np.load(model.path / f) for n, f in model.spec.tokenizer_tensors.items()}
+def load_tokenizer_tensors(spec: ExportSpec, export_dir: str | Path) -> dict[str, np.ndarray]:
+    """The tokenizer vocabulary tensors saved with the export (.npy files -> numpy arrays)."""
+    d = Path(export_dir)
+    return {n: np.load(d / f, allow_pickle=False) for n, f in spec.tokenizer_tensors.items()}
+
+
+def token_decoder_for(spec: ExportSpec, export_dir: str | Path) -> VerletDecoder | KDisksDecoder:
+    """The numpy tokenizer decoder of an export."""
+    return make_token_decoder(spec.tokenizer_config, load_tokenizer_tensors(spec, export_dir))
 
 
 # --------------------------------------------------------------------------------------------
@@ -688,13 +872,17 @@ __all__ = [
     "ExportedModel",
     "GraphSpec",
     "InputSpecError",
+    "KDisksDecoder",
     "Prediction",
     "TensorSpec",
+    "VerletDecoder",
     "check_feeds",
     "filter_logits",
     "load_exported",
     "load_tokenizer_tensors",
+    "make_token_decoder",
     "plan_fn_for",
     "read_spec",
     "sample_tokens",
+    "token_decoder_for",
 ]

@@ -17,6 +17,7 @@ from motionlm.inference import (
     InputSpecError,
     check_feeds,
     filter_logits,
+    make_token_decoder,
     parse_spec,
     read_spec,
     sample_tokens,
@@ -77,6 +78,15 @@ def test_bad_sampling_arguments_are_named(kwargs, message):
 # ------------------------------------------------------------------ a fake export (numpy graphs)
 
 L_, H_, DH, D, V, A, T = 2, 2, 3, 4, 9, 3, 5
+FAKE_TOKENIZER = {
+    "kind": "verlet",
+    "vocab_size": V,
+    "delta_min": -2.0,
+    "delta_max": 2.0,
+    "delta_bins": 21,
+    "verlet_bins": 3,
+    "heading_min_step": 0.5,
+}
 
 
 def _t(name, dtype, *shape):
@@ -100,7 +110,7 @@ def fake_spec_dict() -> dict:
             "future_tokens": T,
         },
         "feature_config": {k: getattr(fcfg, k) for k in fcfg.__dataclass_fields__},
-        "tokenizer": {"config": {}, "tensors": {}},
+        "tokenizer": {"config": FAKE_TOKENIZER, "tensors": {}},
         "files": {},
         "graphs": {
             "encoder": {
@@ -126,16 +136,6 @@ def fake_spec_dict() -> dict:
                     _t("new_k", "float32", L_, "B", H_, "S1", DH),
                     _t("new_v", "float32", L_, "B", H_, "S1", DH),
                 ],
-            },
-            "tokenizer_decode": {
-                "file": "tok",
-                "inputs": [
-                    _t("tokens", "int64", "N", T),
-                    _t("start_xy", "float32", "N", 2),
-                    _t("start_heading", "float32", "N"),
-                    _t("prev_xy", "float32", "N", 2),
-                ],
-                "outputs": [_t("xy", "float32", "N", T, 2), _t("heading", "float32", "N", T)],
             },
         },
     }
@@ -171,12 +171,9 @@ def fake_model(seen: list | None = None) -> ExportedModel:
             "new_v": np.concatenate([f["v_cache"], new], axis=3),
         }
 
-    def tok(f):
-        xy = f["start_xy"][:, None] + np.cumsum(f["tokens"], axis=1)[..., None].astype(np.float32)
-        return {"xy": xy, "heading": np.zeros(f["tokens"].shape, np.float32)}
-
     spec = parse_spec(fake_spec_dict(), "fake")
-    return ExportedModel(spec, {"encoder": enc, "decoder_step": dec, "tokenizer_decode": tok})
+    tokdec = make_token_decoder(FAKE_TOKENIZER, {"delta_centres": np.linspace(-2, 2, 21)})
+    return ExportedModel(spec, {"encoder": enc, "decoder_step": dec}, tokdec)
 
 
 def fake_batch(B: int = 2, seed: int = 0) -> dict[str, np.ndarray]:
@@ -202,9 +199,13 @@ def test_loop_grows_the_cache_by_a_per_step_and_repeats_scenes_per_rollout():
     assert (pred.tokens == pred.tokens[:, :1]).all()
     one = m.predict({k: v[1:] for k, v in batch.items()}, num_rollouts=1, greedy=True)
     assert np.array_equal(one.tokens[0, 0], pred.tokens[1, 0])
-    # Decoded from each agent's own start.
-    want = batch["start_xy"][:, None, :A, None] + np.cumsum(pred.tokens, -1)[..., None]
-    np.testing.assert_allclose(pred.xy, want, rtol=1e-6)
+    # Decoded from each agent's own start state.
+    st = {
+        k: np.broadcast_to(batch[k][:, None, :A], (2, 3, *batch[k][:, :A].shape[1:]))
+        for k in ("start_xy", "start_heading", "prev_xy")
+    }
+    xy, _ = m.token_decoder.decode(pred.tokens, st["start_xy"], st["start_heading"], st["prev_xy"])
+    np.testing.assert_array_equal(pred.xy, xy)
 
 
 def test_sampled_rollouts_differ_and_repeat_with_the_seed():
@@ -253,7 +254,7 @@ def _write_export_dir(tmp_path: Path) -> Path:
     d = tmp_path / "exp"
     d.mkdir()
     spec = fake_spec_dict()
-    for name in ("enc", "dec", "tok"):
+    for name in ("enc", "dec"):
         (d / name).write_bytes(name.encode() * 10)
         spec["files"][name] = {"sha256": sha256_file(d / name), "bytes": 30}
     (d / "export.json").write_text(json.dumps(spec))
@@ -284,7 +285,80 @@ def test_export_dir_errors(tmp_path):
     (d / "dec").unlink()
     with pytest.raises(ExportError, match=r"listed file 'dec' is missing"):
         read_spec(d)
-    del data["files"]["tok"]
+    del data["files"]["enc"]
     (d / "export.json").write_text(json.dumps(data))
-    with pytest.raises(ExportError, match=r"\['tok'\] are used but not listed"):
+    with pytest.raises(ExportError, match=r"\['enc'\] are used but not listed"):
         read_spec(d)
+
+
+# ------------------------------------------------------------------ numpy tokenizer decode parity
+
+
+def _random_start(rng: np.random.Generator, shape: tuple[int, ...]):
+    xy = rng.uniform(-50, 50, (*shape, 2)).astype(np.float32)
+    heading = rng.uniform(-np.pi, np.pi, shape).astype(np.float32)
+    speed = rng.uniform(0, 35, shape)
+    back = np.stack([np.cos(heading), np.sin(heading)], -1) * (0.5 * speed)[..., None]
+    # Some lateral motion: an exact half-bin tie (zero lateral delta on a grid without a zero
+    # bin, the "motionlm" preset) rounds by float noise in torch and numpy alike.
+    prev = (xy - back + rng.normal(0, 0.3, back.shape)).astype(np.float32)
+    return xy, heading, prev
+
+
+def _numpy_tensors(tok) -> dict[str, np.ndarray]:
+    return {k: v.numpy() for k, v in tok.tensors().items()}
+
+
+@pytest.mark.parametrize("kind", ["verlet", "verlet-motionlm", "kdisks"])
+def test_numpy_token_decode_matches_the_tokenizer(kind):
+    import torch
+
+    from motionlm.tokenizer import KDisksTokenizer, StartState, VerletConfig, VerletTokenizer
+
+    rng = np.random.default_rng(0)
+    if kind == "kdisks":
+        vocab = np.concatenate(
+            [
+                rng.uniform(0, 18, (64, 1)),
+                rng.normal(0, 0.5, (64, 1)),
+                rng.normal(0, 0.05, (64, 1)),
+            ],
+            1,
+        )
+        tok = KDisksTokenizer(torch.tensor(vocab, dtype=torch.float32))
+    elif kind == "verlet":
+        tok = VerletTokenizer(VerletConfig())
+    else:
+        tok = VerletTokenizer(VerletConfig.preset("motionlm"))
+    dec = make_token_decoder(tok.to_dict(), _numpy_tensors(tok))
+    xy0, h0, prev = _random_start(rng, (3, 5, 4))
+    tokens = rng.integers(0, tok.vocab_size, (3, 5, 4, 16))
+    if kind.startswith("verlet"):  # mostly "repeat the last delta", as real driving is
+        tokens[rng.random(tokens.shape) < 0.6] = tok.centre_token
+    want_xy, want_h = tok.decode(torch.from_numpy(tokens), StartState.from_numpy(xy0, h0, prev))
+    got_xy, got_h = dec.decode(tokens, xy0, h0, prev)
+    assert got_xy.shape == (3, 5, 4, 16, 2) and got_h.shape == (3, 5, 4, 16)
+    assert np.abs(got_xy - want_xy.numpy()).max() <= 1e-4
+    dh = np.angle(np.exp(1j * (got_h.astype(np.float64) - want_h.numpy())))
+    assert np.abs(dh).max() <= 1e-4
+
+
+def test_token_decoder_config_errors():
+    with pytest.raises(ExportError, match=r"kind.*'wavelet' has no numpy decoder"):
+        make_token_decoder({"kind": "wavelet"}, {})
+    with pytest.raises(ExportError, match="no 'delta_centres'"):
+        make_token_decoder(FAKE_TOKENIZER, {})
+    with pytest.raises(ExportError, match=r"'delta_centres' has shape \(5,\)"):
+        make_token_decoder(FAKE_TOKENIZER, {"delta_centres": np.zeros(5)})
+    with pytest.raises(ExportError, match="vocab_size=10, its tensors give 9"):
+        make_token_decoder(
+            {**FAKE_TOKENIZER, "vocab_size": 10}, {"delta_centres": np.linspace(-2, 2, 21)}
+        )
+    with pytest.raises(ExportError, match=r"'vocab' must be \(V, 3\)"):
+        make_token_decoder({"kind": "kdisks"}, {"vocab": np.zeros((4, 2))})
+    m = fake_model()
+    z = np.zeros((2, 2), np.float32)
+    with pytest.raises(InputSpecError, match=r"token ids must be in 0..8"):
+        m.decode_tokens(np.full((2, T), 9), z, z[:, 0], z)
+    with pytest.raises(InputSpecError, match=r"start_heading has shape \(2, 2\)"):
+        m.decode_tokens(np.zeros((2, T), np.int64), z, z, z)
