@@ -329,3 +329,41 @@ def test_tiny_model_overfits_synthetic_tokens():
     with torch.no_grad():
         logits, _ = model(inputs, tok, valid)
     assert float((logits.argmax(-1) == tok).float().mean()) > 0.95
+
+
+# ---- rollout.predict --------------------------------------------------------------------
+
+
+def test_predict_decodes_sampled_tokens_from_each_agents_start():
+    from motionlm.rollout import predict
+    from motionlm.tokenizer import StartState, build_tokenizer
+
+    tokenizer = build_tokenizer({"kind": "verlet"})
+    model = make_model(vocab_size=tokenizer.vocab_size)
+    batch = make_batch()
+    g = np.random.default_rng(4)
+    batch["start_xy"] = g.normal(scale=20.0, size=(2, 5, 2)).astype(np.float32)
+    batch["prev_xy"] = batch["start_xy"] - np.array([10.0, 0.0], np.float32)  # 20 m/s along x
+    batch["start_heading"] = np.zeros((2, 5), np.float32)
+    batch["start_valid"][:, 1] = False
+    pred = predict(model, tokenizer, batch, 4, torch.Generator().manual_seed(3), top_p=0.9)
+    assert pred.tokens.shape == (2, 4, A, T) and pred.xy.shape == (2, 4, A, T, 2)
+    assert pred.heading.shape == (2, 4, A, T) and pred.xy.dtype == np.float32
+    assert pred.agent_valid.tolist() == [[True, False, True]] * 2
+    again = model.sample(
+        ModelInputs.from_batch(batch), 4, torch.Generator().manual_seed(3), top_p=0.9
+    )
+    np.testing.assert_array_equal(pred.tokens, again.numpy())
+    r = lambda a: torch.as_tensor(a[:, :A])[:, None].expand(2, 4, *a[:, :A].shape[1:])  # noqa: E731
+    start = StartState(
+        xy=r(batch["start_xy"]), heading=r(batch["start_heading"]), prev_xy=r(batch["prev_xy"])
+    )
+    xy, _ = tokenizer.decode(torch.as_tensor(pred.tokens), start)
+    np.testing.assert_allclose(pred.xy, xy.numpy(), atol=1e-5)
+    # The first waypoint is one token step (at most ~10 m plus one token's change) from the start.
+    step = np.linalg.norm(pred.xy[:, :, :, 0] - batch["start_xy"][:, None, :A], axis=-1)
+    assert float(step.max()) < 25.0
+    tokens, xy2, _ = pred
+    assert tokens is pred.tokens and xy2 is pred.xy
+    with pytest.raises(ModelInputError, match="vocab_size"):
+        predict(make_model(), tokenizer, batch, 2, torch.Generator())
