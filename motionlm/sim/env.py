@@ -14,6 +14,8 @@ Conventions (see docs/CONTRACTS.md):
 - The ego gets a `target_speed` (IDM followers read it as v0; MOBIL needs it).
 - Episodes are truncated by counting steps, not by the float `env.time`.
 - merge-v0 / roundabout-v0 reward code breaks on a 2-D action: `_rewards` is overridden.
+- The observation defaults to a cheap ego state vector (`EgoStateObservation`); motionlm reads
+  `env.unwrapped.road.vehicles`, never observations.
 - An optional driver population (`motionlm.sim.drivers.DriverMix`) replaces the NPCs on
   every reset, drawn from `env.np_random`, so `reset(seed=s)` stays bit-identical.
 
@@ -27,6 +29,9 @@ import logging
 from typing import Any
 
 import numpy as np
+from gymnasium import spaces
+from highway_env.envs.common.action import action_factory
+from highway_env.envs.common.observation import ObservationType
 from highway_env.envs.highway_env import HighwayEnv
 from highway_env.envs.merge_env import MergeEnv
 from highway_env.envs.roundabout_env import RoundaboutEnv
@@ -62,6 +67,30 @@ UNSUPPORTED: dict[str, str] = {
 UNSUPPORTED["intersection-v0"] = UNSUPPORTED["intersection"]
 
 
+EGO_STATE_OBS = "EgoState"  # our cheap default observation (see EgoStateObservation)
+
+
+class EgoStateObservation(ObservationType):
+    """(6,) float32 [x, y, vx, vy, heading, speed] of the ego, world frame.
+
+    The default observation: highway-env's Kinematics observation costs about 3 ms a step
+    (pandas) and nothing in motionlm reads observations (state comes from `road.vehicles`).
+    Pass {"observation": {"type": "Kinematics"}} in the overrides to get upstream's.
+    """
+
+    def space(self) -> spaces.Space:
+        return spaces.Box(-np.inf, np.inf, shape=(6,), dtype=np.float32)
+
+    def observe(self) -> np.ndarray:
+        v = self.observer_vehicle
+        if v is None:
+            return np.zeros(6, np.float32)
+        vel = v.velocity
+        return np.array(
+            [v.position[0], v.position[1], vel[0], vel[1], v.heading, v.speed], np.float32
+        )
+
+
 class EnvConfigError(ValueError):
     """An env name or env config key is unknown. The message names it."""
 
@@ -75,7 +104,7 @@ def _base_config() -> dict[str, Any]:
             "acceleration_range": list(ACCEL_RANGE),
             "steering_range": list(STEER_RANGE),
         },
-        "observation": {"type": "Kinematics"},
+        "observation": {"type": EGO_STATE_OBS},
         "offscreen_rendering": True,
         "real_time_rendering": False,
         "show_trajectories": False,
@@ -89,6 +118,15 @@ class _MotionlmMixin:
     motionlm_mix: DriverMix | None = None
     motionlm_ego_target_speed: float = EGO_TARGET_SPEED
     motionlm_destination: str | None = None  # route goal for the ego's expert (roundabout)
+
+    def define_spaces(self) -> None:
+        if self.config["observation"].get("type") != EGO_STATE_OBS:  # type: ignore[attr-defined]
+            super().define_spaces()  # type: ignore[misc]
+            return
+        self.observation_type = EgoStateObservation(self)
+        self.action_type = action_factory(self, self.config["action"])  # type: ignore[attr-defined]
+        self.observation_space = self.observation_type.space()
+        self.action_space = self.action_type.space()
 
     def _reset(self) -> None:  # type: ignore[override]
         super()._reset()  # type: ignore[misc]
