@@ -58,7 +58,7 @@ def test_make_env_errors_name_the_problem() -> None:
         make_env("parking")
     with pytest.raises(EnvConfigError, match="RegulatedRoad"):
         make_env("intersection-v0")
-    with pytest.raises(EnvConfigError, match="'vehicle_count'.*did you mean 'vehicles_count'"):
+    with pytest.raises(EnvConfigError, match=r"'vehicle_count'.*did you mean 'vehicles_count'"):
         make_env("highway", {"vehicle_count": 3})
     with pytest.raises(EnvConfigError, match="policy_frequency"):
         make_env("highway", {"policy_frequency": 5})
