@@ -412,19 +412,22 @@ def load_info(root: str | os.PathLike) -> dict[str, Any]:
     return info
 
 
-_HANDLES: dict[tuple[int, str], Any] = {}  # (pid, path) -> safe_open handle, per process
-_VERIFIED: dict[tuple[int, str], bool] = {}
+_HANDLES: dict[tuple[Any, ...], Any] = {}  # (pid, path, mtime, size) -> safe_open handle
+_VERIFIED: dict[tuple[Any, ...], bool] = {}
 
 
 def _open(path: Path, sha256: str | None) -> Any:
     from safetensors import safe_open
 
-    key = (os.getpid(), str(path))
+    try:
+        st = path.stat()
+    except FileNotFoundError:
+        raise DatasetError(f"shard file {path} is missing") from None
+    # keyed by file identity too, so a dataset rewritten in place is not served stale
+    key = (os.getpid(), str(path), st.st_mtime_ns, st.st_size)
     h = _HANDLES.get(key)
     if h is not None:
         return h
-    if not path.is_file():
-        raise DatasetError(f"shard file {path} is missing")
     if sha256 is not None and not _VERIFIED.get(key):
         got = _sha256(path)
         if got != sha256:
