@@ -369,7 +369,8 @@ class MotionTokenizer:
             raise TokenizerMismatchError(
                 f"tokenizer kind differs: {other_cfg.get('kind')!r} vs {mine['kind']!r}"
             )
-        for key in sorted(set(mine) | set(other_cfg)):
+        first = ["vocab_size", "token_dt", "vocab_sha256"]
+        for key in first + sorted((set(mine) | set(other_cfg)) - set(first)):
             a, b = other_cfg.get(key), mine.get(key)
             if isinstance(a, list | tuple) and isinstance(b, list | tuple):
                 same = list(a) == list(b)
