@@ -13,7 +13,6 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from motionlm.features import FeatureConfig, make_window
-from motionlm.scene import AgentTracks, RoadMap, Scene
 from motionlm.tokenizer import (
     StartState,
     TokenizerError,
@@ -26,7 +25,7 @@ from motionlm.tokenizer import (
 )
 from motionlm.tokenizer.base import rotate_back
 from motionlm.tokenizer.stats import local_actions, reconstruction_stats, windows_to_batch
-from motionlm.tokenizer.synthetic import synthetic_futures
+from motionlm.tokenizer.synthetic import synthetic_futures, synthetic_scene
 
 TOK = VerletTokenizer()
 W = TOK.cfg.bin_width  # 0.2 m
@@ -249,48 +248,9 @@ def test_factory_and_safetensors_round_trip(tmp_path):
 # ---- windows, stats, CLI on hand-built scenes -------------------------------------------------
 
 
-def curvy_scene(A: int = 3, T: int = 120, seed: int = 0) -> Scene:
-    """Agents at 15-30 m/s with gentle lane-change weaving, 10 Hz."""
-    rng = np.random.default_rng(seed)
-    t = np.arange(T) * 0.1
-    speed = rng.uniform(15, 30, A)[:, None] + 0.5 * t[None]
-    x = np.cumsum(speed * 0.1, axis=1) + 12.0 * np.arange(A)[:, None]
-    y = 4.0 * (np.arange(A)[:, None] % 2) + 1.5 * np.sin(0.4 * t[None] + rng.uniform(0, 6, (A, 1)))
-    xy = np.stack([x, y], -1).astype(np.float32)
-    d = np.gradient(xy, axis=1)
-    heading = np.arctan2(d[..., 1], d[..., 0]).astype(np.float32)
-    pts = np.stack([np.linspace(0, 600, 20), np.zeros(20)], -1)[None].astype(np.float32)
-    return Scene(
-        scene_id=f"curvy-{seed}",
-        env="hand",
-        seed=seed,
-        dt=0.1,
-        ego=0,
-        tracks=AgentTracks(
-            xy=xy,
-            heading=heading,
-            speed=np.linalg.norm(d, axis=-1).astype(np.float32) / 0.1,
-            valid=np.ones((A, T), bool),
-            crashed=np.zeros((A, T), bool),
-            on_road=np.ones((A, T), bool),
-            length=np.full(A, 5.0, np.float32),
-            width=np.full(A, 2.0, np.float32),
-            agent_type=np.zeros(A, np.int8),
-            driver=np.zeros(A, np.int8),
-            track_id=np.arange(A, dtype=np.int32),
-        ),
-        road=RoadMap(
-            points=pts,
-            valid=np.ones((1, 20), bool),
-            kind=np.zeros(1, np.int8),
-            speed_limit=np.full(1, 30.0, np.float32),
-        ),
-    )
-
-
 def test_stats_on_windows():
     cfg = FeatureConfig(num_modeled=2, num_context=3, num_polylines=2)
-    scene = curvy_scene()
+    scene = synthetic_scene()
     windows = [make_window(scene, t0, c, cfg) for t0 in (10, 30, 60) for c in range(3)]
     b = windows_to_batch(windows)
     assert b.future_xy.shape == (9, 2, 16, 2) and b.start.xy.shape == (9, 2, 2)
@@ -315,7 +275,7 @@ def test_cli_stats_on_a_written_dataset(tmp_path, capsys):
     from motionlm.tokenizer.cli import add_cli, run_cli
 
     data = tmp_path / "data"
-    write_dataset(data, [curvy_scene(seed=s) for s in range(2)], shard_size=2)
+    write_dataset(data, [synthetic_scene(seed=s) for s in range(2)], shard_size=2)
     parser = argparse.ArgumentParser()
     add_cli(parser)
     out = tmp_path / "stats.json"

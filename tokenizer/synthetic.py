@@ -1,6 +1,7 @@
 """Synthetic highway-like futures for tests, benchmarks and a data-free `stats` sanity check.
 
     batch = synthetic_futures(4096, seed=0)    # FutureBatch: (N, T, 2) futures + start states
+    scene = synthetic_scene(A=3, T=120)       # a weaving 3-agent Scene at 10 Hz
 
 Kinematically plausible agents simulated at 10 Hz with a unicycle model: initial speed uniform
 in [0, max_speed], acceleration drawn per token step within +-max_acc (speed clamped to
@@ -12,8 +13,10 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 
+from motionlm.scene import AgentTracks, RoadMap, Scene
 from motionlm.tokenizer.base import StartState
 from motionlm.tokenizer.stats import FutureBatch
 
@@ -56,4 +59,43 @@ def synthetic_futures(
         future_heading=hs[:, 2:].float(),
         future_valid=torch.ones(n, T, dtype=torch.bool),
         start=start,
+    )
+
+
+def synthetic_scene(A: int = 3, T: int = 120, seed: int = 0) -> Scene:
+    """Agents at 15-30 m/s with gentle lane-change weaving, 10 Hz."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(T) * 0.1
+    speed = rng.uniform(15, 30, A)[:, None] + 0.5 * t[None]
+    x = np.cumsum(speed * 0.1, axis=1) + 12.0 * np.arange(A)[:, None]
+    y = 4.0 * (np.arange(A)[:, None] % 2) + 1.5 * np.sin(0.4 * t[None] + rng.uniform(0, 6, (A, 1)))
+    xy = np.stack([x, y], -1).astype(np.float32)
+    d = np.gradient(xy, axis=1)
+    heading = np.arctan2(d[..., 1], d[..., 0]).astype(np.float32)
+    pts = np.stack([np.linspace(0, 600, 20), np.zeros(20)], -1)[None].astype(np.float32)
+    return Scene(
+        scene_id=f"synthetic-{seed}",
+        env="synthetic",
+        seed=seed,
+        dt=0.1,
+        ego=0,
+        tracks=AgentTracks(
+            xy=xy,
+            heading=heading,
+            speed=np.linalg.norm(d, axis=-1).astype(np.float32) / 0.1,
+            valid=np.ones((A, T), bool),
+            crashed=np.zeros((A, T), bool),
+            on_road=np.ones((A, T), bool),
+            length=np.full(A, 5.0, np.float32),
+            width=np.full(A, 2.0, np.float32),
+            agent_type=np.zeros(A, np.int8),
+            driver=np.zeros(A, np.int8),
+            track_id=np.arange(A, dtype=np.int32),
+        ),
+        road=RoadMap(
+            points=pts,
+            valid=np.ones((1, 20), bool),
+            kind=np.zeros(1, np.int8),
+            speed_limit=np.full(1, 30.0, np.float32),
+        ),
     )
