@@ -23,9 +23,8 @@ Replay against any model (`load_policy` spec: a checkpoint, an export dir, "expe
     motionlm eval --scenarios runs/dagger/scenarios --model runs/dagger/rounds/002/train --out /tmp/s
     results = evaluate_scenarios("expert", "runs/dagger/scenarios", out_dir=None)
 
-During the prefix the policy is shown every frame (`policy.observe(env)` when it has one, else
-`policy.act(env)` with the result discarded) so a model with a history recorder has its full
-history when it takes over.
+During the prefix a SceneRecorder shared with the policy (`policy.reset(env, seed,
+recorder=rec)`) logs every frame, so a model has its full history when it takes over.
 """
 
 from __future__ import annotations
@@ -66,6 +65,9 @@ class Scenario:
     horizon_s: float = 5.0
     expected: str = "no_crash"
     env_overrides: dict[str, Any] = field(default_factory=dict)
+    mix: dict[str, float] | None = (
+        None  # NPC driver mix (motionlm.sim.parse_mix); None: env default
+    )
     source: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -90,6 +92,7 @@ class Scenario:
             "name": self.name,
             "env": self.env,
             "env_overrides": self.env_overrides,
+            "mix": self.mix,
             "seed": int(self.seed),
             "start_step": int(self.start_step),
             # float() repr round-trips exactly through JSON, so the replay is bit-identical.
@@ -119,6 +122,8 @@ def make_scenario(
     dt: float,
     horizon_s: float,
     ego: dict[str, float] | None = None,
+    mix: dict[str, float] | None = None,
+    ego_at_start: dict[str, float] | None = None,
 ) -> Scenario:
     """A scenario whose model takes over ``lead_s`` before the event (clamped at step 0)."""
     start = max(0, int(event_step) - round(lead_s / dt))
@@ -130,12 +135,14 @@ def make_scenario(
         actions=np.asarray(actions, np.float64)[:start],
         horizon_s=float(horizon_s),
         env_overrides=dict(env_overrides),
+        mix=None if mix is None else dict(mix),
         source={
             "round": int(round_index),
             "reason": reason,
             "event_step": int(event_step),
             "time_s": round(event_step * dt, 3),
             "ego": ego or {},
+            "ego_at_start": ego_at_start or {},
         },
     )
 
@@ -173,6 +180,7 @@ def load_scenario(path: str | Path) -> Scenario:
             horizon_s=float(d.get("horizon_s", 5.0)),
             expected=str(d.get("expected", "no_crash")),
             env_overrides=dict(d.get("env_overrides") or {}),
+            mix=d.get("mix"),
             source=dict(d.get("source") or {}),
         )
     except KeyError as e:
@@ -192,31 +200,16 @@ def load_scenarios(directory: str | Path) -> list[Scenario]:
     return [load_scenario(f) for f in files]
 
 
-def to_env_action(env: Any, control: np.ndarray) -> np.ndarray:
-    """Physical [acc m/s^2, steer rad] -> the env's normalised [-1, 1] ContinuousAction."""
-    at = env.unwrapped.action_type
-    lo_a, hi_a = at.acceleration_range
-    lo_s, hi_s = at.steering_range
-    c = np.asarray(control, np.float64)
-    out = np.array(
-        [
-            2.0 * (c[0] - lo_a) / (hi_a - lo_a) - 1.0,
-            2.0 * (c[1] - lo_s) / (hi_s - lo_s) - 1.0,
-        ]
-    )
-    return np.clip(out, -1.0, 1.0)
-
-
 def ego_crashed(env: Any) -> bool:
     return bool(getattr(env.unwrapped.vehicle, "crashed", False))
 
 
-def observe(policy: Any, env: Any) -> None:
-    """Let a policy see the current frame without driving (history for the model)."""
-    if hasattr(policy, "observe"):
-        policy.observe(env)
-    else:
-        policy.act(env)
+def reset_policy(policy: Any, env: Any, seed: int, recorder: Any) -> None:
+    """`policy.reset` sharing the caller's SceneRecorder (one recorder per env)."""
+    try:
+        policy.reset(env, int(seed), recorder=recorder)
+    except TypeError:  # a policy without the recorder keyword
+        policy.reset(env, int(seed))
 
 
 @dataclass(frozen=True)
@@ -232,20 +225,32 @@ class ScenarioResult:
         return dict(self.__dict__)
 
 
+def scenario_env(scenario: Scenario) -> Any:
+    from motionlm.sim import make_env, parse_mix  # lazy: highway-env only when replaying
+
+    mix = parse_mix(scenario.mix) if scenario.mix else None
+    return make_env(scenario.env, scenario.env_overrides or None, mix=mix)
+
+
 def replay_scenario(
-    scenario: Scenario, policy: Any, make_env: Callable[..., Any] | None = None
+    scenario: Scenario, policy: Any, make_env: Callable[[Scenario], Any] | None = None
 ) -> ScenarioResult:
-    """Re-run the seed with the recorded prefix, hand control to ``policy``, judge the outcome."""
-    if make_env is None:
-        from motionlm.sim import make_env as make_env  # lazy: highway-env only when replaying
-    env = make_env(scenario.env, scenario.env_overrides or None)
+    """Re-run the seed with the recorded prefix, hand control to ``policy``, judge the outcome.
+
+    The policy shares a SceneRecorder that logs every frame of the prefix, so a model has its
+    full history at the hand-over; it is first called (and plans) at ``start_step``.
+    """
+    from motionlm.sim import SceneRecorder, env_action
+
+    env = (make_env or scenario_env)(scenario)
     try:
         env.reset(seed=scenario.seed)
-        policy.reset(env, scenario.seed)
+        rec = SceneRecorder(env, ego_label="learner")
+        reset_policy(policy, env, scenario.seed, rec)
         dt = 1.0 / float(env.unwrapped.config.get("policy_frequency", 10))
         for a in scenario.actions:
-            observe(policy, env)
             _, _, terminated, truncated, _ = env.step(a)
+            rec.record()
             if terminated or truncated:
                 break
         prefix_ok = True
@@ -258,7 +263,8 @@ def replay_scenario(
         steps = math.ceil(scenario.horizon_s / dt - 1e-9)
         for i in range(steps):
             control = policy.act(env)
-            _, _, terminated, truncated, _ = env.step(to_env_action(env, control))
+            _, _, terminated, truncated, _ = env.step(env_action(env, control))
+            rec.record()
             if ego_crashed(env):
                 return ScenarioResult(scenario.name, False, True, (i + 1) * dt, i + 1, prefix_ok)
             if terminated or truncated:
@@ -272,7 +278,7 @@ def evaluate_scenarios(
     policy_spec: Any,
     scenarios_dir: str | Path,
     out_dir: str | Path | None = None,
-    make_env: Callable[..., Any] | None = None,
+    make_env: Callable[[Scenario], Any] | None = None,
     policy_kwargs: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Replay every scenario of a directory against a policy; returns (and writes) a summary.

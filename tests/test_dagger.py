@@ -110,3 +110,281 @@ def test_gate_parsing_errors():
         parse_gate_kinds("tcc")
     with pytest.raises(GateError, match="ttc_threshold"):
         GateConfig(kinds=("ttc",), ttc_threshold=0.0)
+
+
+# ---------------------------------------------------------------- schedules and config
+
+
+def test_beta_schedules():
+    from motionlm.eval.dagger import beta_schedule
+
+    assert [beta_schedule("linear", 1.0, r, 4) for r in range(4)] == [1.0, 0.75, 0.5, 0.25]
+    assert [beta_schedule("exp", 0.8, r, 4, 0.5) for r in range(3)] == pytest.approx(
+        [0.8, 0.4, 0.2]
+    )
+    with pytest.raises(ValueError, match="beta schedule"):
+        beta_schedule("cosine", 1.0, 0, 3)
+
+
+def test_config_rejects_seed_overlap_and_cli_overrides():
+    import argparse
+
+    from motionlm.eval.dagger import DaggerConfig, DaggerError, add_cli, config_from_args
+
+    with pytest.raises(DaggerError, match="overlap the evaluation seeds"):
+        DaggerConfig(seed=100000)
+    p = argparse.ArgumentParser()
+    add_cli(p)
+    args = p.parse_args(
+        "--init x --data d --out o --rounds 2 --gate ttc,discrepancy --label-horizon 3 "
+        "gate.ttc_threshold=1.5 train_steps=7".split()
+    )
+    cfg = config_from_args(args)
+    assert cfg.rounds == 2 and cfg.label_horizon_s == 3.0 and cfg.train_steps == 7
+    assert cfg.gate.kinds == ("ttc", "discrepancy") and cfg.gate.ttc_threshold == 1.5
+    with pytest.raises(ValueError, match="gate_kinds|unknown config key"):
+        config_from_args(p.parse_args("--init x --data d --out o gate_kinds=1".split()))
+
+
+# ---------------------------------------------------------------- closed loop (small env)
+
+ENV_OVERRIDES = {"vehicles_count": 10, "duration": 4}
+
+
+class Fakes:
+    """Hooks with a constant-velocity learner, a no-op fine-tune and a fake evaluation."""
+
+    def __init__(self) -> None:
+        self.finetuned: list[tuple[str, list[str]]] = []
+
+    def make_learner(self, ckpt, cfg):
+        from motionlm.eval.policy import ConstantVelocityPolicy
+
+        return ConstantVelocityPolicy()
+
+    def finetune(self, rdir, init, round_dirs, cfg):
+        from motionlm.eval.dagger import LabelledWindows
+
+        # The real fine-tuning reads these sources: check they open.
+        n = [len(LabelledWindows(d, history_steps=10)) for d in round_dirs]
+        self.finetuned.append((str(init), [d.name for d in round_dirs]))
+        out = rdir / "train"
+        out.mkdir()
+        (out / "weights.txt").write_text(f"{init} + {n}\n")
+        return str(out)
+
+    def evaluate(self, ckpt, out, cfg):
+        return {"collision_rate": 0.0, "progress_m": float(len(str(ckpt))), "hard_brake_rate": 0.0}
+
+    def hooks(self):
+        from motionlm.eval.dagger import RoundHooks
+
+        return RoundHooks(self.make_learner, self.finetune, self.evaluate)
+
+
+def _cfg(**kw):
+    from motionlm.eval.dagger import DaggerConfig
+
+    base = dict(
+        rounds=2,
+        episodes=1,
+        env_overrides=ENV_OVERRIDES,
+        label_horizon_s=2.0,
+        eval_episodes=1,
+        eval_init=False,
+    )
+    base.update(kw)
+    return DaggerConfig(**base)
+
+
+def _tree(root):
+    from pathlib import Path
+
+    return {
+        str(p.relative_to(root)): p.read_bytes()
+        for p in sorted(Path(root).rglob("*"))
+        if p.is_file()
+    }
+
+
+def test_expert_label_equals_tokenised_continuation_both_ways(tmp_path):
+    """The stored label, windowed + tokenised by the training pipeline, equals tokenising the
+    expert continuation computed directly from the live visited state."""
+    import torch
+
+    from motionlm.dataset import write_dataset
+    from motionlm.eval.dagger import LabelledWindows, rollout_episode, save_labels
+    from motionlm.features import FeatureConfig, to_frame
+    from motionlm.sim import Expert, make_env
+    from motionlm.tokenizer import StartState, build_tokenizer
+    from motionlm.train.data import Source, WindowData, WindowIndex, encode_batch
+
+    cfg = _cfg(label_horizon_s=4.0)
+    feat = FeatureConfig()
+    tok = build_tokenizer({"kind": "verlet"})
+    k = feat.steps_per_token
+    direct: dict[int, torch.Tensor] = {}
+
+    class SpyExpert(Expert):
+        """Tokenises every continuation from the live state at the moment it is asked."""
+
+        def continuation(self, env, horizon_steps):
+            out = super().continuation(env, horizon_steps)
+            ego = env.unwrapped.vehicle
+            step = env.unwrapped.step_count
+            origin = np.array([*ego.position, ego.heading], np.float64)
+            prev = hist[step - k] if step >= k else None
+            fut = to_frame(out[0][k - 1 :: k], origin)  # (8, 2) token-rate, window frame
+            if prev is None:
+                back = np.array([-ego.speed * feat.token_dt, 0.0])
+            else:
+                back = to_frame(prev, origin)
+            start = StartState.from_numpy(np.zeros(2), np.zeros(()), back)
+            enc = tok.encode(
+                torch.as_tensor(fut, dtype=torch.float32)[None],
+                torch.ones(1, len(fut), dtype=torch.bool),
+                StartState(start.xy[None], start.heading[None], start.prev_xy[None]),
+            )
+            direct[step] = enc.tokens[0]
+            return out
+
+    hist: dict[int, np.ndarray] = {}
+
+    class Recorder:
+        def __init__(self, env):
+            from motionlm.sim import SceneRecorder
+
+            self.rec = SceneRecorder(env, ego_label="learner")
+            self.env = env
+            hist[0] = np.array(env.unwrapped.vehicle.position, np.float64)
+
+        def record(self):
+            self.rec.record()
+            u = self.env.unwrapped
+            hist[u.step_count] = np.array(u.vehicle.position, np.float64)
+
+        def __getattr__(self, name):
+            return getattr(self.rec, name)
+
+    from motionlm.eval.policy import ConstantVelocityPolicy
+
+    env = make_env("highway", ENV_OVERRIDES)
+    ep = rollout_episode(
+        env,
+        200000,
+        ConstantVelocityPolicy(),
+        SpyExpert(env),
+        cfg,
+        0.5,
+        0,
+        recorder_factory=Recorder,
+    )
+    assert len(ep.labels) == len(direct) > 4
+    rdir = tmp_path / "rounds" / "000"
+    write_dataset(rdir, [ep.scene])
+    save_labels(rdir / "labels.safetensors", [ep], 0, 40)
+    lw = LabelledWindows(rdir, feat.history_steps)
+    index = WindowIndex.build(
+        [Source(lw, centre="ego")], feat, window_stride=10, min_future_tokens=8
+    )
+    # Exactly one window per label, at the labelled state.
+    assert len(index) == len(lw) == len(ep.labels)
+    assert (index.t0 == feat.history_steps).all()
+    batch = WindowData(index, feat)[list(range(len(index)))]
+    encode_batch(tok, batch, feat.num_modeled)
+    steps = lw.labels["t0"][index.scene]
+    for row, step in enumerate(steps.tolist()):
+        assert batch["token_valid"][row, 0, :8].all() and not batch["token_valid"][row, 0, 8:].any()
+        assert not batch["token_valid"][row, 1:].any()  # loss on the ego slot only
+        torch.testing.assert_close(batch["tokens"][row, 0, :8], direct[step])
+
+
+def test_rounds_append_only_and_resume_equals_uninterrupted(tmp_path):
+    from motionlm.eval.dagger import run_dagger
+
+    cfg = _cfg()
+    # Uninterrupted reference run.
+    ref = tmp_path / "ref"
+    rows_ref = run_dagger(cfg, "init-ckpt", ref, hooks=Fakes().hooks())
+    # Interrupted: stop after round 0, then a half-written round 1 (killed mid-round).
+    run = tmp_path / "run"
+    fakes = Fakes()
+    run_dagger(cfg, "init-ckpt", run, hooks=fakes.hooks(), stop_after=1)
+    round0 = _tree(run / "rounds" / "000")
+    assert "DONE" in round0 and "labels.safetensors" in round0 and "meta/info.json" in round0
+    (run / "rounds" / "001" / "shards").mkdir(parents=True)
+    (run / "rounds" / "001" / "junk.tmp").write_text("partial")
+    fakes2 = Fakes()
+    rows = run_dagger(cfg, "init-ckpt", run, hooks=fakes2.hooks())
+    # It continued at round 1 from round 0's checkpoint, training on both rounds.
+    assert fakes2.finetuned == [(str(run / "rounds" / "000" / "train"), ["000", "001"])]
+    assert not (run / "rounds" / "001" / "junk.tmp").exists()
+    # Round 0 untouched byte for byte.
+    assert _tree(run / "rounds" / "000") == round0
+    # Same data as the uninterrupted run (deterministic rollouts): datasets and labels.
+    for r in ("000", "001"):
+        a, b = _tree(ref / "rounds" / r), _tree(run / "rounds" / r)
+        for name in a:
+            if name.startswith(("shards", "meta", "labels", "interventions")):
+                assert a[name] == b[name], f"round {r}: {name} differs"
+    keys = ("round", "beta", "labels", "interventions", "rollout_crashes", "collision_rate")
+    assert [[x[k] for k in keys] for x in rows] == [[x[k] for k in keys] for x in rows_ref]
+    assert rows[0]["beta"] == 1.0 and rows[1]["beta"] == 0.5
+    assert (run / "rounds.md").is_file() and (run / "rounds.png").is_file()
+    # A different config on the same run dir is refused.
+    with pytest.raises(ValueError, match="different 'episodes'"):
+        run_dagger(_cfg(episodes=3), "init-ckpt", run, hooks=Fakes().hooks())
+
+
+def test_hg_dagger_logs_interventions_labels_only_them_and_scenarios_replay(tmp_path):
+    import json
+
+    from motionlm.eval.dagger import load_labels, run_dagger
+    from motionlm.eval.policy import ConstantVelocityPolicy, ExpertPolicy
+    from motionlm.eval.scenarios import evaluate_scenarios, load_scenarios, replay_scenario
+
+    # Dense traffic and a learner that never brakes: the TTC gate must take over.
+    cfg = _cfg(
+        rounds=1,
+        episodes=2,
+        env_overrides={"vehicles_count": 15, "duration": 6, "vehicles_density": 2.0},
+        gate={"kinds": ["ttc"], "ttc_threshold": 2.0},
+    )
+    from motionlm.config import from_dict, to_dict
+    from motionlm.eval.dagger import DaggerConfig
+
+    cfg = from_dict(
+        DaggerConfig, {**to_dict(cfg), "gate": {"kinds": ["ttc"], "ttc_threshold": 2.0}}
+    )
+    run = tmp_path / "hg"
+    rows = run_dagger(cfg, "init-ckpt", run, hooks=Fakes().hooks())
+    rdir = run / "rounds" / "000"
+    ivs = [json.loads(x) for x in (rdir / "interventions.jsonl").read_text().splitlines()]
+    assert len(ivs) >= 1 and rows[0]["interventions"] == len(ivs)
+    assert all(iv["reason"] == "ttc" and iv["ttc"] < 2.0 for iv in ivs)
+    assert {"time_s", "ego", "step", "seed"} <= set(ivs[0])
+    assert rows[0]["interventions_per_km"] > 0
+    # Labels only while the expert drives (interventions), at replan steps.
+    arrays, meta = load_labels(rdir / "labels.safetensors")
+    assert meta["reasons"] == ["ttc"]
+    assert 0 < len(arrays["t0"]) and (arrays["t0"] % cfg.replan_every_steps == 0).all()
+    first = (
+        min(iv["step"] for iv in ivs if iv["seed"] == cfg.seed)
+        if any(iv["seed"] == cfg.seed for iv in ivs)
+        else None
+    )
+    if first is not None:
+        mine = arrays["t0"][arrays["seed"] == cfg.seed]
+        assert (mine >= first).all()  # nothing labelled before the first intervention
+    # One regression scenario per intervention (and learner crash); replay is deterministic.
+    scen = load_scenarios(run / "scenarios")
+    assert len(scen) == rows[0]["scenarios_added"] >= len(ivs)
+    s0 = scen[0]
+    r1 = replay_scenario(s0, ConstantVelocityPolicy())
+    r2 = replay_scenario(s0, ConstantVelocityPolicy())
+    assert r1 == r2 and r1.prefix_matches
+    summary = evaluate_scenarios(ExpertPolicy(), run / "scenarios", out_dir=tmp_path / "s")
+    assert summary["num_scenarios"] == len(scen)
+    assert (tmp_path / "s" / "scenarios.json").is_file()
+    again = evaluate_scenarios(ExpertPolicy(), run / "scenarios")
+    assert [r["passed"] for r in again["results"]] == [r["passed"] for r in summary["results"]]
