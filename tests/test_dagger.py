@@ -142,7 +142,7 @@ def test_config_rejects_seed_overlap_and_cli_overrides():
     cfg = config_from_args(args)
     assert cfg.rounds == 2 and cfg.label_horizon_s == 3.0 and cfg.train_steps == 7
     assert cfg.gate.kinds == ("ttc", "discrepancy") and cfg.gate.ttc_threshold == 1.5
-    with pytest.raises(ValueError, match="gate_kinds|unknown config key"):
+    with pytest.raises(ValueError, match=r"unknown config key 'gate_kinds'"):
         config_from_args(p.parse_args("--init x --data d --out o gate_kinds=1".split()))
 
 
