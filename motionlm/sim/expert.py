@@ -75,7 +75,11 @@ class Expert:
             sh.target_lane_index = vehicle.lane_index
         road = vehicle.road
         vs = road.vehicles
-        i = next(k for k, v in enumerate(vs) if v is vehicle)
+        i = next((k for k, v in enumerate(vs) if v is vehicle), -1)
+        appended = i < 0  # a vehicle not on the road list (e.g. a probe): add the shadow
+        if appended:
+            vs.append(sh)
+            i = len(vs) - 1
         vs[i] = sh
         try:
             if sh.crashed:  # IDM does nothing when crashed: brake to a stop, wheels straight
@@ -87,7 +91,10 @@ class Expert:
                     dtype=np.float64,
                 )
         finally:
-            vs[i] = vehicle
+            if appended:
+                vs.pop(i)
+            else:
+                vs[i] = vehicle
         sh.timer += self.dt
         return np.clip(out, [-6.0, -np.pi / 3], [6.0, np.pi / 3])
 
