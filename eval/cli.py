@@ -1,0 +1,139 @@
+"""`motionlm eval`: closed-loop evaluation in highway-env, open-loop metrics, scenario replay.
+
+    motionlm eval --model expert --episodes 4 --seed 100000 --out /tmp/e
+    motionlm eval --model runs/ft --episodes 20 --out runs/eval --workers 2 \\
+        --baselines expert,constant-velocity --rrd runs/eval/episode.rrd
+    motionlm eval --model runs/ft --env merge --env-config duration=20 vehicles_count=15 --out /tmp/m
+    motionlm eval --model runs/export --episodes 10 --out runs/eval-onnx      # exported model
+    motionlm eval --model runs/ft --open-loop --data data/highway --max-windows 500 --out /tmp/ol
+    motionlm eval --model runs/ft --scenarios runs/dagger/scenarios --out /tmp/s
+
+--model: "expert", "constant-velocity", a run / checkpoint dir, or an export dir.
+Evaluation seeds default to 100000.. (held out: collection uses 0..).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from typing import Any
+
+from motionlm.eval.closed_loop import DEFAULT_MIX, EVAL_SEED
+
+
+def parse_env_config(items: list[str] | None) -> dict[str, Any]:
+    """["duration=20", "lanes_count=3"] -> {"duration": 20, "lanes_count": 3} (JSON values)."""
+    out: dict[str, Any] = {}
+    for item in items or []:
+        if "=" not in item:
+            raise ValueError(f"--env-config item {item!r} must look like KEY=VALUE")
+        k, v = item.split("=", 1)
+        try:
+            out[k.strip()] = json.loads(v)
+        except json.JSONDecodeError:
+            out[k.strip()] = v
+    return out
+
+
+def add_cli(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--model",
+        required=True,
+        help="expert | constant-velocity | run/checkpoint dir | export dir",
+    )
+    parser.add_argument("--out", required=True, help="output directory")
+    parser.add_argument("--episodes", type=int, default=10, help="closed-loop episodes")
+    parser.add_argument("--seed", type=int, default=EVAL_SEED, help="episode i uses seed SEED+i")
+    parser.add_argument("--env", default="highway-v0", help="highway | merge | roundabout")
+    parser.add_argument(
+        "--env-config", nargs="*", default=[], metavar="KEY=VALUE", help="highway-env config keys"
+    )
+    parser.add_argument(
+        "--mix",
+        default=DEFAULT_MIX,
+        help="NPC drivers: default (the collection mix) | none (stock IDM) | label=p,...",
+    )
+    parser.add_argument("--workers", type=int, default=1, help="episode processes")
+    parser.add_argument("--rrd", default=None, help="write the first episode to this .rrd file")
+    parser.add_argument(
+        "--baselines",
+        default="",
+        help="comma list of policies to compare, e.g. expert,constant-velocity",
+    )
+    parser.add_argument("--rollouts", type=int, default=16, help="rollouts per replan")
+    parser.add_argument(
+        "--plan-choice", default="mode", choices=("mode", "greedy", "sample"), help="ego plan"
+    )
+    parser.add_argument("--temperature", type=float, default=1.0, help="sampling temperature")
+    parser.add_argument("--top-p", type=float, default=0.95, help="nucleus sampling mass")
+    parser.add_argument("--open-loop", action="store_true", help="open-loop metrics on --data")
+    parser.add_argument("--data", default=None, help="dataset dir for --open-loop")
+    parser.add_argument("--max-windows", type=int, default=500, help="open-loop windows")
+    parser.add_argument("--scenarios", default=None, help="replay a scenario directory")
+
+
+def run_cli(args: argparse.Namespace) -> int:
+    out = args.out
+    if args.open_loop:
+        if not args.data:
+            raise ValueError("--open-loop needs --data DIR (a dataset from motionlm collect)")
+        from motionlm.eval.open_loop import evaluate_open_loop
+
+        res = evaluate_open_loop(
+            args.model,
+            args.data,
+            out,
+            max_windows=args.max_windows,
+            num_rollouts=max(args.rollouts, 6),
+            seed=args.seed,
+            top_p=args.top_p,
+            temperature=args.temperature,
+        )
+        print(json.dumps({k: v for k, v in res.items() if k != "config"}, indent=2))
+        return 0
+    model_kw = {
+        "num_rollouts": args.rollouts,
+        "plan_choice": args.plan_choice,
+        "temperature": args.temperature,
+        "top_p": args.top_p,
+    }
+    builtin = args.model.strip().lower() in (
+        "expert",
+        "constant-velocity",
+        "constant_velocity",
+        "cv",
+    )
+    policy_kwargs = {} if builtin else model_kw
+    if args.scenarios:
+        from motionlm.eval.scenarios import evaluate_scenarios
+
+        s = evaluate_scenarios(args.model, args.scenarios, out, policy_kwargs=policy_kwargs)
+        print(f"scenarios: {s['passed']}/{s['num_scenarios']} passed -> {out}/scenarios.md")
+        return 0 if s["failed"] == 0 else 1
+    from motionlm.eval.closed_loop import evaluate, evaluate_with_baselines
+
+    kw = dict(
+        episodes=args.episodes,
+        seed=args.seed,
+        env=args.env,
+        env_overrides=parse_env_config(args.env_config),
+        workers=args.workers,
+        rrd=args.rrd,
+        policy_kwargs=policy_kwargs,
+        progress=True,
+        mix=args.mix,
+    )
+    baselines = [b.strip() for b in args.baselines.split(",") if b.strip()]
+    if baselines:
+        results = evaluate_with_baselines(args.model, baselines, out, **kw)
+    else:
+        r = evaluate(args.model, out_dir=out, **kw)
+        results = {r["policy"]: r}
+    from motionlm.eval.report import metrics_table
+
+    print(metrics_table({n: r for n, r in results.items()}))
+    print(
+        f"\nwrote {out}/metrics.json, episodes.jsonl, report.md"
+        + (f", {args.rrd}" if args.rrd else "")
+    )
+    return 0

@@ -1,0 +1,335 @@
+"""Closed-loop evaluation: drive highway-env with a policy, log the episode, score it.
+
+    row, log = run_episode(load_policy("expert"), "highway-v0", seed=100000)
+    summary = evaluate("runs/ft", episodes=20, seed=100000, out_dir="runs/eval", workers=2)
+    # runs/eval/{metrics.json, episodes.jsonl, report.md, metrics.png, topdown.png}
+
+Seeds: episode i of an evaluation uses env reset seed S + i, and the policy's sampling
+generator is seeded from the same number, so one seed always gives the same metrics.
+Collection (`motionlm collect`) uses seeds 0, 1, ...; evaluation defaults to
+EVAL_SEED = 100000 and up, held out from any training data.
+
+Workers are separate processes (spawn context, so no highway-env / torch state is shared;
+highway-env mutates class attributes per env type). Each worker builds the policy once;
+results come back ordered by seed, so the output does not depend on the worker count.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import logging
+import multiprocessing as mp
+import time
+from collections.abc import Callable, Iterable
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from motionlm.config import atomic_write_text, save_json
+from motionlm.eval.metrics import EpisodeLog, aggregate_metrics, compute_metrics
+from motionlm.eval.policy import load_policy
+
+log = logging.getLogger(__name__)
+
+EVAL_SEED = 100_000  # evaluation seeds start here (collection uses 0..)
+KEEP_LOGS = 3  # episodes whose full logs are kept for the report's top-down plot
+DEFAULT_MIX = "default"  # NPC population: the same driver mix `motionlm collect` uses
+
+
+class EvalError(ValueError):
+    """Bad evaluation arguments (episode count, env name, output dir)."""
+
+
+def make_eval_env(env_name: str, env_overrides: dict[str, Any] | None, mix: str | None) -> Any:
+    """make_env with the NPC driver mix: "default", "none"/None (stock IDM) or "a=p,b=q"."""
+    from motionlm.sim.drivers import parse_mix
+    from motionlm.sim.env import make_env
+
+    key = None if mix is None else str(mix).strip().lower()
+    drivers = None if key in (None, "none", "") else parse_mix(None if key == "default" else mix)
+    return make_env(env_name, env_overrides, mix=drivers)
+
+
+def run_episode(
+    policy: Any,
+    env_name: str = "highway-v0",
+    seed: int = EVAL_SEED,
+    env_overrides: dict[str, Any] | None = None,
+    record: bool = False,
+    max_steps: int | None = None,
+    env: Any = None,
+    mix: str | None = DEFAULT_MIX,
+) -> tuple[dict[str, Any], EpisodeLog]:
+    """One episode: reset(seed) -> act / step until terminated or truncated -> metrics row.
+
+    record=True keeps the policy's plans (`last_plan` at every replan) in the log for
+    rerun / top-down plots. `env` reuses an environment made with the same name/overrides.
+    `mix`: NPC drivers ("default" = the collection mix, "none" = highway-env's stock IDM
+    cars, or "label=p,..." as `motionlm collect --mix`).
+    Returns (row: {"seed", "policy", "steps", "wall_s", <metric>: value, ...}, EpisodeLog).
+    """
+    from motionlm.sim.env import canonical_env_name, env_action
+    from motionlm.sim.recorder import SceneRecorder
+
+    canon = canonical_env_name(env_name)
+    env = env if env is not None else make_eval_env(canon, env_overrides, mix)
+    t_start = time.perf_counter()
+    env.reset(seed=int(seed))
+    recorder = SceneRecorder(env, ego_label=getattr(policy, "ego_label", "learner"))
+    try:
+        policy.reset(env, int(seed), recorder=recorder)
+    except TypeError:  # a policy without the recorder keyword
+        policy.reset(env, int(seed))
+    controls: list[np.ndarray] = []
+    policy_ms: list[float] = []
+    replan_ms: list[float] = []
+    plans: list[dict] = []
+    step = 0
+    done = False
+    while not done and (max_steps is None or step < max_steps):
+        t0 = time.perf_counter()
+        action = np.asarray(policy.act(env), np.float64)
+        ms = (time.perf_counter() - t0) * 1e3
+        policy_ms.append(ms)
+        if getattr(policy, "replanned", True):
+            replan_ms.append(ms)
+            if record and policy.last_plan is not None:
+                plans.append({**policy.last_plan, "step": step})
+        controls.append(action)
+        _, _, terminated, truncated, _ = env.step(env_action(env, action))
+        recorder.record()
+        step += 1
+        done = bool(terminated or truncated)
+    scene = recorder.scene(scene_id=f"{canon}-{policy.name}-{seed}", seed=int(seed), env_name=canon)
+    T = scene.tracks.num_steps
+    ctrl = np.full((T, 2), np.nan)
+    if controls:
+        ctrl[: len(controls)] = np.stack(controls)
+    pms = np.full(T, np.nan)
+    pms[: len(policy_ms)] = policy_ms
+    ep = EpisodeLog(
+        scene=scene,
+        controls=ctrl,
+        replan_ms=np.asarray(replan_ms, np.float64),
+        policy_ms=pms,
+        policy=str(policy.name),
+        seed=int(seed),
+        wall_s=time.perf_counter() - t_start,
+        plans=tuple(plans),
+    )
+    row: dict[str, Any] = {"seed": int(seed), "policy": str(policy.name), "steps": step}
+    row.update(compute_metrics(ep))
+    row["wall_s"] = ep.wall_s
+    row["policy_s"] = float(np.sum(policy_ms)) / 1e3
+    return row, ep
+
+
+# ------------------------------------------------------------------------------ workers
+
+_WORKER: dict[str, Any] = {}
+
+
+def _worker_init(
+    factory: Callable[[], Any],
+    env_name: str,
+    env_overrides: dict | None,
+    mix: str | None,
+    threads: int = 1,
+) -> None:
+    import torch
+
+    # One intra-op thread per episode process: on small CPUs several threads per process
+    # oversubscribe the cores (10x slower), and results must not depend on the worker count.
+    torch.set_num_threads(threads)
+    _WORKER["policy"] = factory()
+    _WORKER["env"] = make_eval_env(env_name, env_overrides, mix)
+    _WORKER["args"] = (env_name, env_overrides)
+
+
+def _worker_episode(seed: int, keep: bool) -> tuple[dict[str, Any], EpisodeLog | None]:
+    env_name, env_overrides = _WORKER["args"]
+    row, ep = run_episode(
+        _WORKER["policy"], env_name, seed, env_overrides, record=keep, env=_WORKER["env"]
+    )
+    return row, ep if keep else None
+
+
+def _run(
+    policy_factory: Callable[[], Any],
+    env_name: str,
+    seeds: list[int],
+    env_overrides: dict[str, Any] | None,
+    workers: int,
+    keep: set[int],
+    progress: bool = False,
+    mix: str | None = DEFAULT_MIX,
+) -> tuple[list[dict[str, Any]], list[EpisodeLog]]:
+    keeps = [s in keep for s in seeds]
+    if workers <= 1 or len(seeds) == 1:
+        import torch
+
+        threads = torch.get_num_threads()
+        try:  # the same single thread as a worker process: identical floats, identical metrics
+            _worker_init(policy_factory, env_name, env_overrides, mix, 1)
+            it: Iterable = map(_worker_episode, seeds, keeps)
+            results = list(_progress(it, len(seeds), progress))
+        finally:
+            _WORKER.clear()
+            torch.set_num_threads(threads)
+    else:
+        ctx = mp.get_context("spawn")
+        with ProcessPoolExecutor(
+            max_workers=min(workers, len(seeds)),
+            mp_context=ctx,
+            initializer=_worker_init,
+            initargs=(policy_factory, env_name, env_overrides, mix),
+        ) as pool:
+            results = list(_progress(pool.map(_worker_episode, seeds, keeps), len(seeds), progress))
+    rows = [r for r, _ in results]
+    logs = [e for _, e in results if e is not None]
+    return rows, logs
+
+
+def _progress(it: Iterable, total: int, on: bool) -> Iterable:
+    if not on:
+        return it
+    from tqdm import tqdm
+
+    return tqdm(it, total=total, desc="episodes", unit="ep")
+
+
+def run_episodes(
+    policy_factory: Callable[[], Any],
+    env_name: str,
+    seeds: Iterable[int],
+    env_overrides: dict[str, Any] | None = None,
+    workers: int = 1,
+    mix: str | None = DEFAULT_MIX,
+) -> list[dict[str, Any]]:
+    """Metric rows of one episode per seed, in seed order. `policy_factory` must be picklable
+    (e.g. `functools.partial(load_policy, "runs/ft")`) when workers > 1."""
+    rows, _ = _run(policy_factory, env_name, list(seeds), env_overrides, workers, set(), mix=mix)
+    return rows
+
+
+def evaluate(
+    policy_spec: str,
+    episodes: int,
+    seed: int = EVAL_SEED,
+    env: str = "highway-v0",
+    env_overrides: dict[str, Any] | None = None,
+    workers: int = 1,
+    out_dir: str | Path = "runs/eval",
+    rrd: str | Path | None = None,
+    scenarios: str | Path | None = None,
+    policy_kwargs: dict[str, Any] | None = None,
+    report: bool = True,
+    progress: bool = False,
+    mix: str | None = DEFAULT_MIX,
+) -> dict[str, Any]:
+    """Evaluate a policy spec on seeds seed..seed+episodes-1 and write DIR/metrics.json,
+    DIR/episodes.jsonl, DIR/report.md (+ PNGs) and, with `rrd`, the first episode's rerun
+    recording. Returns the metrics.json dict."""
+    from motionlm.sim.env import canonical_env_name
+
+    if scenarios is not None:
+        raise EvalError("evaluate: scenario replay goes through evaluate_scenarios()")
+    if int(episodes) < 1:
+        raise EvalError(f"--episodes must be >= 1, got {episodes}")
+    canon = canonical_env_name(env)  # unknown env -> ValueError listing the known ones
+    policy_kwargs = dict(policy_kwargs or {})
+    factory = functools.partial(load_policy, policy_spec, **policy_kwargs)
+    seeds = [int(seed) + i for i in range(int(episodes))]
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    rows, logs = _run(
+        factory, canon, seeds, env_overrides, int(workers), set(seeds[:KEEP_LOGS]), progress, mix
+    )
+    wall = time.perf_counter() - t0
+    name = rows[0]["policy"]
+    summary: dict[str, Any] = aggregate_metrics(rows)
+    summary["policy"] = name
+    summary["wall_s"] = wall
+    summary["episodes_per_s"] = len(rows) / wall if wall > 0 else float("nan")
+    summary["policy_time_share"] = float(
+        sum(r["policy_s"] for r in rows) / max(sum(r["wall_s"] for r in rows), 1e-9)
+    )
+    summary["config"] = {
+        "policy_spec": str(policy_spec),
+        "policy_kwargs": policy_kwargs,
+        "env": canon,
+        "env_overrides": dict(env_overrides or {}),
+        "mix": mix,
+        "workers": int(workers),
+        "seed": int(seed),
+    }
+    summary["seeds"] = seeds
+    save_json(_jsonable(summary), out / "metrics.json")
+    atomic_write_text(
+        out / "episodes.jsonl", "".join(json.dumps(_jsonable(r)) + "\n" for r in rows)
+    )
+    if rrd is not None and logs:
+        from motionlm.eval.viz import save_episode
+
+        save_episode(rrd, logs[0])
+    if report:
+        from motionlm.eval.report import write_report
+
+        write_report(out, {name: summary}, logs={name: logs})
+    summary["_logs"] = logs  # for callers combining reports (not written to disk)
+    log.info(
+        "%s on %s: %d episodes, collision %.3f, progress %.1f m (%s)",
+        name,
+        canon,
+        len(rows),
+        summary["collision_rate"],
+        summary["progress_m"],
+        out,
+    )
+    return summary
+
+
+def evaluate_with_baselines(
+    policy_spec: str, baselines: list[str], out_dir: str | Path, **kw: Any
+) -> dict[str, dict[str, Any]]:
+    """Evaluate the policy into DIR/ and each baseline into DIR/<baseline>/ on the same seeds;
+    DIR/metrics.json gains a "baselines" key and DIR/report.md a combined table."""
+    from motionlm.eval.report import write_report
+
+    out = Path(out_dir)
+    main = evaluate(policy_spec, out_dir=out, **kw)
+    results = {main["policy"]: main}
+    base_kw = {k: v for k, v in kw.items() if k != "rrd"}
+    for b in baselines:
+        r = evaluate(b, out_dir=out / _dirname(b), **{**base_kw, "policy_kwargs": None})
+        results[r["policy"]] = r
+    combined = {n: {k: v for k, v in r.items() if k != "_logs"} for n, r in results.items()}
+    md = {k: v for k, v in combined[main["policy"]].items()}
+    md["baselines"] = {n: _drop(r, ("config", "seeds")) for n, r in list(combined.items())[1:]}
+    save_json(_jsonable(md), out / "metrics.json")
+    write_report(out, combined, logs={main["policy"]: main["_logs"]})
+    return results
+
+
+def _dirname(spec: str) -> str:
+    return "".join(c if c.isalnum() or c in "-_." else "_" for c in Path(str(spec)).name)
+
+
+def _drop(d: dict, keys: tuple[str, ...]) -> dict:
+    return {k: v for k, v in d.items() if k not in keys}
+
+
+def _jsonable(obj: Any) -> Any:
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items() if not str(k).startswith("_")}
+    if isinstance(obj, list | tuple):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, float) and obj != obj:
+        return None  # NaN -> null (JSON has no NaN)
+    return obj

@@ -1,0 +1,357 @@
+"""Driving policies for closed-loop evaluation: the expert, a constant-velocity baseline and
+the model (eager checkpoint or exported runtime), all behind one small protocol.
+
+    policy = load_policy("runs/ft", num_rollouts=16, plan_choice="mode")   # or "expert", ...
+    env = make_env("highway"); env.reset(seed=100000)
+    policy.reset(env, seed=100000)
+    while not done:
+        acc, steer = policy.act(env)               # physical units, (2,)
+        env.step(env_action(env, [acc, steer]))
+        policy.last_plan                           # futures / modes / chosen plan (viz)
+
+Model policies replan every `replan_every_s` (0.5 s, the token rate): the recent history
+(`SceneRecorder.recent_scene(H)`) becomes one window centred on the ego (`make_window`), the
+model samples R joint rollouts (`plan_fn(batch) -> (xy (R, A, T, 2), tokens)` in the window
+frame), `aggregate_modes` clusters them, the ego's plan (slot 0) is chosen — the most likely
+mode ("mode"), the first sampled rollout ("sample"), or one greedy rollout ("greedy") —
+moved to the world frame and tracked by the inverse-bicycle controller
+(`motionlm.eval.controller`) at every 0.1 s step until the next replan.
+
+The recorder: only one `SceneRecorder` may log an env (they tag vehicles with track ids).
+`reset(env, seed, recorder=rec)` shares the caller's recorder (the caller records after each
+env.step); without it the policy makes and feeds its own.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import Any, Literal, Protocol, runtime_checkable
+
+import numpy as np
+
+from motionlm.eval.controller import ControllerConfig, VehicleState, interpolate_plan, track
+
+log = logging.getLogger(__name__)
+
+PlanFn = Callable[[Mapping[str, np.ndarray]], tuple[np.ndarray, np.ndarray]]
+PlanChoice = Literal["mode", "greedy", "sample"]
+PLAN_CHOICES: tuple[str, ...] = ("mode", "greedy", "sample")
+BUILTIN_POLICIES: dict[str, str] = {
+    "expert": "expert",
+    "constant-velocity": "constant-velocity",
+    "constant_velocity": "constant-velocity",
+    "cv": "constant-velocity",
+}
+
+
+class PolicyError(ValueError):
+    """A policy spec does not name a policy, or a policy is used before reset()."""
+
+
+@runtime_checkable
+class Policy(Protocol):
+    """What closed-loop evaluation drives. `act` returns [acceleration m/s^2, steering rad]."""
+
+    name: str
+    last_plan: dict[str, Any] | None
+
+    def reset(self, env: Any, seed: int) -> None: ...
+
+    def act(self, env: Any) -> np.ndarray: ...
+
+
+def _ego_state(env: Any) -> VehicleState:
+    v = env.unwrapped.vehicle
+    return VehicleState(np.array(v.position, np.float64), float(v.heading), float(v.speed))
+
+
+# ------------------------------------------------------------------------------- expert
+
+
+class ExpertPolicy:
+    """The IDM + MOBIL shadow expert (`motionlm.sim.Expert`) driving the ego directly."""
+
+    ego_label = "expert"
+
+    def __init__(self, name: str = "expert") -> None:
+        self.name = name
+        self.last_plan: dict[str, Any] | None = None
+        self.replanned = True  # every call is a fresh decision
+        self._expert: Any = None
+
+    def reset(self, env: Any, seed: int, recorder: Any = None) -> None:
+        from motionlm.sim.expert import Expert
+
+        self._expert = Expert(env)
+        self.last_plan = None
+
+    def act(self, env: Any) -> np.ndarray:
+        if self._expert is None:
+            raise PolicyError(f"{self.name}: act() before reset()")
+        return np.asarray(self._expert.act(env.unwrapped.vehicle), np.float64)
+
+
+# ------------------------------------------------------------------------ plan followers
+
+
+class PlanFollower:
+    """Base of plan-based policies: replans every `replan_every_s`, tracks in between."""
+
+    ego_label = "learner"
+
+    def __init__(
+        self,
+        name: str,
+        replan_every_s: float = 0.5,
+        token_dt: float = 0.5,
+        controller: ControllerConfig | None = None,
+        update_target_speed: bool = True,
+    ) -> None:
+        self.name = name
+        self.controller = controller or ControllerConfig()
+        self.replan_steps = round(replan_every_s / self.controller.dt)
+        if (
+            self.replan_steps < 1
+            or abs(self.replan_steps * self.controller.dt - replan_every_s) > 1e-6
+        ):
+            raise PolicyError(
+                f"{name}: replan_every_s={replan_every_s} must be a positive multiple of "
+                f"dt={self.controller.dt}"
+            )
+        self.token_dt = token_dt
+        self.update_target_speed = update_target_speed
+        self.last_plan: dict[str, Any] | None = None
+        self.replanned = False
+        self._dense: np.ndarray | None = None
+        self._since = 0
+        self.recorder: Any = None
+        self._own_recorder = False
+
+    def reset(self, env: Any, seed: int, recorder: Any = None) -> None:
+        self.last_plan, self._dense, self._since, self.replanned = None, None, 0, False
+        self.seed = int(seed)
+        if recorder is None and self.needs_history:
+            from motionlm.sim.recorder import SceneRecorder
+
+            recorder = SceneRecorder(env, ego_label=self.ego_label)
+            self._own_recorder = True
+        else:
+            self._own_recorder = False
+        self.recorder = recorder
+
+    needs_history = False
+
+    def observe(self, env: Any) -> None:
+        """See the current frame without driving (history during a scenario's prefix)."""
+        if self._own_recorder and self.recorder.num_steps <= env.unwrapped.step_count:
+            self.recorder.record()
+        self._dense = None  # the next act() replans from the state it is handed
+
+    def make_plan(self, env: Any, state: VehicleState) -> dict[str, Any]:
+        """{"chosen": (T, 2) world waypoints at token_dt, ...viz extras}. Subclasses."""
+        raise NotImplementedError
+
+    def act(self, env: Any) -> np.ndarray:
+        state = _ego_state(env)
+        if self._own_recorder and self.recorder.num_steps <= env.unwrapped.step_count:
+            self.recorder.record()  # our own recorder: log the frame the env stepped to
+        self.replanned = self._dense is None or self._since >= self.replan_steps
+        if self.replanned:
+            plan = self.make_plan(env, state)
+            vel = state.speed * np.array([math.cos(state.heading), math.sin(state.heading)])
+            self._dense = interpolate_plan(
+                plan["chosen"], state.xy, vel, token_dt=self.token_dt, dt=self.controller.dt
+            )
+            self._since = 0
+            self.last_plan = plan
+            if self.update_target_speed:
+                # IDM followers read the ego's target speed as its desired speed.
+                d = np.diff(self._dense[: round(2.0 / self.controller.dt) + 1], axis=0)
+                v_plan = float(np.linalg.norm(d, axis=-1).mean() / self.controller.dt)
+                env.unwrapped.vehicle.target_speed = float(np.clip(v_plan, 0.0, 40.0))
+        acc, steer = track(state, self._dense, self._since, self.controller)
+        self._since += 1
+        return np.array([acc, steer])
+
+
+class ConstantVelocityPolicy(PlanFollower):
+    """Baseline: keep the current speed and heading (a straight plan), via the controller."""
+
+    ego_label = "learner"
+
+    def __init__(
+        self, name: str = "constant-velocity", horizon_tokens: int = 16, **kw: Any
+    ) -> None:
+        super().__init__(name, update_target_speed=False, **kw)
+        self.horizon_tokens = horizon_tokens
+
+    def make_plan(self, env: Any, state: VehicleState) -> dict[str, Any]:
+        k = np.arange(1, self.horizon_tokens + 1) * self.token_dt * max(state.speed, 0.0)
+        d = np.array([math.cos(state.heading), math.sin(state.heading)])
+        return {"chosen": state.xy + k[:, None] * d}
+
+
+class ModelPolicy(PlanFollower):
+    """A motion model in the loop (eager checkpoint by default; see module docstring).
+
+    `plan_fn_factory(seed) -> plan_fn` and `features` replace the checkpoint: that is how
+    `ExportedPolicy` (onnxruntime) and tests plug in another runtime.
+    """
+
+    needs_history = True
+
+    def __init__(
+        self,
+        checkpoint_path: str | Path | None = None,
+        num_rollouts: int = 16,
+        replan_every_s: float = 0.5,
+        plan_choice: PlanChoice = "mode",
+        temperature: float = 1.0,
+        top_p: float = 0.95,
+        seed: int = 0,
+        num_modes: int = 6,
+        name: str | None = None,
+        plan_fn_factory: Callable[[int], PlanFn] | None = None,
+        features: Any = None,
+        device: str = "cpu",
+    ) -> None:
+        if plan_choice not in PLAN_CHOICES:
+            raise PolicyError(f"plan_choice={plan_choice!r}: expected one of {PLAN_CHOICES}")
+        if num_rollouts < 1:
+            raise PolicyError(f"num_rollouts={num_rollouts}: must be >= 1")
+        self.plan_choice = plan_choice
+        self.num_rollouts = 1 if plan_choice == "greedy" else int(num_rollouts)
+        self.temperature = 0.0 if plan_choice == "greedy" else float(temperature)
+        self.top_p = float(top_p)
+        self.base_seed = int(seed)
+        self.num_modes = int(num_modes)
+        if plan_fn_factory is None:
+            if checkpoint_path is None:
+                raise PolicyError("ModelPolicy: give checkpoint_path or plan_fn_factory")
+            plan_fn_factory, features = self._eager(checkpoint_path, device)
+        if features is None:
+            raise PolicyError("ModelPolicy: plan_fn_factory needs the FeatureConfig (features=)")
+        self.features = features
+        self._factory = plan_fn_factory
+        self._plan_fn: PlanFn | None = None
+        super().__init__(
+            name or (Path(checkpoint_path).name if checkpoint_path else "model"),
+            replan_every_s=replan_every_s,
+            token_dt=features.token_dt,
+        )
+
+    def _eager(self, path: str | Path, device: str) -> tuple[Callable[[int], PlanFn], Any]:
+        import torch
+
+        from motionlm.checkpoint import load_pretrained
+        from motionlm.rollout import predict
+
+        pre = load_pretrained(path, device=device)
+        log.info("loaded %s (%s tokenizer)", path, pre.tokenizer.kind)
+
+        def factory(seed: int) -> PlanFn:
+            gen = torch.Generator(device=pre.model.device).manual_seed(seed)
+
+            def plan_fn(batch: Mapping[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+                pred = predict(
+                    pre.model,
+                    pre.tokenizer,
+                    batch,
+                    self.num_rollouts,
+                    gen,
+                    temperature=self.temperature,
+                    top_p=self.top_p,
+                )
+                return pred.xy[0], pred.tokens[0]
+
+            return plan_fn
+
+        return factory, pre.features
+
+    def reset(self, env: Any, seed: int, recorder: Any = None) -> None:
+        super().reset(env, seed, recorder)
+        # One generator per episode: the same seed gives the same rollouts.
+        self._plan_fn = self._factory(self.base_seed * 1_000_003 + int(seed))
+
+    def make_plan(self, env: Any, state: VehicleState) -> dict[str, Any]:
+        from motionlm.aggregate import aggregate_modes
+        from motionlm.features import from_frame, make_window, stack_windows
+
+        if self._plan_fn is None:
+            raise PolicyError(f"{self.name}: act() before reset()")
+        f = self.features
+        scene = self.recorder.recent_scene(f.history_steps)
+        w = make_window(scene, scene.tracks.num_steps - 1, scene.ego, f)
+        xy, _tokens = self._plan_fn(stack_windows([w]))  # (R, A, T, 2) window frame
+        xy = np.asarray(xy, np.float64)
+        A = xy.shape[1]
+        modes = aggregate_modes(
+            xy.astype(np.float32), w.start_valid[:A], num_modes=min(self.num_modes, len(xy))
+        )
+        ego_world = from_frame(xy[:, 0], w.origin)  # (R, T, 2)
+        modes_world = from_frame(modes.xy[:, 0].astype(np.float64), w.origin)  # (K, T, 2)
+        chosen = modes_world[0] if self.plan_choice == "mode" else ego_world[0]
+        return {
+            "futures": ego_world.astype(np.float32),
+            "assignment": np.asarray(modes.assignment, np.int64),
+            "mode_prob": np.asarray(modes.prob, np.float32),
+            "modes": modes_world.astype(np.float32),
+            "chosen": chosen,
+        }
+
+
+class ExportedPolicy(ModelPolicy):
+    """ModelPolicy running an export directory through `motionlm.inference` (onnxruntime)."""
+
+    def __init__(self, export_dir: str | Path, threads: int = 2, **kw: Any) -> None:
+        from motionlm.inference import load_exported, plan_fn_for
+
+        model = load_exported(export_dir, threads=threads)
+        choice = kw.get("plan_choice", "mode")
+        R = 1 if choice == "greedy" else int(kw.get("num_rollouts", 16))
+
+        def factory(seed: int) -> PlanFn:
+            return plan_fn_for(
+                model,
+                num_rollouts=R,
+                seed=seed,
+                temperature=kw.get("temperature", 1.0),
+                top_p=kw.get("top_p", 0.95),
+                greedy=choice == "greedy",
+            )
+
+        kw.pop("device", None)
+        super().__init__(
+            None,
+            plan_fn_factory=factory,
+            features=model.feature_config,
+            name=kw.pop("name", None) or Path(export_dir).name,
+            **kw,
+        )
+
+
+def load_policy(spec: str | Path, **kwargs: Any) -> Any:
+    """Resolve a policy spec: "expert", "constant-velocity", a run / checkpoint /
+    pretrained_model dir (ModelPolicy) or an export dir with export.json (ExportedPolicy).
+    `kwargs` go to model policies (num_rollouts, plan_choice, temperature, top_p, seed)."""
+    key = str(spec).strip()
+    if key.lower() in BUILTIN_POLICIES:
+        kind = BUILTIN_POLICIES[key.lower()]
+        return ExpertPolicy() if kind == "expert" else ConstantVelocityPolicy()
+    p = Path(key)
+    if (p / "export.json").is_file():
+        return ExportedPolicy(p, **kwargs)
+    if (
+        (p / "checkpoints").is_dir()
+        or (p / "pretrained_model").is_dir()
+        or ((p / "config.json").is_file() and (p / "model.safetensors").is_file())
+    ):
+        return ModelPolicy(p, **kwargs)
+    raise PolicyError(
+        f"not a model: {key} (expected 'expert', 'constant-velocity', a run dir with "
+        "checkpoints/, a step dir with pretrained_model/, a pretrained_model dir with "
+        "config.json + model.safetensors, or an export dir with export.json)"
+    )

@@ -1,0 +1,174 @@
+"""Closed-loop episodes in highway-env: determinism per seed, policies, outputs, errors."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from motionlm.eval.closed_loop import EvalError, evaluate, run_episode
+from motionlm.eval.policy import (
+    ConstantVelocityPolicy,
+    ExpertPolicy,
+    ModelPolicy,
+    PolicyError,
+    load_policy,
+)
+from motionlm.features import FeatureConfig
+
+TINY = {"vehicles_count": 6, "duration": 2}  # 20 steps
+TIMING = ("wall_s", "policy_s", "policy_ms_per_replan")
+REQUIRED = (
+    "episodes collision_rate offroad_rate progress_m mean_speed hard_brake_rate mean_abs_jerk "
+    "kinematic_infeasibility_rate ttc_violation_rate policy_ms_per_replan config seeds"
+).split()
+
+
+def strip(row: dict) -> dict:
+    return {k: v for k, v in row.items() if k not in TIMING}
+
+
+def test_same_seed_gives_the_same_episode():
+    p = ExpertPolicy()
+    r1, e1 = run_episode(p, "highway", 100000, TINY)
+    r2, e2 = run_episode(p, "highway", 100000, TINY)
+    _, e3 = run_episode(p, "highway", 100001, TINY)
+    assert strip(r1) == strip(r2)
+    assert r1["steps"] == 20 and e1.scene.tracks.num_steps == 21
+    np.testing.assert_array_equal(e1.scene.tracks.xy, e2.scene.tracks.xy)
+    assert not np.array_equal(e1.scene.tracks.xy[:, :5], e3.scene.tracks.xy[:, :5])
+    assert r1["collision"] == 0.0 and r1["progress_m"] > 20.0
+
+
+def test_constant_velocity_plans_a_straight_line():
+    from motionlm.sim.env import make_env
+
+    env = make_env("highway", TINY)
+    env.reset(seed=3)
+    p = ConstantVelocityPolicy()
+    p.reset(env, 3)
+    v = env.unwrapped.vehicle
+    acc, steer = p.act(env)
+    plan = p.last_plan["chosen"]  # (16, 2)
+    step = np.diff(np.vstack([v.position, plan]), axis=0)
+    np.testing.assert_allclose(np.linalg.norm(step, axis=1), v.speed * 0.5, rtol=1e-9)
+    assert abs(acc) < 1e-6 and abs(steer) < 1e-6  # already on the plan at its speed
+
+
+def cv_factory(noise: float):
+    """A fake model runtime: R rollouts at constant velocity in the window frame (+ noise)."""
+
+    def factory(seed: int):
+        rng = np.random.default_rng(seed)
+
+        def plan_fn(batch):
+            v = float(np.hypot(*batch["agent_feat"][0, 0, -1, 4:6]))  # ego speed at t0
+            t = np.arange(1, 17) * 0.5
+            base = np.zeros((8, 4, 16, 2))
+            base[..., 0] = v * t
+            xy = base + noise * rng.normal(size=base.shape) * t[:, None]
+            return xy.astype(np.float32), np.zeros((8, 4, 16), np.int64)
+
+        return plan_fn
+
+    return factory
+
+
+def test_model_policy_with_a_plugged_runtime_is_seeded_and_tracks_its_plan():
+    p = ModelPolicy(plan_fn_factory=cv_factory(0.3), features=FeatureConfig(), name="fake")
+    r1, e1 = run_episode(p, "highway", 100002, TINY, record=True)
+    r2, _ = run_episode(p, "highway", 100002, TINY, record=True)
+    assert strip(r1) == strip(r2)  # same seed -> same samples -> same metrics
+    r3, _ = run_episode(p, "highway", 100003, TINY)
+    assert strip(r3) != strip(r1)
+    assert len(e1.plans) == 4 and [pl["step"] for pl in e1.plans] == [0, 5, 10, 15]
+    assert len(e1.replan_ms) == 4
+    pl = e1.plans[0]
+    assert pl["futures"].shape == (8, 16, 2) and pl["mode_prob"].sum() == pytest.approx(1.0)
+    # Without noise the ego keeps its lane: the controller follows the straight plan.
+    q = ModelPolicy(plan_fn_factory=cv_factory(0.0), features=FeatureConfig(), name="cv")
+    _, e = run_episode(q, "highway", 100002, TINY)
+    y = e.scene.tracks.xy[e.scene.ego, :, 1]
+    assert np.ptp(y) < 0.05
+
+
+def test_checkpoint_policy_runs_a_real_model(tmp_path):
+    import torch
+
+    from motionlm.checkpoint import save_pretrained
+    from motionlm.model import ModelConfig, MotionLM
+    from motionlm.tokenizer import build_tokenizer
+
+    torch.manual_seed(0)
+    f = FeatureConfig()
+    tok = build_tokenizer({"kind": "verlet"})
+    cfg = ModelConfig.for_features(
+        f, tok.vocab_size, d_model=16, num_heads=2, enc_layers=0, dec_layers=1, num_latents=4
+    )
+    save_pretrained(tmp_path / "pretrained_model", MotionLM(cfg), tok, f)
+    p = load_policy(tmp_path, num_rollouts=4)
+    assert isinstance(p, ModelPolicy)
+    r1, e1 = run_episode(p, "highway", 100000, TINY, record=True, max_steps=6)
+    r2, _ = run_episode(p, "highway", 100000, TINY, max_steps=6)
+    assert strip(r1) == strip(r2) and r1["steps"] == 6
+    assert e1.plans[0]["futures"].shape == (4, 16, 2)
+
+
+def test_evaluate_writes_outputs(tmp_path):
+    a = evaluate("expert", 2, seed=100000, env="highway", env_overrides=TINY, out_dir=tmp_path)
+    for k in REQUIRED:
+        assert k in a, k
+    assert a["seeds"] == [100000, 100001]
+    rows = [json.loads(x) for x in (tmp_path / "episodes.jsonl").read_text().splitlines()]
+    assert [r["seed"] for r in rows] == [100000, 100001]
+    on_disk = json.loads((tmp_path / "metrics.json").read_text())
+    assert on_disk["episodes"] == 2 and on_disk["config"]["env"] == "highway-v0"
+    assert on_disk["collision_rate"] == np.mean([r["collision"] > 0 for r in rows])
+    for f in ("report.md", "metrics.png", "topdown.png"):
+        assert (tmp_path / f).stat().st_size > 0
+    assert "| collision rate" in (tmp_path / "report.md").read_text()
+
+
+@pytest.mark.slow
+def test_worker_count_does_not_change_results(tmp_path):
+    kw = dict(seed=100000, env="highway", env_overrides=TINY, report=False)
+    evaluate("expert", 3, out_dir=tmp_path / "a", workers=1, **kw)
+    evaluate("expert", 3, out_dir=tmp_path / "b", workers=2, **kw)
+    rows = [
+        [strip(json.loads(x)) for x in (tmp_path / d / "episodes.jsonl").read_text().splitlines()]
+        for d in ("a", "b")
+    ]
+    assert rows[0] == rows[1] and [r["seed"] for r in rows[0]] == [100000, 100001, 100002]
+
+
+def test_cli_expert_with_baseline(tmp_path):
+    from motionlm.cli import main
+
+    out = tmp_path / "e"
+    rc = main(
+        ["eval", "--model", "expert", "--episodes", "1", "--seed", "100000", "--out", str(out),
+         "--env-config", "vehicles_count=5", "duration=1", "--baselines", "constant-velocity",
+         "--rrd", str(out / "ep.rrd")]
+    )  # fmt: skip
+    assert rc == 0
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["episodes"] == 1 and "constant-velocity" in m["baselines"]
+    assert (out / "constant-velocity" / "metrics.json").is_file()
+    assert "`constant-velocity`" in (out / "report.md").read_text()
+    assert (out / "ep.rrd").stat().st_size > 0
+
+
+def test_errors_are_clear(tmp_path):
+    with pytest.raises(EvalError, match="--episodes must be >= 1"):
+        evaluate("expert", 0, out_dir=tmp_path)
+    with pytest.raises(ValueError, match="unknown env 'nope'"):
+        evaluate("expert", 1, env="nope", out_dir=tmp_path)
+    with pytest.raises(PolicyError, match=r"not a model: .*nothing here \(expected"):
+        load_policy(str(tmp_path / "nothing here"))
+    with pytest.raises(PolicyError, match="plan_choice"):
+        ModelPolicy(plan_fn_factory=cv_factory(0.0), features=FeatureConfig(), plan_choice="x")
+    (tmp_path / "exp").mkdir()
+    (tmp_path / "exp" / "export.json").write_text("{}")
+    with pytest.raises(ValueError, match="export"):  # routed to motionlm.inference
+        load_policy(str(tmp_path / "exp"))
