@@ -19,6 +19,11 @@ Layout (self-contained per directory, so DAgger rounds `DIR/rounds/NNN/` open th
       shards/000000.safetensors   a block of scenes padded to [S, A_max, T_max, ...] and
                                   [S, M_max, P, ...], scene ids/envs in the metadata
 
+Counts: `scenes`; `agents` (tracks over all scenes); `steps` (sum of scene lengths, the
+ego's logged frames); `agent_steps` (valid agent-frames). `drivers`, `crashes.by_driver` and
+`offroad.by_driver` count agents per driver label (an agent counts as crashed / off road if it
+is at any valid step).
+
 Reading is lazy: a shard is opened with `safe_open` (memory-mapped) and one scene is read
 with `get_slice(name)[row]`; open handles are cached per process. Each shard's sha256 is
 checked the first time this process opens it; a corrupted or truncated shard raises
@@ -258,6 +263,8 @@ def write_dataset(
         raise DatasetError(f"write_dataset: shard_size must be >= 1, got {shard_size}")
     if info_extra is not None:
         json.dumps(info_extra)  # fail early if not JSON-ready
+    if info_path.exists():  # overwrite: the old dataset stops being one before any shard changes
+        info_path.unlink()
     (root / "shards").mkdir(parents=True, exist_ok=True)
     shards: list[dict[str, Any]] = []
     idx: dict[str, list[Any]] = {k: [] for k in _INDEX_FIELDS}
@@ -360,6 +367,10 @@ def write_dataset(
         "index": {"file": index_rel, "sha256": _sha256(root / index_rel)},
         "extra": info_extra or {},
     }
+    keep = {root / sh["file"] for sh in shards}
+    for stale in (root / "shards").glob("*.safetensors"):  # left by an overwritten dataset
+        if stale not in keep:
+            stale.unlink()
     atomic_write_text(info_path, json.dumps(info, indent=1, sort_keys=False) + "\n")
     log.info("wrote %d scenes in %d shards to %s", S, len(shards), root)
     return root

@@ -194,3 +194,15 @@ def test_cli_info(tmp_path: Path, scenes: list[Scene], capsys: pytest.CaptureFix
     assert run_cli(parser.parse_args(["info", str(root)])) == 0
     out = capsys.readouterr().out
     assert "scenes       7" in out and "crashes      1 agents (0 ego)" in out
+
+
+def test_overwrite_removes_stale_shards(tmp_path: Path, scenes: list[Scene]) -> None:
+    root = write_dataset(tmp_path / "ds", scenes, shard_size=2)  # 4 shards
+    write_dataset(root, scenes[:3], shard_size=2, overwrite=True)  # 2 shards
+    assert sorted(p.name for p in (root / "shards").iterdir()) == [
+        "000000.safetensors",
+        "000001.safetensors",
+    ]
+    ds = Dataset(root)
+    assert len(ds) == 3
+    _eq(ds[2], scenes[2])
