@@ -1,0 +1,694 @@
+"""Export a checkpoint for inference: ONNX (onnxruntime, no torch needed) or torch.export (.pt2).
+
+    motionlm export --model runs/ft --format onnx --out runs/export       # RUN, step or model dir
+    motionlm export --model runs/ft --format pt2 --out runs/export-pt2
+
+    from motionlm.export import export_model, load_pt2
+    export_model(load_pretrained("runs/ft"), "runs/export", fmt="onnx")
+    model = motionlm.inference.load_exported("runs/export")             # numpy + onnxruntime
+    model = load_pt2("runs/export-pt2")                                 # same API, torch programs
+
+An export directory::
+
+    DIR/
+      export.json                  format + versions, configs, graph I/O spec, files + sha256
+      encoder.onnx | encoder.pt2   ModelInputs fields -> scene tensors (below)
+      decoder_step.onnx | .pt2     ONE decoder step with an explicit KV cache
+      tokenizer/<name>.npy         the tokenizer's vocabulary tensors (numpy, no pickle)
+
+Graphs (symbolic dims: B scenes or rollout rows, N context agents, M polylines, P points,
+A decoded agents, S cached positions = step * A; L latents, D width, h heads, dh head width):
+
+  encoder:      agent_feat (B, N, H, F), agent_valid (B, N, H), map_feat (B, M, P, Fm),
+                map_valid (B, M, P), start_xy (B, N, 2), start_heading (B, N), start_valid (B, N)
+             -> memory (B, L, D), memory_valid (B, L), agent_emb (B, A, D),
+                modeled_valid (B, A) = start_valid[:, :A],
+                cross_k / cross_v (layers, B, h, L, dh): the decoder's cross-attention keys and
+                values of the memory, computed once per scene instead of once per step.
+  decoder_step: step_tokens (B, A) int64 (previous tokens, or the BOS id at step 0), step ()
+                int64, agent_emb, modeled_valid, memory_valid, cross_k, cross_v,
+                k_cache / v_cache (layers, B, h, S, dh)
+             -> logits (B, A, V) float32, new_k / new_v (layers, B, h, S + A, dh).
+
+Dynamic: B, M, P for the encoder (N is FeatureConfig.num_context); B, A (<= max_agents) and S (including an empty cache,
+S = 0) for the decoder step. Example sizes are >= 2 everywhere (sizes 0 and 1 are specialised
+to constants by torch.export). Exporting checks the graphs against the eager model on random
+inputs and the numpy tokenizer decode against `tokenizer.decode`; any difference above the
+tolerance is an error, and nothing is written then (the directory appears complete or not
+at all).
+
+Normalisation: the graphs take the raw `motionlm.features` window arrays (metres, m/s,
+radians in the centre agent's frame at t0); the fixed input scales live inside the encoder.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import logging
+import shutil
+import tempfile
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from motionlm import __version__
+from motionlm.config import to_dict
+from motionlm.features import FeatureConfig
+from motionlm.inference import (
+    EXPORT_FORMAT,
+    FORMAT_VERSION,
+    SPEC_FILE,
+    ExportedModel,
+    ExportError,
+    GraphSpec,
+    TensorSpec,
+    make_token_decoder,
+    read_spec,
+    sha256_file,
+    token_decoder_for,
+)
+
+log = logging.getLogger(__name__)
+
+FORMATS = ("onnx", "pt2")
+ENCODER_INPUTS: tuple[str, ...] = (
+    "agent_feat",
+    "agent_valid",
+    "map_feat",
+    "map_valid",
+    "start_xy",
+    "start_heading",
+    "start_valid",
+)
+ENCODER_OUTPUTS: tuple[str, ...] = (
+    "memory",
+    "memory_valid",
+    "agent_emb",
+    "modeled_valid",
+    "cross_k",
+    "cross_v",
+)
+DECODER_INPUTS: tuple[str, ...] = (
+    "step_tokens",
+    "step",
+    "agent_emb",
+    "modeled_valid",
+    "memory_valid",
+    "cross_k",
+    "cross_v",
+    "k_cache",
+    "v_cache",
+)
+DECODER_OUTPUTS: tuple[str, ...] = ("logits", "new_k", "new_v")
+MAX_BATCH = 1 << 16
+MAX_CACHE = 1 << 14
+
+
+# --------------------------------------------------------------------------------------------
+# The two traced modules
+
+
+class EncoderGraph(nn.Module):
+    """ModelInputs fields (positional, in ENCODER_INPUTS order) -> ENCODER_OUTPUTS."""
+
+    def __init__(self, model: nn.Module):
+        super().__init__()
+        self.model = model
+
+    def forward(
+        self,
+        agent_feat: Tensor,
+        agent_valid: Tensor,
+        map_feat: Tensor,
+        map_valid: Tensor,
+        start_xy: Tensor,
+        start_heading: Tensor,
+        start_valid: Tensor,
+    ) -> tuple[Tensor, ...]:
+        from motionlm.model import ModelInputs
+
+        inputs = ModelInputs(
+            agent_feat=agent_feat,
+            agent_valid=agent_valid,
+            map_feat=map_feat,
+            map_valid=map_valid,
+            start_xy=start_xy,
+            start_heading=start_heading,
+            start_valid=start_valid,
+        )
+        memory, memory_valid, agent_emb = self.model.encode(inputs)
+        cross_k, cross_v = self.model.decoder.cross_kv(memory)
+        modeled_valid = start_valid[:, : self.model.cfg.num_modeled]
+        return memory, memory_valid, agent_emb, modeled_valid, cross_k, cross_v
+
+
+class DecoderStepGraph(nn.Module):
+    """One decoder step with precomputed cross-attention K/V (DECODER_INPUTS order)."""
+
+    def __init__(self, model: nn.Module):
+        super().__init__()
+        self.model = model
+
+    def forward(
+        self,
+        step_tokens: Tensor,  # (B, A) int64
+        step: Tensor,  # () int64
+        agent_emb: Tensor,  # (B, A, D)
+        modeled_valid: Tensor,  # (B, A) bool
+        memory_valid: Tensor,  # (B, L) bool
+        cross_k: Tensor,  # (layers, B, h, L, dh)
+        cross_v: Tensor,
+        k_cache: Tensor,  # (layers, B, h, S, dh)
+        v_cache: Tensor,
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        logits, k, v = self.model.decoder.run(
+            step_tokens[:, :, None],
+            step.reshape(()),
+            agent_emb,
+            modeled_valid,
+            None,
+            cross_k,
+            cross_v,
+            memory_valid,
+            k_cache,
+            v_cache,
+        )
+        return logits[:, :, 0], _stacked(k), _stacked(v)
+
+
+def _stacked(x: Tensor | list[Tensor] | tuple[Tensor, ...]) -> Tensor:
+    """The per-layer caches as one (layers, B, h, S, dh) tensor (run() may return a list)."""
+    return x if isinstance(x, Tensor) else torch.stack(list(x))
+
+
+# --------------------------------------------------------------------------------------------
+# Example inputs (random but well-formed) and the I/O spec
+
+
+def example_batch(
+    features: FeatureConfig,
+    model_cfg: Any,
+    batch: int = 2,
+    points: int = 4,
+    seed: int = 0,
+) -> dict[str, np.ndarray]:
+    """Random ModelInputs-shaped arrays with realistic masks (some agents / polylines absent)."""
+    rng = np.random.default_rng(seed)
+    B, N, H = batch, features.num_context, features.history_steps + 1
+    M, P = features.num_polylines, points
+    agent_valid = rng.random((B, N, H)) < 0.9
+    agent_valid[:, 0] = True  # the centre agent is always present
+    agent_valid[:, -2:] = False  # padding slots
+    poly_len = rng.integers(0, P + 1, (B, M))
+    map_valid = np.arange(P)[None, None] < poly_len[..., None]  # prefix masks
+    start_valid = agent_valid[:, :, -1].copy()
+    return {
+        "agent_feat": (rng.normal(size=(B, N, H, model_cfg.agent_features)) * 5).astype(np.float32),
+        "agent_valid": agent_valid,
+        "map_feat": (rng.normal(size=(B, M, P, model_cfg.map_features)) * 5).astype(np.float32),
+        "map_valid": map_valid,
+        "start_xy": (rng.normal(size=(B, N, 2)) * 20).astype(np.float32),
+        "start_heading": rng.uniform(-np.pi, np.pi, (B, N)).astype(np.float32),
+        "start_valid": start_valid,
+        "prev_xy": (rng.normal(size=(B, N, 2)) * 20).astype(np.float32),
+    }
+
+
+def example_step(
+    model: nn.Module, batch: int = 2, agents: int = 3, cache: int = 6, seed: int = 0
+) -> dict[str, Tensor]:
+    """Random DECODER_INPUTS with S = `cache` cached positions."""
+    cfg = model.cfg
+    g = torch.Generator().manual_seed(seed)
+    d, h = cfg.d_model, cfg.num_heads
+    dh, L, layers = d // h, cfg.num_latents, cfg.dec_layers
+    memory = torch.randn(batch, L, d, generator=g)
+    with torch.no_grad():
+        ck, cv = model.decoder.cross_kv(memory)
+    step = cache // max(agents, 1)
+    return {
+        "step_tokens": torch.randint(0, cfg.vocab_size + 1, (batch, agents), generator=g),
+        "step": torch.tensor(min(step, cfg.future_tokens - 1), dtype=torch.int64),
+        "agent_emb": torch.randn(batch, agents, d, generator=g),
+        "modeled_valid": torch.rand(batch, agents, generator=g) < 0.8,
+        "memory_valid": torch.ones(batch, L, dtype=torch.bool),
+        "cross_k": ck,
+        "cross_v": cv,
+        "k_cache": torch.randn(layers, batch, h, cache, dh, generator=g),
+        "v_cache": torch.randn(layers, batch, h, cache, dh, generator=g),
+        "memory": memory,  # for the eager decode_step reference (not a graph input)
+    }
+
+
+def graph_specs(model_cfg: Any, features: FeatureConfig, backend: str) -> dict[str, GraphSpec]:
+    c = model_cfg
+    d, h, L, layers = c.d_model, c.num_heads, c.num_latents, c.dec_layers
+    dh, A, H, N = d // h, c.num_modeled, features.history_steps + 1, features.num_context
+    f32, i64, b = "float32", "int64", "bool"
+    t = TensorSpec
+    kv = (layers, "B", h, L, dh)
+    ext = "onnx" if backend == "onnx" else "pt2"
+    enc = GraphSpec(
+        name="encoder",
+        file=f"encoder.{ext}",
+        inputs=(
+            t("agent_feat", f32, ("B", N, H, c.agent_features)),
+            t("agent_valid", b, ("B", N, H)),
+            t("map_feat", f32, ("B", "M", "P", c.map_features)),
+            t("map_valid", b, ("B", "M", "P")),
+            t("start_xy", f32, ("B", N, 2)),
+            t("start_heading", f32, ("B", N)),
+            t("start_valid", b, ("B", N)),
+        ),
+        outputs=(
+            t("memory", f32, ("B", L, d)),
+            t("memory_valid", b, ("B", L)),
+            t("agent_emb", f32, ("B", A, d)),
+            t("modeled_valid", b, ("B", A)),
+            t("cross_k", f32, kv),
+            t("cross_v", f32, kv),
+        ),
+    )
+    dec = GraphSpec(
+        name="decoder_step",
+        file=f"decoder_step.{ext}",
+        inputs=(
+            t("step_tokens", i64, ("B", "A")),
+            t("step", i64, ()),
+            t("agent_emb", f32, ("B", "A", d)),
+            t("modeled_valid", b, ("B", "A")),
+            t("memory_valid", b, ("B", L)),
+            t("cross_k", f32, kv),
+            t("cross_v", f32, kv),
+            t("k_cache", f32, (layers, "B", h, "S", dh)),
+            t("v_cache", f32, (layers, "B", h, "S", dh)),
+        ),
+        outputs=(
+            t("logits", f32, ("B", "A", c.vocab_size)),
+            t("new_k", f32, (layers, "B", h, "S+A", dh)),
+            t("new_v", f32, (layers, "B", h, "S+A", dh)),
+        ),
+    )
+    return {"encoder": enc, "decoder_step": dec}
+
+
+def _dynamic_shapes(model_cfg: Any) -> tuple[dict[str, Any], dict[str, Any]]:
+    from torch.export import Dim
+
+    B = Dim("B", min=1, max=MAX_BATCH)
+    # N stays static (= FeatureConfig.num_context): slicing the first A of N agents makes
+    # torch.export guard on N != A, which a dynamic N cannot satisfy over its whole range.
+    M, P = Dim("M", min=1, max=4096), Dim("P", min=1, max=4096)
+    enc = {
+        "agent_feat": {0: B},
+        "agent_valid": {0: B},
+        "map_feat": {0: B, 1: M, 2: P},
+        "map_valid": {0: B, 1: M, 2: P},
+        "start_xy": {0: B},
+        "start_heading": {0: B},
+        "start_valid": {0: B},
+    }
+    A = Dim("A", min=1, max=model_cfg.max_agents)
+    S = Dim("S", min=0, max=MAX_CACHE)
+    dec = {
+        "step_tokens": {0: B, 1: A},
+        "step": None,
+        "agent_emb": {0: B, 1: A},
+        "modeled_valid": {0: B, 1: A},
+        "memory_valid": {0: B},
+        "cross_k": {1: B},
+        "cross_v": {1: B},
+        "k_cache": {1: B, 3: S},
+        "v_cache": {1: B, 3: S},
+    }
+    return enc, dec
+
+
+# --------------------------------------------------------------------------------------------
+# Backends
+
+
+def _remainder_scalar(self: Any, other: Any) -> Any:
+    """aten.remainder.Scalar whose divisor may be a symbolic size (e.g. `pos % A` with a dynamic
+    A): onnxscript's own translation (0.7) only accepts a Python number there."""
+    from onnxscript import ir
+    from onnxscript.onnx_opset import opset18 as op
+
+    if isinstance(other, int | float):
+        other = ir.tensor(other, dtype=self.dtype)
+    other = op.CastLike(other, self)
+    if self.dtype is not None and self.dtype.is_integer():
+        return op.Mod(self, other)  # fmod=0: the sign of the divisor, as Python / torch
+    return op.Sub(self, op.Mul(op.Floor(op.Div(self, other)), other))
+
+
+@dataclasses.dataclass(frozen=True)
+class TracedGraphs:
+    """The two torch.export programs of a model (dynamic B, M, P / B, A, S)."""
+
+    encoder: Any  # torch.export.ExportedProgram
+    decoder_step: Any
+
+
+def trace_graphs(model: nn.Module, features: FeatureConfig) -> TracedGraphs:
+    """torch.export the encoder and the decoder step with explicit dynamic dims.
+
+    Example sizes are >= 2 (B=2, P=4, A=3 or max_agents, S=2*A): torch.export specialises
+    example sizes 0 and 1 to constants.
+    """
+    cfg = model.cfg
+    model = model.eval()
+    enc_ds, dec_ds = _dynamic_shapes(cfg)
+    batch = example_batch(features, cfg, batch=2, points=4)
+    enc_args = tuple(torch.from_numpy(batch[n]) for n in ENCODER_INPUTS)
+    A = min(3, cfg.max_agents)
+    step = example_step(model, batch=2, agents=A, cache=2 * A)
+    dec_args = tuple(step[n] for n in DECODER_INPUTS)
+    t0 = time.perf_counter()
+    with torch.no_grad():
+        enc = torch.export.export(EncoderGraph(model).eval(), enc_args, dynamic_shapes=enc_ds)
+        dec = torch.export.export(DecoderStepGraph(model).eval(), dec_args, dynamic_shapes=dec_ds)
+    log.info("torch.export of encoder + decoder step: %.1f s", time.perf_counter() - t0)
+    return TracedGraphs(encoder=enc, decoder_step=dec)
+
+
+def _remainder_scalar(self: Any, other: Any) -> Any:
+    """aten.remainder.Scalar whose divisor may be a symbolic size (e.g. `pos % A` with a dynamic
+    A): onnxscript's own translation (0.7) only accepts a Python number there."""
+    from onnxscript import ir
+    from onnxscript.onnx_opset import opset18 as op
+
+    if isinstance(other, int | float):
+        other = ir.tensor(other, dtype=self.dtype)
+    other = op.CastLike(other, self)
+    if self.dtype is not None and self.dtype.is_integer():
+        return op.Mod(self, other)  # fmod=0: the sign of the divisor, as Python / torch
+    return op.Sub(self, op.Mul(op.Floor(op.Div(self, other)), other))
+
+
+def _onnx_from_program(ep: Any, outs: tuple[str, ...], path: Path) -> None:
+    """ExportedProgram -> a single-file ONNX model, checked by onnx.checker."""
+    import onnx
+
+    prog = torch.onnx.export(
+        ep,
+        (),
+        dynamo=True,
+        output_names=list(outs),
+        optimize=True,
+        custom_translation_table={torch.ops.aten.remainder.Scalar: _remainder_scalar},
+    )
+    prog.save(str(path), external_data=False)
+    onnx.checker.check_model(str(path), full_check=True)
+
+
+def pt2_graph_fn(path: Path, spec: GraphSpec) -> Callable[[dict], dict]:
+    """A torch.export program (.pt2) as a GraphFn: numpy arrays in, numpy arrays out."""
+    prog = torch.export.load(str(path)).module()
+    names = [t.name for t in spec.inputs]
+    outs = [t.name for t in spec.outputs]
+
+    def run(feeds: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        with torch.no_grad():
+            res = prog(*[torch.from_numpy(np.asarray(feeds[n])) for n in names])
+        return {n: r.numpy() for n, r in zip(outs, res)}
+
+    return run
+
+
+def load_pt2(export_dir: str | Path, verify: bool = True) -> ExportedModel:
+    """Load a `--format pt2` export; the same ExportedModel API as `load_exported` (torch)."""
+    d = Path(export_dir)
+    spec = read_spec(d, verify=verify)
+    if spec.backend != "pt2":
+        raise ExportError(
+            f"{d / SPEC_FILE}: backend is {spec.backend!r}; load_pt2 runs 'pt2' exports "
+            "(use motionlm.inference.load_exported for 'onnx')"
+        )
+    graphs = {n: pt2_graph_fn(d / g.file, g) for n, g in spec.graphs.items()}
+    return ExportedModel(spec, graphs, token_decoder_for(spec, d), d)
+
+
+def _graph_fns(d: Path, backend: str, specs: dict[str, GraphSpec]) -> dict[str, Callable]:
+    if backend == "pt2":
+        return {n: pt2_graph_fn(d / g.file, g) for n, g in specs.items()}
+    from motionlm.inference import onnx_graph_fn
+
+    return {n: onnx_graph_fn(d / g.file, g) for n, g in specs.items()}
+
+
+# --------------------------------------------------------------------------------------------
+# Parity checks (run at export time; the tests use the same functions)
+
+
+def _max_diff(a: np.ndarray, b: np.ndarray) -> float:
+    if a.dtype == np.bool_ or b.dtype == np.bool_:
+        return float((a != b).any())
+    return float(np.abs(a.astype(np.float64) - b.astype(np.float64)).max(initial=0.0))
+
+
+@torch.no_grad()
+def encoder_parity(model: nn.Module, run: Callable, batch: dict[str, np.ndarray]) -> float:
+    """Max abs difference of every encoder output, exported vs eager."""
+    enc = EncoderGraph(model).eval()
+    want = enc(*[torch.from_numpy(batch[n]) for n in ENCODER_INPUTS])
+    got = run({n: batch[n] for n in ENCODER_INPUTS})
+    return max(_max_diff(got[n], w.numpy()) for n, w in zip(ENCODER_OUTPUTS, want))
+
+
+@torch.no_grad()
+def decoder_parity(model: nn.Module, run: Callable, ex: dict[str, Tensor]) -> float:
+    """Max abs difference of logits / new_k / new_v, exported step vs eager `decode_step`."""
+    want = model.decode_step(
+        ex["step_tokens"],
+        ex["step"],
+        ex["agent_emb"],
+        ex["memory"],
+        ex["memory_valid"],
+        ex["k_cache"],
+        ex["v_cache"],
+        ex["modeled_valid"],
+    )
+    got = run({n: ex[n].numpy() for n in DECODER_INPUTS})
+    return max(_max_diff(got[n], w.numpy()) for n, w in zip(DECODER_OUTPUTS, want))
+
+
+def token_decode_parity(tokenizer: Any, seed: int = 0, T: int = 16) -> float:
+    """Max abs difference in metres of the numpy decode vs `tokenizer.decode` (random tokens)."""
+    from motionlm.tokenizer import StartState
+
+    rng = np.random.default_rng(seed)
+    n = 256
+    xy = rng.uniform(-60, 60, (n, 2)).astype(np.float32)
+    h = rng.uniform(-np.pi, np.pi, n).astype(np.float32)
+    prev = (xy - rng.uniform(-10, 10, (n, 2))).astype(np.float32)
+    tokens = rng.integers(0, tokenizer.vocab_size, (n, T))
+    dec = make_token_decoder(tokenizer.to_dict(), _numpy_tensors(tokenizer))
+    want, _ = tokenizer.decode(torch.from_numpy(tokens), StartState.from_numpy(xy, h, prev))
+    got, _ = dec.decode(tokens, xy, h, prev)
+    return _max_diff(got, want.numpy())
+
+
+def _numpy_tensors(tokenizer: Any) -> dict[str, np.ndarray]:
+    return {k: v.detach().cpu().numpy() for k, v in tokenizer.tensors().items()}
+
+
+# --------------------------------------------------------------------------------------------
+# The exporter
+
+
+def _prepare_out(out: Path) -> None:
+    if out.exists():
+        if not out.is_dir():
+            raise ExportError(f"--out {out} exists and is not a directory")
+        if any(out.iterdir()) and not (out / SPEC_FILE).is_file():
+            raise ExportError(
+                f"--out {out} is a non-empty directory that is not a motionlm export; "
+                "refusing to overwrite it"
+            )
+
+
+def export_model(
+    pre: Any,
+    out_dir: str | Path,
+    fmt: str = "onnx",
+    tolerance: float = 1e-4,
+    check: bool = True,
+    traced: TracedGraphs | None = None,
+) -> Path:
+    """Export a `motionlm.checkpoint.Pretrained` to `out_dir` (written atomically).
+
+    fmt "onnx" (torch.onnx dynamo export + onnx.checker, runs under onnxruntime) or "pt2"
+    (torch.export.save). With `check`, the written graphs are reloaded and compared with the
+    eager model (max abs diff <= tolerance) and the numpy token decode with the tokenizer's.
+    `traced` (from `trace_graphs`) reuses torch.export programs across formats.
+    """
+    if fmt not in FORMATS:
+        raise ExportError(f"--format {fmt!r} is not one of {list(FORMATS)}")
+    out = Path(out_dir)
+    _prepare_out(out)
+    model = pre.model.eval().cpu()
+    cfg, features, tokenizer = pre.model_cfg, pre.features, pre.tokenizer
+    if cfg.vocab_size != tokenizer.vocab_size:
+        raise ExportError(
+            f"model vocab_size={cfg.vocab_size} != tokenizer ({tokenizer.kind}) "
+            f"vocab_size={tokenizer.vocab_size}"
+        )
+    specs = graph_specs(cfg, features, fmt)
+    if traced is None:
+        traced = trace_graphs(model, features)
+
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.tmp-"))
+    try:
+        t0 = time.perf_counter()
+        for name, ep in (("encoder", traced.encoder), ("decoder_step", traced.decoder_step)):
+            path = tmp / specs[name].file
+            if fmt == "onnx":
+                outs = ENCODER_OUTPUTS if name == "encoder" else DECODER_OUTPUTS
+                _onnx_from_program(ep, outs, path)
+            else:
+                torch.export.save(ep, str(path))
+        log.info("exported %s graphs in %.1f s", fmt, time.perf_counter() - t0)
+
+        tok_dir = tmp / "tokenizer"
+        tok_dir.mkdir()
+        tensors = {}
+        for name, arr in _numpy_tensors(tokenizer).items():
+            np.save(tok_dir / f"{name}.npy", arr, allow_pickle=False)
+            tensors[name] = f"tokenizer/{name}.npy"
+
+        checks: dict[str, float] = {}
+        if check:
+            fns = _graph_fns(tmp, fmt, specs)
+            checks["encoder_max_abs_diff"] = max(
+                encoder_parity(model, fns["encoder"], example_batch(features, cfg, b, p, s))
+                for b, p, s in ((1, 3, 1), (3, 5, 2))
+            )
+            checks["decoder_step_max_abs_diff"] = max(
+                decoder_parity(model, fns["decoder_step"], example_step(model, b, a, s, seed=k))
+                for k, (b, a, s) in enumerate(
+                    ((1, cfg.num_modeled, 0), (2, cfg.num_modeled, 2 * cfg.num_modeled), (3, 1, 5))
+                )
+                if a <= cfg.max_agents
+            )
+            checks["token_decode_max_abs_diff_m"] = token_decode_parity(
+                tokenizer, T=features.future_tokens
+            )
+            log.info("parity: %s", checks)
+            bad = {k: v for k, v in checks.items() if not v <= tolerance}
+            if bad:
+                raise ExportError(
+                    f"exported graphs differ from the eager model by more than {tolerance}: {bad}"
+                )
+
+        files = sorted(p.relative_to(tmp).as_posix() for p in tmp.rglob("*") if p.is_file())
+        spec = {
+            "format": EXPORT_FORMAT,
+            "format_version": FORMAT_VERSION,
+            "motionlm_version": __version__,
+            "backend": fmt,
+            "created_with": {
+                "torch": torch.__version__,
+                **(
+                    {"onnx_opset": _onnx_opset(tmp / specs["encoder"].file)}
+                    if fmt == "onnx"
+                    else {}
+                ),
+            },
+            "model_config": to_dict(cfg),
+            "tokenizer": {"config": tokenizer.to_dict(), "tensors": tensors},
+            "feature_config": to_dict(features),
+            "decoding": {
+                "vocab_size": cfg.vocab_size,
+                "bos_token": int(model.bos_id),
+                "num_layers": cfg.dec_layers,
+                "num_heads": cfg.num_heads,
+                "head_dim": cfg.d_model // cfg.num_heads,
+                "num_modeled": cfg.num_modeled,
+                "future_tokens": cfg.future_tokens,
+            },
+            "graphs": {n: g.to_json() for n, g in specs.items()},
+            "normalisation": (
+                "inputs are the raw motionlm.features window arrays (stack_windows): metres, "
+                "m/s and radians in the centre agent's frame at t0; masks are bool; the fixed "
+                "input scales are inside the encoder graph. Token ids: 0..V-1 motion tokens, "
+                "V = BOS (step 0 input). Decoded waypoints are in the window frame; "
+                "motionlm.features.from_frame(xy, origin) maps them to the world frame."
+            ),
+            "parity": checks,
+            "source": str(getattr(pre, "path", "") or ""),
+            "files": {
+                f: {"sha256": sha256_file(tmp / f), "bytes": (tmp / f).stat().st_size}
+                for f in files
+            },
+        }
+        (tmp / SPEC_FILE).write_text(json.dumps(spec, indent=2) + "\n")
+        if out.exists():
+            shutil.rmtree(out)
+        tmp.rename(out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    log.info("wrote %s export to %s", fmt, out)
+    return out
+
+
+def _onnx_opset(path: Path) -> int:
+    import onnx
+
+    m = onnx.load(str(path), load_external_data=False)
+    return int(next((o.version for o in m.opset_import if o.domain in ("", "ai.onnx")), 0))
+
+
+# --------------------------------------------------------------------------------------------
+# CLI
+
+
+def add_cli(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--model", required=True, help="RUN dir, step dir or pretrained_model dir")
+    parser.add_argument("--format", choices=FORMATS, default="onnx", dest="fmt")
+    parser.add_argument("--out", required=True, help="export directory to write")
+    parser.add_argument(
+        "--tolerance", type=float, default=1e-4, help="max abs diff allowed vs the eager model"
+    )
+    parser.add_argument("--no-check", action="store_true", help="skip the parity checks")
+
+
+def run_cli(args: argparse.Namespace) -> int:
+    from motionlm.checkpoint import load_pretrained
+
+    pre = load_pretrained(args.model)
+    out = export_model(pre, args.out, args.fmt, args.tolerance, check=not args.no_check)
+    spec = json.loads((out / SPEC_FILE).read_text())
+    total = sum(f["bytes"] for f in spec["files"].values())
+    print(f"exported {args.model} -> {out} ({args.fmt}, {total / 1e6:.2f} MB)")
+    for k, v in spec["parity"].items():
+        print(f"  {k}: {v:.3g}")
+    return 0
+
+
+__all__ = [
+    "DECODER_INPUTS",
+    "DECODER_OUTPUTS",
+    "ENCODER_INPUTS",
+    "ENCODER_OUTPUTS",
+    "DecoderStepGraph",
+    "EncoderGraph",
+    "decoder_parity",
+    "encoder_parity",
+    "example_batch",
+    "example_step",
+    "export_model",
+    "graph_specs",
+    "load_pt2",
+    "token_decode_parity",
+    "trace_graphs",
+]
