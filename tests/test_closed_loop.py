@@ -172,3 +172,31 @@ def test_errors_are_clear(tmp_path):
     (tmp_path / "exp" / "export.json").write_text("{}")
     with pytest.raises(ValueError, match="export"):  # routed to motionlm.inference
         load_policy(str(tmp_path / "exp"))
+
+
+def test_open_loop_end_to_end_joint_and_marginal(tmp_path):
+    import torch
+
+    from motionlm.checkpoint import save_pretrained
+    from motionlm.dataset import write_dataset
+    from motionlm.eval.open_loop import evaluate_open_loop
+    from motionlm.model import ModelConfig, MotionLM
+    from motionlm.tokenizer import build_tokenizer
+
+    _, ep = run_episode(ExpertPolicy(), "highway", 7, {"vehicles_count": 6, "duration": 12})
+    write_dataset(tmp_path / "data", [ep.scene])
+    torch.manual_seed(0)
+    f = FeatureConfig()
+    tok = build_tokenizer({"kind": "verlet"})
+    cfg = ModelConfig.for_features(
+        f, tok.vocab_size, d_model=16, num_heads=2, enc_layers=0, dec_layers=1, num_latents=4
+    )
+    save_pretrained(tmp_path / "m" / "pretrained_model", MotionLM(cfg), tok, f)
+    res = evaluate_open_loop(tmp_path / "m", tmp_path / "data", tmp_path / "ol", num_rollouts=8)
+    assert res["windows"] == 2  # t0 = 1 s and 3 s of a 12 s scene
+    on_disk = json.loads((tmp_path / "ol" / "open_loop.json").read_text())
+    for mode in ("joint", "marginal"):
+        m = on_disk[mode]
+        assert m["minADE_3s"] <= m["minADE_8s"] and m["minFDE_3s"] > 0
+        assert 0.0 <= m["miss_rate"] <= 1.0 and 0.0 <= m["overlap_rate"] <= 1.0
+        assert m["logged_overlap_rate"] == 0.0

@@ -243,3 +243,101 @@ def test_series_shapes():
     assert set(s) >= {"speed", "acceleration", "jerk", "lead_ttc"}
     assert all(v.shape == (30,) for v in s.values())
     assert np.isnan(s["acceleration"][0]) and s["acceleration"][5] == pytest.approx(0.0, abs=1e-3)
+
+
+# ---------------------------------------------------------------- open-loop metrics
+
+
+def lanes_window():
+    from motionlm.features import FeatureConfig, make_window
+
+    A, T = 4, 100
+    t = np.arange(T) * DT
+    xy = np.zeros((A, T, 2), np.float32)
+    xy[:, :, 0] = 20.0 * t[None] + 15.0 * np.arange(A)[:, None]
+    xy[:, :, 1] = 4.0 * np.arange(A)[:, None]  # one lane each
+    scene = Scene(
+        scene_id="ol",
+        env="hand",
+        seed=0,
+        dt=DT,
+        ego=0,
+        tracks=AgentTracks(
+            xy=xy,
+            heading=np.zeros((A, T), np.float32),
+            speed=np.full((A, T), 20.0, np.float32),
+            valid=np.ones((A, T), bool),
+            crashed=np.zeros((A, T), bool),
+            on_road=np.ones((A, T), bool),
+            length=np.full(A, 5.0, np.float32),
+            width=np.full(A, 2.0, np.float32),
+            agent_type=np.zeros(A, np.int8),
+            driver=np.zeros(A, np.int8),
+            track_id=np.arange(A, dtype=np.int32),
+        ),
+        road=RoadMap(
+            points=np.stack([np.linspace(0, 300, 10), np.zeros(10)], -1)[None].astype(np.float32),
+            valid=np.ones((1, 10), bool),
+            kind=np.zeros(1, np.int8),
+            speed_limit=np.full(1, 30.0, np.float32),
+        ),
+    ).validate()
+    return make_window(scene, 10, 0, FeatureConfig())
+
+
+def test_open_loop_perfect_and_shifted_modes():
+    from motionlm.eval.open_loop import window_metrics
+
+    w = lanes_window()
+    K = 6
+    modes = np.repeat(w.future_xy[None].astype(np.float64), K, 0)  # (K, A, T, 2)
+    valid = np.r_[True, np.zeros(K - 1, bool)]
+    m = window_metrics(modes, valid, w, 0.5)
+    for h in ("3s", "5s", "8s"):
+        assert m[f"minADE_{h}"] == pytest.approx(0.0, abs=1e-5)
+        assert m[f"miss_rate_{h}"] == 0.0
+    assert m["overlap"] == 0.0 and m["logged_overlap"] == 0.0
+    # Shift every agent 1.5 m sideways: a miss at 3 s (1.0 m), not at 5 s (1.8) or 8 s (3.0).
+    shifted = modes.copy()
+    shifted[..., 1] += 1.5
+    m = window_metrics(shifted, valid, w, 0.5)
+    assert m["minADE_8s"] == pytest.approx(1.5, abs=1e-4)
+    assert m["minFDE_3s"] == pytest.approx(1.5, abs=1e-4)
+    assert (m["miss_rate_3s"], m["miss_rate_5s"], m["miss_rate_8s"]) == (1.0, 0.0, 0.0)
+    # Joint miss: one agent off by 2.5 m longitudinally at 3 s (threshold 2.0) -> miss.
+    one = modes.copy()
+    one[0, 2, :, 0] += 2.5
+    assert window_metrics(one, valid, w, 0.5)["miss_rate_3s"] == 1.0
+    # Padding modes never win, even if they are perfect.
+    bad = modes.copy()
+    bad[0] += 10.0
+    assert window_metrics(bad, valid, w, 0.5)["minADE_3s"] == pytest.approx(10 * 2**0.5, rel=1e-4)
+
+
+def test_open_loop_overlap_of_the_most_likely_mode():
+    from motionlm.eval.open_loop import window_metrics
+
+    w = lanes_window()
+    modes = np.repeat(w.future_xy[None].astype(np.float64), 2, 0)
+    modes[0, 1] = modes[0, 0] + [2.0, 0.5]  # agent 1 drives into the ego in mode 0
+    m = window_metrics(modes, np.array([True, True]), w, 0.5)
+    assert m["overlap"] == 1.0 and m["logged_overlap"] == 0.0
+
+
+def test_box_sat_and_speed_scale():
+    from motionlm.eval.open_loop import boxes_overlap, speed_scale
+    from motionlm.eval.viz import box_corners
+
+    def box(x, y, h):
+        return box_corners(np.array([x, y]), np.array(h), np.array(4.0), np.array(2.0))[:4]
+
+    a = box(0, 0, 0)
+    assert boxes_overlap(a, box(3.5, 0, 0)) and not boxes_overlap(a, box(4.5, 0, 0))
+    assert not boxes_overlap(a, box(3.5, 0, np.pi / 2))  # rotated: spans x 2.5..4.5
+    assert boxes_overlap(a, box(2.9, 0, np.pi / 2))
+    assert boxes_overlap(a, box(2.0, 2.0, np.pi / 4)) and not boxes_overlap(
+        a, box(3.5, 3.0, np.pi / 4)
+    )
+    np.testing.assert_allclose(
+        speed_scale(np.array([0.0, 1.4, 6.2, 11.0, 30.0])), [0.5, 0.5, 0.75, 1.0, 1.0]
+    )

@@ -1,0 +1,316 @@
+"""Open-loop motion-forecasting metrics on logged scenes (Waymo Open Motion style).
+
+    motionlm eval --model runs/ft --open-loop --data data/highway --max-windows 500 --out /tmp/ol
+    res = evaluate_open_loop("runs/ft", "data/highway", "/tmp/ol")   # -> /tmp/ol/open_loop.json
+
+Windows: every scene's ego is the centre agent at t0 = history_steps, +2 s, ... while its
+whole 8 s future is logged; the model samples R joint rollouts of the A modeled agents,
+`aggregate_modes` turns them into K = 6 joint modes with probabilities.
+
+Metrics at 3, 5 and 8 s (token indices 5, 9, 15 at 2 Hz) and their mean over the three:
+- minADE / minFDE (joint): min over the K modes of the mean over modeled agents (those logged
+  at the horizon) of the average / final displacement; `ego_` variants use slot 0 only.
+- miss rate (joint): no mode has *every* modeled agent within the lateral / longitudinal
+  thresholds (1.0/2.0 m at 3 s, 1.8/3.6 at 5 s, 3.0/6.0 at 8 s) in that agent's logged heading
+  frame at the horizon; thresholds are scaled by 0.5 below 1.4 m/s rising linearly to 1.0 at
+  11 m/s of the agent's speed at t0 (Waymo's scaling).
+- overlap rate: the most likely joint mode has two modeled agents whose boxes intersect at the
+  same step (exact oriented-box SAT test; headings from the mode's own displacements, box sizes
+  from the log). `logged_overlap_rate` is the same test on the logged futures (a floor: only
+  real crashes overlap).
+
+Joint vs marginal decoding: the marginal run uses the same weights with cross-agent attention
+removed (`ModelConfig.marginal`, a mask-only switch, so the checkpoint loads unchanged). A
+model trained jointly then runs out of its training regime, which is the point of the
+comparison (MotionLM reports a 38% higher overlap rate for marginal decoding). Exported
+models have no such switch: only joint results are reported, and the JSON says so.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from motionlm.config import save_json
+from motionlm.eval.viz import box_corners
+from motionlm.features import FeatureConfig, Window, make_window, stack_windows
+
+log = logging.getLogger(__name__)
+
+HORIZONS_S: tuple[float, ...] = (3.0, 5.0, 8.0)
+# Waymo motion metrics: (lateral, longitudinal) miss thresholds in metres per horizon.
+MISS_THRESHOLDS: dict[float, tuple[float, float]] = {
+    3.0: (1.0, 2.0),
+    5.0: (1.8, 3.6),
+    8.0: (3.0, 6.0),
+}
+
+Predictor = Callable[[dict[str, np.ndarray]], np.ndarray]  # batch -> xy (B, R, A, T, 2)
+
+
+def speed_scale(speed: np.ndarray) -> np.ndarray:
+    """Waymo's threshold scale: 0.5 below 1.4 m/s, linear to 1.0 at 11 m/s."""
+    return np.clip(0.5 + 0.5 * (np.asarray(speed) - 1.4) / (11.0 - 1.4), 0.5, 1.0)
+
+
+def boxes_overlap(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(...) bool: do oriented boxes a and b (..., 4, 2 corners in order) intersect (SAT)?"""
+    axes = np.concatenate(
+        [a[..., 1:3, :] - a[..., 0:2, :], b[..., 1:3, :] - b[..., 0:2, :]], axis=-2
+    )  # (..., 4, 2): two edge directions per box
+    pa = np.einsum("...kd,...cd->...kc", axes, a)  # (..., 4 axes, 4 corners)
+    pb = np.einsum("...kd,...cd->...kc", axes, b)
+    sep = (pa.max(-1) < pb.min(-1)) | (pb.max(-1) < pa.min(-1))  # (..., 4)
+    return ~sep.any(-1)
+
+
+def _headings(xy: np.ndarray, start_xy: np.ndarray, start_heading: np.ndarray) -> np.ndarray:
+    """(..., A, T) headings from displacements along xy (..., A, T, 2); start heading at rest."""
+    prev = np.concatenate([start_xy[..., None, :], xy[..., :-1, :]], axis=-2)
+    d = xy - prev
+    h = np.arctan2(d[..., 1], d[..., 0])
+    moving = np.linalg.norm(d, axis=-1) > 0.2  # < 0.4 m/s at 2 Hz: keep the last heading
+    out = np.empty_like(h)
+    last = np.broadcast_to(start_heading, h.shape[:-1]).copy()
+    for t in range(h.shape[-1]):  # T = 16 steps
+        last = np.where(moving[..., t], h[..., t], last)
+        out[..., t] = last
+    return out
+
+
+def window_metrics(
+    modes_xy: np.ndarray,  # (K, A, T, 2) window frame
+    mode_valid: np.ndarray,  # (K,) bool
+    w: Window,
+    token_dt: float,
+) -> dict[str, float]:
+    """Open-loop metrics of one window (NaN where no modeled agent is logged at a horizon)."""
+    A = modes_xy.shape[1]
+    gt, gv = w.future_xy[:A].astype(np.float64), w.future_valid[:A]  # (A, T, 2), (A, T)
+    present = w.start_valid[:A]
+    gv = gv & present[:, None]
+    d = np.linalg.norm(modes_xy.astype(np.float64) - gt[None], axis=-1)  # (K, A, T)
+    kv = mode_valid.astype(bool)
+    speed0 = np.linalg.norm(w.agent_feat[:A, -1, 4:6], axis=-1)  # (A,)
+    out: dict[str, float] = {}
+    for hs in HORIZONS_S:
+        h = round(hs / token_dt) - 1
+        tag = f"{hs:g}s"
+        agents = gv[:, h]  # (A,) logged at the horizon
+        if not agents.any() or h >= gt.shape[1]:
+            for k in ("minADE", "minFDE", "miss_rate", "ego_minADE", "ego_minFDE"):
+                out[f"{k}_{tag}"] = math.nan
+            continue
+        steps = gv[:, : h + 1]  # (A, h+1)
+        ade = (d[:, :, : h + 1] * steps).sum(-1) / np.maximum(steps.sum(-1), 1)  # (K, A)
+        fde = d[:, :, h]  # (K, A)
+        big = np.where(kv, 0.0, np.inf)  # padding modes never win
+        j_ade = ade[:, agents].mean(-1) + big  # (K,)
+        j_fde = fde[:, agents].mean(-1) + big
+        out[f"minADE_{tag}"] = float(j_ade.min())
+        out[f"minFDE_{tag}"] = float(j_fde.min())
+        if agents[0]:
+            out[f"ego_minADE_{tag}"] = float((ade[:, 0] + big).min())
+            out[f"ego_minFDE_{tag}"] = float((fde[:, 0] + big).min())
+        else:
+            out[f"ego_minADE_{tag}"] = out[f"ego_minFDE_{tag}"] = math.nan
+        # Miss: errors in each agent's logged heading frame at the horizon.
+        hd = w.future_heading[:A, h].astype(np.float64)  # (A,)
+        err = modes_xy[:, :, h].astype(np.float64) - gt[None, :, h]  # (K, A, 2)
+        c, s = np.cos(hd), np.sin(hd)
+        lon = np.abs(c * err[..., 0] + s * err[..., 1])
+        lat = np.abs(-s * err[..., 0] + c * err[..., 1])
+        lat_t, lon_t = MISS_THRESHOLDS[hs]
+        scale = speed_scale(speed0)
+        hit = (lat <= lat_t * scale) & (lon <= lon_t * scale)  # (K, A)
+        joint_hit = (hit | ~agents[None]).all(-1) & kv  # (K,)
+        out[f"miss_rate_{tag}"] = float(not joint_hit.any())
+    # Overlap of the most likely joint mode among modeled agents present at t0.
+    size = w.agent_feat[:A, -1, 6:8].astype(np.float64)  # (A, 2) length, width
+    idx = np.flatnonzero(present)
+    out["overlap"] = _overlap(modes_xy[0].astype(np.float64), None, w, size, idx)
+    out["logged_overlap"] = _overlap(gt, gv, w, size, idx)
+    return out
+
+
+def _overlap(xy: np.ndarray, valid: np.ndarray | None, w: Window, size: np.ndarray, idx) -> float:
+    if len(idx) < 2:
+        return 0.0
+    A = xy.shape[0]
+    head = _headings(xy, w.start_xy[:A].astype(np.float64), w.start_heading[:A].astype(np.float64))
+    corners = box_corners(xy, head, size[:, 0, None], size[:, 1, None])[..., :4, :]  # (A, T, 4, 2)
+    i, j = np.triu_indices(len(idx), 1)
+    ai, aj = idx[i], idx[j]
+    ov = boxes_overlap(corners[ai], corners[aj])  # (pairs, T)
+    if valid is not None:
+        ov &= valid[ai] & valid[aj]
+    return float(ov.any())
+
+
+def _windows(ds: Any, cfg: FeatureConfig, max_windows: int, stride_steps: int) -> Iterator[Window]:
+    n = 0
+    for i in range(len(ds)):
+        sc = ds[i]
+        T = sc.tracks.num_steps
+        for t0 in range(cfg.history_steps, T - cfg.future_steps, stride_steps):
+            if not sc.tracks.valid[sc.ego, t0]:
+                continue
+            w = make_window(sc, t0, sc.ego, cfg)
+            if not w.future_valid[0, -1]:
+                continue
+            yield w
+            n += 1
+            if n >= max_windows:
+                return
+
+
+def _eager_predictors(
+    spec: str | Path, num_rollouts: int, seed: int, temperature: float, top_p: float
+) -> tuple[dict[str, Predictor], FeatureConfig, Any, str | None]:
+    import torch
+
+    from motionlm.checkpoint import load_pretrained
+    from motionlm.model import MotionLM
+    from motionlm.rollout import predict
+
+    pre = load_pretrained(spec)
+    models = {"joint": pre.model}
+    note = None
+    if getattr(pre.model_cfg, "marginal", False):
+        models = {"marginal": pre.model}
+        note = "the checkpoint is a marginal model: joint decoding is not available"
+    else:
+        marg = MotionLM(dataclasses.replace(pre.model_cfg, marginal=True))
+        marg.load_state_dict(pre.model.state_dict(), strict=True)
+        models["marginal"] = marg.eval()
+    out: dict[str, Predictor] = {}
+    for name, m in models.items():
+        gen = torch.Generator(device=m.device).manual_seed(seed)
+
+        def fn(batch, m=m, gen=gen):
+            return predict(
+                m, pre.tokenizer, batch, num_rollouts, gen, temperature=temperature, top_p=top_p
+            ).xy
+
+        out[name] = fn
+    return out, pre.features, pre, note
+
+
+def _exported_predictors(
+    spec: str | Path, num_rollouts: int, seed: int, temperature: float, top_p: float
+) -> tuple[dict[str, Predictor], FeatureConfig, Any, str | None]:
+    from motionlm.inference import as_generator, load_exported
+
+    model = load_exported(spec)
+    rng = as_generator(seed)
+
+    def fn(batch):
+        return model.predict(batch, num_rollouts, rng, temperature, 0, top_p).xy
+
+    note = "exported models have no cross-agent attention switch: joint decoding only"
+    return {"joint": fn}, model.feature_config, model, note
+
+
+def evaluate_open_loop(
+    model_spec: str | Path,
+    data_dir: str | Path,
+    out_dir: str | Path | None = None,
+    max_windows: int = 500,
+    num_rollouts: int = 16,
+    num_modes: int = 6,
+    seed: int = 0,
+    temperature: float = 1.0,
+    top_p: float = 0.95,
+    batch_size: int = 8,
+    stride_s: float = 2.0,
+) -> dict[str, Any]:
+    """Open-loop metrics of a checkpoint (or export dir) on a dataset; writes open_loop.json."""
+    from motionlm.aggregate import aggregate_modes
+    from motionlm.dataset import Dataset
+
+    if max_windows < 1:
+        raise ValueError(f"--max-windows must be >= 1, got {max_windows}")
+    if num_rollouts < num_modes:
+        raise ValueError(f"--rollouts={num_rollouts} must be >= num_modes={num_modes}")
+    ds = Dataset(data_dir)
+    exported = (Path(model_spec) / "export.json").is_file()
+    make = _exported_predictors if exported else _eager_predictors
+    predictors, cfg, pre, note = make(model_spec, num_rollouts, seed, temperature, top_p)
+    if not exported:
+        from motionlm.checkpoint import check_dataset_compatible
+
+        check_dataset_compatible(pre, float(ds.info.get("dt", cfg.dt)), str(data_dir))
+    stride = max(1, round(stride_s / cfg.dt))
+    windows = list(_windows(ds, cfg, max_windows, stride))
+    if not windows:
+        raise ValueError(
+            f"{data_dir}: no window with a fully logged {cfg.future_tokens * cfg.token_dt:g} s "
+            "ego future (scenes too short?)"
+        )
+    results: dict[str, Any] = {}
+    t_start = time.perf_counter()
+    for name, fn in predictors.items():
+        rows = []
+        for b in range(0, len(windows), batch_size):
+            chunk = windows[b : b + batch_size]
+            xy = np.asarray(fn(stack_windows(chunk)))  # (B, R, A, T, 2)
+            A = xy.shape[2]
+            for k, w in enumerate(chunk):
+                valid = w.future_valid[:A] & w.start_valid[:A, None]  # (A, T)
+                modes = aggregate_modes(xy[k], valid, num_modes)
+                rows.append(window_metrics(modes.xy, modes.mode_valid, w, cfg.token_dt))
+        results[name] = _summarise(rows)
+        log.info("open loop (%s): %s", name, {k: round(v, 3) for k, v in results[name].items()})
+    out: dict[str, Any] = {
+        "windows": len(windows),
+        **results,
+        "config": {
+            "model": str(model_spec),
+            "data": str(data_dir),
+            "num_rollouts": num_rollouts,
+            "num_modes": num_modes,
+            "seed": seed,
+            "temperature": temperature,
+            "top_p": top_p,
+            "stride_s": stride_s,
+            "horizons_s": list(HORIZONS_S),
+            "wall_s": time.perf_counter() - t_start,
+        },
+    }
+    if note:
+        out["note"] = note
+    if out_dir is not None:
+        Path(out_dir).mkdir(parents=True, exist_ok=True)
+        save_json(_nan_to_none(out), Path(out_dir) / "open_loop.json")
+    return out
+
+
+def _summarise(rows: list[dict[str, float]]) -> dict[str, float]:
+    keys = rows[0].keys()
+    s = {}
+    for k in keys:
+        v = np.array([r[k] for r in rows], np.float64)
+        v = v[np.isfinite(v)]
+        name = {"overlap": "overlap_rate", "logged_overlap": "logged_overlap_rate"}.get(k, k)
+        s[name] = float(v.mean()) if v.size else math.nan
+    for k in ("minADE", "minFDE", "miss_rate"):
+        vals = [
+            s[f"{k}_{h:g}s"] for h in HORIZONS_S if math.isfinite(s.get(f"{k}_{h:g}s", math.nan))
+        ]
+        s[k] = float(np.mean(vals)) if vals else math.nan
+    return s
+
+
+def _nan_to_none(obj: Any) -> Any:
+    if isinstance(obj, dict):
+        return {k: _nan_to_none(v) for k, v in obj.items()}
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj
