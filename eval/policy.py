@@ -228,6 +228,7 @@ class ModelPolicy(PlanFollower):
         self.top_p = float(top_p)
         self.base_seed = int(seed)
         self.num_modes = int(num_modes)
+        self.pretrained: Any = None  # set for eager checkpoints
         if plan_fn_factory is None:
             if checkpoint_path is None:
                 raise PolicyError("ModelPolicy: give checkpoint_path or plan_fn_factory")
@@ -250,6 +251,7 @@ class ModelPolicy(PlanFollower):
         from motionlm.rollout import predict
 
         pre = load_pretrained(path, device=device)
+        self.pretrained = pre  # model, tokenizer, features (e.g. for DAgger fine-tuning)
         log.info("loaded %s (%s tokenizer)", path, pre.tokenizer.kind)
 
         def factory(seed: int) -> PlanFn:
