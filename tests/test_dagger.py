@@ -388,3 +388,86 @@ def test_hg_dagger_logs_interventions_labels_only_them_and_scenarios_replay(tmp_
     assert (tmp_path / "s" / "scenarios.json").is_file()
     again = evaluate_scenarios(ExpertPolicy(), run / "scenarios")
     assert [r["passed"] for r in again["results"]] == [r["passed"] for r in summary["results"]]
+
+
+# ---------------------------------------------------------------- end to end with the real model
+
+
+@pytest.fixture(scope="module")
+def tiny_world(tmp_path_factory):
+    """A 2-scene dataset and a randomly initialised small checkpoint."""
+    import torch
+
+    from motionlm.checkpoint import save_pretrained
+    from motionlm.features import FeatureConfig
+    from motionlm.model import ModelConfig, MotionLM
+    from motionlm.tokenizer import build_tokenizer
+    from motionlm.train.collect import CollectConfig, collect
+
+    root = tmp_path_factory.mktemp("dagger_e2e")
+    data = collect(
+        CollectConfig(
+            out=str(root / "data"), scenes=2, duration=8.0, env_config={"vehicles_count": 10}
+        )
+    )
+    torch.manual_seed(0)
+    feat = FeatureConfig(future_tokens=8)
+    tok = build_tokenizer({"kind": "verlet"})
+    model = MotionLM(ModelConfig.for_features(feat, tok.vocab_size, d_model=32, num_latents=8))
+    ckpt = save_pretrained(root / "init" / "pretrained_model", model, tok, feat)
+    return root, data, ckpt
+
+
+@pytest.mark.slow
+def test_dagger_round_with_real_finetune_and_eval(tiny_world):
+    import json
+
+    from motionlm.eval.dagger import run_dagger
+
+    root, data, ckpt = tiny_world
+    cfg = _cfg(
+        rounds=1,
+        episodes=1,
+        num_rollouts=2,
+        train_steps=3,
+        eval_episodes=1,
+        train_overrides=("batch_size=4", "num_workers=0", "val_rollout_windows=0"),
+    )
+    rows = run_dagger(cfg, str(ckpt), root / "run", data_dir=data)
+    done = json.loads((root / "run" / "rounds" / "000" / "DONE").read_text())
+    assert (root / "run" / "rounds" / "000" / "train" / "checkpoints" / "last").is_file()
+    assert rows[-1]["labels"] > 0 and rows[-1]["collision_rate"] is not None
+    assert done["checkpoint"].startswith(str(root / "run" / "rounds" / "000" / "train"))
+
+
+@pytest.mark.slow
+def test_catk_through_the_training_loop_freezes_all_but_attention(tiny_world):
+    import torch
+
+    from motionlm.checkpoint import load_pretrained
+    from motionlm.train.catk import CatkConfig, CatkTransform
+    from motionlm.train.loop import TrainConfig, train
+
+    root, data, ckpt = tiny_world
+    cfg = TrainConfig.finetune_defaults()
+    import dataclasses
+
+    cfg = dataclasses.replace(
+        cfg,
+        max_steps=3,
+        batch_size=4,
+        num_workers=0,
+        eval_every=0,
+        save_every=0,
+        val_rollout_windows=0,
+        lr=1e-2,
+        warmup_steps=1,
+        progress=False,
+    )
+    tf = CatkTransform(CatkConfig(top_k=8))
+    res = train(cfg, data, root / "catk", init=str(ckpt), mode="finetune", batch_transform=tf)
+    before = load_pretrained(str(ckpt)).model.state_dict()
+    after = load_pretrained(str(res.checkpoint)).model.state_dict()
+    changed = {k for k in before if not torch.equal(before[k], after[k])}
+    assert changed and all("attn" in k or k.startswith("decoder.head") for k in changed)
+    assert tf.frozen is not None and 0 < tf.frozen[0] < tf.frozen[1]

@@ -248,3 +248,13 @@ class CatkTransform:
             model.train(was_training)
         self.last = roll
         return roll.inputs, roll.targets, roll.valid
+
+
+def batch_transform_for(train_cfg: Any) -> CatkTransform | None:
+    """The CAT-K transform a `TrainConfig` asks for (``catk=True``, ``catk_top_k``), else None.
+
+        train(cfg, data, out, init=..., mode="finetune", batch_transform=batch_transform_for(cfg))
+    """
+    if not getattr(train_cfg, "catk", False):
+        return None
+    return CatkTransform(CatkConfig(top_k=int(getattr(train_cfg, "catk_top_k", 32))))
