@@ -86,7 +86,7 @@ def bench_policy_share(quick: bool, device: str = "cpu") -> list[dict]:
                 "parameters": n_params,
                 "rollouts": 16,
                 "replan_every_s": 0.5,
-                "env": "highway-v0 (30 vehicles, default driver mix)",
+                "env": "highway-v0 (30 vehicles, stock IDM NPCs)",
                 "episodes": len(rows),
                 "steps": steps,
                 "policy_ms_per_step": pol_ms,

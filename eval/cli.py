@@ -51,7 +51,8 @@ def add_cli(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--mix",
         default=DEFAULT_MIX,
-        help="NPC drivers: default (the collection mix) | none (stock IDM) | label=p,...",
+        help="NPC drivers: none (highway-env's stock IDM, default) | default (the collection "
+        "mix, with reckless and noisy drivers) | label=p,...",
     )
     parser.add_argument("--workers", type=int, default=1, help="episode processes")
     parser.add_argument("--rrd", default=None, help="write the first episode to this .rrd file")

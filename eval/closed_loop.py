@@ -36,7 +36,9 @@ log = logging.getLogger(__name__)
 
 EVAL_SEED = 100_000  # evaluation seeds start here (collection uses 0..)
 KEEP_LOGS = 3  # episodes whose full logs are kept for the report's top-down plot
-DEFAULT_MIX = "default"  # NPC population: the same driver mix `motionlm collect` uses
+# NPC population: highway-env's stock IDM cars (the usual benchmark, and what DAgger rollouts
+# drive in); "default" is the labelled driver mix `motionlm collect` uses.
+DEFAULT_MIX = "none"
 
 
 class EvalError(ValueError):
@@ -67,8 +69,8 @@ def run_episode(
 
     record=True keeps the policy's plans (`last_plan` at every replan) in the log for
     rerun / top-down plots. `env` reuses an environment made with the same name/overrides.
-    `mix`: NPC drivers ("default" = the collection mix, "none" = highway-env's stock IDM
-    cars, or "label=p,..." as `motionlm collect --mix`).
+    `mix`: NPC drivers ("none" = highway-env's stock IDM cars, the default; "default" = the
+    labelled collection mix; or "label=p,..." as `motionlm collect --mix`).
     Returns (row: {"seed", "policy", "steps", "wall_s", <metric>: value, ...}, EpisodeLog).
     """
     from motionlm.sim.env import canonical_env_name, env_action

@@ -47,6 +47,7 @@ DRIVER_FACE = {
     "learner": "#2fbf55",
 }
 EGO_FACE = "#22dd66"
+CHOSEN_COLOR = "#00e5ff"
 
 
 def _fmt(v: Any) -> str:
@@ -145,8 +146,12 @@ def plot_topdown(
     logs = list(logs)[:max_episodes]
     if not logs:
         raise ValueError("plot_topdown: no episodes to draw")
-    cmap = plt.get_cmap("plasma")
-    fig, axes = plt.subplots(len(logs), 1, figsize=(14, 2.6 * len(logs) + 0.6), squeeze=False)
+    from matplotlib.colors import LinearSegmentedColormap
+
+    # Light blue (unlikely) -> amber -> red (likely): readable on the dark asphalt.
+    cmap = LinearSegmentedColormap.from_list("prob", ["#7fb2ff", "#ffd000", "#ff3b1f"])
+    fig, axes = plt.subplots(len(logs), 1, figsize=(14, 2.0 * len(logs) + 0.8), squeeze=False)
+    seen_labels: dict[str, str] = {}
     mappable = None
     for ax, lg in zip(axes[:, 0], logs):
         sc, tr, e = lg.scene, lg.scene.tracks, lg.scene.ego
@@ -198,7 +203,7 @@ def plot_topdown(
                 ax.plot(
                     c[:, 0],
                     c[:, 1],
-                    color="#ffe14d",
+                    color=CHOSEN_COLOR,
                     lw=2.4,
                     ls="--",
                     zorder=5,
@@ -207,10 +212,9 @@ def plot_topdown(
         # Vehicles at t.
         here = np.flatnonzero(tr.valid[:, t])
         corners = box_corners(tr.xy[here, t], tr.heading[here, t], tr.length[here], tr.width[here])
-        faces = [
-            EGO_FACE if a == e else DRIVER_FACE.get(DRIVER_LABELS[tr.driver[a]], "#a0a0a0")
-            for a in here
-        ]
+        labels = ["ego" if a == e else DRIVER_LABELS[tr.driver[a]] for a in here]
+        faces = [EGO_FACE if lb == "ego" else DRIVER_FACE.get(lb, "#a0a0a0") for lb in labels]
+        seen_labels.update(zip(labels, faces))
         edges = ["#ff2222" if tr.crashed[a, t] else "black" for a in here]
         ax.add_collection(
             PolyCollection(
@@ -221,7 +225,10 @@ def plot_topdown(
                 zorder=6,
             )
         )
-        ax.set_xlim(ex - behind * math.cos(h0) - 10, ex + ahead)
+        reach = ahead
+        if plan is not None:
+            reach = min(max(ahead, float(np.asarray(plan["futures"])[..., 0].max() - ex) + 10), 170)
+        ax.set_xlim(ex - behind * math.cos(h0) - 10, ex + reach)
         ys = road.points[..., 1][road.valid]
         near = ys[np.abs(road.points[..., 0][road.valid] - ex) < ahead] if ys.size else ys
         if near.size:
@@ -230,10 +237,30 @@ def plot_topdown(
             ax.set_ylim(-(ey + 12), -(ey - 12))
         ax.set_aspect("equal")
         ax.tick_params(labelsize=7)
+        # Display y is -world y (the world frame has y down); label ticks in world metres.
+        ax.yaxis.set_major_formatter(matplotlib.ticker.FuncFormatter(lambda v, _: f"{-v + 0.0:g}"))
+        ax.set_ylabel("y (m)", fontsize=7)
         ax.set_title(
             f"{lg.policy or 'policy'} · {sc.env} seed {lg.seed} · t = {t * sc.dt:.1f} s", fontsize=9
         )
     axes[-1, 0].set_xlabel("x (m)")
+    from matplotlib.patches import Patch
+
+    handles = [Patch(facecolor=c, edgecolor="black", label=lb) for lb, c in seen_labels.items()]
+    if any(lg.plans for lg in logs):
+        handles.append(
+            matplotlib.lines.Line2D(
+                [], [], color=CHOSEN_COLOR, lw=2.4, ls="--", label="chosen plan"
+            )
+        )
+    fig.legend(
+        handles=handles,
+        loc="lower center",
+        ncol=len(handles),
+        fontsize=8,
+        frameon=False,
+        bbox_to_anchor=(0.5, -0.02),
+    )
     if mappable is not None:
         cb = fig.colorbar(mappable, ax=axes[:, 0].tolist(), fraction=0.02, pad=0.01)
         cb.set_label("mode probability", fontsize=8)

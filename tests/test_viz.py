@@ -121,3 +121,17 @@ def test_geometry_helpers():
     np.testing.assert_allclose(flip_y(np.array([[1.0, 2.0]])), [[1.0, -2.0]])
     col = prob_colors(np.array([0.1, 0.5]))
     assert col.shape == (2, 4) and col[1, 0] > col[0, 0] and col[1, 3] == 255
+
+
+def test_viz_cli_records_a_dataset_scene(tmp_path):
+    from motionlm.cli import main
+    from motionlm.dataset import write_dataset
+
+    scene = episode().scene
+    write_dataset(tmp_path / "data", [scene, scene.replace(scene_id="v2")])
+    rrd = tmp_path / "s.rrd"
+    assert main(["viz", "--data", str(tmp_path / "data"), "--scene", "1", "--rrd", str(rrd)]) == 0
+    rows, static = read_rows(rrd)
+    assert rows["/world/agents"] == scene.tracks.num_steps and static["/world/map/centre"]
+    assert "/world/plan/futures" not in rows
+    assert main(["viz", "--data", str(tmp_path / "data"), "--scene", "5", "--rrd", str(rrd)]) == 2
