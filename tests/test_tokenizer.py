@@ -45,7 +45,12 @@ def straight(n: int, T: int, speed: float, heading: float = 0.0) -> tuple[torch.
 
 
 def test_defaults_and_presets():
-    assert TOK.vocab_size == 19 * 19 and TOK.kind == "verlet" and TOK.token_dt == 0.5
+    assert (
+        TOK.vocab_size == 19 * 31
+        and TOK.centre_token == 9 * 31 + 15
+        and TOK.kind == "verlet"
+        and TOK.token_dt == 0.5
+    )
     assert W == pytest.approx(0.2)
     m = VerletTokenizer(VerletConfig.preset("motionlm"))
     assert m.vocab_size == 169 and m.cfg.bin_width == pytest.approx(36 / 127)
@@ -80,7 +85,7 @@ def test_exact_round_trip_of_token_built_trajectories(seed, heading):
     n, T = 16, 16
     # Changes within +-3 bins per axis keep the delta grid away from saturation.
     change = torch.randint(-3, 4, (n, T, 2), generator=g)
-    tokens = (change[..., 0] + TOK.half) * 19 + (change[..., 1] + TOK.half)
+    tokens = (change[..., 0] + 9) * 31 + (change[..., 1] + 15)
     speed = 5 + 25 * torch.rand(n, generator=g)
     start = StartState(
         xy=torch.randn(n, 2, generator=g) * 30,
@@ -124,6 +129,12 @@ def test_clipping_is_counted_not_wrapped():
     dec, _ = TOK.decode(enc.tokens, start)
     # Clipped to the largest forward change (+9 bins = 1.8 m), never wrapped backwards.
     assert float(dec[0, 4, 0] - dec[0, 3, 0]) == pytest.approx(10.0 + 9 * W, abs=1e-4)
+    # Lateral changes reach +-15 bins (3 m): a 2.5 m sidestep is not clipped, 4 m is.
+    side, s1 = straight(2, 4, speed=20.0)
+    side[0, 2:, 1] += 2.5
+    side[1, 2:, 1] += 4.0
+    enc = TOK.encode(side, torch.ones(2, 4, dtype=torch.bool), s1)
+    assert not enc.clipped[0, 2] and enc.clipped[1, 2]
     # The absolute delta range: 60 m/s = 30 m per step > 22 m.
     fast, s2 = straight(1, 4, speed=60.0)
     enc = TOK.encode(fast, torch.ones(1, 4, dtype=torch.bool), s2)
@@ -200,8 +211,8 @@ def test_bad_inputs_raise_clear_errors():
     nan_start = StartState(start.xy, start.heading * float("nan"), start.prev_xy)
     with pytest.raises(TokenizerError, match=r"StartState.heading has non-finite"):
         TOK.encode(xy, valid, nan_start)
-    with pytest.raises(TokenizerError, match=r"token ids must be in 0\.\.360"):
-        TOK.decode(torch.full((2, 4), 361), start)
+    with pytest.raises(TokenizerError, match=r"token ids must be in 0\.\.588"):
+        TOK.decode(torch.full((2, 4), 589), start)
     with pytest.raises(TokenizerError, match="must be integers"):
         TOK.decode(torch.zeros(2, 4), start)
 
@@ -220,7 +231,9 @@ def test_check_compatible_names_the_difference():
 
 
 def test_factory_and_safetensors_round_trip(tmp_path):
-    tok = build_tokenizer({"kind": "verlet", "verlet_bins": 15, "delta_bins": 201})
+    tok = build_tokenizer(
+        {"kind": "verlet", "verlet_bins": 15, "verlet_bins_lateral": None, "delta_bins": 201}
+    )
     assert tok.vocab_size == 225
     path = tmp_path / "tokenizer.safetensors"
     save_tokenizer(tok, path)
@@ -262,7 +275,7 @@ def test_stats_on_windows():
         assert h["max"] <= math.sqrt(2) * W / 2 + 1e-3 and 0 < h["ade"] <= h["max"]
     assert rep["share_clipped"] == 0.0 and rep["tokens"] == int(b.future_valid.sum())
     assert 0 < rep["usage"]["entropy_bits"] <= rep["usage"]["max_entropy_bits"]
-    assert rep["usage"]["dead_tokens"] + rep["usage"]["used_tokens"] == 361
+    assert rep["usage"]["dead_tokens"] + rep["usage"]["used_tokens"] == 589
     acts = local_actions(windows)
     assert acts.shape == (int(b.future_valid.sum()), 3)
     # Forward steps of 7.5-17 m per 0.5 s, little sideways motion in the agent's own frame.
@@ -284,7 +297,7 @@ def test_cli_stats_on_a_written_dataset(tmp_path, capsys):
     )
     assert run_cli(args) == 0
     text = capsys.readouterr().out
-    assert "verlet tokenizer, V=361" in text and "8s" in text
+    assert "verlet tokenizer, V=589" in text and "8s" in text
     rep = json.loads(out.read_text())
     assert rep["windows"] == 20 and rep["horizons"]["8s"]["max"] <= 0.1415
     args = parser.parse_args(["stats", "--data", str(data), "--kind", "kdisks"])

@@ -100,14 +100,18 @@ def format_stats(report: dict[str, Any]) -> str:
     lines = [
         f"{report['kind']} tokenizer, V={report['vocab_size']}: {report['windows']} windows, "
         f"{report['agents']} agents, {report['tokens']} tokens",
-        f"{'horizon':>8} {'ADE m':>9} {'FDE m':>9} {'max m':>9} {'agents':>7}",
+        f"{'horizon':>8} {'ADE m':>9} {'FDE m':>9} {'max m':>9} {'max unclipped':>14} {'agents':>7}",
     ]
     for h, r in report["horizons"].items():
-        lines.append(f"{h:>8} {r['ade']:9.4f} {r['fde']:9.4f} {r['max']:9.4f} {r['count']:7d}")
+        lines.append(
+            f"{h:>8} {r['ade']:9.4f} {r['fde']:9.4f} {r['max']:9.4f} "
+            f"{r['max_unclipped']:14.4f} {r['count']:7d}"
+        )
     lines += [
         f"token entropy {u['entropy_bits']:.2f} bits (max {u['max_entropy_bits']:.2f}), "
         f"dead tokens {u['dead_tokens']}/{report['vocab_size']}, "
-        f"clipped {100 * report['share_clipped']:.3f} % of steps, "
+        f"clipped {100 * report['share_clipped']:.3f} % of steps "
+        f"({100 * report['share_agents_clipped']:.2f} % of agents), "
         f"heading MAE {report['heading_mae_deg']:.3f} deg",
     ]
     return "\n".join(lines)

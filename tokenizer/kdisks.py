@@ -283,16 +283,34 @@ class KDisksTokenizer(MotionTokenizer):
     def _best(
         self, state: TokState, target_xy: torch.Tensor, target_heading: torch.Tensor | None
     ) -> tuple[torch.Tensor, torch.Tensor]:
+        # cost = |R(lh) v - e|^2 + hw^2 * 2 (1 - cos(lh + dh_v - target)), e = want - local.
+        # Both terms expand into |v|^2 - 2 (R(-lh) e) . v and cos(a) cos(b) - sin(a) sin(b):
+        # one (N, 4) @ (4, V) product instead of (N, V, 2) candidate tensors. The heading term
+        # is the chord 2 sin(x / 2) of the heading error x (= x for small x). float64 keeps the
+        # ordering of near-equal candidates.
+        f = torch.float64
+        v = self.vocab.to(device=state.xy.device, dtype=f)  # (V, 3)
         want = rotate_back(target_xy - state.origin_xy, state.origin_cos, state.origin_sin)
-        cand, cand_h = self._local_candidates(state)
-        pos2 = ((cand - want[..., None, :]) ** 2).sum(-1)  # (..., V)
-        cost = pos2
+        lh = state.local_heading.to(f)
+        e = rotate_back((want - state.local_xy).to(f), torch.cos(lh), torch.sin(lh))  # (..., 2)
+        lead = e.shape[:-1]
+        feats = [e[..., 0], e[..., 1]]
+        rows = [v[:, 0], v[:, 1]]
+        bias = (v[:, :2] ** 2).sum(-1)  # (V,)
         if target_heading is not None and self.cfg.heading_weight > 0:
-            h0 = torch.atan2(state.origin_sin, state.origin_cos)
-            dh = wrap_angle(cand_h - (target_heading - h0)[..., None])
-            cost = pos2 + (self.cfg.heading_weight * dh) ** 2
-        token = cost.argmin(-1)
-        err = pos2.gather(-1, token[..., None]).squeeze(-1).sqrt()
+            h0 = torch.atan2(state.origin_sin, state.origin_cos).to(f)
+            a = lh - (target_heading.to(f) - h0)  # (...) heading error before the token
+            w2 = self.cfg.heading_weight**2
+            feats += [torch.cos(a), torch.sin(a)]
+            rows += [torch.cos(v[:, 2]) * w2, -torch.sin(v[:, 2]) * w2]
+            bias = bias + 2 * w2
+            # -2 e.v from the position term; -2 w2 cos(a + b) from the heading term.
+        left = torch.stack(feats, -1).reshape(-1, len(feats))  # (N, 2 or 4)
+        right = torch.stack(rows, 0)  # (2 or 4, V)
+        right = right * right.new_tensor([2.0] * right.shape[0])[:, None]
+        cost = bias[None] - left @ right  # (N, V), up to a per-row constant
+        token = cost.argmin(-1).reshape(lead)
+        err = torch.linalg.vector_norm(v[token, :2] - e, dim=-1)  # rotation keeps the norm
         return token, err > self.cfg.clip_distance
 
     def candidates_xy(self, state: TokState) -> torch.Tensor:

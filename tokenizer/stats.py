@@ -10,7 +10,9 @@ Everything takes a list of `motionlm.features.Window`, so tests need no dataset:
 Reconstruction errors are measured on the modeled agents' valid future waypoints (the greedy
 encoding's decoded positions vs the ground truth, in metres). At horizon h (seconds) the step is
 k = round(h / token_dt): ADE@h averages over all valid (agent, step <= k), FDE@h over agents valid
-at step k, max@h is the largest error over steps <= k.
+at step k, max@h is the largest error over steps <= k, and max_unclipped@h the same over agents
+with no clipped step up to k (clipping is where a tokenizer's bound stops holding: in highway-env
+a crash stops a car at `speed` m/s^2, beyond any token's reach).
 """
 
 from __future__ import annotations
@@ -111,6 +113,7 @@ def reconstruction_stats(
         "agents": int(v[..., 0].sum()),
         "tokens": int(v.sum()),
         "share_clipped": float(enc.clipped.sum()) / max(1, int(v.sum())),
+        "share_agents_clipped": float(enc.clipped.any(-1).sum()) / max(1, int(v[..., 0].sum())),
         "heading_mae_deg": math.degrees(float(herr.abs()[v].mean())) if v.any() else math.nan,
         "horizons": {},
     }
@@ -121,7 +124,10 @@ def reconstruction_stats(
         upto = v[..., :k]
         e_upto = err[..., :k][upto]
         at = v[..., k - 1]
+        clean = upto & ~enc.clipped[..., :k].any(-1, keepdim=True)  # agents never clipped so far
+        e_clean = err[..., :k][clean]
         out["horizons"][f"{hs:g}s"] = {
+            "max_unclipped": float(e_clean.max()) if e_clean.numel() else math.nan,
             "ade": float(e_upto.mean()) if e_upto.numel() else math.nan,
             "fde": float(err[..., k - 1][at].mean()) if at.any() else math.nan,
             "max": float(e_upto.max()) if e_upto.numel() else math.nan,

@@ -3,8 +3,9 @@
 Each token step (token_dt) an agent moves by a delta (dx, dy) in its own t0 frame. Deltas live
 on a uniform per-axis grid of `delta_bins` centres over [delta_min, delta_max] (bin width w).
 A token does not name the delta itself but its *change* from the previous quantised delta:
-`verlet_bins` changes per axis (-h..h bins, h = (verlet_bins - 1) / 2), so the vocabulary is
-verlet_bins ** 2 and the centre token (h, h) repeats the last delta (constant velocity).
+`verlet_bins` changes along x (-h..h bins, h = (verlet_bins - 1) / 2) and `verlet_bins_lateral`
+along y (default: as many as x), so the vocabulary is their product and the centre token (h, h)
+repeats the last delta (constant velocity).
 
     tok = VerletTokenizer(VerletConfig())               # or VerletConfig.preset("motionlm")
     enc = tok.encode(future_xy, future_valid, start)    # (..., T) tokens
@@ -57,9 +58,13 @@ class VerletConfig:
       and even backwards.
     - delta_bins 221 -> w = 0.2 m (zero is a grid point): the reconstruction bound is w / 2 =
       0.1 m per axis, 0.141 m Euclidean, under the 0.15 m goal at every horizon.
-    - verlet_bins 19 (361 tokens): highway-env clips accelerations to +-6 m/s^2, a change of
+    - verlet_bins 19 along x: highway-env clips accelerations to +-6 m/s^2, a change of
       a * token_dt^2 = 1.5 m per step; greedy re-quantisation adds up to w (two residuals of
       w / 2), so the change range must reach 1.5 + 0.2 = 1.7 m = 8.5 bins -> h = 9.
+    - verlet_bins_lateral 31 along y (19 x 31 = 589 tokens): highway-env's lane changes are
+      sharp; on 20 collected highway scenes the lateral second difference per 0.5 s step is
+      <= 1.78 m for 99 % of steps and <= 2.72 m for 99.9 % (max 4.0 m), so +-3.0 m (h = 15)
+      covers 99.9 % with the w of re-quantisation slack. 19 x 19 clipped 1 % of the steps.
     MotionLM's own numbers (arbitrary-size scenes in WOMD): `VerletConfig.preset("motionlm")`:
     [-18, 18] m with 128 bins (w = 0.283 m; here bins are grid centres including both ends)
     and 13 Verlet bins (169 tokens).
@@ -69,7 +74,8 @@ class VerletConfig:
     delta_min: float = -22.0  # metres, lowest grid centre per axis (agent t0 frame)
     delta_max: float = 22.0  # metres, highest grid centre per axis
     delta_bins: int = 221  # grid centres per axis (w = (max - min) / (bins - 1))
-    verlet_bins: int = 19  # change bins per axis (odd: centre = repeat last delta)
+    verlet_bins: int = 19  # change bins along x (odd: centre = repeat last delta)
+    verlet_bins_lateral: int | None = 31  # change bins along y (None: = verlet_bins)
     heading_min_step: float = 0.5  # metres: shorter steps hold the decoded heading
 
     def __post_init__(self) -> None:
@@ -79,10 +85,10 @@ class VerletConfig:
             )
         if self.delta_bins < 2:
             raise TokenizerError(f"VerletConfig: delta_bins={self.delta_bins} must be >= 2")
-        if self.verlet_bins < 3 or self.verlet_bins % 2 == 0:
-            raise TokenizerError(
-                f"VerletConfig: verlet_bins={self.verlet_bins} must be odd and >= 3"
-            )
+        for name in ("verlet_bins", "verlet_bins_lateral"):
+            n = getattr(self, name)
+            if n is not None and (n < 3 or n % 2 == 0):
+                raise TokenizerError(f"VerletConfig: {name}={n} must be odd and >= 3")
         if not self.token_dt > 0:
             raise TokenizerError(f"VerletConfig: token_dt={self.token_dt} must be > 0")
 
@@ -95,7 +101,13 @@ class VerletConfig:
         """'default' (highway, w = 0.2 m, 361 tokens) or 'motionlm' (the paper: 169 tokens)."""
         presets = {
             "default": cls(),
-            "motionlm": cls(delta_min=-18.0, delta_max=18.0, delta_bins=128, verlet_bins=13),
+            "motionlm": cls(
+                delta_min=-18.0,
+                delta_max=18.0,
+                delta_bins=128,
+                verlet_bins=13,
+                verlet_bins_lateral=None,
+            ),
         }
         if name not in presets:
             raise TokenizerError(f"unknown Verlet preset {name!r}; known: {sorted(presets)}")
@@ -110,17 +122,20 @@ class VerletTokenizer(MotionTokenizer):
     def __init__(self, cfg: VerletConfig | None = None) -> None:
         self.cfg = cfg or VerletConfig()
         c = self.cfg
-        self.half = (c.verlet_bins - 1) // 2
+        self.bins = (c.verlet_bins, c.verlet_bins_lateral or c.verlet_bins)  # per axis
+        self.half_xy = torch.tensor([(n - 1) // 2 for n in self.bins])  # (2,) h per axis
+        self.half = (c.verlet_bins - 1) // 2  # h along x
         self.w = c.bin_width
         self._centres = c.delta_min + self.w * torch.arange(c.delta_bins, dtype=torch.float64)
-        ch = torch.arange(-self.half, self.half + 1)
-        # (V, 2) integer change per axis of every token: token = (cx + h) * vb + (cy + h).
-        self._changes = torch.stack(torch.meshgrid(ch, ch, indexing="ij"), -1).reshape(-1, 2)
+        hx, hy = (int(h) for h in self.half_xy)
+        chx, chy = torch.arange(-hx, hx + 1), torch.arange(-hy, hy + 1)
+        # (V, 2) integer change per axis of every token: token = (cx + hx) * bins_y + (cy + hy).
+        self._changes = torch.stack(torch.meshgrid(chx, chy, indexing="ij"), -1).reshape(-1, 2)
 
     # ---- metadata -------------------------------------------------------------------------
     @property
     def vocab_size(self) -> int:
-        return self.cfg.verlet_bins**2
+        return self.bins[0] * self.bins[1]
 
     @property
     def token_dt(self) -> float:
@@ -129,7 +144,7 @@ class VerletTokenizer(MotionTokenizer):
     @property
     def centre_token(self) -> int:
         """The token that repeats the last delta."""
-        return self.half * self.cfg.verlet_bins + self.half
+        return int(self.half_xy[0]) * self.bins[1] + int(self.half_xy[1])
 
     def config_dict(self) -> dict[str, Any]:
         return to_dict(self.cfg)
@@ -214,11 +229,11 @@ class VerletTokenizer(MotionTokenizer):
         want = rotate_back(target_xy - state.origin_xy, state.origin_cos, state.origin_sin)
         j, out_of_range = self._index(want - state.local_xy)
         change = j - state.delta_idx
-        too_far = change.abs() > self.half
-        change = change.clamp(-self.half, self.half)
-        vb = self.cfg.verlet_bins
-        token = (change[..., 0] + self.half) * vb + (change[..., 1] + self.half)
-        return token, (out_of_range | too_far).any(-1)
+        h = self.half_xy.to(change.device)
+        too_far = (change.abs() > h).any(-1)
+        change = torch.minimum(torch.maximum(change, -h), h) + h
+        token = change[..., 0] * self.bins[1] + change[..., 1]
+        return token, out_of_range.any(-1) | too_far
 
     def candidates_xy(self, state: TokState) -> torch.Tensor:
         ch = self._changes.to(state.delta_idx.device)  # (V, 2)
