@@ -46,6 +46,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -269,16 +270,31 @@ class ModelInputs:
 # --------------------------------------------------------------------------------------------
 
 
-def masked_sdpa(q: Tensor, k: Tensor, v: Tensor, mask: Tensor, dropout_p: float = 0.0) -> Tensor:
-    """Attention with a boolean mask (True = attend) that is safe for fully-masked rows.
+@dataclass(frozen=True)
+class AttnMask:
+    """A boolean attention mask made safe for fully-masked rows, built once per forward and
+    shared by every layer: a row with no valid key attends everything, and its output is
+    zeroed by `row_ok` (instead of the NaN a softmax over nothing gives)."""
 
-    q (B, h, Sq, dh), k/v (B, h, Sk, dh), mask broadcastable to (B, h, Sq, Sk). A row with no
-    valid key attends everything and its output is zeroed (instead of NaN).
-    """
-    row_ok = mask.any(dim=-1, keepdim=True)  # (B, 1|h, Sq, 1)
-    safe = mask | ~row_ok
-    out = F.scaled_dot_product_attention(q, k, v, attn_mask=safe, dropout_p=dropout_p)
-    return out * row_ok.to(out.dtype)
+    safe: Tensor | None  # (B, 1, Sq, Sk) bool, True = attend; None = attend everything
+    row_ok: Tensor | None  # (B, 1, Sq, 1) float: 1 where the row had a valid key
+
+    @staticmethod
+    def build(mask: Tensor, dtype: torch.dtype = torch.float32) -> AttnMask:
+        """mask (B, 1, Sq, Sk) bool (True = attend)."""
+        row_ok = mask.any(dim=-1, keepdim=True)
+        return AttnMask(safe=mask | ~row_ok, row_ok=row_ok.to(dtype))
+
+    @staticmethod
+    def dense() -> AttnMask:
+        """Every query attends every key (no mask tensor: the fastest kernel)."""
+        return AttnMask(safe=None, row_ok=None)
+
+
+def masked_sdpa(q: Tensor, k: Tensor, v: Tensor, mask: AttnMask, dropout_p: float = 0.0) -> Tensor:
+    """q (B, h, Sq, dh), k/v (B, h, Sk, dh) -> (B, h, Sq, dh), masked rows zero."""
+    out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask.safe, dropout_p=dropout_p)
+    return out if mask.row_ok is None else out * mask.row_ok.to(out.dtype)
 
 
 class MLP(nn.Module):
@@ -312,12 +328,12 @@ class Attention(nn.Module):
         k, v = rearrange(self.kv_proj(m), "b s (two h e) -> two b h s e", two=2, h=self.heads)
         return k, v  # (B, h, S, dh) each
 
-    def attend(self, q: Tensor, k: Tensor, v: Tensor, mask: Tensor) -> Tensor:
+    def attend(self, q: Tensor, k: Tensor, v: Tensor, mask: AttnMask) -> Tensor:
         p = self.dropout if self.training else 0.0
         out = masked_sdpa(q, k, v, mask, p)  # (B, h, Sq, dh)
         return self.out_proj(rearrange(out, "b h s e -> b s (h e)"))
 
-    def forward(self, x: Tensor, m: Tensor, mask: Tensor) -> Tensor:
+    def forward(self, x: Tensor, m: Tensor, mask: AttnMask) -> Tensor:
         k, v = self.kv(m)
         return self.attend(self.q(x), k, v, mask)
 
@@ -336,7 +352,7 @@ class Block(nn.Module):
         self.ffn = MLP(d, cfg.ffn_mult * d, d)
         self.drop = nn.Dropout(cfg.dropout)
 
-    def forward(self, x: Tensor, mask: Tensor, m: Tensor | None = None) -> Tensor:
+    def forward(self, x: Tensor, mask: AttnMask, m: Tensor | None = None) -> Tensor:
         h = self.ln_q(x)
         src = self.ln_kv(m) if self.ln_kv is not None and m is not None else h
         x = x + self.drop(self.attn(h, src, mask))
@@ -366,7 +382,10 @@ class SceneEncoder(nn.Module):
         self.step_emb = nn.Embedding(cfg.history_len, d)
         self.agent_out = MLP(d, d, d)
         self.map_mlp1 = MLP(cfg.map_features, d, d, norm=True)
-        self.map_mlp2 = MLP(2 * d, d, d, norm=True)
+        self.map_point2 = nn.Linear(d, d)  # stage 2: W_p p + W_g g == W [p; g] without the
+        self.map_global2 = nn.Linear(d, d, bias=False)  # (B, M, P, 2D) concatenation
+        self.map_norm2 = nn.LayerNorm(d)
+        self.map_out2 = nn.Linear(d, d)
         self.type_emb = nn.Embedding(3, d)  # 0 context agent, 1 modeled agent, 2 map polyline
         self.latents = nn.Parameter(torch.randn(cfg.num_latents, d) * 0.02)
         self.read = Block(cfg, cross=True)
@@ -403,7 +422,8 @@ class SceneEncoder(nn.Module):
         # Map: two-stage PointNet over the valid points -> (B, M, D).
         p = self.map_mlp1(inputs.map_feat / self.map_scale)  # (B, M, P, D)
         g = _masked_max(p, inputs.map_valid, dim=2)  # (B, M, D)
-        p = self.map_mlp2(torch.cat([p, g.unsqueeze(2).expand_as(p)], dim=-1))
+        h2 = self.map_point2(p) + self.map_global2(g).unsqueeze(2)  # (B, M, P, D)
+        p = self.map_out2(F.gelu(self.map_norm2(h2)))
         poly = _masked_max(p, inputs.map_valid, dim=2) + self.type_emb.weight[2]  # (B, M, D)
         poly_ok = inputs.map_valid.any(dim=2)  # (B, M)
 
@@ -412,8 +432,8 @@ class SceneEncoder(nn.Module):
         tokens = tokens * tokens_ok.unsqueeze(-1).to(tokens.dtype)
 
         lat = self.latents.unsqueeze(0).expand(B, -1, -1)  # (B, L, D)
-        lat = self.read(lat, tokens_ok[:, None, None, :], tokens)
-        all_ok = torch.ones(B, 1, 1, lat.shape[1], dtype=torch.bool, device=dev)
+        lat = self.read(lat, AttnMask.build(tokens_ok[:, None, None, :]), tokens)
+        all_ok = AttnMask.build(torch.ones(B, 1, 1, lat.shape[1], dtype=torch.bool, device=dev))
         for layer in self.layers:
             lat = layer(lat, all_ok)
         memory = self.ln_mem(lat)  # (B, L, D)
@@ -427,7 +447,8 @@ class SceneEncoder(nn.Module):
             dim=-1,
         )  # (B, A, 4)
         q = (a[:, :A] + self.pose_mlp(pose)) * mod_ok.unsqueeze(-1).to(a.dtype)
-        agent_emb = self.ln_agent(self.fuse(q, memory_valid[:, None, None, :], memory))
+        mem_mask = AttnMask.build(memory_valid[:, None, None, :])
+        agent_emb = self.ln_agent(self.fuse(q, mem_mask, memory))
         return memory, memory_valid, agent_emb
 
 
@@ -453,17 +474,27 @@ class DecoderBlock(nn.Module):
     def forward(
         self,
         x: Tensor,  # (B, Sq, D)
-        self_mask: Tensor,  # (B, 1, Sq, S + Sq) bool
+        self_mask: AttnMask,  # (B, 1, Sq, S + Sq)
         k_past: Tensor,  # (B, h, S, dh)
         v_past: Tensor,  # (B, h, S, dh)
         cross_k: Tensor,  # (B, h, L, dh)
         cross_v: Tensor,  # (B, h, L, dh)
-        mem_mask: Tensor,  # (B, 1, 1, L) bool
+        mem_mask: AttnMask,  # (B, 1, 1, L)
+        cache_len: int | None = None,
     ) -> tuple[Tensor, Tensor, Tensor]:
+        """cache_len None: the cache is k_past/v_past and grows by concatenation (export).
+        cache_len S: k_past/v_past are preallocated (B, h, S_max, dh) buffers holding S
+        positions; the new ones are written in place (sampling: no O(T^2) copies)."""
         h = self.ln_self(x)
         k_new, v_new = self.self_attn.kv(h)
-        k = torch.cat([k_past, k_new], dim=2)  # (B, h, S + Sq, dh)
-        v = torch.cat([v_past, v_new], dim=2)
+        if cache_len is None:
+            k = torch.cat([k_past, k_new], dim=2)  # (B, h, S + Sq, dh)
+            v = torch.cat([v_past, v_new], dim=2)
+        else:
+            end = cache_len + k_new.shape[2]
+            k_past[:, :, cache_len:end] = k_new
+            v_past[:, :, cache_len:end] = v_new
+            k, v = k_past[:, :, :end], v_past[:, :, :end]  # views into the buffers
         x = x + self.drop(self.self_attn.attend(self.self_attn.q(h), k, v, self_mask))
         h = self.ln_cross(x)
         x = x + self.drop(self.cross_attn.attend(self.cross_attn.q(h), cross_k, cross_v, mem_mask))
@@ -507,10 +538,14 @@ class JointDecoder(nn.Module):
         cross_k: Tensor,  # (layers, B, h, L, dh)
         cross_v: Tensor,
         memory_valid: Tensor,  # (B, L) bool
-        k_cache: Tensor,  # (layers, B, h, S, dh), S = t0 * A
-        v_cache: Tensor,
-    ) -> tuple[Tensor, Tensor, Tensor]:
-        """-> logits (B, A, t, V) float32, k (layers, B, h, S + t*A, dh), v. Pure tensor ops."""
+        k_cache: Sequence[Tensor],  # per layer (B, h, S, dh), S = t0 * A (a stacked tensor works)
+        v_cache: Sequence[Tensor],
+        cache_len: int | None = None,  # set: k/v_cache are preallocated buffers holding S
+        dense: bool = False,  # caller guarantees agent_valid and memory_valid are all True
+    ) -> tuple[Tensor, list[Tensor], list[Tensor]]:
+        """-> logits (B, A, t, V) float32 and the per-layer caches grown to S + t*A positions.
+        With the defaults these are pure tensor ops (what export traces); `cache_len` and
+        `dense` are the sampler's fast path (in-place buffers, no mask when none is needed)."""
         A, t = in_tokens.shape[1:]
         dev = in_tokens.device
         steps = t0 + torch.arange(t, device=dev)  # (t,)
@@ -521,7 +556,7 @@ class JointDecoder(nn.Module):
         x = rearrange(x, "b a t d -> b (t a) d")  # step-major: position = t * A + a
 
         # Blocked staircase mask over [cache | new]: key step <= query step (+ same agent).
-        S = k_cache.shape[3]
+        S = k_cache[0].shape[2] if cache_len is None else cache_len
         kpos = torch.arange(S + t * A, device=dev)  # (Sk,)
         qpos = S + torch.arange(t * A, device=dev)  # (Sq,)
         allowed = (kpos // A)[None, :] <= (qpos // A)[:, None]  # (Sq, Sk)
@@ -531,17 +566,22 @@ class JointDecoder(nn.Module):
         if in_valid is not None:
             new_ok = rearrange(in_valid, "b a t -> b (t a)")
             key_ok = key_ok & torch.cat([torch.ones_like(key_ok[:, :S]), new_ok], dim=1)
-        self_mask = (allowed[None] & key_ok[:, None, :]).unsqueeze(1)  # (B, 1, Sq, Sk)
-        mem_mask = memory_valid[:, None, None, :]  # (B, 1, 1, L)
+        if dense and in_valid is None and t == 1 and not self.cfg.marginal:
+            self_mask = AttnMask.dense()  # one step, all agents valid: nothing is masked
+        else:
+            self_mask = AttnMask.build((allowed[None] & key_ok[:, None, :]).unsqueeze(1))
+        mem_mask = AttnMask.dense() if dense else AttnMask.build(memory_valid[:, None, None, :])
 
         ks, vs = [], []
         for i, blk in enumerate(self.layers):
-            x, k, v = blk(x, self_mask, k_cache[i], v_cache[i], cross_k[i], cross_v[i], mem_mask)
+            x, k, v = blk(
+                x, self_mask, k_cache[i], v_cache[i], cross_k[i], cross_v[i], mem_mask, cache_len
+            )
             ks.append(k)
             vs.append(v)
         logits = self.head(self.ln_out(x)).float()  # (B, t*A, V)
         logits = rearrange(logits, "b (t a) v -> b a t v", a=A)
-        return logits, torch.stack(ks), torch.stack(vs)
+        return logits, ks, vs
 
 
 # --------------------------------------------------------------------------------------------
@@ -619,7 +659,7 @@ class MotionLM(nn.Module):
             k_cache,
             v_cache,
         )
-        return logits[:, :, 0], k, v
+        return logits[:, :, 0], torch.stack(k), torch.stack(v)
 
     # ---- training -----------------------------------------------------------------------
 
@@ -746,13 +786,19 @@ class MotionLM(nn.Module):
             with autocast(dev):
                 ck, cv = self.decoder.cross_kv(memory)  # (layers, B, h, L, dh)
                 ck, cv = ck.repeat_interleave(R, dim=1), cv.repeat_interleave(R, dim=1)
-                k, v = self.decoder.empty_cache(B * R, dev, ck.dtype)
+                # Sampler fast path: preallocated cache buffers written in place, and no
+                # masks when every agent and latent is valid (decode_step is the export path).
+                dense = bool(agent_valid.all()) and bool(memory_valid.all())
+                h, dh = cfg.num_heads, cfg.d_model // cfg.num_heads
+                buf = (cfg.dec_layers, B * R, h, T * A, dh)
+                k = torch.zeros(buf, device=dev, dtype=ck.dtype)
+                v = torch.zeros(buf, device=dev, dtype=ck.dtype)
                 bos = torch.full((B * R, A), self.bos_id, dtype=torch.long, device=dev)
                 seq = bos[:, :, None]  # (B*R, A, 1) inputs so far
                 out = []
                 for t in range(T):
                     if use_cache:
-                        logits, k, v = self.decoder.run(
+                        logits, _, _ = self.decoder.run(
                             seq[:, :, -1:],
                             torch.tensor(t, device=dev),
                             agent_emb,
@@ -763,6 +809,8 @@ class MotionLM(nn.Module):
                             memory_valid,
                             k,
                             v,
+                            cache_len=t * A,
+                            dense=dense,
                         )
                     else:
                         k0, v0 = self.decoder.empty_cache(B * R, dev, ck.dtype)
@@ -777,6 +825,7 @@ class MotionLM(nn.Module):
                             memory_valid,
                             k0,
                             v0,
+                            dense=dense,
                         )
                     tok = sample_logits(
                         logits[:, :, -1], generator, temperature, top_k, top_p

@@ -155,6 +155,11 @@ def test_cached_and_uncached_sampling_agree_and_are_deterministic():
     assert int(cached.min()) >= 0 and int(cached.max()) < V
     # Rollouts of one scene differ from each other (they are samples, not copies).
     assert len({tuple(r.flatten().tolist()) for r in cached[0]}) > 1
+    # With a padded agent the sampler takes the masked path; still identical.
+    batch = make_batch()
+    batch["start_valid"][:, 1] = False
+    inputs = ModelInputs.from_batch(batch)
+    assert torch.equal(draw(3, top_p=0.9), draw(3, top_p=0.9, use_cache=False))
 
 
 def test_greedy_equals_top1_and_is_identical_across_rollouts():
