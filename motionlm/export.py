@@ -631,6 +631,7 @@ def export_model(
             },
         }
         (tmp / SPEC_FILE).write_text(json.dumps(spec, indent=2) + "\n")
+        tmp.chmod(0o755)  # mkdtemp makes it private
         if out.exists():
             shutil.rmtree(out)
         tmp.rename(out)

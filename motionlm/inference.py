@@ -400,9 +400,10 @@ def _rotate_back(v: np.ndarray, c: np.ndarray, s: np.ndarray) -> np.ndarray:
 class VerletDecoder:
     """Verlet-wrapped delta tokens -> waypoints (see motionlm.tokenizer.verlet).
 
-    A token (cx + h) * verlet_bins + (cy + h) moves each axis' delta index by (cx, cy) on the
-    grid `centres`; the position walks by the delta in the agent's t0 frame; the heading is the
-    step's direction, held for steps shorter than heading_min_step.
+    A token (cx + hx) * bins_y + (cy + hy) moves the delta index by (cx, cy) on the grid
+    `centres` (bins_x = verlet_bins along x, bins_y = verlet_bins_lateral or verlet_bins along
+    y, h = (bins - 1) / 2); the position walks by the delta in the agent's t0 frame; the heading
+    is the step's direction, held for steps shorter than heading_min_step.
 
     The initial delta index rounds (start.xy - start.prev_xy) to the grid; on an exact half-bin
     tie (a grid without a zero bin, like the "motionlm" preset, and exactly zero lateral motion)
@@ -413,14 +414,16 @@ class VerletDecoder:
     centres: np.ndarray  # (delta_bins,) float32 grid of per-axis deltas (agent t0 frame)
     delta_min: float
     bin_width: float
-    verlet_bins: int
+    bins_x: int  # change bins along x (verlet_bins)
+    bins_y: int  # change bins along y (verlet_bins_lateral, default verlet_bins)
     heading_min_step: float
 
     @staticmethod
     def from_config(cfg: Mapping[str, Any], tensors: Mapping[str, np.ndarray]) -> VerletDecoder:
         try:
             lo, hi, n = float(cfg["delta_min"]), float(cfg["delta_max"]), int(cfg["delta_bins"])
-            vb, hmin = int(cfg["verlet_bins"]), float(cfg["heading_min_step"])
+            bx, hmin = int(cfg["verlet_bins"]), float(cfg["heading_min_step"])
+            by = int(cfg.get("verlet_bins_lateral") or bx)
         except KeyError as e:
             raise ExportError(f"tokenizer config (verlet) has no key {e}") from None
         if "delta_centres" not in tensors:
@@ -430,11 +433,11 @@ class VerletDecoder:
             raise ExportError(
                 f"tokenizer tensor 'delta_centres' has shape {centres.shape}, config says ({n},)"
             )
-        return VerletDecoder(centres, lo, (hi - lo) / (n - 1), vb, hmin)
+        return VerletDecoder(centres, lo, (hi - lo) / (n - 1), bx, by, hmin)
 
     @property
     def vocab_size(self) -> int:
-        return self.verlet_bins**2
+        return self.bins_x * self.bins_y
 
     def decode(
         self,
@@ -447,11 +450,11 @@ class VerletDecoder:
         xy0 = start_xy.astype(np.float32)
         h0 = start_heading.astype(np.float32)
         c, s = np.cos(h0), np.sin(h0)
-        n, h = len(self.centres), (self.verlet_bins - 1) // 2
+        n, hx, hy = len(self.centres), (self.bins_x - 1) // 2, (self.bins_y - 1) // 2
         d0 = _rotate_back(xy0 - prev_xy.astype(np.float32), c, s)  # (..., 2) agent t0 frame
         idx = np.clip(np.round((d0.astype(np.float64) - self.delta_min) / self.bin_width), 0, n - 1)
         idx = idx.astype(np.int64)
-        change = np.stack([tokens // self.verlet_bins - h, tokens % self.verlet_bins - h], -1)
+        change = np.stack([tokens // self.bins_y - hx, tokens % self.bins_y - hy], -1)
         yaw0 = np.arctan2(s, c)
         local = np.zeros_like(xy0)
         lh = np.zeros_like(h0)
@@ -782,6 +785,7 @@ class ExportedModel:
         temperature: float = 1.0,
         top_k: int = 0,
         top_p: float = 1.0,
+        greedy: bool = False,
         **aggregate_kwargs: Any,
     ) -> Modes:
         """K joint futures of the A modeled agents around `centre` at step t0, world frame.
@@ -793,7 +797,7 @@ class ExportedModel:
 
         w = make_window(scene, t0, centre, self.feature_config)
         batch = stack_windows([w])
-        pred = self.predict(batch, num_rollouts, seed, temperature, top_k, top_p)
+        pred = self.predict(batch, num_rollouts, seed, temperature, top_k, top_p, greedy)
         A = self.decoding.num_modeled
         modes = aggregate_modes(
             pred.xy[0], w.start_valid[:A], num_modes=num_modes, **aggregate_kwargs

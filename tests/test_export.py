@@ -24,6 +24,9 @@ from motionlm.inference import (
     sha256_file,
 )
 
+# torch.export / torch.onnx internals warn about their own deprecated pytree API.
+pytestmark = pytest.mark.filterwarnings("ignore::FutureWarning")
+
 # ------------------------------------------------------------------ sampling from logits
 
 
@@ -362,3 +365,233 @@ def test_token_decoder_config_errors():
         m.decode_tokens(np.full((2, T), 9), z, z[:, 0], z)
     with pytest.raises(InputSpecError, match=r"start_heading has shape \(2, 2\)"):
         m.decode_tokens(np.zeros((2, T), np.int64), z, z, z)
+
+
+# ------------------------------------------------------------------ a real (tiny) model exported
+
+TINY_FEATURES = FeatureConfig(
+    num_modeled=3, num_context=5, num_polylines=4, future_tokens=5, history_steps=3
+)
+
+
+def _tiny_checkpoint(root: Path) -> Path:
+    import torch
+
+    from motionlm.checkpoint import save_pretrained
+    from motionlm.model import ModelConfig, MotionLM
+    from motionlm.tokenizer import build_tokenizer
+
+    torch.manual_seed(0)
+    tok = build_tokenizer({"kind": "verlet"})
+    cfg = ModelConfig.for_features(
+        TINY_FEATURES,
+        tok.vocab_size,
+        d_model=16,
+        num_heads=2,
+        enc_layers=0,
+        dec_layers=2,
+        num_latents=4,
+        max_agents=4,
+    )
+    model = MotionLM(cfg)
+    with torch.no_grad():  # scaled-up matrices: greedy tokens vary with step, agent and scene
+        for p in model.parameters():
+            if p.ndim >= 2:
+                torch.nn.init.normal_(p, std=2.0 / p.shape[-1] ** 0.5)
+    return save_pretrained(root / "ckpt", model, tok, TINY_FEATURES)
+
+
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory):
+    """(pretrained, onnx dir, pt2 dir): one torch.export trace shared by both formats."""
+    from motionlm.checkpoint import load_pretrained
+    from motionlm.export import export_model, trace_graphs
+
+    root = tmp_path_factory.mktemp("export")
+    pre = load_pretrained(_tiny_checkpoint(root))
+    traced = trace_graphs(pre.model, pre.features)
+    onnx_dir = export_model(pre, root / "onnx", "onnx", traced=traced)
+    pt2_dir = export_model(pre, root / "pt2", "pt2", traced=traced, check=False)
+    return pre, onnx_dir, pt2_dir
+
+
+@pytest.fixture(scope="module")
+def runtimes(exported):
+    from motionlm.export import load_pt2
+    from motionlm.inference import load_exported
+
+    _, onnx_dir, pt2_dir = exported
+    return {"onnx": load_exported(onnx_dir), "pt2": load_pt2(pt2_dir)}
+
+
+@pytest.mark.parametrize("backend", ["onnx", "pt2"])
+def test_encoder_and_decoder_step_match_eager(exported, runtimes, backend):
+    from motionlm.export import decoder_parity, encoder_parity, example_batch, example_step
+
+    pre = exported[0]
+    rt = runtimes[backend]
+    enc = lambda f: rt.run_graph("encoder", f)  # noqa: E731 (checked against the spec)
+    dec = lambda f: rt.run_graph("decoder_step", f)  # noqa: E731
+    for B, P, seed in ((1, 1, 0), (2, 3, 1), (5, 7, 2)):
+        batch = example_batch(pre.features, pre.model_cfg, B, P, seed)
+        assert encoder_parity(pre.model, enc, batch) <= 1e-4, (B, P)
+    A = pre.model_cfg.num_modeled
+    # Empty cache (S = 0), prefilled caches (S > 0), other agent counts (A = 1, 2, 4).
+    for k, (B, a, S) in enumerate(((1, A, 0), (2, A, 2 * A), (4, 2, 8), (3, 1, 5), (2, 4, 0))):
+        ex = example_step(pre.model, B, a, S, seed=k)
+        assert decoder_parity(pre.model, dec, ex) <= 1e-4, (B, a, S)
+
+
+def test_cache_chain_through_the_runtime_matches_eager(exported, runtimes):
+    """T steps feeding the runtime's own cache back == eager decode_step on its own cache."""
+    import torch
+
+    from motionlm.export import example_batch
+    from motionlm.model import ModelInputs
+
+    pre, rt = exported[0], runtimes["onnx"]
+    batch = example_batch(pre.features, pre.model_cfg, 2, 4, seed=3)
+    scene = rt.encode(batch)
+    inputs = ModelInputs.from_batch(batch)
+    with torch.no_grad():
+        memory, memory_valid, agent_emb = pre.model.encode(inputs)
+    np.testing.assert_allclose(scene["memory"], memory.numpy(), atol=1e-5)
+    d = rt.decoding
+    k = v = np.zeros((d.num_layers, 2, d.num_heads, 0, d.head_dim), np.float32)
+    ek, ev = torch.from_numpy(k), torch.from_numpy(v)
+    tokens = np.random.default_rng(0).integers(0, d.vocab_size, (2, d.num_modeled, d.future_tokens))
+    prev = np.full((2, d.num_modeled), d.bos_token)
+    valid = inputs.start_valid[:, : d.num_modeled]
+    for t in range(d.future_tokens):
+        out = rt.decode_step(prev, t, scene, k, v)
+        with torch.no_grad():
+            el, ek, ev = pre.model.decode_step(
+                torch.from_numpy(prev), t, agent_emb, memory, memory_valid, ek, ev, valid
+            )
+        assert np.abs(out["logits"] - el.numpy()).max() <= 1e-4, t
+        assert out["new_k"].shape[3] == (t + 1) * d.num_modeled
+        k, v = out["new_k"], out["new_v"]
+        prev = tokens[:, :, t]
+
+
+@pytest.mark.parametrize("backend", ["onnx", "pt2"])
+def test_greedy_decoding_gives_the_eager_tokens(exported, runtimes, backend):
+    import torch
+
+    from motionlm.export import example_batch
+    from motionlm.rollout import predict
+
+    pre = exported[0]
+    batch = example_batch(pre.features, pre.model_cfg, 3, 4, seed=4)
+    want = predict(pre.model, pre.tokenizer, batch, 2, torch.Generator().manual_seed(0), 0.0)
+    got = runtimes[backend].predict(batch, num_rollouts=2, greedy=True)
+    assert np.array_equal(got.tokens, np.asarray(want.tokens)), backend
+    assert len(np.unique(got.tokens)) > 3  # not a degenerate constant sequence
+    assert np.abs(got.xy - np.asarray(want.xy)).max() <= 1e-3
+    # Sampling: same seed -> same tokens on both backends; another seed -> other tokens.
+    a = runtimes["onnx"].predict(batch, 4, seed=1, top_p=0.9).tokens
+    b = runtimes["pt2"].predict(batch, 4, seed=1, top_p=0.9).tokens
+    assert np.array_equal(a, b)
+    assert not np.array_equal(a, runtimes["onnx"].predict(batch, 4, seed=2, top_p=0.9).tokens)
+
+
+def test_export_json_describes_the_files_and_graphs(exported):
+    import onnxruntime as ort
+
+    _, onnx_dir, pt2_dir = exported
+    spec = read_spec(onnx_dir)
+    assert spec.backend == "onnx" and read_spec(pt2_dir).backend == "pt2"
+    data = json.loads((onnx_dir / "export.json").read_text())
+    assert set(data["files"]) == {
+        "encoder.onnx",
+        "decoder_step.onnx",
+        "tokenizer/delta_centres.npy",
+    }
+    assert all(v <= 1e-4 for v in data["parity"].values())
+    assert data["decoding"]["bos_token"] == data["model_config"]["vocab_size"]
+    for name, g in spec.graphs.items():
+        sess = ort.InferenceSession(str(onnx_dir / g.file), providers=["CPUExecutionProvider"])
+        assert [i.name for i in sess.get_inputs()] == [t.name for t in g.inputs], name
+        assert [o.name for o in sess.get_outputs()] == [t.name for t in g.outputs], name
+        k = next(i for i in sess.get_inputs() if i.name in ("agent_feat", "k_cache"))
+        assert isinstance(k.shape[0 if name == "encoder" else 1], str)  # a symbolic batch dim
+
+
+def test_joint_futures_and_plan_fn_in_the_world_frame(exported, runtimes):
+    from motionlm.features import from_frame, make_window, stack_windows
+    from motionlm.inference import plan_fn_for
+
+    scene = _scene_for(TINY_FEATURES)
+    rt = runtimes["onnx"]
+    modes = rt.joint_futures(scene, t0=20, centre=1, num_rollouts=1, greedy=True)
+    w = make_window(scene, 20, 1, TINY_FEATURES)
+    one = rt.predict(stack_windows([w]), 1, greedy=True)
+    assert modes.xy.shape == (6, TINY_FEATURES.num_modeled, TINY_FEATURES.future_tokens, 2)
+    assert modes.prob[0] == 1.0 and modes.prob[1:].sum() == 0
+    np.testing.assert_allclose(modes.xy[0], from_frame(one.xy[0, 0], w.origin), atol=1e-3)
+    modes = rt.joint_futures(scene, 20, 1, num_rollouts=16, num_modes=3, seed=0)
+    assert abs(modes.prob.sum() - 1.0) < 1e-6 and modes.xy.shape[0] == 3
+    plan = plan_fn_for(rt, num_rollouts=5, seed=3)
+    xy, tokens = plan(stack_windows([w]))
+    assert xy.shape == (5, 3, 5, 2) and tokens.shape == (5, 3, 5)
+    xy2, _ = plan_fn_for(rt, num_rollouts=5, seed=3)(stack_windows([w]))
+    np.testing.assert_array_equal(xy, xy2)
+
+
+def _scene_for(features: FeatureConfig):
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(
+        "scene_builder", Path(__file__).with_name("test_scene_features.py")
+    )
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod.straight_scene(A=4, T=60)
+
+
+def test_bad_inputs_and_dirs_on_a_real_export(exported, runtimes, tmp_path):
+    import shutil
+
+    from motionlm.export import example_batch, export_model, load_pt2
+    from motionlm.inference import load_exported
+
+    pre, onnx_dir, pt2_dir = exported
+    rt = runtimes["onnx"]
+    batch = example_batch(pre.features, pre.model_cfg, 2, 4)
+    bad = {**batch, "agent_feat": batch["agent_feat"][:, :, :, :6]}
+    with pytest.raises(InputSpecError, match=r"'agent_feat'.*axis 3 must be 8"):
+        rt.predict(bad)
+    bad = {**batch, "agent_feat": batch["agent_feat"][:, :4]}  # N = 4, the export has N = 5
+    with pytest.raises(InputSpecError, match=r"'agent_feat'.*axis 1 must be 5"):
+        rt.predict(bad)
+    bad = {**batch, "map_feat": batch["map_feat"][:1]}
+    with pytest.raises(InputSpecError, match=r"'map_feat'.*axis 0 \(B\) is 1 but B is 2"):
+        rt.predict(bad)
+    bad = {**batch, "map_valid": batch["map_valid"].astype(np.float32)}
+    with pytest.raises(InputSpecError, match=r"'map_valid' has dtype float32, expected bool"):
+        rt.predict(bad)
+    with pytest.raises(ExportError, match="backend is 'pt2'"):
+        load_exported(pt2_dir)
+    with pytest.raises(ExportError, match="backend is 'onnx'"):
+        load_pt2(onnx_dir)
+    copy = tmp_path / "copy"
+    shutil.copytree(onnx_dir, copy)
+    with open(copy / "decoder_step.onnx", "ab") as f:
+        f.write(b"\0")
+    with pytest.raises(ExportError, match=r"decoder_step.onnx: sha256 does not match"):
+        load_exported(copy)
+    (tmp_path / "junk").mkdir()
+    (tmp_path / "junk" / "notes.txt").write_text("mine")
+    with pytest.raises(ExportError, match="not a motionlm export; refusing to overwrite"):
+        export_model(pre, tmp_path / "junk", "onnx")
+    with pytest.raises(ExportError, match=r"--format 'tflite'"):
+        export_model(pre, tmp_path / "x", "tflite")
+
+
+def test_cli_reports_a_missing_checkpoint(tmp_path, capsys):
+    from motionlm.cli import main
+
+    rc = main(["export", "--model", str(tmp_path / "nope"), "--out", str(tmp_path / "out")])
+    assert rc == 2
+    assert "nope" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
