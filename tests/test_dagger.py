@@ -471,3 +471,32 @@ def test_catk_through_the_training_loop_freezes_all_but_attention(tiny_world):
     changed = {k for k in before if not torch.equal(before[k], after[k])}
     assert changed and all("attn" in k or k.startswith("decoder.head") for k in changed)
     assert tf.frozen is not None and 0 < tf.frozen[0] < tf.frozen[1]
+
+
+def test_lead_ttc_on_a_hand_built_highway_situation():
+    from highway_env.vehicle.kinematics import Vehicle
+
+    from motionlm.eval.gates import lead_ttc
+    from motionlm.sim import make_env
+
+    env = make_env("highway", {"vehicles_count": 1, "duration": 2})
+    env.reset(seed=0)
+    u = env.unwrapped
+    ego = u.vehicle
+    road = u.road
+    road.vehicles = [ego]
+    ego.speed = 25.0
+    lane = road.network.get_lane(ego.lane_index)
+    s, _ = lane.local_coordinates(ego.position)
+    assert lead_ttc(env) == float("inf")  # nobody ahead
+    lead = Vehicle(
+        road, lane.position(s + 25.0, 0.0), heading=lane.heading_at(s + 25.0), speed=15.0
+    )
+    road.vehicles.append(lead)
+    # Gap 25 m centre to centre, minus half of both 5 m lengths = 20 m, closing at 10 m/s.
+    assert lead_ttc(env) == pytest.approx(2.0, abs=1e-6)
+    lead.speed = 30.0
+    assert lead_ttc(env) == float("inf")
+    gate = InterventionGate(GateConfig(kinds=("ttc",), ttc_threshold=2.5), dt=0.1)
+    lead.speed = 15.0
+    assert gate.update(ttc=lead_ttc(env)) == (True, "ttc")
