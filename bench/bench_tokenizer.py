@@ -3,7 +3,7 @@
     python -m bench.bench_tokenizer            # full sizes
     python -m bench.bench_tokenizer --quick    # smoke sizes
 
-Entries (both kinds, Verlet default and k-disks V=1024 fitted on synthetic data):
+Entries (both kinds, Verlet default and k-disks V=2048 fitted on synthetic data):
 - encode / decode throughput (tokens per second) on a large batch (4096 agents x 16 tokens);
 - "share of a training step": greedy encode of one training batch (64 windows x 4 agents x 16
   tokens) over encode + a forward/backward of `MotionLM(ModelConfig.preset("default"))` on the
@@ -113,7 +113,7 @@ def run(quick: bool) -> list[dict]:
     reps = 2 if quick else 5
     results: list[dict] = []
     train = synthetic_futures(2048 if quick else 8192, seed=0)
-    vocab, radius = fit_kdisks(_actions(train), 1024, seed=0)
+    vocab, radius = fit_kdisks(_actions(train), 2048, seed=0)
     toks: dict[str, MotionTokenizer] = {
         "verlet": VerletTokenizer(),
         "kdisks": KDisksTokenizer(vocab),
@@ -182,7 +182,7 @@ def run(quick: bool) -> list[dict]:
             goal="<= 0.05 m",
             met=rk["horizons"]["8s"]["ade"] <= 0.05,
             data=data,
-            vocab=1024,
+            vocab=2048,
             radius=radius,
             max_8s=rk["horizons"]["8s"]["max"],
             share_clipped=rk["share_clipped"],

@@ -1,6 +1,6 @@
 """`motionlm tokenizer`: fit a k-disks vocabulary, report reconstruction statistics.
 
-    motionlm tokenizer fit --data data/highway --kind kdisks --size 1024 --out vocab.safetensors
+    motionlm tokenizer fit --data data/highway --kind kdisks --size 2048 --out vocab.safetensors
     motionlm tokenizer stats --data data/highway                     # default Verlet tokenizer
     motionlm tokenizer stats --data data/highway --vocab vocab.safetensors --json stats.json
     motionlm tokenizer stats --data data/highway --kind verlet --preset motionlm
@@ -47,6 +47,7 @@ def add_cli(parser: argparse.ArgumentParser) -> None:
         "--heading-weight", type=float, default=KDisksConfig.heading_weight, help="metres/radian"
     )
     fit.add_argument("--refine", action="store_true", help="move tokens to their disk means")
+    fit.add_argument("--coverage", type=float, default=0.99, help="share of actions within r")
 
     st = sub.add_parser("stats", help="reconstruction error and token usage on a dataset")
     st.add_argument("--data", required=True, help="dataset directory")
@@ -133,6 +134,7 @@ def run_cli(args: argparse.Namespace) -> int:
             seed=args.seed,
             heading_weight=args.heading_weight,
             refine=args.refine,
+            coverage=args.coverage,
         )
         tok = KDisksTokenizer(
             vocab,
