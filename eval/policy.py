@@ -308,7 +308,7 @@ class ModelPolicy(PlanFollower):
 class ExportedPolicy(ModelPolicy):
     """ModelPolicy running an export directory through `motionlm.inference` (onnxruntime)."""
 
-    def __init__(self, export_dir: str | Path, threads: int = 2, **kw: Any) -> None:
+    def __init__(self, export_dir: str | Path, threads: int = 1, **kw: Any) -> None:
         from motionlm.inference import load_exported, plan_fn_for
 
         model = load_exported(export_dir, threads=threads)

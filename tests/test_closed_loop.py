@@ -93,6 +93,7 @@ def test_model_policy_with_a_plugged_runtime_is_seeded_and_tracks_its_plan():
     assert np.ptp(y) < 0.05
 
 
+@pytest.mark.slow
 def test_checkpoint_policy_runs_a_real_model(tmp_path):
     import torch
 
@@ -174,6 +175,7 @@ def test_errors_are_clear(tmp_path):
         load_policy(str(tmp_path / "exp"))
 
 
+@pytest.mark.slow
 def test_open_loop_end_to_end_joint_and_marginal(tmp_path):
     import torch
 
