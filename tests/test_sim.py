@@ -269,3 +269,14 @@ def test_road_map_curved_lanes() -> None:
     p = rm.points[rm.valid]
     r = np.linalg.norm(p, axis=1)
     assert (np.abs(r - 20.0) < 0.1).sum() > 50
+
+
+def test_expert_yields_at_roundabout_entry() -> None:
+    # seeds where plain IDM (lane-only perception) drives into the ring traffic
+    env = make_env("roundabout", {"duration": 5})
+    for seed in (0, 1):
+        env.reset(seed=seed)
+        assert drive(env, Expert(env, yield_horizon=0.0))["crashed"], seed
+        env.reset(seed=seed)
+        out = drive(env, Expert(env))
+        assert not out["crashed"] and out["steps"] == 50, seed

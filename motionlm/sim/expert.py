@@ -36,11 +36,65 @@ class Expert:
     `target_speed` is the desired speed (m/s), capped by each lane's speed limit inside IDM.
     """
 
-    def __init__(self, env: Any, target_speed: float = EGO_TARGET_SPEED) -> None:
+    def __init__(
+        self, env: Any, target_speed: float = EGO_TARGET_SPEED, yield_horizon: float = 3.0
+    ) -> None:
         self.target_speed = float(target_speed)
+        self.yield_horizon = float(yield_horizon)  # s; 0 disables the crossing check
         u = env.unwrapped
         self.destination: str | None = getattr(u, "motionlm_destination", None)
         self.dt = float(1.0 / u.config["simulation_frequency"])
+
+    def _yield_acc(self, sh: ExpertVehicle, ego: Any, vs: list) -> float:
+        """IDM acceleration towards the first predicted crossing conflict (inf if none).
+
+        IDM only sees vehicles on its own lane, so it drives into cars crossing its path
+        (roundabout entries, cut-ins). Every vehicle within 60 m is extrapolated at constant
+        velocity for `yield_horizon` s; the first one whose box would overlap the ego's while
+        ahead of it is treated as a leader at that point, moving at its speed along the
+        ego's heading. Same-lane leaders give a larger gap than IDM's own, so this only binds
+        at crossings.
+        """
+        others = [v for v in vs if v is not ego]
+        if not others:
+            return np.inf
+        P = np.array([v.position for v in others], np.float64)  # (n, 2)
+        near = np.linalg.norm(P - ego.position, axis=1) < 60.0
+        if not near.any():
+            return np.inf
+        V = np.array([v.velocity for v in others], np.float64)[near]  # (n, 2)
+        P = P[near]
+        h = np.array([np.cos(ego.heading), np.sin(ego.heading)])  # (2,)
+        n = np.array([-h[1], h[0]])
+        t = np.arange(1, round(self.yield_horizon / self.dt) + 1) * self.dt  # (K,)
+        rel = (
+            P[:, None]
+            + V[:, None] * t[None, :, None]
+            - (ego.position + ego.velocity * t[:, None])[None]
+        )
+        lon = rel @ h  # (n, K)
+        lat = rel @ n  # (n, K)
+        hit = (np.abs(lon) < ego.LENGTH + 0.5) & (np.abs(lat) < ego.WIDTH + 0.3) & (lon > 0)
+        if not hit.any():
+            return np.inf
+        k = np.argmax(hit, axis=1)  # first conflict step per vehicle
+        has = hit.any(axis=1)
+        cand = np.flatnonzero(has)
+        ahead = ((P[cand] + V[cand] * t[k[cand], None]) - ego.position) @ h  # (c,) metres
+        j = int(np.argmin(ahead))
+        gap = max(float(ahead[j]), 0.5)
+        v_other = float(V[cand[j]] @ h)
+        v = max(float(ego.speed), 0.0)
+        d_star = (
+            sh.DISTANCE_WANTED
+            + v * sh.TIME_WANTED
+            + v * (v - v_other) / (2 * np.sqrt(-sh.COMFORT_ACC_MAX * sh.COMFORT_ACC_MIN))
+        )
+        v0 = max(float(sh.target_speed), 1e-3)
+        if ego.lane is not None and ego.lane.speed_limit is not None:
+            v0 = max(min(v0, float(ego.lane.speed_limit)), 1e-3)
+        acc = sh.COMFORT_ACC_MAX * (1 - (v / v0) ** sh.DELTA - (max(d_star, 0.0) / gap) ** 2)
+        return float(acc)
 
     def _shadow(self, vehicle: Any) -> ExpertVehicle:
         sh = vehicle.__dict__.get(SHADOW_ATTR)
@@ -95,6 +149,8 @@ class Expert:
                 vs.pop(i)
             else:
                 vs[i] = vehicle
+        if self.yield_horizon > 0 and not sh.crashed:
+            out[0] = min(out[0], self._yield_acc(sh, vehicle, vs))
         sh.timer += self.dt
         return np.clip(out, [-6.0, -np.pi / 3], [6.0, np.pi / 3])
 
