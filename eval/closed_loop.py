@@ -30,7 +30,7 @@ import numpy as np
 
 from motionlm.config import atomic_write_text, save_json
 from motionlm.eval.metrics import EpisodeLog, aggregate_metrics, compute_metrics
-from motionlm.eval.policy import load_policy
+from motionlm.eval.policy import load_policy, policy_kind
 
 log = logging.getLogger(__name__)
 
@@ -242,6 +242,9 @@ def evaluate(
     if int(episodes) < 1:
         raise EvalError(f"--episodes must be >= 1, got {episodes}")
     canon = canonical_env_name(env)  # unknown env -> ValueError listing the known ones
+    policy_kind(policy_spec)  # "not a model: ..." here, not inside a worker process
+    if int(workers) > 1:
+        make_eval_env(canon, env_overrides, mix).close()  # unknown config keys fail here too
     policy_kwargs = dict(policy_kwargs or {})
     factory = functools.partial(load_policy, policy_spec, **policy_kwargs)
     seeds = [int(seed) + i for i in range(int(episodes))]

@@ -335,25 +335,37 @@ class ExportedPolicy(ModelPolicy):
         )
 
 
-def load_policy(spec: str | Path, **kwargs: Any) -> Any:
-    """Resolve a policy spec: "expert", "constant-velocity", a run / checkpoint /
-    pretrained_model dir (ModelPolicy) or an export dir with export.json (ExportedPolicy).
-    `kwargs` go to model policies (num_rollouts, plan_choice, temperature, top_p, seed)."""
+def policy_kind(spec: str | Path) -> str:
+    """What a spec names, without loading it: "expert", "constant-velocity", "checkpoint" or
+    "export". Raises PolicyError "not a model: ..." otherwise (checked before spawning)."""
     key = str(spec).strip()
     if key.lower() in BUILTIN_POLICIES:
-        kind = BUILTIN_POLICIES[key.lower()]
-        return ExpertPolicy() if kind == "expert" else ConstantVelocityPolicy()
+        return BUILTIN_POLICIES[key.lower()]
     p = Path(key)
     if (p / "export.json").is_file():
-        return ExportedPolicy(p, **kwargs)
+        return "export"
     if (
         (p / "checkpoints").is_dir()
         or (p / "pretrained_model").is_dir()
         or ((p / "config.json").is_file() and (p / "model.safetensors").is_file())
     ):
-        return ModelPolicy(p, **kwargs)
+        return "checkpoint"
     raise PolicyError(
         f"not a model: {key} (expected 'expert', 'constant-velocity', a run dir with "
         "checkpoints/, a step dir with pretrained_model/, a pretrained_model dir with "
         "config.json + model.safetensors, or an export dir with export.json)"
     )
+
+
+def load_policy(spec: str | Path, **kwargs: Any) -> Any:
+    """Resolve a policy spec: "expert", "constant-velocity", a run / checkpoint /
+    pretrained_model dir (ModelPolicy) or an export dir with export.json (ExportedPolicy).
+    `kwargs` go to model policies (num_rollouts, plan_choice, temperature, top_p, seed)."""
+    kind = policy_kind(spec)
+    if kind == "expert":
+        return ExpertPolicy()
+    if kind == "constant-velocity":
+        return ConstantVelocityPolicy()
+    if kind == "export":
+        return ExportedPolicy(Path(str(spec).strip()), **kwargs)
+    return ModelPolicy(Path(str(spec).strip()), **kwargs)

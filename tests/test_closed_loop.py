@@ -167,6 +167,8 @@ def test_errors_are_clear(tmp_path):
         evaluate("expert", 1, env="nope", out_dir=tmp_path)
     with pytest.raises(PolicyError, match=r"not a model: .*nothing here \(expected"):
         load_policy(str(tmp_path / "nothing here"))
+    with pytest.raises(PolicyError, match="not a model"):  # checked before spawning workers
+        evaluate(str(tmp_path / "nothing here"), 2, workers=2, out_dir=tmp_path)
     with pytest.raises(PolicyError, match="plan_choice"):
         ModelPolicy(plan_fn_factory=cv_factory(0.0), features=FeatureConfig(), plan_choice="x")
     (tmp_path / "exp").mkdir()
