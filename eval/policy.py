@@ -101,6 +101,7 @@ class PlanFollower:
     """Base of plan-based policies: replans every `replan_every_s`, tracks in between."""
 
     ego_label = "learner"
+    needs_history = False  # True: keeps a SceneRecorder of recent frames (model inputs)
 
     def __init__(
         self,
@@ -141,8 +142,6 @@ class PlanFollower:
         else:
             self._own_recorder = False
         self.recorder = recorder
-
-    needs_history = False
 
     def observe(self, env: Any) -> None:
         """See the current frame without driving (history during a scenario's prefix)."""
