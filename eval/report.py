@@ -104,6 +104,8 @@ def plot_metrics(summaries: dict[str, dict[str, Any]], path: str | Path) -> Path
             f"{label}{f' ({unit})' if unit else ''} {'↓' if better == 'lower' else '↑'}", fontsize=9
         )
         ax.grid(axis="y", alpha=0.3)
+        top = max(vals) if vals and max(vals) > 0 else 1.0
+        ax.set_ylim(0.0, 1.15 * top)  # metrics are non-negative; all-zero panels read 0..1
         for i, v in enumerate(vals):
             ax.text(i, v, _fmt(v), ha="center", va="bottom", fontsize=7)
     for ax in list(axes.flat)[len(rows) :]:
