@@ -598,8 +598,14 @@ def evaluate_checkpoint(ckpt: str, out: Path, cfg: DaggerConfig) -> dict[str, An
         workers=cfg.eval_workers,
         out_dir=out,
         policy_kwargs={"num_rollouts": cfg.num_rollouts} if _is_model(ckpt) else None,
+        mix=_mix_spec(cfg.mix),
     )
     return {k: v for k, v in res.items() if not k.startswith("_")}
+
+
+def _mix_spec(mix: dict[str, float] | None) -> str:
+    """DaggerConfig.mix -> the evaluator's spec: "none" or "label=p,...": rollouts == eval."""
+    return "none" if not mix else ",".join(f"{k}={v}" for k, v in mix.items())
 
 
 def _is_model(spec: str) -> bool:
