@@ -734,7 +734,7 @@ def run_round(
         "episodes": len(episodes),
         "labels": n_labels,
         "interventions": len(ivs),
-        "interventions_per_km": len(ivs) / km if km > 0 else None,
+        "interventions_per_km": len(ivs) / km if km > 0 and cfg.gate.kinds else None,
         "rollout_km": km,
         "expert_share": sum(ep.expert_steps for ep in episodes)
         / max(1, sum(len(ep.actions) for ep in episodes)),
