@@ -229,9 +229,9 @@ def _centre_mask(src: Source, i: int, valid: np.ndarray, good: np.ndarray, ds: A
 
 
 def _scene_ego(ds: Any, i: int) -> int:
-    index = getattr(ds, "index", None)
-    if isinstance(index, dict) and "ego" in index:
-        return int(np.asarray(index["ego"])[i])
+    ego = getattr(getattr(ds, "index", None), "ego", None)  # motionlm.dataset.SceneIndex
+    if ego is not None:
+        return int(np.asarray(ego)[i])
     return int(ds[i].ego)
 
 
@@ -436,4 +436,89 @@ def open_sources(data_dirs: Sequence[str | os.PathLike], centre: str, good_label
         if not p.is_dir():
             raise WindowError(f"data directory {p} does not exist")
         out.append(Source(Dataset(p), centre=centre, good_labels=good_labels, name=str(p)))
+    return out
+
+
+# ----------------------------------------------------------------------------- toy data
+
+
+def toy_scenes(
+    num_scenes: int,
+    num_agents: int = 6,
+    num_steps: int = 150,
+    seed: int = 0,
+    dt: float = 0.1,
+    bad_share: float = 0.3,
+) -> list[Scene]:
+    """Highway-like hand-built scenes for tests, benchmarks and smoke runs (no simulator).
+
+    Agents drive along x on three 4 m lanes at 15-30 m/s with a constant acceleration in
+    [-1, 1] m/s^2; a random half of them changes lane (a smooth 4 m move over 4 s). Agent 0 is
+    the ego, labelled "expert"; others are expert or, with probability `bad_share`, a
+    sub-optimal label, and a sub-optimal agent crashes (sticky flag) with probability 0.5
+    from a random step. A random agent appears late. Deterministic for a seed.
+    """
+    from motionlm.scene import AgentTracks, RoadMap, wrap_angle
+
+    out = []
+    bad = [DRIVER_LABELS.index(x) for x in ("idm", "aggressive", "noisy", "reckless")]
+    for i in range(num_scenes):
+        rng = np.random.default_rng([seed, i])
+        A, T = num_agents, num_steps
+        t = np.arange(T) * dt  # (T,)
+        v0 = rng.uniform(15.0, 30.0, A)
+        acc = rng.uniform(-1.0, 1.0, A)
+        lane = rng.integers(0, 3, A)
+        x = 15.0 * np.arange(A)[:, None] + v0[:, None] * t + 0.5 * acc[:, None] * t**2  # (A, T)
+        change = rng.random(A) < 0.5
+        t_c = rng.uniform(1.0, max(t[-1] - 5.0, 1.5), A)
+        direction = np.where(lane == 2, -1.0, np.where(lane == 0, 1.0, rng.choice([-1.0, 1.0], A)))
+        s = np.clip((t[None] - t_c[:, None]) / 4.0, 0.0, 1.0)  # (A, T) progress of the change
+        smooth = s * s * (3 - 2 * s)
+        y = 4.0 * lane[:, None] + change[:, None] * direction[:, None] * 4.0 * smooth
+        xy = np.stack([x, y], -1)  # (A, T, 2)
+        vel = np.gradient(xy, dt, axis=1)
+        heading = wrap_angle(np.arctan2(vel[..., 1], vel[..., 0]))
+        speed = np.linalg.norm(vel, axis=-1)
+        valid = np.ones((A, T), bool)
+        late = rng.integers(1, A)
+        valid[late, : rng.integers(0, T // 3)] = False
+        driver = np.zeros(A, np.int8)
+        is_bad = rng.random(A) < bad_share
+        is_bad[0] = False
+        driver[is_bad] = rng.choice(bad, int(is_bad.sum()))
+        crashed = np.zeros((A, T), bool)
+        for a in np.nonzero(is_bad & (rng.random(A) < 0.5))[0]:
+            crashed[a, rng.integers(T // 2, T) :] = True
+        lanes = np.arange(3) * 4.0
+        px = np.linspace(x.min() - 50, x.max() + 50, 10)
+        pts = np.stack([np.broadcast_to(px, (3, 10)), np.broadcast_to(lanes[:, None], (3, 10))], -1)
+        out.append(
+            Scene(
+                scene_id=f"toy-{seed}-{i:04d}",
+                env="toy",
+                seed=int(seed * 100_000 + i),
+                dt=dt,
+                ego=0,
+                tracks=AgentTracks(
+                    xy=(xy * valid[..., None]).astype(np.float32),
+                    heading=(heading * valid).astype(np.float32),
+                    speed=(speed * valid).astype(np.float32),
+                    valid=valid,
+                    crashed=crashed & valid,
+                    on_road=np.ones((A, T), bool),
+                    length=np.full(A, 5.0, np.float32),
+                    width=np.full(A, 2.0, np.float32),
+                    agent_type=np.zeros(A, np.int8),
+                    driver=driver,
+                    track_id=np.arange(A, dtype=np.int32),
+                ),
+                road=RoadMap(
+                    points=pts.astype(np.float32),
+                    valid=np.ones((3, 10), bool),
+                    kind=np.zeros(3, np.int8),
+                    speed_limit=np.full(3, 30.0, np.float32),
+                ),
+            ).validate()
+        )
     return out

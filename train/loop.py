@@ -141,6 +141,9 @@ class TrainConfig:
     catk: bool = False
     """Closed-loop CAT-K fine-tuning (motionlm.train.catk provides the batch transform)."""
     catk_top_k: int = 32
+    num_threads: int = 0
+    """torch intra-op threads of the training process (0: torch's default). 1 is much faster
+    on an oversubscribed machine (OpenMP threads spin while waiting for a busy core)."""
     progress: bool = True
     """tqdm progress bar on rank 0."""
 
@@ -534,8 +537,33 @@ def train(
     mode: Literal["pretrain", "finetune"] = "pretrain",
     sources: Sequence[Source] | None = None,
     batch_transform: BatchTransform | None = None,
+    stop_at: int | None = None,
 ) -> TrainResult:
-    """Train (or continue) a run in `out_dir`. See the module docstring."""
+    """Train (or continue) a run in `out_dir`. See the module docstring.
+
+    `stop_at`: stop after this many steps (checkpointing there) as if interrupted, without
+    changing the schedule, which always spans `cfg.max_steps`; `resume=True` continues.
+    """
+    threads = torch.get_num_threads()
+    if cfg.num_threads > 0:
+        torch.set_num_threads(cfg.num_threads)
+    try:
+        return _train(cfg, data_dir, out_dir, init, resume, mode, sources, batch_transform, stop_at)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _train(
+    cfg: TrainConfig,
+    data_dir: str | os.PathLike | Sequence[str | os.PathLike] | None,
+    out_dir: str | os.PathLike,
+    init: str | os.PathLike | None,
+    resume: bool,
+    mode: str,
+    sources: Sequence[Source] | None,
+    batch_transform: BatchTransform | None,
+    stop_at: int | None,
+) -> TrainResult:
     from motionlm.tokenizer import build_tokenizer
 
     dist_info, device = init_distributed(cfg.device)
@@ -708,7 +736,8 @@ def train(
     ckpt_path: Path | None = None
     net.train()
     step = start_step
-    while step < cfg.max_steps:
+    end = cfg.max_steps if stop_at is None else min(stop_at, cfg.max_steps)
+    while step < end:
         t0 = time.perf_counter()
         batch = next(it)
         t1 = time.perf_counter()
@@ -753,7 +782,7 @@ def train(
         if bar is not None:
             bar.update(1)
             bar.set_postfix(loss=f"{last_loss:.3f}")
-        if step % cfg.log_every == 0 or step == cfg.max_steps:
+        if step % cfg.log_every == 0 or step == end:
             rec = {
                 "kind": "train",
                 "step": step,
@@ -777,7 +806,7 @@ def train(
             last_val = validate(model, tokenizer, val_nll, val_roll, cfg, features, device, step)
             metrics.write({"kind": "val", "step": step, **last_val})
             log.info("step %d validation: %s", step, {k: round(v, 4) for k, v in last_val.items()})
-        if (cfg.save_every and step % cfg.save_every == 0) or step == cfg.max_steps:
+        if (cfg.save_every and step % cfg.save_every == 0) or step == end:
             ckpt_path = save(step)
     if bar is not None:
         bar.close()

@@ -1,0 +1,150 @@
+"""Training windows and batches: enumeration, good-driving filter, split, resumable sharding."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from motionlm.dataset import Dataset, write_dataset
+from motionlm.features import FeatureConfig
+from motionlm.scene import DRIVER_LABELS
+from motionlm.tokenizer import build_tokenizer
+from motionlm.train.data import (
+    Source,
+    StepBatchSampler,
+    WindowData,
+    WindowError,
+    WindowIndex,
+    encode_batch,
+    make_loader,
+    toy_scenes,
+)
+
+FEAT = FeatureConfig(num_context=6, num_polylines=4)
+
+
+@pytest.fixture(scope="module")
+def ds(tmp_path_factory):
+    root = tmp_path_factory.mktemp("data") / "toy"
+    write_dataset(root, toy_scenes(6, num_agents=5, num_steps=120, seed=3), shard_size=4)
+    return Dataset(root)
+
+
+def test_window_enumeration_counts(ds):
+    # history 10, 8 future tokens = 40 steps -> t0 in 10, 20, ..., 70 (< 120 - 40).
+    index = WindowIndex.build([Source(ds)], FEAT, window_stride=10, min_future_tokens=8)
+    expected = 0
+    for i in range(len(ds)):
+        v = ds[i].tracks.valid
+        t0 = np.arange(10, 80, 10)
+        expected += int((v[:, t0] & v[:, t0 + 40]).sum())
+    assert len(index) == expected
+    assert set(np.unique(index.t0)) == set(range(10, 80, 10))
+    # Every centre agent is valid at t0.
+    for r in range(0, len(index), 7):
+        assert ds[int(index.scene[r])].tracks.valid[index.centre[r], index.t0[r]]
+
+
+def test_good_filter_excludes_bad_labels_and_crashes(ds):
+    all_ix = WindowIndex.build([Source(ds, centre="all")], FEAT)
+    good_ix = WindowIndex.build([Source(ds, centre="good")], FEAT)
+    assert 0 < len(good_ix) < len(all_ix)
+    for r in range(len(good_ix)):
+        sc = ds[int(good_ix.scene[r])]
+        a = int(good_ix.centre[r])
+        assert DRIVER_LABELS[sc.tracks.driver[a]] == "expert"
+        assert not sc.tracks.crashed[a].any()
+    # "ego" takes only the ego of each scene.
+    ego_ix = WindowIndex.build([Source(ds, centre="ego")], FEAT)
+    assert np.all(ego_ix.centre == 0)
+
+
+def test_empty_good_selection_is_a_clear_error(tmp_path):
+    scenes = toy_scenes(2, num_agents=3, num_steps=80, seed=1)
+    bad = []
+    for sc in scenes:
+        tr = sc.tracks
+        driver = np.full_like(tr.driver, DRIVER_LABELS.index("reckless"))
+        bad.append(sc.replace(tracks=tr.__class__(**{**tr.__dict__, "driver": driver})))
+    write_dataset(tmp_path / "bad", bad)
+    with pytest.raises(WindowError, match=r"no good-driving windows in .*bad.*labels \['expert'\]"):
+        WindowIndex.build([Source(Dataset(tmp_path / "bad"), centre="good")], FEAT)
+
+
+def test_dt_mismatch_is_refused(ds):
+    with pytest.raises(WindowError, match=r"dataset dt=0.1 does not match features.dt=0.05"):
+        WindowIndex.build([Source(ds)], FeatureConfig(dt=0.05, token_dt=0.5))
+
+
+def test_split_is_by_scene_and_deterministic(ds):
+    index = WindowIndex.build([Source(ds)], FEAT)
+    tr, va = index.split(0.3, seed=0)
+    _tr2, va2 = index.split(0.3, seed=0)
+    assert len(tr) + len(va) == len(index)
+    assert len(va) > 0 and len(tr) > 0
+    assert set(tr.scene.tolist()).isdisjoint(va.scene.tolist())
+    np.testing.assert_array_equal(va.scene, va2.scene)
+    _, va3 = index.split(0.3, seed=5)
+    # Another seed gives another split (6 scenes: the chance of equality is small, fixed here).
+    assert set(va3.scene.tolist()) != set(va.scene.tolist())
+
+
+def test_sampler_resume_and_sharding_are_exact():
+    full = StepBatchSampler(10, batch_size=4, seed=7, max_steps=8)
+    batches = list(full)
+    assert len(batches) == 8 and all(len(b) == 4 for b in batches)
+    # Epochs: the first 10 samples are a permutation of range(10), and so are the next 10.
+    stream = [i for b in batches for i in b]
+    assert sorted(stream[:10]) == list(range(10)) and sorted(stream[10:20]) == list(range(10))
+    assert stream[:10] != stream[10:20]
+    # Resume at step 5 continues with exactly the same batches.
+    resumed = list(StepBatchSampler(10, batch_size=4, seed=7, start_step=5, max_steps=8))
+    assert resumed == batches[5:]
+    assert [full.batch_at(k) for k in range(8)] == batches
+    # Two ranks: each takes a contiguous half of every global batch.
+    r0 = list(StepBatchSampler(10, 4, 7, rank=0, world_size=2, max_steps=8))
+    r1 = list(StepBatchSampler(10, 4, 7, rank=1, world_size=2, max_steps=8))
+    assert [a + b for a, b in zip(r0, r1)] == batches
+    with pytest.raises(WindowError, match="divisible"):
+        StepBatchSampler(10, 5, 0, world_size=2)
+
+
+def test_batches_tokens_and_worker_equivalence(ds):
+    tok = build_tokenizer({"kind": "verlet"})
+    index = WindowIndex.build([Source(ds)], FEAT)
+    rows = list(range(0, 12))
+    in_worker = WindowData(index, FEAT, tok)[rows]
+    main = WindowData(index, FEAT, None)[rows]
+    assert "tokens" not in main
+    encode_batch(tok, main, FEAT.num_modeled)
+    B, A, T = 12, FEAT.num_modeled, FEAT.future_tokens
+    assert in_worker["tokens"].shape == (B, A, T)
+    assert in_worker["agent_feat"].shape == (B, FEAT.num_context, FEAT.history_steps + 1, 8)
+    torch.testing.assert_close(in_worker["tokens"], main["tokens"])
+    torch.testing.assert_close(in_worker["token_valid"], main["token_valid"])
+    # Centre agent (slot 0) has at least min_future_tokens valid tokens in every window.
+    assert bool((in_worker["token_valid"][:, 0].sum(-1) >= 8).all())
+    # Decoding the tokens reconstructs the logged futures within the tokenizer's resolution.
+    from motionlm.tokenizer import StartState
+
+    start = StartState(
+        in_worker["start_xy"][:, :A], in_worker["start_heading"][:, :A], in_worker["prev_xy"][:, :A]
+    )
+    xy, _ = tok.decode(in_worker["tokens"], start)
+    v = in_worker["token_valid"]
+    err = (xy - in_worker["future_xy"]).norm(dim=-1)[v]
+    assert float(err.max()) < 0.2
+
+
+def test_loader_with_worker_matches_in_process(ds):
+    tok = build_tokenizer({"kind": "verlet"})
+    index = WindowIndex.build([Source(ds)], FEAT)
+    data = WindowData(index, FEAT, tok)
+    a = list(make_loader(data, StepBatchSampler(len(data), 8, 1, max_steps=3), num_workers=0))
+    b = list(make_loader(data, StepBatchSampler(len(data), 8, 1, max_steps=3), num_workers=1))
+    assert len(a) == len(b) == 3
+    for x, y in zip(a, b):
+        torch.testing.assert_close(x["row"], y["row"])
+        torch.testing.assert_close(x["tokens"], y["tokens"])
+        torch.testing.assert_close(x["agent_feat"], y["agent_feat"])
