@@ -9,7 +9,8 @@
    else a randomly initialised default-size model saved with `save_pretrained` into a temp
    dir (timing does not depend on the weights; random plans end episodes early, which does
    not change the per-step cost). Baseline: simulator ms per step in the same episodes.
-   Measured on CPU with one torch thread (as evaluation workers run), and on CUDA if present.
+   Measured on CPU with one torch thread (as evaluation workers run), also with 6-token
+   (3 s) plans (`plan_tokens`, cost roughly proportional), and on CUDA if present.
    The machine's 1-minute load average is recorded: on a shared machine both numbers move.
 2. Worker scaling: expert episodes/s with 2 worker processes vs 1 (goal >= 1.7x). Both sides
    use a warm pool of spawned processes (start-up, one highway-env import per process, is
@@ -47,7 +48,9 @@ def _random_checkpoint(directory: Path) -> Path:
     return save_pretrained(directory / "pretrained_model", model, tok, f)
 
 
-def bench_policy_share(quick: bool, device: str = "cpu") -> list[dict]:
+def bench_policy_share(
+    quick: bool, device: str = "cpu", plan_tokens: int | None = None
+) -> list[dict]:
     duration = 5 if quick else 15
     seeds = [100000] if quick else [100000, 100001, 100002]
     spec = os.environ.get("MOTIONLM_BENCH_MODEL")
@@ -57,7 +60,7 @@ def bench_policy_share(quick: bool, device: str = "cpu") -> list[dict]:
         threads = torch.get_num_threads()
         torch.set_num_threads(1)  # as in evaluation workers
         try:
-            policy = load_policy(path, num_rollouts=16, device=device)
+            policy = load_policy(path, num_rollouts=16, device=device, plan_tokens=plan_tokens)
             n_params = sum(p.numel() for p in policy_params(policy))
             env = cl.make_eval_env("highway-v0", {"duration": duration}, cl.DEFAULT_MIX)
             rows = [
@@ -74,7 +77,8 @@ def bench_policy_share(quick: bool, device: str = "cpu") -> list[dict]:
     pol_ms = pol / steps * 1e3
     return [
         {
-            "name": f"policy_time_share_16_rollouts_{device}",
+            "name": f"policy_time_share_16_rollouts_{device}"
+            + (f"_{plan_tokens}_tokens" if plan_tokens else ""),
             "value": share,
             "unit": "fraction of episode wall time",
             "goal": "< 0.25",
@@ -85,6 +89,7 @@ def bench_policy_share(quick: bool, device: str = "cpu") -> list[dict]:
                 "model": source,
                 "parameters": n_params,
                 "rollouts": 16,
+                "plan_tokens": plan_tokens or "all (16 = 8 s)",
                 "replan_every_s": 0.5,
                 "env": "highway-v0 (30 vehicles, stock IDM NPCs)",
                 "episodes": len(rows),
@@ -158,6 +163,7 @@ def bench_workers(quick: bool) -> list[dict]:
 
 def run(quick: bool) -> list[dict]:
     rows = bench_policy_share(quick)
+    rows += bench_policy_share(quick, plan_tokens=6)  # 3 s plans: the cost knob
     if torch.cuda.is_available():
         rows += bench_policy_share(quick, device="cuda")
     return rows + bench_workers(quick)

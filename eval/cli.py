@@ -65,6 +65,9 @@ def add_cli(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--plan-choice", default="mode", choices=("mode", "greedy", "sample"), help="ego plan"
     )
+    parser.add_argument(
+        "--plan-tokens", type=int, default=None, help="tokens sampled per replan (default: all)"
+    )
     parser.add_argument("--temperature", type=float, default=1.0, help="sampling temperature")
     parser.add_argument("--top-p", type=float, default=0.95, help="nucleus sampling mass")
     parser.add_argument("--open-loop", action="store_true", help="open-loop metrics on --data")
@@ -98,6 +101,8 @@ def run_cli(args: argparse.Namespace) -> int:
         "temperature": args.temperature,
         "top_p": args.top_p,
     }
+    if args.plan_tokens is not None:
+        model_kw["plan_tokens"] = args.plan_tokens
     builtin = args.model.strip().lower() in (
         "expert",
         "constant-velocity",

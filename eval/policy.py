@@ -216,6 +216,7 @@ class ModelPolicy(PlanFollower):
         plan_fn_factory: Callable[[int], PlanFn] | None = None,
         features: Any = None,
         device: str = "cpu",
+        plan_tokens: int | None = None,
     ) -> None:
         if plan_choice not in PLAN_CHOICES:
             raise PolicyError(f"plan_choice={plan_choice!r}: expected one of {PLAN_CHOICES}")
@@ -228,6 +229,11 @@ class ModelPolicy(PlanFollower):
         self.base_seed = int(seed)
         self.num_modes = int(num_modes)
         self.pretrained: Any = None  # set for eager checkpoints
+        # Tokens sampled per replan (None: the model's full horizon, 16 = 8 s). Fewer tokens
+        # cost proportionally less; the ego only follows the first replan_every_s of a plan.
+        self.plan_tokens = None if plan_tokens is None else int(plan_tokens)
+        if self.plan_tokens is not None and plan_fn_factory is not None:
+            raise PolicyError("plan_tokens needs the eager checkpoint runtime (not a plan_fn)")
         if plan_fn_factory is None:
             if checkpoint_path is None:
                 raise PolicyError("ModelPolicy: give checkpoint_path or plan_fn_factory")
@@ -257,6 +263,8 @@ class ModelPolicy(PlanFollower):
             gen = torch.Generator(device=pre.model.device).manual_seed(seed)
 
             def plan_fn(batch: Mapping[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+                if self.plan_tokens is not None:
+                    return _short_plan(pre, batch, self.num_rollouts, gen, self)
                 pred = predict(
                     pre.model,
                     pre.tokenizer,
@@ -302,6 +310,22 @@ class ModelPolicy(PlanFollower):
             "modes": modes_world.astype(np.float32),
             "chosen": chosen,
         }
+
+
+def _short_plan(pre: Any, batch: Mapping[str, np.ndarray], R: int, gen: Any, pol: ModelPolicy):
+    """Sample only `pol.plan_tokens` tokens per agent and decode them (window frame)."""
+    import torch
+
+    from motionlm.model import ModelInputs
+    from motionlm.rollout import start_state
+
+    inputs = ModelInputs.from_batch(dict(batch), pre.model.device)
+    tokens = pre.model.sample(
+        inputs, R, gen, temperature=pol.temperature, top_p=pol.top_p, num_steps=pol.plan_tokens
+    ).cpu()  # (1, R, A, plan_tokens)
+    with torch.no_grad():
+        xy, _ = pre.tokenizer.decode(tokens, start_state(batch, tokens.shape[2], R))
+    return xy[0].float().numpy(), tokens[0].numpy()
 
 
 class ExportedPolicy(ModelPolicy):

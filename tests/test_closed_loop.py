@@ -114,6 +114,9 @@ def test_checkpoint_policy_runs_a_real_model(tmp_path):
     r2, _ = run_episode(p, "highway", 100000, TINY, max_steps=6)
     assert strip(r1) == strip(r2) and r1["steps"] == 6
     assert e1.plans[0]["futures"].shape == (4, 16, 2)
+    short = load_policy(tmp_path, num_rollouts=4, plan_tokens=3)  # 1.5 s plans: cheaper
+    r3, e3 = run_episode(short, "highway", 100000, TINY, record=True, max_steps=6)
+    assert e3.plans[0]["futures"].shape == (4, 3, 2) and r3["steps"] == 6
 
 
 def test_evaluate_writes_outputs(tmp_path):
