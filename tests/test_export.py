@@ -595,3 +595,42 @@ def test_cli_reports_a_missing_checkpoint(tmp_path, capsys):
     assert rc == 2
     assert "nope" in capsys.readouterr().err
     assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.slow
+def test_cli_export_then_runtime_matches_eager(exported, tmp_path, capsys):
+    import torch
+
+    from motionlm.cli import main
+    from motionlm.export import example_batch
+    from motionlm.inference import load_exported
+    from motionlm.rollout import predict
+
+    pre = exported[0]
+    out = tmp_path / "cli-onnx"
+    assert main(["export", "--model", str(pre.path), "--format", "onnx", "--out", str(out)]) == 0
+    assert "encoder_max_abs_diff" in capsys.readouterr().out
+    batch = example_batch(pre.features, pre.model_cfg, 2, 4, seed=9)
+    want = predict(pre.model, pre.tokenizer, batch, 1, torch.Generator().manual_seed(0), 0.0)
+    got = load_exported(out).predict(batch, 1, greedy=True)
+    assert np.array_equal(got.tokens, np.asarray(want.tokens))
+
+
+@pytest.mark.slow
+def test_closed_loop_metrics_match_eager_with_greedy_decoding(exported):
+    from motionlm.eval.closed_loop import run_episode
+    from motionlm.eval.policy import load_policy
+
+    pre, onnx_dir, _ = exported
+    runs = {}
+    for name, spec in (("eager", pre.path), ("onnx", onnx_dir)):
+        policy = load_policy(spec, plan_choice="greedy", seed=0)
+        runs[name] = [run_episode(policy, "highway-v0", seed=s, max_steps=25) for s in (7, 8)]
+    timing = {"policy", "wall_s", "policy_s", "policy_ms_per_replan"}
+    for (row_e, ep_e), (row_o, ep_o) in zip(runs["eager"], runs["onnx"]):
+        assert row_e["steps"] == row_o["steps"] == 25
+        assert {k: v for k, v in row_e.items() if k not in timing} == {
+            k: v for k, v in row_o.items() if k not in timing
+        }
+        np.testing.assert_allclose(ep_e.controls, ep_o.controls, atol=1e-4)
+        np.testing.assert_allclose(ep_e.scene.tracks.xy, ep_o.scene.tracks.xy, atol=1e-3)
