@@ -721,21 +721,25 @@ class ExportedModel:
         top_k: int = 0,
         top_p: float = 1.0,
         greedy: bool = False,
+        num_steps: int | None = None,
     ) -> np.ndarray:
         """Joint autoregressive sampling: tokens (B, R, A, T) int64.
 
         The scene is encoded once and repeated R times (scene b's rollouts are rows
         b*R .. b*R+R-1); then T decoder steps with the KV cache, all A agents of a step sampled
-        at once.
+        at once. `num_steps` < T samples only the first steps (shorter plans).
         """
         if num_rollouts < 1:
             raise ValueError(f"num_rollouts must be >= 1, got {num_rollouts}")
         rng = as_generator(seed)
         d = self.decoding
+        T = d.future_tokens if num_steps is None else int(num_steps)
+        if not 1 <= T <= d.future_tokens:
+            raise ValueError(f"num_steps must be in [1, {d.future_tokens}], got {num_steps}")
         enc = self.encode(batch)
         first = self._scene_inputs[0]
         B = enc[first].shape[self._batch_axis[first]]
-        R, A, T = num_rollouts, d.num_modeled, d.future_tokens
+        R, A = num_rollouts, d.num_modeled
         scene = {n: np.repeat(enc[n], R, axis=self._batch_axis[n]) for n in self._scene_inputs}
         cache = np.zeros((d.num_layers, B * R, d.num_heads, 0, d.head_dim), np.float32)
         k_cache, v_cache = cache, cache
@@ -757,9 +761,12 @@ class ExportedModel:
         top_k: int = 0,
         top_p: float = 1.0,
         greedy: bool = False,
+        num_steps: int | None = None,
     ) -> Prediction:
         """Sample and decode: tokens (B, R, A, T), xy (B, R, A, T, 2), heading (window frame)."""
-        tokens = self.sample(batch, num_rollouts, seed, temperature, top_k, top_p, greedy)
+        tokens = self.sample(
+            batch, num_rollouts, seed, temperature, top_k, top_p, greedy, num_steps
+        )
         A = self.decoding.num_modeled
         B, R = tokens.shape[:2]
 
@@ -851,17 +858,18 @@ def plan_fn_for(
     top_k: int = 0,
     top_p: float = 1.0,
     greedy: bool = False,
+    num_steps: int | None = None,
 ) -> Callable[[Mapping[str, np.ndarray]], tuple[np.ndarray, np.ndarray]]:
     """`plan_fn(batch) -> (xy (R, A, T, 2), tokens (R, A, T))` for `motionlm.eval.policy`.
 
     `batch` is a one-window stack_windows dict (B = 1); futures are in the window frame. One
     numpy Generator is drawn from for every call, so an episode's replans are reproducible
-    from `seed`.
+    from `seed`. `num_steps` (the policy's plan_tokens) samples shorter plans.
     """
     rng = as_generator(seed)
 
     def plan_fn(batch: Mapping[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
-        pred = model.predict(batch, num_rollouts, rng, temperature, top_k, top_p, greedy)
+        pred = model.predict(batch, num_rollouts, rng, temperature, top_k, top_p, greedy, num_steps)
         return pred.xy[0], pred.tokens[0]
 
     return plan_fn

@@ -211,6 +211,18 @@ def test_loop_grows_the_cache_by_a_per_step_and_repeats_scenes_per_rollout():
     np.testing.assert_array_equal(pred.xy, xy)
 
 
+def test_shorter_plans_are_the_prefix_of_full_ones():
+    m = fake_model()
+    batch = fake_batch(B=1)
+    full = m.predict(batch, num_rollouts=2, greedy=True)
+    short = m.predict(batch, num_rollouts=2, greedy=True, num_steps=2)
+    assert short.tokens.shape == (1, 2, A, 2) and short.xy.shape == (1, 2, A, 2, 2)
+    np.testing.assert_array_equal(short.tokens, full.tokens[..., :2])
+    np.testing.assert_array_equal(short.xy, full.xy[..., :2, :])
+    with pytest.raises(ValueError, match=r"num_steps must be in \[1, 5\]"):
+        m.predict(batch, num_steps=6)
+
+
 def test_sampled_rollouts_differ_and_repeat_with_the_seed():
     m = fake_model()
     batch = fake_batch(B=1)
