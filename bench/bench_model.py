@@ -2,6 +2,7 @@
 
     python -m bench.bench_model            # full sizes
     python -m bench.bench_model --quick    # fewer repetitions (same sizes: the ratio matters)
+    MOTIONLM_BENCH_THREADS=1 python -m bench.bench_model   # on a busy shared machine
 
 1. Generation of 64 rollouts x 8 agents x 16 steps of one scene on the default model: the
    KV-cached sampler vs the reference that recomputes the whole sequence every step, both
@@ -57,55 +58,61 @@ def _median_time(fn: Callable[[], object], reps: int, warmup: int = 1) -> float:
 
 
 def bench_generation(quick: bool) -> list[dict]:
+    """Cached vs uncached sampling, plain (top_p 1) and with MotionLM's nucleus (top_p 0.95)."""
     R, A, T = 64, 8, 16
     cfg = ModelConfig.preset("default", num_modeled=A, max_agents=A, future_tokens=T)
     torch.manual_seed(0)
     model = MotionLM(cfg).eval()
+    model.requires_grad_(False)  # FlopCounterMode's module hooks fail on no_grad outputs
     inputs = ModelInputs.from_batch(synthetic_batch(1, 16, cfg.history_len, 48, 10))
     reps = 2 if quick else 5
+    rows = []
+    for top_p in (1.0, 0.95):
 
-    def gen(use_cache: bool) -> Callable[[], object]:
-        return lambda: model.sample(
-            inputs, R, torch.Generator().manual_seed(0), top_p=0.95, use_cache=use_cache
+        def gen(use_cache: bool, top_p: float = top_p) -> Callable[[], object]:
+            return lambda: model.sample(
+                inputs, R, torch.Generator().manual_seed(0), top_p=top_p, use_cache=use_cache
+            )
+
+        flops = {}
+        for use_cache in (True, False):
+            counter = _flop_counter()
+            with counter:
+                gen(use_cache)()
+            flops[use_cache] = float(counter.get_total_flops())
+        # Alternate the two paths so both see the same machine load (the machine is shared).
+        cached, full = [], []
+        for _ in range(reps):
+            cached.append(_median_time(gen(True), 1, warmup=0))
+            full.append(_median_time(gen(False), 1, warmup=0))
+        t_cached, t_full = statistics.median(cached), statistics.median(full)
+        ratio = t_full / t_cached
+        rows.append(
+            {
+                "name": f"generation_cached_ms_top_p_{top_p:g}",
+                "value": 1e3 * t_cached,
+                "unit": "ms",
+                "goal": ">= 5x faster than uncached",
+                "met": ratio >= 5.0,
+                "baseline": 1e3 * t_full,
+                "ratio": ratio,
+                "config": {
+                    "rollouts": R,
+                    "agents": A,
+                    "steps": T,
+                    "top_p": top_p,
+                    "vocab": cfg.vocab_size,
+                    "params": model.num_parameters(),
+                    "threads": torch.get_num_threads(),
+                    "gflop_cached": flops[True] / 1e9,
+                    "gflop_uncached": flops[False] / 1e9,
+                    "flop_ratio": flops[False] / flops[True],
+                    "load_avg_1min": os.getloadavg()[0],
+                    "baseline": "uncached: full recompute each step",
+                },
+            }
         )
-
-    flops = {}
-    model.requires_grad_(False)  # FlopCounterMode's module hooks fail on no_grad outputs
-    for use_cache in (True, False):
-        counter = _flop_counter()
-        with counter:
-            gen(use_cache)()
-        flops[use_cache] = float(counter.get_total_flops())
-    # Alternate the two paths so both see the same machine load (the machine is shared).
-    cached, full = [], []
-    for _ in range(reps):
-        cached.append(_median_time(gen(True), 1, warmup=0))
-        full.append(_median_time(gen(False), 1, warmup=0))
-    t_cached, t_full = statistics.median(cached), statistics.median(full)
-    ratio = t_full / t_cached
-    config = {
-        "rollouts": R,
-        "agents": A,
-        "steps": T,
-        "params": model.num_parameters(),
-        "threads": torch.get_num_threads(),
-        "gflop_cached": flops[True] / 1e9,
-        "gflop_uncached": flops[False] / 1e9,
-        "flop_ratio": flops[False] / flops[True],
-        "load_avg_1min": os.getloadavg()[0],
-    }
-    return [
-        {
-            "name": "generation_cached_ms",
-            "value": 1e3 * t_cached,
-            "unit": "ms",
-            "goal": ">= 5x faster than uncached",
-            "met": ratio >= 5.0,
-            "baseline": 1e3 * t_full,
-            "ratio": ratio,
-            "config": {**config, "baseline": "uncached: full recompute each step"},
-        }
-    ]
+    return rows
 
 
 def _sdpa_fwd_flops(q, k, v, *args, out_shape=None, **kwargs) -> int:
@@ -202,7 +209,11 @@ def bench_training(quick: bool) -> list[dict]:
 
 
 def run(quick: bool) -> list[dict]:
-    torch.set_num_threads(min(2, torch.get_num_threads()))
+    """Threads: MOTIONLM_BENCH_THREADS (default 2, the machine's cores). On a machine shared
+    with other jobs use 1: with 2 threads every small op waits for a descheduled thread, which
+    slows the cached sampler (many small ops) far more than the uncached one."""
+    threads = int(os.environ.get("MOTIONLM_BENCH_THREADS", "2"))
+    torch.set_num_threads(max(1, threads))
     return bench_generation(quick) + bench_training(quick)
 
 

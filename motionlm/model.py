@@ -39,7 +39,10 @@ runs ONE step for all A agents with a self-attention cache of shape
 built by concatenation (no in-place writes, no data-dependent Python control flow), so
 torch.export / ONNX can trace it with dynamic B, A and S. Cross-attention keys/values of the
 memory are recomputed inside `decode_step` (L is small: 32-92 latents); `sample` precomputes
-them once per rollout batch through `decoder.cross_kv` and the same internal step.
+them once per rollout batch through `decoder.cross_kv` and runs the same `JointDecoder.run`
+with two sampler-only shortcuts: preallocated cache buffers written in place (no O(T^2)
+copying) and no mask tensors when every agent and latent is valid. Invalid (padded) modeled
+agents: pass `agent_valid` (B, A) to `decode_step`; their keys are then masked.
 """
 
 from __future__ import annotations
@@ -50,6 +53,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from einops import rearrange
@@ -80,7 +84,7 @@ class ModelInputError(ValueError):
 class ModelConfig:
     """Sizes of the model. Saved with every checkpoint; the model rebuilds from it alone."""
 
-    vocab_size: int = 169  # V: motion tokens of the tokenizer (verlet 13 x 13); checked
+    vocab_size: int = 589  # V: tokens of the default tokenizer (verlet 19 x 31 bins); checked
     num_modeled: int = 4  # A: jointly decoded agents (slot 0 = centre / ego)
     future_tokens: int = 16  # T: tokens per agent (size of the time embedding)
     history_len: int = 11  # H = FeatureConfig.history_steps + 1 (size of the step embedding)
@@ -129,7 +133,7 @@ class ModelConfig:
 
     @staticmethod
     def preset(name: str = "default", **overrides: Any) -> ModelConfig:
-        """`default`: ~1.3M params, trains in minutes on 2 CPU cores. `paper`: MotionLM sizes
+        """`default`: ~1.6M params, trains in minutes on 2 CPU cores. `paper`: MotionLM sizes
         (4 + 4 layers, width 256, FFN 1024, 4 heads, 92 latents). Overrides are strict keys."""
         presets: dict[str, dict[str, Any]] = {
             "default": {},
@@ -433,9 +437,8 @@ class SceneEncoder(nn.Module):
 
         lat = self.latents.unsqueeze(0).expand(B, -1, -1)  # (B, L, D)
         lat = self.read(lat, AttnMask.build(tokens_ok[:, None, None, :]), tokens)
-        all_ok = AttnMask.build(torch.ones(B, 1, 1, lat.shape[1], dtype=torch.bool, device=dev))
         for layer in self.layers:
-            lat = layer(lat, all_ok)
+            lat = layer(lat, AttnMask.dense())  # latents are always valid
         memory = self.ln_mem(lat)  # (B, L, D)
         memory_valid = torch.ones(memory.shape[:2], dtype=torch.bool, device=dev)  # (B, L)
 
@@ -447,8 +450,7 @@ class SceneEncoder(nn.Module):
             dim=-1,
         )  # (B, A, 4)
         q = (a[:, :A] + self.pose_mlp(pose)) * mod_ok.unsqueeze(-1).to(a.dtype)
-        mem_mask = AttnMask.build(memory_valid[:, None, None, :])
-        agent_emb = self.ln_agent(self.fuse(q, mem_mask, memory))
+        agent_emb = self.ln_agent(self.fuse(q, AttnMask.dense(), memory))
         return memory, memory_valid, agent_emb
 
 
@@ -839,20 +841,30 @@ class MotionLM(nn.Module):
 
 
 def filter_logits(logits: Tensor, top_k: int = 0, top_p: float = 1.0) -> Tensor:
-    """Set logits outside the top-k and outside the nucleus (smallest set with probability
-    >= top_p, the top token always kept) to -inf. logits (..., V) float32."""
+    """Set logits outside the top-k and outside the nucleus (smallest set of most likely
+    tokens with probability >= top_p; the top token always kept; tokens tied with the
+    nucleus' least likely one kept too) to -inf. logits (..., V) float32."""
     V = logits.shape[-1]
     if 0 < top_k < V:
         kth = torch.topk(logits, top_k, dim=-1).values[..., -1:]
         logits = logits.masked_fill(logits < kth, float("-inf"))
     if top_p < 1.0:
-        sorted_logits, order = torch.sort(logits, dim=-1, descending=True)
-        probs = torch.softmax(sorted_logits, dim=-1)
-        before = torch.cumsum(probs, dim=-1) - probs  # mass strictly above each token
-        drop_sorted = before >= top_p
-        drop = torch.zeros_like(drop_sorted).scatter(-1, order, drop_sorted)
-        logits = logits.masked_fill(drop, float("-inf"))
+        probs = torch.softmax(logits.float(), dim=-1)
+        vals = _sorted_desc(probs)  # (..., V)
+        before = torch.cumsum(vals, dim=-1) - vals  # mass strictly above each rank
+        n = (before < top_p).sum(dim=-1, keepdim=True)  # nucleus size, >= 1
+        tau = vals.gather(-1, n - 1)  # smallest probability inside the nucleus
+        logits = logits.masked_fill(probs < tau, float("-inf"))  # ties with tau are kept
     return logits
+
+
+def _sorted_desc(probs: Tensor) -> Tensor:
+    """Values of probs (..., V) sorted descending along V. On CPU numpy's (SIMD) sort of the
+    values alone is ~20x faster than torch.sort, which also builds indices."""
+    if probs.device.type == "cpu":
+        ascending = np.sort(probs.detach().numpy(), axis=-1)
+        return torch.from_numpy(np.ascontiguousarray(ascending[..., ::-1]))
+    return torch.sort(probs, dim=-1, descending=True).values
 
 
 def sample_logits(

@@ -286,6 +286,24 @@ def test_filter_logits_top_k_and_nucleus():
     assert keep_p.tolist() == [[True, False, False, False, False]]
 
 
+def test_nucleus_wider_than_the_topk_candidates_falls_back_to_a_full_sort():
+    g = torch.Generator().manual_seed(0)
+    logits = torch.randn(3, 200, generator=g) * 0.01  # nearly flat: ~180 tokens in the nucleus
+    keep = torch.isfinite(filter_logits(logits, top_p=0.9))
+    probs = torch.softmax(logits, -1)
+    for row in range(3):
+        p_sorted, order = torch.sort(probs[row], descending=True)
+        n = int((torch.cumsum(p_sorted, 0) - p_sorted < 0.9).sum())
+        assert n > 64 and int(keep[row].sum()) == n
+        assert bool(keep[row, order[:n]].all())
+
+
+def test_default_vocab_matches_the_default_tokenizer():
+    from motionlm.tokenizer import build_tokenizer
+
+    ModelConfig.preset("default").check_vocab(build_tokenizer({"kind": "verlet"}).vocab_size)
+
+
 def test_sampled_tokens_stay_inside_the_nucleus_and_follow_probabilities():
     probs = torch.tensor([0.05, 0.5, 0.04, 0.3, 0.11])
     logits = probs.log().expand(20000, 5)
