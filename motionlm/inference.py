@@ -320,10 +320,12 @@ def check_feeds(
 def filter_logits(
     logits: np.ndarray, temperature: float = 1.0, top_k: int = 0, top_p: float = 1.0
 ) -> np.ndarray:
-    """(N, V) logits -> (N, V) float64 probabilities after temperature, top-k and top-p.
+    """(N, V) logits -> (N, V) float32 probabilities after temperature, top-k and top-p.
 
     top_k keeps the k largest logits (0 = all); top_p keeps the smallest set of most likely
-    tokens whose mass reaches top_p (the most likely token is always kept).
+    tokens whose mass reaches top_p (the most likely token is always kept; tokens tied with
+    the least likely kept one are kept too). A sort of the probabilities finds each row's cut;
+    there is no argsort / scatter back.
     """
     if temperature <= 0:
         raise ValueError(f"temperature must be > 0 for sampling, got {temperature}")
@@ -331,22 +333,19 @@ def filter_logits(
         raise ValueError(f"top_p must be in (0, 1], got {top_p}")
     if top_k < 0:
         raise ValueError(f"top_k must be >= 0, got {top_k}")
-    z = logits.astype(np.float64) / temperature  # (N, V)
+    z = logits.astype(np.float32) / np.float32(temperature)  # (N, V)
     V = z.shape[-1]
     if 0 < top_k < V:
         kth = np.partition(z, V - top_k, axis=-1)[:, V - top_k : V - top_k + 1]  # (N, 1)
         z = np.where(z < kth, -np.inf, z)
-    z = z - z.max(axis=-1, keepdims=True)
-    p = np.exp(z)
+    p = np.exp(z - z.max(axis=-1, keepdims=True))
     p /= p.sum(axis=-1, keepdims=True)
     if top_p < 1.0:
-        order = np.argsort(-p, axis=-1, kind="stable")  # (N, V) most likely first
-        ps = np.take_along_axis(p, order, axis=-1)
+        ps = -np.sort(-p, axis=-1)  # (N, V) descending
         before = np.cumsum(ps, axis=-1) - ps  # mass of the more likely tokens
-        keep_sorted = before < top_p  # the first token always has before == 0
-        keep = np.zeros_like(keep_sorted)
-        np.put_along_axis(keep, order, keep_sorted, axis=-1)
-        p = np.where(keep, p, 0.0)
+        keep = (before < top_p).sum(axis=-1, keepdims=True)  # (N, 1), >= 1
+        cut = np.take_along_axis(ps, keep - 1, axis=-1)  # least likely kept probability
+        p = np.where(p >= cut, p, 0.0)
         p /= p.sum(axis=-1, keepdims=True)
     return p
 
