@@ -6,7 +6,6 @@ tensors as .npy files, and `export.json`, which states every graph's inputs and 
 dtypes, symbolic shapes), the model / tokenizer / feature configs and the sha256 of every file.
 This module loads it, checks it, and runs the autoregressive sampling loop in numpy::
 
-    import numpy as np
     from motionlm.features import make_window, stack_windows
     from motionlm.inference import load_exported
 
@@ -481,9 +480,12 @@ class KDisksDecoder:
     def from_config(cfg: Mapping[str, Any], tensors: Mapping[str, np.ndarray]) -> KDisksDecoder:
         if "vocab" not in tensors:
             raise ExportError("tokenizer tensors (kdisks) have no 'vocab'")
-        vocab = np.asarray(tensors["vocab"], np.float32)
+        vocab = np.ascontiguousarray(tensors["vocab"], np.float32)
         if vocab.ndim != 2 or vocab.shape[1] != 3:
             raise ExportError(f"tokenizer tensor 'vocab' must be (V, 3), got {vocab.shape}")
+        want = cfg.get("vocab_sha256")
+        if want is not None and hashlib.sha256(vocab.tobytes()).hexdigest() != want:
+            raise ExportError("tokenizer tensor 'vocab' does not match the config's vocab_sha256")
         return KDisksDecoder(vocab)
 
     @property

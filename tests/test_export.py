@@ -371,6 +371,10 @@ def test_token_decoder_config_errors():
         )
     with pytest.raises(ExportError, match=r"'vocab' must be \(V, 3\)"):
         make_token_decoder({"kind": "kdisks"}, {"vocab": np.zeros((4, 2))})
+    with pytest.raises(ExportError, match="does not match the config's vocab_sha256"):
+        make_token_decoder(
+            {"kind": "kdisks", "vocab_sha256": "0" * 64}, {"vocab": np.zeros((4, 3))}
+        )
     m = fake_model()
     z = np.zeros((2, 2), np.float32)
     with pytest.raises(InputSpecError, match=r"token ids must be in 0..8"):
