@@ -337,6 +337,7 @@ class ExportedPolicy(ModelPolicy):
         model = load_exported(export_dir, threads=threads)
         choice = kw.get("plan_choice", "mode")
         R = 1 if choice == "greedy" else int(kw.get("num_rollouts", 16))
+        plan_tokens = kw.pop("plan_tokens", None)  # the runtime's num_steps
 
         def factory(seed: int) -> PlanFn:
             return plan_fn_for(
@@ -346,6 +347,7 @@ class ExportedPolicy(ModelPolicy):
                 temperature=kw.get("temperature", 1.0),
                 top_p=kw.get("top_p", 0.95),
                 greedy=choice == "greedy",
+                num_steps=plan_tokens,
             )
 
         kw.pop("device", None)
