@@ -229,7 +229,8 @@ def _centre_mask(src: Source, i: int, valid: np.ndarray, good: np.ndarray, ds: A
 
 
 def _scene_ego(ds: Any, i: int) -> int:
-    ego = getattr(getattr(ds, "index", None), "ego", None)  # motionlm.dataset.SceneIndex
+    index = getattr(ds, "index", None)  # motionlm.dataset.SceneIndex, or a dict of arrays
+    ego = index.get("ego") if isinstance(index, dict) else getattr(index, "ego", None)
     if ego is not None:
         return int(np.asarray(ego)[i])
     return int(ds[i].ego)
