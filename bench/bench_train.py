@@ -1,7 +1,7 @@
 """Training throughput: steps/s, tokens/s, data-wait share and peak RSS of the default config.
 
     python -m bench.bench_train            # 8 collected highway scenes of 40 s, 3 x 60 steps
-    python -m bench.bench_train --quick    # 3 scenes of 15 s, 3 x 15 steps
+    python -m bench.bench_train --quick    # 3 scenes of 15 s, 3 x 8 steps
     python -m bench.bench_train --data data/highway500 --steps 100
 
 Three loader set-ups are measured in one run on the same data and model, so their ratios
@@ -84,7 +84,7 @@ def measure(data: Path, steps: int, out: Path) -> dict[str, dict[str, Any]]:
 def run(quick: bool, data: str | None = None, steps: int | None = None) -> list[dict]:
     from motionlm.train.loop import TrainConfig
 
-    steps = steps or (15 if quick else 60)
+    steps = steps or (8 if quick else 60)
     with tempfile.TemporaryDirectory(prefix="bench_train_") as tmp:
         root = Path(tmp)
         ds = Path(data) if data else _dataset(root, quick)

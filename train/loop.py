@@ -223,6 +223,8 @@ def init_distributed(device_name: str) -> tuple[DistInfo, torch.device]:
         torch.cuda.set_device(device)
     if not dist.is_initialized():
         dist.init_process_group(backend="nccl" if device.type == "cuda" else "gloo")
+    if rank != 0:  # rank 0 speaks for the run
+        logging.getLogger("motionlm").setLevel(logging.WARNING)
     return DistInfo(rank, world, local), device
 
 
