@@ -28,10 +28,10 @@ demo: $(STAMP)
 	$(VENV)/bin/motionlm demo --out $(DEMO_OUT) $(DEMO_ARGS)
 
 test: $(STAMP)
-	$(PY) -m pytest -n 2 --dist loadfile
+	OMP_NUM_THREADS=1 $(PY) -m pytest -n 2 --dist loadfile
 
 test-slow: $(STAMP)
-	$(PY) -m pytest -m slow
+	OMP_NUM_THREADS=1 $(PY) -m pytest -m slow -n 2 --dist loadfile
 
 test-all: test test-slow
 

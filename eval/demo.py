@@ -1,0 +1,305 @@
+"""`motionlm demo`: the whole pipeline end to end, through the same CLI a user types.
+
+    motionlm demo --out runs/demo            # the default: ~15 min on a 2-core CPU
+    motionlm demo --out runs/demo --quick    # a one-minute smoke run (CI)
+    motionlm demo --out runs/demo --from eval   # rerun from a stage, keeping earlier outputs
+
+Stages (each is one `motionlm <command>` call, logged with its arguments):
+collect -> data info -> pretrain -> finetune -> dagger -> eval (expert, constant velocity,
+fine-tuned, DAgger; a rerun recording) -> export (ONNX) -> eval of the exported model.
+It ends with a table (collision rate, progress, expert labels used per policy) written to
+OUT/summary.md and the paths of the report, the .rrd file and the export.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from motionlm.config import atomic_write_text
+
+log = logging.getLogger(__name__)
+
+STAGES = ("collect", "pretrain", "finetune", "dagger", "eval", "export")
+
+
+@dataclass(frozen=True)
+class DemoConfig:
+    """Sizes of each stage. `full` is the default; `quick` is a smoke test."""
+
+    seed: int = 0
+    scenes: int = 80
+    scene_duration: float = 30.0
+    workers: int = 2
+    pretrain_steps: int = 1500
+    finetune_steps: int = 600
+    batch_size: int = 32
+    dagger_rounds: int = 1
+    dagger_episodes: int = 6
+    dagger_train_steps: int = 300
+    eval_episodes: int = 10
+    eval_duration: float = 40.0
+    eval_seed: int = 100000
+    rollouts: int = 16
+
+
+FULL = DemoConfig()
+QUICK = DemoConfig(
+    scenes=6,
+    scene_duration=12.0,
+    pretrain_steps=40,
+    finetune_steps=20,
+    batch_size=16,
+    dagger_episodes=1,
+    dagger_train_steps=10,
+    eval_episodes=2,
+    eval_duration=8.0,
+    rollouts=4,
+)
+
+
+def _cli(args: list[str]) -> None:
+    from motionlm.cli import main as cli_main
+
+    print(f"\n$ motionlm {' '.join(args)}", flush=True)
+    rc = cli_main(args)
+    if rc != 0:
+        raise RuntimeError(f"demo stage `motionlm {' '.join(args)}` failed with exit code {rc}")
+
+
+def _metrics(path: Path) -> dict:
+    return json.loads((path / "metrics.json").read_text())
+
+
+def run_demo(out: Path, cfg: DemoConfig, start: str = "collect") -> dict:
+    out.mkdir(parents=True, exist_ok=True)
+    first = STAGES.index(start)
+    do = {s: i >= first for i, s in enumerate(STAGES)}
+    data, pre, ft, dag = out / "data", out / "pretrain", out / "finetune", out / "dagger"
+    ev, export = out / "eval", out / "export"
+    times: dict[str, float] = {}
+    short = cfg.scene_duration < 20  # quick runs validate less often
+    train_common = [
+        f"batch_size={cfg.batch_size}",
+        f"seed={cfg.seed}",
+        "num_workers=1",
+    ]
+    if short:
+        train_common += [
+            "eval_every=0",
+            "val_windows=32",
+            "val_rollout_windows=4",
+            "val_rollouts=4",
+        ]
+    env_cfg = ["--env-config", f"duration={cfg.eval_duration}"]
+
+    def stage(name: str, fn) -> None:
+        if not do[name]:
+            return
+        t = time.perf_counter()
+        fn()
+        times[name] = round(time.perf_counter() - t, 1)
+
+    stage(
+        "collect",
+        lambda: (
+            _cli(
+                [
+                    "collect",
+                    "--env",
+                    "highway",
+                    "--scenes",
+                    str(cfg.scenes),
+                    "--out",
+                    str(data),
+                    "--workers",
+                    str(cfg.workers),
+                    "--seed",
+                    str(cfg.seed),
+                    "--duration",
+                    str(cfg.scene_duration),
+                    "--overwrite",
+                ]
+            ),
+            _cli(["data", "info", str(data)]),
+        ),
+    )
+    stage(
+        "pretrain",
+        lambda: _cli(
+            [
+                "pretrain",
+                "--data",
+                str(data),
+                "--out",
+                str(pre),
+                f"max_steps={cfg.pretrain_steps}",
+                *train_common,
+            ]
+        ),
+    )
+    stage(
+        "finetune",
+        lambda: _cli(
+            [
+                "finetune",
+                "--init",
+                str(pre),
+                "--data",
+                str(data),
+                "--out",
+                str(ft),
+                f"max_steps={cfg.finetune_steps}",
+                *train_common,
+            ]
+        ),
+    )
+    dagger_overrides = [
+        f"train_steps={cfg.dagger_train_steps}",
+        f"eval_episodes={min(cfg.eval_episodes, 4)}",
+        f"num_rollouts={min(cfg.rollouts, 8)}",
+        f"env_overrides={json.dumps({'duration': cfg.eval_duration})}",
+        f"train_overrides={json.dumps(train_common)}",
+    ]
+    stage(
+        "dagger",
+        lambda: _cli(
+            [
+                "dagger",
+                "--init",
+                str(ft),
+                "--data",
+                str(data),
+                "--rounds",
+                str(cfg.dagger_rounds),
+                "--episodes",
+                str(cfg.dagger_episodes),
+                "--out",
+                str(dag),
+                *dagger_overrides,
+            ]
+        ),
+    )
+    dagger_rows = json.loads((dag / "rounds.json").read_text())
+    dagger_rows = dagger_rows["rounds"] if isinstance(dagger_rows, dict) else dagger_rows
+    dagger_ckpt = dagger_rows[-1]["checkpoint"]
+    labels_used = sum(int(r.get("labels", 0)) for r in dagger_rows)
+    rrd = ev / "finetuned.rrd"
+    policies = {
+        "expert": "expert",
+        "constant-velocity": "constant-velocity",
+        "pretrained": str(pre),
+        "finetuned (BC)": str(ft),
+        "dagger": dagger_ckpt,
+    }
+
+    def run_evals() -> None:
+        for name, spec in policies.items():
+            extra = ["--rrd", str(rrd)] if name == "finetuned (BC)" else []
+            _cli(
+                [
+                    "eval",
+                    "--model",
+                    spec,
+                    "--episodes",
+                    str(cfg.eval_episodes),
+                    "--seed",
+                    str(cfg.eval_seed),
+                    "--out",
+                    str(ev / _slug(name)),
+                    "--workers",
+                    str(cfg.workers),
+                    "--rollouts",
+                    str(cfg.rollouts),
+                    *env_cfg,
+                    *extra,
+                ]
+            )
+
+    stage("eval", run_evals)
+
+    def run_export() -> None:
+        _cli(["export", "--model", dagger_ckpt, "--format", "onnx", "--out", str(export)])
+        _cli(
+            [
+                "eval",
+                "--model",
+                str(export),
+                "--episodes",
+                str(cfg.eval_episodes),
+                "--seed",
+                str(cfg.eval_seed),
+                "--out",
+                str(ev / "exported"),
+                "--workers",
+                str(cfg.workers),
+                "--rollouts",
+                str(cfg.rollouts),
+                *env_cfg,
+            ]
+        )
+
+    stage("export", run_export)
+    policies["dagger (exported, onnxruntime)"] = str(export)
+
+    rows = []
+    for name in policies:
+        d = ev / ("exported" if "exported" in name else _slug(name))
+        if not (d / "metrics.json").exists():
+            continue
+        m = _metrics(d)
+        labels = labels_used if name.startswith("dagger") else 0
+        rows.append((name, m, labels))
+    lines = [
+        f"# motionlm demo ({'quick' if cfg == QUICK else 'default'} preset)",
+        "",
+        f"Closed loop, highway-v0, {cfg.eval_episodes} held-out seeds from {cfg.eval_seed}, "
+        f"{cfg.eval_duration:.0f} s episodes. Reproduce: `motionlm demo --out {out}`"
+        + (" --quick" if cfg == QUICK else "")
+        + ".",
+        "",
+        "| policy | collision rate | progress (m) | mean speed (m/s) | hard-brake rate | expert labels used |",
+        "|---|---|---|---|---|---|",
+    ]
+    for name, m, labels in rows:
+        lines.append(
+            f"| {name} | {m['collision_rate']:.2f} | {m['progress_m']:.1f} | "
+            f"{m['mean_speed']:.1f} | {m['hard_brake_rate']:.2f} | {labels} |"
+        )
+    lines += [
+        "",
+        f"- report: {ev / _slug('finetuned (BC)') / 'report.md'}",
+        f"- rerun recording: {rrd} (open with `rerun {rrd}`)",
+        f"- export: {export} (run with `motionlm.inference.load_exported`)",
+        f"- DAgger rounds: {dag / 'rounds.md'}",
+        f"- stage wall times (s): {json.dumps(times)}",
+    ]
+    text = "\n".join(lines) + "\n"
+    atomic_write_text(out / "summary.md", text)
+    print("\n" + text)
+    return {"rows": rows, "times": times, "summary": str(out / "summary.md")}
+
+
+def _slug(name: str) -> str:
+    return name.split(" ")[0].replace("(", "").replace(")", "")
+
+
+def add_cli(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--out", default="runs/demo", help="output directory")
+    parser.add_argument("--quick", action="store_true", help="smoke-test sizes (about a minute)")
+    parser.add_argument(
+        "--from",
+        dest="start",
+        choices=STAGES,
+        default="collect",
+        help="start at this stage, reusing earlier outputs in --out",
+    )
+
+
+def run_cli(args: argparse.Namespace) -> int:
+    run_demo(Path(args.out), QUICK if args.quick else FULL, start=args.start)
+    return 0
