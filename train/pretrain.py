@@ -14,6 +14,7 @@ max_steps still apply).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import logging
 import sys
@@ -38,6 +39,12 @@ def add_common_cli(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--resume", action="store_true", help="continue from RUN's last checkpoint")
     parser.add_argument(
         "overrides", nargs="*", metavar="key=value", help="config overrides, e.g. lr=3e-4"
+    )
+    from motionlm.train.loop import TrainConfig
+
+    keys = ", ".join(f.name for f in dataclasses.fields(TrainConfig))
+    parser.epilog = (
+        f"config keys (motionlm.train.loop.TrainConfig): {keys}; nested: model.*, features.*"
     )
     # `--key=value` overrides: unknown options become overrides instead of argparse errors.
     parser.parse_args = _parse_with_overrides.__get__(parser)  # type: ignore[method-assign]
