@@ -102,6 +102,9 @@ class DaggerConfig:
     num_rollouts: int = 8  # learner policy: sampled futures per replan
     train_steps: int = 300  # fine-tuning steps per round
     train_overrides: tuple[str, ...] = ()  # TrainConfig key=value for the fine-tuning
+    # Each round's labelled windows enter the sample stream this many times: a round has
+    # ~10^2 labelled states against ~10^3-10^4 good-data windows, so 1 lets them drown.
+    label_repeat: int = 1
     scenario_lead_s: float = 1.0  # a scenario starts the model this long before the event
     scenario_crash_lead_s: float = 3.0  # ... before a learner crash
     scenario_horizon_s: float = 5.0  # expected: no crash within this
@@ -113,6 +116,8 @@ class DaggerConfig:
             raise DaggerError("DaggerConfig: beta0 and beta_decay must be in [0, 1]")
         if self.label_horizon_s <= 0 or self.replan_every_steps < 1:
             raise DaggerError("DaggerConfig: label_horizon_s > 0 and replan_every_steps >= 1")
+        if self.label_repeat < 1:
+            raise DaggerError("DaggerConfig: label_repeat must be >= 1")
         if self.eval_episodes < 0 or self.train_steps < 0:
             raise DaggerError("DaggerConfig: eval_episodes and train_steps must be >= 0")
         lo, hi = self.seed, self.seed + 10_000 * self.episodes
@@ -570,7 +575,7 @@ def finetune_round(
         Source(LabelledWindows(d, H), centre="ego", name=f"{d.name} labels")
         for d in round_dirs
         if _num_labels(d) > 0
-    ]
+    ] * cfg.label_repeat
     result = train(tcfg, data_dir, rdir / "train", init=init, mode="finetune", sources=sources)
     return str(result.checkpoint)
 
