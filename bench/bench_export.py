@@ -11,9 +11,11 @@ A = 4 agents, T = 16 tokens, 16 rollouts, top-p 0.95) is timed for
   * eager torch: `motionlm.rollout.predict` (the model's own KV-cached sampler + tokenizer),
   * torch.export: the .pt2 programs via `ep.module()` driven by the numpy loop of
     `motionlm.inference` (`motionlm.export.load_pt2`),
-  * onnxruntime: `motionlm.inference.load_exported` (2 intra-op threads, sequential).
+  * onnxruntime: `motionlm.inference.load_exported` (sequential, no spinning pool threads).
 
-Backends are timed round-robin in the same run (this 2-core machine is shared and noisy), so the
+Each is timed with 1 and with 2 threads (torch.set_num_threads / intra-op threads, the same
+for all backends): on this 2-core shared machine 1 thread is the faster setting for all of
+them. Backends are timed round-robin in the same run (this 2-core machine is shared and noisy), so the
 ratios compare like with like. Goal: onnxruntime >= 2x faster than eager. Artefact sizes are
 the export directories' file sizes.
 """
@@ -47,8 +49,20 @@ def _dir_bytes(d: Path) -> int:
     return sum(p.stat().st_size for p in d.rglob("*") if p.is_file())
 
 
+def _time_round_robin(fns: dict, reps: int) -> dict[str, list[float]]:
+    times: dict[str, list[float]] = {k: [] for k in fns}
+    for _ in range(2):  # warm-up
+        for fn in fns.values():
+            fn()
+    for _ in range(reps):  # round-robin so load spikes hit every backend alike
+        for name, fn in fns.items():
+            t = time.perf_counter()
+            fn()
+            times[name].append(time.perf_counter() - t)
+    return times
+
+
 def run(quick: bool) -> list[dict]:
-    torch.set_num_threads(THREADS)
     features = FeatureConfig()
     tok = build_tokenizer({"kind": "verlet"})
     cfg = ModelConfig.for_features(features, tok.vocab_size)
@@ -65,60 +79,61 @@ def run(quick: bool) -> list[dict]:
         "polylines": features.num_polylines,
         "points": POINTS,
         "params": model.num_parameters(),
-        "threads": THREADS,
         "top_p": 0.95,
         "reps": reps,
     }
+    out: list[dict] = []
     with tempfile.TemporaryDirectory(prefix="bench_export_") as tmp:
+        torch.set_num_threads(THREADS)
         t0 = time.perf_counter()
         traced = trace_graphs(model, features)
         onnx_dir = export_model(pre, Path(tmp) / "onnx", "onnx", traced=traced)
         pt2_dir = export_model(pre, Path(tmp) / "pt2", "pt2", traced=traced, check=False)
         export_s = time.perf_counter() - t0
-        ort = load_exported(onnx_dir, threads=THREADS)
         pt2 = load_pt2(pt2_dir)
         batch = example_batch(features, cfg, batch=1, points=POINTS, seed=0)
         gen = torch.Generator().manual_seed(0)
         rng = np.random.default_rng(0)
-        fns = {
-            "eager": lambda: predict(model, tok, batch, ROLLOUTS, gen, top_p=0.95),
-            "pt2": lambda: pt2.predict(batch, ROLLOUTS, rng, top_p=0.95),
-            "onnxruntime": lambda: ort.predict(batch, ROLLOUTS, rng, top_p=0.95),
-        }
-        times: dict[str, list[float]] = {k: [] for k in fns}
-        for _ in range(2):  # warm-up
-            for fn in fns.values():
-                fn()
-        for _ in range(reps):  # round-robin so load spikes hit every backend alike
-            for name, fn in fns.items():
-                t = time.perf_counter()
-                fn()
-                times[name].append(time.perf_counter() - t)
-        sizes = {"onnx": _dir_bytes(onnx_dir), "pt2": _dir_bytes(pt2_dir)}
-        greedy_same = bool(
-            np.array_equal(
-                ort.predict(batch, 2, greedy=True).tokens,
-                np.asarray(predict(model, tok, batch, 2, gen, temperature=0.0).tokens),
-            )
-        )
-    ms = {k: 1e3 * statistics.median(v) for k, v in times.items()}
-    eager = ms["eager"]
-    out = []
-    for name in ("eager", "pt2", "onnxruntime"):
-        goal = "onnxruntime >= 2x faster than eager" if name == "onnxruntime" else None
-        ratio = eager / ms[name]
-        out.append(
-            {
-                "name": f"replan_ms_{name}",
-                "value": ms[name],
-                "unit": "ms",
-                "goal": goal,
-                "met": (ratio >= 2.0) if name == "onnxruntime" else None,
-                "baseline": eager,
-                "ratio": ratio,
-                "config": {**conf, "backend": name, "min_ms": 1e3 * min(times[name])},
+        greedy_same = None
+        for threads in (1, THREADS):
+            # torch (eager and the .pt2 programs) and onnxruntime get the same thread count.
+            torch.set_num_threads(threads)
+            ort = load_exported(onnx_dir, threads=threads)
+            fns = {
+                "eager": lambda: predict(model, tok, batch, ROLLOUTS, gen, top_p=0.95),
+                "pt2": lambda: pt2.predict(batch, ROLLOUTS, rng, top_p=0.95),
+                "onnxruntime": lambda ort=ort: ort.predict(batch, ROLLOUTS, rng, top_p=0.95),
             }
-        )
+            times = _time_round_robin(fns, reps)
+            ms = {k: 1e3 * statistics.median(v) for k, v in times.items()}
+            for name in ("eager", "pt2", "onnxruntime"):
+                ratio = ms["eager"] / ms[name]
+                is_ort = name == "onnxruntime"
+                out.append(
+                    {
+                        "name": f"replan_ms_{name}_{threads}thread",
+                        "value": ms[name],
+                        "unit": "ms",
+                        "goal": "onnxruntime >= 2x faster than eager" if is_ort else None,
+                        "met": (ratio >= 2.0) if is_ort else None,
+                        "baseline": ms["eager"],
+                        "ratio": ratio,
+                        "config": {
+                            **conf,
+                            "backend": name,
+                            "threads": threads,
+                            "min_ms": 1e3 * min(times[name]),
+                        },
+                    }
+                )
+            if greedy_same is None:
+                greedy_same = bool(
+                    np.array_equal(
+                        ort.predict(batch, 2, greedy=True).tokens,
+                        np.asarray(predict(model, tok, batch, 2, gen, temperature=0.0).tokens),
+                    )
+                )
+        sizes = {"onnx": _dir_bytes(onnx_dir), "pt2": _dir_bytes(pt2_dir)}
     for fmt, size in sizes.items():
         out.append(
             {

@@ -44,6 +44,7 @@ radians in the centre agent's frame at t0); the fixed input scales live inside t
 from __future__ import annotations
 
 import argparse
+import copy
 import dataclasses
 import json
 import logging
@@ -481,7 +482,8 @@ def decoder_parity(model: nn.Module, run: Callable, ex: dict[str, Tensor]) -> fl
 
 
 def token_decode_parity(tokenizer: Any, seed: int = 0, T: int = 16) -> float:
-    """Max abs difference in metres of the numpy decode vs `tokenizer.decode` (random tokens)."""
+    """Max abs difference of the numpy decode vs `tokenizer.decode` on random tokens: metres
+    for positions, radians (wrapped) for headings."""
     from motionlm.tokenizer import StartState
 
     rng = np.random.default_rng(seed)
@@ -491,9 +493,10 @@ def token_decode_parity(tokenizer: Any, seed: int = 0, T: int = 16) -> float:
     prev = (xy - rng.uniform(-10, 10, (n, 2))).astype(np.float32)
     tokens = rng.integers(0, tokenizer.vocab_size, (n, T))
     dec = make_token_decoder(tokenizer.to_dict(), _numpy_tensors(tokenizer))
-    want, _ = tokenizer.decode(torch.from_numpy(tokens), StartState.from_numpy(xy, h, prev))
-    got, _ = dec.decode(tokens, xy, h, prev)
-    return _max_diff(got, want.numpy())
+    want, want_h = tokenizer.decode(torch.from_numpy(tokens), StartState.from_numpy(xy, h, prev))
+    got, got_h = dec.decode(tokens, xy, h, prev)
+    dh = np.angle(np.exp(1j * (got_h.astype(np.float64) - want_h.numpy())))
+    return max(_max_diff(got, want.numpy()), float(np.abs(dh).max(initial=0.0)))
 
 
 def _numpy_tensors(tokenizer: Any) -> dict[str, np.ndarray]:
@@ -534,7 +537,10 @@ def export_model(
         raise ExportError(f"--format {fmt!r} is not one of {list(FORMATS)}")
     out = Path(out_dir)
     _prepare_out(out)
-    model = pre.model.eval().cpu()
+    model = pre.model
+    if any(p.device.type != "cpu" for p in model.parameters()):
+        model = copy.deepcopy(model).cpu()  # export on CPU; leave the caller's model alone
+    model = model.eval()
     cfg, features, tokenizer = pre.model_cfg, pre.features, pre.tokenizer
     if cfg.vocab_size != tokenizer.vocab_size:
         raise ExportError(
@@ -579,7 +585,7 @@ def export_model(
                 )
                 if a <= cfg.max_agents
             )
-            checks["token_decode_max_abs_diff_m"] = token_decode_parity(
+            checks["token_decode_max_abs_diff"] = token_decode_parity(
                 tokenizer, T=features.future_tokens
             )
             log.info("parity: %s", checks)

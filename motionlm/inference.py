@@ -545,8 +545,15 @@ def make_token_decoder(
 GraphFn = Callable[[dict[str, np.ndarray]], dict[str, np.ndarray]]
 
 
-def onnx_session_options(threads: int = 2) -> Any:
-    """Session options tuned for small-batch CPU inference (sequential, `threads` intra-op)."""
+def onnx_session_options(threads: int = 1) -> Any:
+    """Session options for small-batch CPU inference: sequential, `threads` intra-op threads.
+
+    The graphs are many small ops (one step is ~230 nodes on a few hundred rows), so one
+    thread is the fastest setting on a 2-core machine (bench_export: 67 ms per replan at 1
+    thread vs 273 ms at 2 spinning threads on the shared dev box). With threads > 1 the pool
+    threads do not spin between ops (110 ms instead of 273 ms there): spinning threads steal
+    the cores from the simulator and the other processes.
+    """
     import onnxruntime as ort
 
     so = ort.SessionOptions()
@@ -555,10 +562,12 @@ def onnx_session_options(threads: int = 2) -> Any:
     so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
     so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     so.log_severity_level = 3
+    if threads != 1:
+        so.add_session_config_entry("session.intra_op.allow_spinning", "0")
     return so
 
 
-def onnx_graph_fn(path: Path, spec: GraphSpec, threads: int = 2) -> GraphFn:
+def onnx_graph_fn(path: Path, spec: GraphSpec, threads: int = 1) -> GraphFn:
     """An onnxruntime session wrapped as a GraphFn (CPU provider)."""
     try:
         import onnxruntime as ort
@@ -822,7 +831,7 @@ def _replace_xy(modes: Modes, xy: np.ndarray) -> Modes:
     return modes._replace(xy=xy)  # type: ignore[attr-defined]  # a NamedTuple Modes
 
 
-def load_exported(export_dir: str | Path, threads: int = 2, verify: bool = True) -> ExportedModel:
+def load_exported(export_dir: str | Path, threads: int = 1, verify: bool = True) -> ExportedModel:
     """Load an ONNX export directory for onnxruntime (checks version, files and sha256)."""
     d = Path(export_dir)
     spec = read_spec(d, verify=verify)
