@@ -50,13 +50,19 @@ class GateConfig:
     discrepancy_threshold: float = 2.0  # m: mean plan distance over the label horizon
     discrepancy_release: float = 0.5  # release when discrepancy < threshold * this
     release_s: float = 1.0  # s: signals must stay clear this long before the learner resumes
+    # s: no firing before this much episode time: the learner has no history yet (features
+    # use 1 s), and at spawn every car drives at its initial speed, so plans differ by speed
+    # choice alone (observed: the discrepancy gate fired at step 0 of every episode).
+    warmup_s: float = 1.0
 
     def __post_init__(self) -> None:
         bad = [k for k in self.kinds if k not in GATE_KINDS]
         if bad:
             raise GateError(f"gate kinds: unknown {bad[0]!r}; known: {', '.join(GATE_KINDS)}")
-        if self.ttc_threshold <= 0 or self.ttc_margin < 0 or self.release_s < 0:
-            raise GateError("gate ttc_threshold must be > 0, ttc_margin and release_s >= 0")
+        if self.ttc_threshold <= 0 or min(self.ttc_margin, self.release_s, self.warmup_s) < 0:
+            raise GateError(
+                "gate ttc_threshold must be > 0, ttc_margin, release_s and warmup_s >= 0"
+            )
         if self.discrepancy_threshold <= 0 or not 0 < self.discrepancy_release <= 1:
             raise GateError(
                 "gate discrepancy_threshold must be > 0 and discrepancy_release in (0, 1]"
@@ -129,6 +135,7 @@ class InterventionGate:
         self.reset()
 
     def reset(self) -> None:
+        self.steps = 0
         self.active = False
         self.reason = ""
         self._clear_steps = 0
@@ -164,9 +171,12 @@ class InterventionGate:
             self._ttc = float(ttc)
         if discrepancy is not None:
             self._disc = float(discrepancy)
+        self.steps += 1
         if not self.enabled:
             return False, ""
         if not self.active:
+            if (self.steps - 1) * self.dt < self.cfg.warmup_s - 1e-9:
+                return False, ""
             reason = self._fire_reason()
             if reason:
                 self.active, self.reason, self._clear_steps = True, reason, 0

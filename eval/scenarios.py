@@ -257,7 +257,8 @@ def replay_scenario(
         ego0 = scenario.source.get("ego_at_start")
         if ego0:
             pos = np.asarray(env.unwrapped.vehicle.position, np.float64)
-            prefix_ok = bool(np.allclose(pos, [ego0["x"], ego0["y"]], atol=1e-6))
+            # 1 mm: the recorded pose is float32 (~1e-4 m at x = 1 km); a diverged replay is metres off.
+            prefix_ok = bool(np.allclose(pos, [ego0["x"], ego0["y"]], atol=1e-3))
         if ego_crashed(env):
             return ScenarioResult(scenario.name, False, True, 0.0, 0, prefix_ok)
         steps = math.ceil(scenario.horizon_s / dt - 1e-9)

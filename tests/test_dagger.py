@@ -52,7 +52,8 @@ def _closing_ttc_series(dt=0.1):
 
 def test_ttc_gate_fires_below_threshold_and_releases_with_hysteresis():
     gate = InterventionGate(
-        GateConfig(kinds=("ttc",), ttc_threshold=2.0, ttc_margin=1.0, release_s=1.0), dt=0.1
+        GateConfig(kinds=("ttc",), ttc_threshold=2.0, ttc_margin=1.0, release_s=1.0, warmup_s=0),
+        dt=0.1,
     )
     ttcs = [5.0, 3.0, 2.5, 1.9, 1.5, 2.2, 2.9, 3.5, 4.0] + [4.0] * 12
     active, reasons = [], []
@@ -73,7 +74,7 @@ def test_ttc_gate_fires_below_threshold_and_releases_with_hysteresis():
 
 
 def test_gate_clear_counter_restarts_when_signal_comes_back():
-    gate = InterventionGate(GateConfig(kinds=("ttc",), release_s=0.5), dt=0.1)
+    gate = InterventionGate(GateConfig(kinds=("ttc",), release_s=0.5, warmup_s=0), dt=0.1)
     seq = [1.0] + [4.0] * 3 + [2.5] + [4.0] * 5
     act = [gate.update(ttc=x)[0] for x in seq]
     assert act[:9] == [True] * 9 and act[9] is False
@@ -81,7 +82,8 @@ def test_gate_clear_counter_restarts_when_signal_comes_back():
 
 def test_discrepancy_gate_and_held_value():
     gate = InterventionGate(
-        GateConfig(kinds=("discrepancy",), discrepancy_threshold=2.0, release_s=0.2), dt=0.1
+        GateConfig(kinds=("discrepancy",), discrepancy_threshold=2.0, release_s=0.2, warmup_s=0),
+        dt=0.1,
     )
     assert gate.update(discrepancy=1.0) == (False, "")
     assert gate.update(discrepancy=2.5) == (True, "discrepancy")
@@ -95,12 +97,18 @@ def test_discrepancy_gate_and_held_value():
 def test_no_gate_never_fires_and_closing_series_fires():
     off = InterventionGate(GateConfig(), dt=0.1)
     assert not any(off.update(ttc=0.1, discrepancy=50.0)[0] for _ in range(3))
-    on = InterventionGate(GateConfig(kinds=("ttc",)), dt=0.1)
+    on = InterventionGate(GateConfig(kinds=("ttc",), warmup_s=0), dt=0.1)
     series = _closing_ttc_series()
     fired = [on.update(ttc=x)[1] for x in series]
     assert fired.count("ttc") == 1
     k = fired.index("ttc")
     assert series[k] < 2.0 <= series[k - 1]  # the first step below the threshold
+
+
+def test_gate_warmup_holds_fire_for_the_first_second():
+    gate = InterventionGate(GateConfig(kinds=("ttc",), warmup_s=1.0), dt=0.1)
+    fired = [gate.update(ttc=0.5)[1] for _ in range(12)]
+    assert fired[:10] == [""] * 10 and fired[10] == "ttc"
 
 
 def test_gate_parsing_errors():
@@ -497,6 +505,6 @@ def test_lead_ttc_on_a_hand_built_highway_situation():
     assert lead_ttc(env) == pytest.approx(2.0, abs=1e-6)
     lead.speed = 30.0
     assert lead_ttc(env) == float("inf")
-    gate = InterventionGate(GateConfig(kinds=("ttc",), ttc_threshold=2.5), dt=0.1)
+    gate = InterventionGate(GateConfig(kinds=("ttc",), ttc_threshold=2.5, warmup_s=0), dt=0.1)
     lead.speed = 15.0
     assert gate.update(ttc=lead_ttc(env)) == (True, "ttc")
