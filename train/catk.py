@@ -253,7 +253,7 @@ class CatkTransform:
 def batch_transform_for(train_cfg: Any) -> CatkTransform | None:
     """The CAT-K transform a `TrainConfig` asks for (``catk=True``, ``catk_top_k``), else None.
 
-        train(cfg, data, out, init=..., mode="finetune", batch_transform=batch_transform_for(cfg))
+    train(cfg, data, out, init=..., mode="finetune", batch_transform=batch_transform_for(cfg))
     """
     if not getattr(train_cfg, "catk", False):
         return None
