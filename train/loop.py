@@ -97,7 +97,9 @@ class TrainConfig:
     """Peak learning rate (after warm-up)."""
     weight_decay: float = 0.05
     warmup_steps: int = 100
-    max_steps: int = 2000
+    max_steps: int = 1500
+    """Default measured on data/highway500 (1 thread, shared 2-core machine): 1.2-1.7 steps/s,
+    so 1500 steps of batch 32 take 15-20 min; 400 steps already beat constant velocity."""
     schedule: Literal["cosine", "linear"] = "cosine"
     min_lr_ratio: float = 0.05
     """The schedule decays to lr * min_lr_ratio at max_steps."""
@@ -173,7 +175,7 @@ class TrainConfig:
         return cls(
             lr=3e-4,
             warmup_steps=50,
-            max_steps=1000,
+            max_steps=500,
             loss_agents="centre",
             encoder_lr_scale=0.1,
             eval_every=250,
