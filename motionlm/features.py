@@ -37,7 +37,7 @@ class FeatureConfig:
     future_tokens: int = 16  # tokens per agent (8 s at 2 Hz, as MotionLM)
     num_modeled: int = 4  # A: agents decoded jointly; slot 0 is the centre agent
     num_context: int = 16  # N >= A: agents the encoder sees (modeled ones first)
-    num_polylines: int = 48  # M: map polylines nearest the centre agent
+    num_polylines: int = 32  # M: map polylines nearest the centre agent (+-70 m of highway)
     agent_radius: float = 120.0  # metres: farther agents are not context
 
     @property

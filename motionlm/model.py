@@ -94,7 +94,7 @@ class ModelConfig:
     num_heads: int = 4
     enc_layers: int = 2  # latent self-attention blocks after the scene cross-attention
     dec_layers: int = 2  # decoder blocks (self-attn, cross-attn, FFN)
-    ffn_mult: int = 4  # FFN hidden width = ffn_mult * d_model
+    ffn_mult: int = 2  # FFN hidden width = ffn_mult * d_model (2: 1.8x cheaper steps on CPU, measured)
     num_latents: int = 32  # L: latent queries of the scene encoder
     dropout: float = 0.0  # 0 for minutes-long CPU runs (underfitting regime); paper uses 0.1
     marginal: bool = False  # True: no cross-agent attention in the decoder (marginal model)
@@ -133,7 +133,7 @@ class ModelConfig:
 
     @staticmethod
     def preset(name: str = "default", **overrides: Any) -> ModelConfig:
-        """`default`: ~1.6M params, trains in minutes on 2 CPU cores. `paper`: MotionLM sizes
+        """`default`: ~1.2M params, trains in minutes on 2 CPU cores. `paper`: MotionLM sizes
         (4 + 4 layers, width 256, FFN 1024, 4 heads, 92 latents). Overrides are strict keys."""
         presets: dict[str, dict[str, Any]] = {
             "default": {},
