@@ -94,7 +94,9 @@ class ModelConfig:
     num_heads: int = 4
     enc_layers: int = 2  # latent self-attention blocks after the scene cross-attention
     dec_layers: int = 2  # decoder blocks (self-attn, cross-attn, FFN)
-    ffn_mult: int = 2  # FFN hidden width = ffn_mult * d_model (2: 1.8x cheaper steps on CPU, measured)
+    ffn_mult: int = (
+        2  # FFN hidden width = ffn_mult * d_model (2: 1.8x cheaper steps on CPU, measured)
+    )
     num_latents: int = 32  # L: latent queries of the scene encoder
     dropout: float = 0.0  # 0 for minutes-long CPU runs (underfitting regime); paper uses 0.1
     marginal: bool = False  # True: no cross-agent attention in the decoder (marginal model)
