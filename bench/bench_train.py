@@ -4,8 +4,8 @@
     python -m bench.bench_train --quick    # 3 scenes of 15 s, 3 x 8 steps
     python -m bench.bench_train --data data/highway500 --steps 100
 
-Three loader set-ups are measured in one run on the same data and model, so their ratios
-compare: tokenising in the loader worker (the default, num_workers=1), tokenising in the main
+Three loader set-ups are measured in one run on the same data and model (round-robin,
+twice each), so their ratios compare: tokenising in the loader worker (the default, num_workers=1), tokenising in the main
 process under no_grad (num_workers=1), and everything in the main process (num_workers=0).
 Rates come from RUN/metrics.jsonl, skipping the first logged interval (warm-up). Peak RSS is
 the larger of this process's and its children's (loader workers) maximum resident set.
@@ -62,8 +62,12 @@ def measure(data: Path, steps: int, out: Path) -> dict[str, dict[str, Any]]:
         "tokenize_in_main": {"num_workers": 1, "tokenize_in": "main"},
         "no_workers": {"num_workers": 0, "tokenize_in": "main"},
     }
-    results: dict[str, dict[str, Any]] = {}
-    for name, kw in setups.items():
+    # Round-robin A B C C B A: the shared machine's load drifts, so each set-up sees both the
+    # early and the late part of the run and the ratios compare like with like.
+    order = [*setups, *reversed(list(setups))]
+    runs: dict[str, list[dict[str, Any]]] = {name: [] for name in setups}
+    for k, name in enumerate(order):
+        kw = setups[name]
         cfg = TrainConfig(
             max_steps=steps,
             log_every=max(steps // 4, 1),
@@ -75,9 +79,13 @@ def measure(data: Path, steps: int, out: Path) -> dict[str, dict[str, Any]]:
             **kw,
         )
         t = time.perf_counter()
-        train(cfg, data, out / name)
+        train(cfg, data, out / f"{name}-{k}")
         wall = time.perf_counter() - t
-        results[name] = {**_rates(out / name), "wall_s": wall, "config": {**kw, "steps": steps}}
+        runs[name].append({**_rates(out / f"{name}-{k}"), "wall_s": wall})
+    results: dict[str, dict[str, Any]] = {}
+    for name, rs in runs.items():
+        results[name] = {key: float(np.mean([r[key] for r in rs])) for key in rs[0]}
+        results[name]["config"] = {**setups[name], "steps": steps, "repeats": len(rs)}
     return results
 
 
