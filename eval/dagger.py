@@ -168,6 +168,7 @@ class EpisodeLog:
     labels: list[Label]
     interventions: list[dict[str, Any]]
     actions: np.ndarray  # (steps, 2) float64 env-normalised actions as passed to env.step
+    target_speed: np.ndarray  # (steps,) the ego's target_speed before each env.step
     expert_steps: int  # frames the expert drove
     learner_crashed: bool  # the ego crashed while the learner drove
     crashed: bool
@@ -231,6 +232,7 @@ def rollout_episode(
     labels: list[Label] = []
     interventions: list[dict[str, Any]] = []
     actions: list[np.ndarray] = []
+    target_speeds: list[float] = []
     expert_drives = False
     expert_steps = 0
     learner_crashed = False
@@ -289,6 +291,7 @@ def rollout_episode(
             control = learner_control
         a = env_action(env, control)
         actions.append(np.asarray(a, np.float64))
+        target_speeds.append(float(getattr(u.vehicle, "target_speed", 0.0)))
         _, _, terminated, truncated, _ = env.step(a)
         rec.record()
         step += 1
@@ -306,6 +309,7 @@ def rollout_episode(
         labels=labels,
         interventions=interventions,
         actions=np.stack(actions) if actions else np.zeros((0, 2)),
+        target_speed=np.asarray(target_speeds, np.float64),
         expert_steps=expert_steps,
         learner_crashed=learner_crashed,
         crashed=bool(u.vehicle.crashed),
@@ -795,6 +799,7 @@ def _write_scenarios(
                 ego=ego,
                 mix=cfg.mix,
                 ego_at_start={"x": float(ego_xy[start, 0]), "y": float(ego_xy[start, 1])},
+                target_speed=ep.target_speed,
             )
             path = out / f"{sc.name}.json"
             if not path.exists():

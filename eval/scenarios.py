@@ -14,6 +14,7 @@ File format (RUN/scenarios/<name>.json, one scenario per file)::
      "env": "highway-v0", "env_overrides": {...}, "seed": 200017,
      "start_step": 142,               # the model drives from this step on
      "actions": [[a, s], ...],        # env actions (normalised, as passed to env.step) 0..start-1
+     "target_speed": [v, ...],        # the ego's target_speed before each of those steps
      "horizon_s": 5.0, "expected": "no_crash",
      "source": {"round": 1, "reason": "ttc", "event_step": 152, "time_s": 15.2,
                 "ego": {"x": ..., "y": ..., "heading": ..., "speed": ...}}}
@@ -65,14 +66,25 @@ class Scenario:
     horizon_s: float = 5.0
     expected: str = "no_crash"
     env_overrides: dict[str, Any] = field(default_factory=dict)
-    mix: dict[str, float] | None = (
-        None  # NPC driver mix (motionlm.sim.parse_mix); None: env default
-    )
+    # NPC driver mix (motionlm.sim.parse_mix); None: highway-env's stock NPCs.
+    mix: dict[str, float] | None = None
     source: dict[str, Any] = field(default_factory=dict)
+    # (start_step,) the ego's `target_speed` before each prefix step, or None. Model policies
+    # set it at every replan and IDM/MOBIL followers read it, so without it a replay of the
+    # same actions can diverge (seen once in 44 replays).
+    target_speed: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         a = np.asarray(self.actions, np.float64).reshape(-1, 2)
         object.__setattr__(self, "actions", a)
+        if self.target_speed is not None:
+            ts = np.asarray(self.target_speed, np.float64).reshape(-1)
+            object.__setattr__(self, "target_speed", ts)
+            if len(ts) != len(a):
+                raise ScenarioError(
+                    f"scenario {self.name!r}: field target_speed has {len(ts)} values for "
+                    f"{len(a)} prefix actions"
+                )
         if self.start_step != len(a):
             raise ScenarioError(
                 f"scenario {self.name!r}: field start_step={self.start_step} but "
@@ -97,6 +109,9 @@ class Scenario:
             "start_step": int(self.start_step),
             # float() repr round-trips exactly through JSON, so the replay is bit-identical.
             "actions": [[float(a), float(s)] for a, s in self.actions],
+            "target_speed": None
+            if self.target_speed is None
+            else [float(v) for v in self.target_speed],
             "horizon_s": float(self.horizon_s),
             "expected": self.expected,
             "source": self.source,
@@ -124,6 +139,7 @@ def make_scenario(
     ego: dict[str, float] | None = None,
     mix: dict[str, float] | None = None,
     ego_at_start: dict[str, float] | None = None,
+    target_speed: np.ndarray | None = None,  # (S,) ego target speed before each step
 ) -> Scenario:
     """A scenario whose model takes over ``lead_s`` before the event (clamped at step 0)."""
     start = max(0, int(event_step) - round(lead_s / dt))
@@ -133,6 +149,7 @@ def make_scenario(
         seed=int(seed),
         start_step=start,
         actions=np.asarray(actions, np.float64)[:start],
+        target_speed=None if target_speed is None else np.asarray(target_speed)[:start],
         horizon_s=float(horizon_s),
         env_overrides=dict(env_overrides),
         mix=None if mix is None else dict(mix),
@@ -182,6 +199,7 @@ def load_scenario(path: str | Path) -> Scenario:
             env_overrides=dict(d.get("env_overrides") or {}),
             mix=d.get("mix"),
             source=dict(d.get("source") or {}),
+            target_speed=None if d.get("target_speed") is None else d["target_speed"],
         )
     except KeyError as e:
         raise ScenarioError(f"scenario file {p}: missing field {e.args[0]!r}") from None
@@ -248,7 +266,10 @@ def replay_scenario(
         rec = SceneRecorder(env, ego_label="learner")
         reset_policy(policy, env, scenario.seed, rec)
         dt = 1.0 / float(env.unwrapped.config.get("policy_frequency", 10))
-        for a in scenario.actions:
+        ego = env.unwrapped.vehicle
+        for i, a in enumerate(scenario.actions):
+            if scenario.target_speed is not None:
+                ego.target_speed = float(scenario.target_speed[i])
             _, _, terminated, truncated, _ = env.step(a)
             rec.record()
             if terminated or truncated:

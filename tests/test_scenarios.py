@@ -116,3 +116,42 @@ def test_replay_is_deterministic_and_reproduces_the_prefix(tmp_path):
     assert s["pass_rate"] == s["passed"] / 2
     md = (tmp_path / "out" / "scenarios.md").read_text()
     assert f"{s['passed']}/2 passed" in md and "r002-s200123-t0010-crash" in md
+
+
+def test_replay_restores_the_ego_target_speed_the_learner_set():
+    """Model policies change the ego's target_speed (NPC followers read it); the replay sets
+    the recorded value before each prefix step, so the state at the hand-over is the logged one."""
+    from motionlm.eval.policy import ExpertPolicy
+    from motionlm.sim import Expert, env_action, make_env
+
+    env = make_env("highway", ENV)
+    env.reset(seed=200124)
+    ex = Expert(env)
+    rng = np.random.default_rng(3)
+    acts, speeds = [], []
+    for _ in range(20):
+        env.unwrapped.vehicle.target_speed = float(rng.uniform(15, 35))
+        speeds.append(env.unwrapped.vehicle.target_speed)
+        a = env_action(env, ex.act(env.unwrapped.vehicle))
+        acts.append(a)
+        env.step(a)
+    pos = env.unwrapped.vehicle.position
+    sc = _scenario(
+        np.stack(acts),
+        seed=200124,
+        lead_s=0.0,
+        target_speed=np.asarray(speeds),
+        ego_at_start={"x": float(pos[0]), "y": float(pos[1])},
+    )
+    assert np.array_equal(Scenario(**{**sc.__dict__}).target_speed, speeds)
+    seen = {}
+
+    class Spy(ExpertPolicy):
+        def act(self, env):
+            seen.setdefault("ts", env.unwrapped.vehicle.target_speed)
+            return super().act(env)
+
+    res = replay_scenario(sc, Spy())
+    assert res.prefix_matches and seen["ts"] == speeds[-1]
+    with pytest.raises(ScenarioError, match="target_speed has 3 values for 20"):
+        Scenario(**{**sc.__dict__, "target_speed": np.ones(3)})
