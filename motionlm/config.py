@@ -109,9 +109,9 @@ def from_dict(cls: type[T], data: dict[str, Any], _prefix: str = "") -> T:
         import difflib
 
         hint = difflib.get_close_matches(unknown[0], names, n=1)
-        extra = f" (did you mean {_prefix}{hint[0]!r}?)" if hint else ""
+        extra = f" (did you mean {_prefix + hint[0]!r}?)" if hint else ""
         raise ConfigError(
-            f"unknown config key {_prefix}{unknown[0]!r} for {cls.__name__}{extra}; "
+            f"unknown config key {_prefix + unknown[0]!r} for {cls.__name__}{extra}; "
             f"known keys: {', '.join(sorted(names))}"
         )
     kwargs = {k: _coerce(v, hints[k], _prefix + k) for k, v in data.items()}

@@ -144,8 +144,10 @@ class TrainConfig:
     """Closed-loop CAT-K fine-tuning (motionlm.train.catk provides the batch transform)."""
     catk_top_k: int = 32
     num_threads: int = 0
-    """torch intra-op threads of the training process (0: torch's default). 1 is much faster
-    on an oversubscribed machine (OpenMP threads spin while waiting for a busy core)."""
+    """torch intra-op threads of the training process. 0 = auto: the cores left after the
+    DataLoader workers (at least 1), so a 2-core machine with 1 loader worker trains on 1
+    thread. Measured here: 2 threads beside a busy worker ran up to 10x slower than 1
+    (OpenMP threads spin while waiting for a core that is taken)."""
     progress: bool = True
     """tqdm progress bar on rank 0."""
 
@@ -549,12 +551,22 @@ def train(
     changing the schedule, which always spans `cfg.max_steps`; `resume=True` continues.
     """
     threads = torch.get_num_threads()
-    if cfg.num_threads > 0:
-        torch.set_num_threads(cfg.num_threads)
+    torch.set_num_threads(resolve_threads(cfg))
     try:
         return _train(cfg, data_dir, out_dir, init, resume, mode, sources, batch_transform, stop_at)
     finally:
         torch.set_num_threads(threads)
+
+
+def resolve_threads(cfg: TrainConfig) -> int:
+    """Intra-op threads for this process (see TrainConfig.num_threads)."""
+    if cfg.num_threads > 0:
+        return cfg.num_threads
+    cores = (
+        len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    )
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    return max(1, cores // max(1, world) - cfg.num_workers)
 
 
 def _train(
