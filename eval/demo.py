@@ -1,6 +1,6 @@
 """`motionlm demo`: the whole pipeline end to end, through the same CLI a user types.
 
-    motionlm demo --out runs/demo            # the default: ~15 min on a 2-core CPU
+    motionlm demo --out runs/demo            # the default: about 15 min on a 2-core CPU
     motionlm demo --out runs/demo --quick    # a one-minute smoke run (CI)
     motionlm demo --out runs/demo --from eval   # rerun from a stage, keeping earlier outputs
 
@@ -32,16 +32,16 @@ class DemoConfig:
     """Sizes of each stage. `full` is the default; `quick` is a smoke test."""
 
     seed: int = 0
-    scenes: int = 80
+    scenes: int = 60
     scene_duration: float = 30.0
     workers: int = 2
-    pretrain_steps: int = 1500
-    finetune_steps: int = 600
+    pretrain_steps: int = 800
+    finetune_steps: int = 300
     batch_size: int = 32
     dagger_rounds: int = 1
-    dagger_episodes: int = 6
-    dagger_train_steps: int = 300
-    eval_episodes: int = 10
+    dagger_episodes: int = 4
+    dagger_train_steps: int = 200
+    eval_episodes: int = 6
     eval_duration: float = 40.0
     eval_seed: int = 100000
     rollouts: int = 16
@@ -258,9 +258,9 @@ def run_demo(out: Path, cfg: DemoConfig, start: str = "collect") -> dict:
         f"# motionlm demo ({'quick' if cfg == QUICK else 'default'} preset)",
         "",
         f"Closed loop, highway-v0, {cfg.eval_episodes} held-out seeds from {cfg.eval_seed}, "
-        f"{cfg.eval_duration:.0f} s episodes. Reproduce: `motionlm demo --out {out}`"
+        f"{cfg.eval_duration:.0f} s episodes. Reproduce: `motionlm demo --out {out}"
         + (" --quick" if cfg == QUICK else "")
-        + ".",
+        + "`.",
         "",
         "| policy | collision rate | progress (m) | mean speed (m/s) | hard-brake rate | expert labels used |",
         "|---|---|---|---|---|---|",
