@@ -1,0 +1,35 @@
+"""The whole pipeline through the CLI at smoke-test sizes (`motionlm demo --quick`)."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from motionlm.eval.demo import QUICK, run_demo
+
+
+@pytest.mark.slow
+def test_quick_demo_runs_every_stage(tmp_path):
+    out = tmp_path / "demo"
+    result = run_demo(out, QUICK)
+    names = [r[0] for r in result["rows"]]
+    assert names == [
+        "expert",
+        "constant-velocity",
+        "pretrained",
+        "finetuned (BC)",
+        "dagger",
+        "dagger (exported, onnxruntime)",
+    ]
+    for _, metrics, _ in result["rows"]:
+        assert metrics["episodes"] == QUICK.eval_episodes
+        assert 0.0 <= metrics["collision_rate"] <= 1.0
+        assert metrics["progress_m"] > 0
+    # DAgger used expert labels; BC used none.
+    labels = {r[0]: r[2] for r in result["rows"]}
+    assert labels["dagger"] > 0 and labels["finetuned (BC)"] == 0
+    assert (out / "eval" / "finetuned.rrd").stat().st_size > 0
+    assert json.loads((out / "export" / "export.json").read_text())
+    assert set(result["times"]) == {"collect", "pretrain", "finetune", "dagger", "eval", "export"}
+    assert "| dagger |" in (out / "summary.md").read_text()
