@@ -296,17 +296,19 @@ class ModelPolicy(PlanFollower):
         w = make_window(scene, scene.tracks.num_steps - 1, scene.ego, f)
         xy, _tokens = self._plan_fn(stack_windows([w]))  # (R, A, T, 2) window frame
         xy = np.asarray(xy, np.float64)
-        A = xy.shape[1]
-        modes = aggregate_modes(
-            xy.astype(np.float32), w.start_valid[:A], num_modes=min(self.num_modes, len(xy))
-        )
+        K = min(self.num_modes, len(xy))
+        # The ego's plan is the most likely mode of the ego's own futures (its marginal), not
+        # of the joint futures: with 16 rollouts of 4 agents almost no two rollouts agree on
+        # *every* agent, so the top joint mode is close to a random rollout (measured: 6/6
+        # crashes on seeds 100000-100005 choosing the joint mode, 4/6 the ego's own mode).
+        ego_modes = aggregate_modes(xy[:, :1].astype(np.float32), w.start_valid[:1], num_modes=K)
         ego_world = from_frame(xy[:, 0], w.origin)  # (R, T, 2)
-        modes_world = from_frame(modes.xy[:, 0].astype(np.float64), w.origin)  # (K, T, 2)
+        modes_world = from_frame(ego_modes.xy[:, 0].astype(np.float64), w.origin)  # (K, T, 2)
         chosen = modes_world[0] if self.plan_choice == "mode" else ego_world[0]
         return {
             "futures": ego_world.astype(np.float32),
-            "assignment": np.asarray(modes.assignment, np.int64),
-            "mode_prob": np.asarray(modes.prob, np.float32),
+            "assignment": np.asarray(ego_modes.assignment, np.int64),
+            "mode_prob": np.asarray(ego_modes.prob, np.float32),
             "modes": modes_world.astype(np.float32),
             "chosen": chosen,
         }
