@@ -1,6 +1,6 @@
 """Print the README's closed-loop table from the evaluation directories of scripts/experiments.sh.
 
-    python scripts/results_table.py runs/eval30
+python scripts/results_table.py runs/eval30
 """
 
 from __future__ import annotations
@@ -37,7 +37,9 @@ def labels_used(round_dir: str | None) -> str:
 
 def main(eval_dir: str) -> None:
     root = Path(eval_dir)
-    print("| policy | episodes | collision rate | off-road rate | progress (m) | hard-brake rate | mean abs jerk | expert labels used |")
+    print(
+        "| policy | episodes | collision rate | off-road rate | progress (m) | hard-brake rate | mean abs jerk | expert labels used |"
+    )
     print("|---|---|---|---|---|---|---|---|")
     for name, sub, rounds in ROWS:
         f = root / sub / "metrics.json"
