@@ -332,7 +332,12 @@ def load_pretrained(path: str | os.PathLike, device: str | torch.device = "cpu")
         if not (d / fname).is_file():
             raise CheckpointError(f"{d}: missing file {fname}")
     try:
-        model_cfg = from_dict(ModelConfig, meta["model"], _prefix="model.")
+        # Checkpoints written before ModelConfig.fuse_tokens / neighbour_mlp existed lack them.
+        model_cfg = from_dict(
+            ModelConfig,
+            {"fuse_tokens": False, "neighbour_mlp": False, **meta["model"]},
+            _prefix="model.",
+        )
         features = from_dict(FeatureConfig, meta["features"], _prefix="features.")
     except (ConfigError, TypeError) as e:
         raise CheckpointError(f"{d / 'config.json'}: {e}") from None

@@ -69,6 +69,7 @@ log = logging.getLogger(__name__)
 _XY_SCALE = 20.0
 _SPEED_SCALE = 20.0
 _SIZE_SCALE = 5.0
+NEIGHBOUR_FEATURES = 8  # relative x, y, vx, vy, heading cos / sin, length, width
 
 
 class ModelInputError(ValueError):
@@ -101,6 +102,14 @@ class ModelConfig:
     dropout: float = 0.0  # 0 for minutes-long CPU runs (underfitting regime); paper uses 0.1
     marginal: bool = False  # True: no cross-agent attention in the decoder (marginal model)
     max_agents: int = 8  # size of the slot embedding: decode_step accepts any A <= max_agents
+    fuse_tokens: bool = True  # modeled agents read the raw agent / map tokens besides the
+    # latents: a direct path from the car ahead to the ego's embedding. Without it (the v1
+    # model) a held-out braking test showed the ego's predictions unchanged when the lead car
+    # was removed: the 32-latent bottleneck had not learned to carry the gap.
+    neighbour_mlp: bool = True  # each modeled agent max-pools an MLP of every other agent's
+    # state relative to its own (position and velocity in its heading frame): the gap and
+    # closing speed to the car ahead in one layer. Without it a trained v1 model's ego plan did
+    # not change when the car ahead was moved from 30 m to 4 m (closed loop, seed 100000).
 
     def __post_init__(self) -> None:
         positive = (
@@ -398,6 +407,7 @@ class SceneEncoder(nn.Module):
         self.layers = nn.ModuleList(Block(cfg, cross=False) for _ in range(cfg.enc_layers))
         self.ln_mem = nn.LayerNorm(d)
         self.pose_mlp = MLP(4, d, d)
+        self.nbr_mlp = MLP(NEIGHBOUR_FEATURES, d, d) if cfg.neighbour_mlp else None
         self.fuse = Block(cfg, cross=True)
         self.ln_agent = nn.LayerNorm(d)
         scale = torch.tensor(
@@ -451,9 +461,48 @@ class SceneEncoder(nn.Module):
             [inputs.start_xy[:, :A] / _XY_SCALE, torch.cos(h)[..., None], torch.sin(h)[..., None]],
             dim=-1,
         )  # (B, A, 4)
-        q = (a[:, :A] + self.pose_mlp(pose)) * mod_ok.unsqueeze(-1).to(a.dtype)
-        agent_emb = self.ln_agent(self.fuse(q, AttnMask.dense(), memory))
+        q = a[:, :A] + self.pose_mlp(pose)
+        if self.nbr_mlp is not None:
+            q = q + self._neighbours(inputs)
+        q = q * mod_ok.unsqueeze(-1).to(a.dtype)
+        if cfg.fuse_tokens:
+            src = torch.cat([memory, tokens], dim=1)  # (B, L + N + M, D)
+            src_ok = torch.cat([memory_valid, tokens_ok], dim=1)
+            agent_emb = self.ln_agent(self.fuse(q, AttnMask.build(src_ok[:, None, None, :]), src))
+        else:
+            agent_emb = self.ln_agent(self.fuse(q, AttnMask.dense(), memory))
         return memory, memory_valid, agent_emb
+
+    def _neighbours(self, inputs: ModelInputs) -> Tensor:
+        """(B, A, D): max over the other valid agents n of MLP(state of n relative to a)."""
+        A = self.cfg.num_modeled
+        cur = inputs.agent_feat[:, :, -1]  # (B, N, F) at t0: x, y, cos, sin, vx, vy, len, wid
+        me = cur[:, :A, None]  # (B, A, 1, F)
+        other = cur[:, None]  # (B, 1, N, F)
+        c, s = me[..., 2], me[..., 3]  # (B, A, 1) heading of a
+        dx, dy = other[..., 0] - me[..., 0], other[..., 1] - me[..., 1]  # (B, A, N)
+        dvx, dvy = other[..., 4] - me[..., 4], other[..., 5] - me[..., 5]
+        oc, os_ = other[..., 2], other[..., 3]
+        rel = torch.stack(
+            [
+                (c * dx + s * dy) / _XY_SCALE,  # ahead (+) / behind in a's frame
+                (-s * dx + c * dy) / _XY_SCALE,  # left (+) / right
+                (c * dvx + s * dvy) / _SPEED_SCALE,  # closing speed (negative: n is slower)
+                (-s * dvx + c * dvy) / _SPEED_SCALE,
+                c * oc + s * os_,  # cos / sin of n's heading relative to a's
+                c * os_ - s * oc,
+                other[..., 6].expand_as(dx) / _SIZE_SCALE,
+                other[..., 7].expand_as(dx) / _SIZE_SCALE,
+            ],
+            dim=-1,
+        )  # (B, A, N, NEIGHBOUR_FEATURES)
+        N = cur.shape[1]
+        here = inputs.start_valid & inputs.agent_valid[:, :, -1]  # (B, N) state at t0 is real
+        ok = here[:, None, :] & (  # (B, A, N): valid and not a itself
+            torch.arange(N, device=cur.device)[None, :]
+            != torch.arange(A, device=cur.device)[:, None]
+        )
+        return _masked_max(self.nbr_mlp(rel), ok, dim=2)  # (B, A, D)
 
 
 # --------------------------------------------------------------------------------------------

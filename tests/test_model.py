@@ -390,3 +390,67 @@ def test_predict_decodes_sampled_tokens_from_each_agents_start():
     assert tokens is pred.tokens and xy2 is pred.xy
     with pytest.raises(ModelInputError, match="vocab_size"):
         predict(make_model(), tokenizer, batch, 2, torch.Generator())
+
+
+# ---- neighbour features -------------------------------------------------------------------
+
+
+def _rotate_scene(batch: dict, angle: float) -> dict:
+    """Every agent's position, heading and velocity rotated by `angle` about the origin."""
+    c, s = np.cos(angle), np.sin(angle)
+    out = {k: v.copy() for k, v in batch.items()}
+    f = out["agent_feat"]
+    for i, j in ((0, 1), (2, 3), (4, 5)):  # (x, y), (cos h, sin h), (vx, vy)
+        x, y = f[..., i].copy(), f[..., j].copy()
+        f[..., i], f[..., j] = c * x - s * y, s * x + c * y
+    return out
+
+
+def _unit_headings(batch: dict) -> dict:
+    f = batch["agent_feat"]
+    h = np.arctan2(f[..., 3], f[..., 2])
+    f[..., 2], f[..., 3] = np.cos(h), np.sin(h)
+    return batch
+
+
+def test_neighbour_features_are_relative_to_each_agent():
+    """The neighbour MLP sees other agents in each modeled agent's own frame: rotating the
+    whole scene leaves it unchanged; moving the car ahead of agent 0 changes agent 0's term."""
+    model = make_model(neighbour_mlp=True)
+    batch = _unit_headings(make_batch(3))
+    enc = model.encoder
+    with torch.no_grad():
+        base = enc._neighbours(ModelInputs.from_batch(batch))
+        rot = enc._neighbours(ModelInputs.from_batch(_rotate_scene(batch, 0.7)))
+        alone = {k: v.copy() for k, v in batch.items()}
+        alone["start_valid"][:, A:4] = False  # agent 4 is the only context agent
+        one = enc._neighbours(ModelInputs.from_batch(alone))
+        alone["agent_feat"][:, 4, -1, 0] += 3.0  # 3 m further along x
+        shifted = enc._neighbours(ModelInputs.from_batch(alone))
+    assert base.shape == (2, A, 32)
+    torch.testing.assert_close(rot, base, atol=1e-5, rtol=0)
+    assert (shifted - one).abs().max() > 0.01 * one.abs().max()
+
+
+def test_neighbour_features_ignore_absent_agents():
+    model = make_model(neighbour_mlp=True)
+    batch = _unit_headings(make_batch(4))
+    batch["start_valid"][:, 4] = False
+    noisy = {k: v.copy() for k, v in batch.items()}
+    noisy["agent_feat"][:, 4] += 100.0
+    with torch.no_grad():
+        a = model.encoder._neighbours(ModelInputs.from_batch(batch))
+        b = model.encoder._neighbours(ModelInputs.from_batch(noisy))
+    torch.testing.assert_close(a, b, atol=0, rtol=0)
+
+
+def test_checkpoint_configs_without_new_fields_load_as_v1():
+    """A config written before fuse_tokens / neighbour_mlp existed rebuilds the v1 model."""
+    from motionlm.config import from_dict, to_dict
+
+    d = to_dict(tiny_cfg())
+    d.pop("fuse_tokens")
+    d.pop("neighbour_mlp")
+    v1 = from_dict(ModelConfig, {"fuse_tokens": False, "neighbour_mlp": False, **d})
+    assert not v1.fuse_tokens and not v1.neighbour_mlp
+    assert MotionLM(v1).encoder.nbr_mlp is None

@@ -17,7 +17,9 @@ from motionlm.train.data import (
     WindowError,
     WindowIndex,
     encode_batch,
+    interaction_mask,
     make_loader,
+    oversample,
     toy_scenes,
 )
 
@@ -148,3 +150,38 @@ def test_loader_with_worker_matches_in_process(ds):
         torch.testing.assert_close(x["row"], y["row"])
         torch.testing.assert_close(x["tokens"], y["tokens"])
         torch.testing.assert_close(x["agent_feat"], y["agent_feat"])
+
+
+def test_interaction_mask_matches_a_direct_computation(ds):
+    """Braking (>= 3 m/s within 3 s) or a sideways move (>= 1.5 m) of the centre agent."""
+    index = WindowIndex.build([Source(ds)], FEAT, window_stride=10, min_future_tokens=8)
+    got = interaction_mask(index, FEAT)
+    want = np.zeros(len(index), bool)
+    for r in range(len(index)):
+        tr = ds[int(index.scene[r])].tracks
+        a, t0 = int(index.centre[r]), int(index.t0[r])
+        slow = lat = 0.0
+        for t in range(t0 + 1, min(t0 + 30, tr.num_steps - 1) + 1):
+            if not tr.valid[a, t]:
+                continue
+            slow = max(slow, float(tr.speed[a, t0] - tr.speed[a, t]))
+            d = tr.xy[a, t] - tr.xy[a, t0]
+            h = tr.heading[a, t0]
+            lat = max(lat, abs(float(-np.sin(h) * d[0] + np.cos(h) * d[1])))
+        want[r] = slow >= 3.0 or lat >= 1.5
+    np.testing.assert_array_equal(got, want)
+    assert 0 < got.sum() < len(index)  # the toy lane changes are interactions, cruising is not
+
+
+def test_oversample_repeats_only_the_masked_rows(ds):
+    index = WindowIndex.build([Source(ds)], FEAT, window_stride=10, min_future_tokens=8)
+    hot = interaction_mask(index, FEAT)
+    big = oversample(index, hot, 3)
+    assert len(big) == len(index) + 2 * int(hot.sum())
+    np.testing.assert_array_equal(big.t0[: len(index)], index.t0)  # original order first
+    rows = np.stack([big.scene, big.t0, big.centre], 1)
+    _, counts = np.unique(rows, axis=0, return_counts=True)
+    assert sorted(set(counts.tolist())) == [1, 3]
+    assert oversample(index, hot, 1) is index
+    with pytest.raises(WindowError, match="oversample factor"):
+        oversample(index, hot, 0)

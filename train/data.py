@@ -190,6 +190,56 @@ class WindowIndex:
         return int(np.unique(self.source.astype(np.int64) * 1_000_003 + self.scene).size)
 
 
+def interaction_mask(
+    index: WindowIndex,
+    features: FeatureConfig,
+    brake_mps: float = 3.0,
+    lateral_m: float = 1.5,
+    horizon_s: float = 3.0,
+) -> np.ndarray:
+    """(W,) bool: windows whose centre agent, within `horizon_s` after t0, slows down by at
+    least `brake_mps` or moves sideways (in its t0 frame) by at least `lateral_m`.
+
+    These are the rare windows that decide closed-loop safety (following a braking car, lane
+    changes); in highway data most windows are steady cruising. Each scene is read once."""
+    W = len(index)
+    out = np.zeros(W, bool)
+    if W == 0:
+        return out
+    k = max(1, round(horizon_s / features.dt))
+    keys = index.source.astype(np.int64) * 1_000_003 + index.scene.astype(np.int64)
+    for key in np.unique(keys):
+        rows = np.nonzero(keys == key)[0]
+        src, si = int(index.source[rows[0]]), int(index.scene[rows[0]])
+        tr = index.sources[src].dataset[si].tracks
+        T = tr.num_steps
+        a, t0 = index.centre[rows].astype(np.int64), index.t0[rows].astype(np.int64)
+        span = np.minimum(t0[:, None] + np.arange(1, k + 1)[None, :], T - 1)  # (w, k)
+        ok = tr.valid[a[:, None], span]  # (w, k)
+        v0 = tr.speed[a, t0]
+        slow = np.where(ok, v0[:, None] - tr.speed[a[:, None], span], 0.0).max(axis=1)
+        h = tr.heading[a, t0]
+        d = tr.xy[a[:, None], span] - tr.xy[a, t0][:, None, :]  # (w, k, 2)
+        lat = np.abs(-np.sin(h)[:, None] * d[..., 0] + np.cos(h)[:, None] * d[..., 1])
+        lat = np.where(ok, lat, 0.0).max(axis=1)
+        out[rows] = (slow >= brake_mps) | (lat >= lateral_m)
+    return out
+
+
+def oversample(index: WindowIndex, mask: np.ndarray, factor: int) -> WindowIndex:
+    """`index` with the rows in `mask` repeated `factor` times in all (appended, so the
+    order stays deterministic and resumable). factor 1 returns `index` unchanged."""
+    if factor < 1:
+        raise WindowError(f"oversample factor must be >= 1, got {factor}")
+    if factor == 1 or not mask.any():
+        return index
+    extra = np.tile(np.nonzero(mask)[0], factor - 1)
+    rows = np.concatenate([np.arange(len(index)), extra])
+    return WindowIndex(
+        index.sources, index.source[rows], index.scene[rows], index.t0[rows], index.centre[rows]
+    )
+
+
 def _hash01(key: np.ndarray, seed: int) -> np.ndarray:
     """A splitmix64 hash of (key, seed) mapped to [0, 1): stable across runs and machines."""
     with np.errstate(over="ignore"):

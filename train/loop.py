@@ -66,8 +66,10 @@ from motionlm.train.data import (
     WindowIndex,
     check_good_labels,
     encode_batch,
+    interaction_mask,
     make_loader,
     open_sources,
+    oversample,
 )
 
 log = logging.getLogger(__name__)
@@ -130,6 +132,10 @@ class TrainConfig:
     tokenize_in: Literal["worker", "main"] = "worker"
     window_stride: int = 10
     """Scene steps between window start times (10 = 1 s)."""
+    oversample_interactions: int = 1
+    """Training windows in which the centre agent brakes (>= 3 m/s within 3 s) or moves
+    sideways (>= 1.5 m) appear this many times per epoch (1 = uniform). Highway logs are mostly
+    steady cruising; the rare braking windows are what closed-loop safety depends on."""
     min_future_tokens: int = 8
     good_labels: tuple[str, ...] = GOOD_DRIVERS
     """Driver labels treated as good driving (fine-tuning centre agents)."""
@@ -152,7 +158,7 @@ class TrainConfig:
     """tqdm progress bar on rank 0."""
 
     def __post_init__(self) -> None:
-        for name in ("max_steps", "batch_size", "log_every"):
+        for name in ("max_steps", "batch_size", "log_every", "oversample_interactions"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"config key {name!r} must be >= 1, got {getattr(self, name)}")
         for name in ("warmup_steps", "eval_every", "save_every", "keep_last", "num_workers"):
@@ -643,6 +649,15 @@ def _train(
         raise WindowError("train: no data (give data_dir or sources)")
     index = WindowIndex.build(all_sources, features, cfg.window_stride, cfg.min_future_tokens)
     train_ix, val_ix = index.split(cfg.val_fraction, cfg.seed)
+    if cfg.oversample_interactions > 1:
+        hot = interaction_mask(train_ix, features)
+        train_ix = oversample(train_ix, hot, cfg.oversample_interactions)
+        log.info(
+            "oversampling %d interaction windows (%.1f%%) x%d",
+            int(hot.sum()),
+            100.0 * hot.mean(),
+            cfg.oversample_interactions,
+        )
     log.info(
         "windows: %d train (%d scenes), %d val (%d scenes)",
         len(train_ix),
