@@ -103,8 +103,12 @@ class DaggerConfig:
     train_steps: int = 300  # fine-tuning steps per round
     train_overrides: tuple[str, ...] = ()  # TrainConfig key=value for the fine-tuning
     # Each round's labelled windows enter the sample stream this many times: a round has
-    # ~10^2 labelled states against ~10^3-10^4 good-data windows, so 1 lets them drown.
+    # ~10^2-10^3 labelled states against ~10^4-10^5 good-data windows, so 1 lets them drown.
     label_repeat: int = 1
+    # If set, label_repeat is chosen per round so that the labelled windows of all rounds are
+    # about this share of the fine-tuning stream (the rest: good data). Measured on
+    # data/highway500: 640 labels at repeat 1 were 0.8% of the stream and DAgger barely moved.
+    label_share: float | None = 0.3
     scenario_lead_s: float = 1.0  # a scenario starts the model this long before the event
     scenario_crash_lead_s: float = 3.0  # ... before a learner crash
     scenario_horizon_s: float = 5.0  # expected: no crash within this
@@ -118,6 +122,8 @@ class DaggerConfig:
             raise DaggerError("DaggerConfig: label_horizon_s > 0 and replan_every_steps >= 1")
         if self.label_repeat < 1:
             raise DaggerError("DaggerConfig: label_repeat must be >= 1")
+        if self.label_share is not None and not 0.0 < self.label_share < 1.0:
+            raise DaggerError("DaggerConfig: label_share must be in (0, 1) or None")
         if self.eval_episodes < 0 or self.train_steps < 0:
             raise DaggerError("DaggerConfig: eval_episodes and train_steps must be >= 0")
         lo, hi = self.seed, self.seed + 10_000 * self.episodes
@@ -579,9 +585,34 @@ def finetune_round(
         Source(LabelledWindows(d, H), centre="ego", name=f"{d.name} labels")
         for d in round_dirs
         if _num_labels(d) > 0
-    ] * cfg.label_repeat
+    ]
+    sources = sources * _label_repeat(cfg, sources, data_dir, pre.features, tcfg)
     result = train(tcfg, data_dir, rdir / "train", init=init, mode="finetune", sources=sources)
     return str(result.checkpoint)
+
+
+def _label_repeat(
+    cfg: DaggerConfig, sources: list[Any], data_dir: Any, features: Any, tcfg: Any
+) -> int:
+    """cfg.label_repeat, or the repeat that makes the labels ~cfg.label_share of the stream."""
+    if cfg.label_share is None or not sources or data_dir is None:
+        return cfg.label_repeat
+    from motionlm.train.data import WindowIndex, open_sources
+
+    good = WindowIndex.build(
+        open_sources([data_dir], "good", tcfg.good_labels), features, tcfg.window_stride
+    )
+    labels = WindowIndex.build(sources, features, tcfg.window_stride, tcfg.min_future_tokens)
+    want = cfg.label_share / (1.0 - cfg.label_share) * len(good) / max(1, len(labels))
+    repeat = max(1, round(want))
+    log.info(
+        "labels: %d windows x%d against %d good windows (share %.2f)",
+        len(labels),
+        repeat,
+        len(good),
+        repeat * len(labels) / (repeat * len(labels) + len(good)),
+    )
+    return repeat
 
 
 def _num_labels(rdir: Path) -> int:

@@ -508,3 +508,31 @@ def test_lead_ttc_on_a_hand_built_highway_situation():
     gate = InterventionGate(GateConfig(kinds=("ttc",), ttc_threshold=2.5, warmup_s=0), dt=0.1)
     lead.speed = 15.0
     assert gate.update(ttc=lead_ttc(env)) == (True, "ttc")
+
+
+def test_label_share_sets_the_repeat_of_the_labelled_windows(tmp_path):
+    """label_share 0.3: labels x repeat ~ 0.3 / 0.7 of the good windows; None: label_repeat."""
+    from motionlm.dataset import Dataset, write_dataset
+    from motionlm.eval.dagger import DaggerConfig, DaggerError, _label_repeat
+    from motionlm.features import FeatureConfig
+    from motionlm.train.data import Source, WindowIndex, open_sources, toy_scenes
+    from motionlm.train.loop import TrainConfig
+
+    feat = FeatureConfig(num_context=6, num_polylines=4)
+    write_dataset(tmp_path / "good", toy_scenes(6, num_agents=5, num_steps=120, seed=1))
+    write_dataset(tmp_path / "lab", toy_scenes(1, num_agents=5, num_steps=120, seed=2))
+    tcfg = TrainConfig.finetune_defaults()
+    labels = [Source(Dataset(tmp_path / "lab"), centre="ego")]
+    n_good = len(WindowIndex.build(open_sources([tmp_path / "good"], "good", ("expert",)), feat))
+    n_lab = len(WindowIndex.build(labels, feat))
+    assert 0 < n_lab < n_good
+    cfg = DaggerConfig(label_share=0.3)
+    rep = _label_repeat(cfg, labels, tmp_path / "good", feat, tcfg)
+    assert rep == max(1, round(0.3 / 0.7 * n_good / n_lab))
+    share = rep * n_lab / (rep * n_lab + n_good)
+    assert abs(share - 0.3) < 0.5 * n_lab / n_good + 1e-9
+    assert (
+        _label_repeat(DaggerConfig(label_share=None, label_repeat=4), labels, "x", feat, tcfg) == 4
+    )
+    with pytest.raises(DaggerError, match="label_share"):
+        DaggerConfig(label_share=1.0)
