@@ -19,6 +19,11 @@ Metrics at 3, 5 and 8 s (token indices 5, 9, 15 at 2 Hz) and their mean over the
   from the log). `logged_overlap_rate` is the same test on the logged futures (a floor: only
   real crashes overlap).
 
+Lead response (`lead_response`): the car ahead of the ego is moved to 40 / 20 / 10 / 5 m
+and the ego's predicted 2 s mean speed is reported per gap: a direct check that the model
+reacts to the car it follows (the logged data hardly ever shows close following, so a low
+NLL does not imply it).
+
 Joint vs marginal decoding: the marginal run uses the same weights with cross-agent attention
 removed (`ModelConfig.marginal`, a mask-only switch, so the checkpoint loads unchanged). A
 model trained jointly then runs out of its training regime, which is the point of the
@@ -218,6 +223,68 @@ def _exported_predictors(
     return {"joint": fn}, model.feature_config, model, note
 
 
+LEAD_GAPS_M: tuple[float, ...] = (40.0, 20.0, 10.0, 5.0)
+
+
+def lead_in_lane(w: Window, half_width: float = 2.0) -> int:
+    """Slot of the nearest valid agent ahead of the centre agent within its lane (|y| <
+    half_width in the centre frame), or -1."""
+    x, y = w.start_xy[:, 0], w.start_xy[:, 1]
+    ok = w.start_valid & (x > 0.5) & (np.abs(y) < half_width)
+    ok[0] = False
+    if not ok.any():
+        return -1
+    return int(np.where(ok, x, np.inf).argmin())
+
+
+def moved_lead(w: Window, slot: int, gap_m: float) -> Window:
+    """The window with agent `slot` shifted along x (its whole history) so that its centre is
+    `gap_m` + the two half lengths ahead of the centre agent: a bumper-to-bumper gap of gap_m."""
+    half = 0.5 * (w.agent_feat[0, -1, 6] + w.agent_feat[slot, -1, 6])
+    dx = np.float32(gap_m + half - w.start_xy[slot, 0])
+    feat = w.agent_feat.copy()
+    feat[slot, :, 0] += dx * w.agent_valid[slot]
+    start, prev = w.start_xy.copy(), w.prev_xy.copy()
+    start[slot, 0] += dx
+    prev[slot, 0] += dx
+    return dataclasses.replace(w, agent_feat=feat, start_xy=start, prev_xy=prev)
+
+
+def lead_response(
+    windows: list[Window],
+    predictor: Predictor,
+    token_dt: float,
+    gaps_m: tuple[float, ...] = LEAD_GAPS_M,
+    horizon_s: float = 2.0,
+    max_windows: int = 64,
+    batch_size: int = 8,
+) -> dict[str, Any]:
+    """Does the model react to the car ahead? In windows that have one, the car ahead of the
+    centre agent is moved to each bumper gap (its own speed and history unchanged, everything
+    else as logged) and the centre agent's predicted mean speed over the first `horizon_s` is
+    averaged over rollouts and windows. An IDM-like driver slows down sharply at 5 m; a model
+    that ignores other agents predicts the same speed at every gap.
+    Returns {"windows", "current_speed", "speed_by_gap_m": {gap: m/s}, "slowdown_m_s"} where
+    slowdown = speed at the largest gap - speed at the smallest."""
+    k = max(1, round(horizon_s / token_dt))
+    picked = [(w, s) for w in windows if (s := lead_in_lane(w)) >= 0][:max_windows]
+    out: dict[str, Any] = {"windows": len(picked), "horizon_s": k * token_dt}
+    if not picked:
+        return out
+    speed = {}
+    for g in gaps_m:
+        vals = []
+        for b in range(0, len(picked), batch_size):
+            chunk = [moved_lead(w, s, g) for w, s in picked[b : b + batch_size]]
+            xy = np.asarray(predictor(stack_windows(chunk)))  # (B, R, A, T, 2), frame origin
+            vals.append(np.linalg.norm(xy[:, :, 0, k - 1], axis=-1).mean(axis=1) / (k * token_dt))
+        speed[f"{g:g}"] = float(np.concatenate(vals).mean())
+    out["current_speed"] = float(np.mean([np.hypot(*w.agent_feat[0, -1, 4:6]) for w, _ in picked]))
+    out["speed_by_gap_m"] = speed
+    out["slowdown_m_s"] = speed[f"{max(gaps_m):g}"] - speed[f"{min(gaps_m):g}"]
+    return out
+
+
 def evaluate_open_loop(
     model_spec: str | Path,
     data_dir: str | Path,
@@ -268,6 +335,10 @@ def evaluate_open_loop(
                 rows.append(window_metrics(modes.xy, modes.mode_valid, w, cfg.token_dt))
         results[name] = _summarise(rows)
         log.info("open loop (%s): %s", name, {k: round(v, 3) for k, v in results[name].items()})
+    first = next(iter(predictors))
+    results["lead_response"] = lead_response(windows, predictors[first], cfg.token_dt)
+    results["lead_response"]["decoding"] = first
+    log.info("lead response: %s", results["lead_response"])
     out: dict[str, Any] = {
         "windows": len(windows),
         **results,

@@ -1,37 +1,41 @@
 #!/usr/bin/env bash
 # The results behind the README tables, end to end on the default configuration.
 #   bash scripts/experiments.sh [EPISODES]        (EPISODES held-out seeds per policy; default 30)
-#   python scripts/results_table.py runs/eval30   (the closed-loop table)
+#   python scripts/results_table.py runs/v3/eval100   (the closed-loop table)
 # Steps already done (a run directory with checkpoints) are skipped, so a rerun continues.
+# Wall times on the 2-core dev machine: collect 50 min, pretrain 9 min, finetune 5 min,
+# each DAgger run (3 rounds x 12 episodes) 25-35 min, CAT-K 5 min, 100-seed evals 3-8 min each.
 set -euo pipefail
 EP=${1:-30}
 M=.venv/bin/motionlm
 export OMP_NUM_THREADS=1
 D=data/highway500
-R=runs
+R=runs/v3
 E=$R/eval$EP
-mkdir -p logs
+mkdir -p logs $R
 log() { echo "[$(date +%T)] $*"; }
 ev() { [ -f "$E/$1/metrics.json" ] || { log "eval $1"; $M eval --model "$2" --episodes "$EP" --seed 100000 --out "$E/$1" --workers 2 >/dev/null; }; }
 ckpt() { python3 -c "import json,sys; print(json.load(open(sys.argv[1]))['checkpoint'])" "$1/DONE"; }
+# Interaction windows (the centre agent brakes >= 3 m/s or moves >= 1.5 m sideways within 3 s)
+# are 14-20% of the data; closed-loop safety depends on them, so they are repeated.
+OS=oversample_interactions
+DAG="--rounds 3 --episodes 12 train_steps=400 eval_episodes=10 eval_workers=1 eval_init=false"
 
 [ -d $D/shards ] || { log collect; $M collect --env highway --scenes 500 --out $D --workers 2 --seed 0 --duration 20; }
-[ -d $R/pre500/checkpoints ] || { log pretrain; $M pretrain --data $D --out $R/pre500 max_steps=1200 eval_every=400 save_every=400 > logs/pre500.log 2>&1; }
-[ -d $R/ft500/checkpoints ] || { log finetune; $M finetune --init $R/pre500 --data $D --out $R/ft500 > logs/ft500.log 2>&1; }
-[ -f $R/dagger500/rounds/001/DONE ] || { log dagger; $M dagger --init $R/ft500 --data $D --rounds 2 --episodes 8 --out $R/dagger500 eval_episodes=$EP eval_workers=2 eval_init=false > logs/dagger500.log 2>&1; }
-[ -f $R/hg500/rounds/001/DONE ] || { log hg-dagger; $M dagger --init $R/ft500 --data $D --rounds 2 --episodes 8 --out $R/hg500 --gate ttc,discrepancy eval_episodes=$EP eval_workers=2 eval_init=false > logs/hg500.log 2>&1; }
-[ -d $R/catk500/checkpoints ] || { log catk; $M finetune --init $R/pre500 --data $D --out $R/catk500 --catk max_steps=300 > logs/catk500.log 2>&1; }
+[ -d $R/pre/checkpoints ] || { log pretrain; $M pretrain --data $D --out $R/pre max_steps=1500 eval_every=500 save_every=500 $OS=3 > logs/v3_pre.log 2>&1; }
+[ -d $R/ft/checkpoints ] || { log finetune; $M finetune --init $R/pre --data $D --out $R/ft max_steps=800 eval_every=400 save_every=400 $OS=4 > logs/v3_ft.log 2>&1; }
+[ -f $R/dagger/rounds/002/DONE ] || { log dagger; $M dagger --init $R/ft --data $D --out $R/dagger --beta0 0.5 $DAG "train_overrides=[\"$OS=4\"]" > logs/v3_dagger.log 2>&1; }
+[ -f $R/hg/rounds/002/DONE ] || { log hg-dagger; $M dagger --init $R/ft --data $D --out $R/hg --gate ttc,discrepancy $DAG "train_overrides=[\"$OS=4\"]" > logs/v3_hg.log 2>&1; }
+[ -d $R/catk/checkpoints ] || { log catk; $M finetune --init $R/pre --data $D --out $R/catk --catk max_steps=300 > logs/v3_catk.log 2>&1; }
 
 # Every policy on the same held-out seeds with the same evaluator.
 ev expert expert
 ev constant-velocity constant-velocity
-ev pretrained $R/pre500
-ev finetuned $R/ft500
-ev dagger-r0 "$(ckpt $R/dagger500/rounds/000)"
-ev dagger-r1 "$(ckpt $R/dagger500/rounds/001)"
-ev hg-r0 "$(ckpt $R/hg500/rounds/000)"
-ev hg-r1 "$(ckpt $R/hg500/rounds/001)"
-ev catk $R/catk500
-[ -f $E/open_loop_ft/open_loop.json ] || { log open-loop; $M eval --model $R/ft500 --open-loop --data $D --out $E/open_loop_ft --max-windows 300 > logs/ol_ft.log 2>&1; }
-[ -f $E/tokenizer_verlet.json ] || { log tokenizer; $M tokenizer stats --data $D --max-windows 3000 --json $E/tokenizer_verlet.json > logs/tok_verlet.log 2>&1; }
+ev pretrained $R/pre
+ev finetuned $R/ft
+for r in 0 1 2; do ev dagger-r$r "$(ckpt $R/dagger/rounds/00$r)"; done
+for r in 0 1 2; do ev hg-r$r "$(ckpt $R/hg/rounds/00$r)"; done
+ev catk $R/catk
+[ -f $E/open_loop_ft/open_loop.json ] || { log open-loop; $M eval --model $R/ft --open-loop --data $D --out $E/open_loop_ft --max-windows 300 > logs/v3_ol_ft.log 2>&1; }
+[ -f $E/tokenizer_verlet.json ] || { log tokenizer; $M tokenizer stats --data $D --max-windows 3000 --json $E/tokenizer_verlet.json > logs/v3_tok.log 2>&1; }
 log done

@@ -1,6 +1,6 @@
 """Print the README's closed-loop table from the evaluation directories of scripts/experiments.sh.
 
-python scripts/results_table.py runs/eval30
+python scripts/results_table.py runs/v3/eval100
 """
 
 from __future__ import annotations
@@ -9,38 +9,68 @@ import json
 import sys
 from pathlib import Path
 
+# (row name, eval sub-directory, DAgger round dir or training run dir for the wall time)
 ROWS = [
     ("expert", "expert", None),
     ("constant velocity", "constant-velocity", None),
-    ("pretrained only", "pretrained", None),
-    ("fine-tuned (BC)", "finetuned", None),
-    ("DAgger round 0 (beta 1.0)", "dagger-r0", "runs/dagger500/rounds/000"),
-    ("DAgger round 1 (beta 0.5)", "dagger-r1", "runs/dagger500/rounds/001"),
-    ("HG-DAgger round 0", "hg-r0", "runs/hg500/rounds/000"),
-    ("HG-DAgger round 1", "hg-r1", "runs/hg500/rounds/001"),
-    ("CAT-K (from pretrained)", "catk", None),
+    ("pretrained only", "pretrained", "runs/v3/pre"),
+    ("fine-tuned (BC)", "finetuned", "runs/v3/ft"),
+    ("DAgger round 0 (beta 0.5)", "dagger-r0", "runs/v3/dagger/rounds/000"),
+    ("DAgger round 1 (beta 0.33)", "dagger-r1", "runs/v3/dagger/rounds/001"),
+    ("DAgger round 2 (beta 0.17)", "dagger-r2", "runs/v3/dagger/rounds/002"),
+    ("HG-DAgger round 0", "hg-r0", "runs/v3/hg/rounds/000"),
+    ("HG-DAgger round 1", "hg-r1", "runs/v3/hg/rounds/001"),
+    ("HG-DAgger round 2", "hg-r2", "runs/v3/hg/rounds/002"),
+    ("CAT-K (from pretrained)", "catk", "runs/v3/catk"),
 ]
 
 
-def labels_used(round_dir: str | None) -> str:
-    """Expert labels used by a DAgger checkpoint: all rounds up to and including this one."""
-    if round_dir is None:
-        return "0"
-    rd = Path(round_dir)
-    total = 0
-    for r in sorted(rd.parent.iterdir()):
+def _rounds_upto(round_dir: Path) -> list[dict]:
+    out = []
+    for r in sorted(round_dir.parent.iterdir()):
         done = r / "DONE"
-        if done.exists() and r.name <= rd.name:
-            total += int(json.loads(done.read_text()).get("labels", 0))
-    return str(total)
+        if done.exists() and r.name <= round_dir.name:
+            out.append(json.loads(done.read_text()))
+    return out
+
+
+def labels_used(run: str | None) -> str:
+    """Expert labels used by a DAgger checkpoint: all rounds up to and including this one."""
+    if run is None or "/rounds/" not in run:
+        return "0"
+    return str(sum(int(d.get("labels", 0)) for d in _rounds_upto(Path(run))))
+
+
+def train_minutes(run_dir: Path) -> float:
+    """Training wall time of a run from its metrics.jsonl (log_every steps per record)."""
+    recs = [json.loads(x) for x in (run_dir / "metrics.jsonl").read_text().splitlines() if x]
+    train = [r for r in recs if r.get("kind") == "train" and r.get("steps_per_s")]
+    steps = [r["step"] for r in train]
+    gaps = [b - a for a, b in zip([0, *steps], steps)]
+    return sum(g / r["steps_per_s"] for g, r in zip(gaps, train)) / 60.0
+
+
+def wall_minutes(run: str | None) -> str:
+    """Training / DAgger wall time behind a row's checkpoint (the rounds include rollouts,
+    expert labels, fine-tuning and the per-round evaluation; the BC fine-tuning before them
+    is not included)."""
+    if run is None:
+        return "-"
+    p = Path(run)
+    if "/rounds/" in run:
+        return f"{sum(float(d.get('wall_s', 0.0)) for d in _rounds_upto(p)) / 60.0:.1f}"
+    if (p / "metrics.jsonl").is_file():
+        return f"{train_minutes(p):.1f}"
+    return "-"
 
 
 def main(eval_dir: str) -> None:
     root = Path(eval_dir)
     print(
-        "| policy | episodes | collision rate | off-road rate | progress (m) | hard-brake rate | mean abs jerk | expert labels used |"
+        "| policy | episodes | collision rate | off-road rate | progress (m) | hard-brake rate "
+        "| mean abs jerk | expert labels used | wall time (min) |"
     )
-    print("|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|")
     for name, sub, rounds in ROWS:
         f = root / sub / "metrics.json"
         if not f.exists():
@@ -49,9 +79,9 @@ def main(eval_dir: str) -> None:
         print(
             f"| {name} | {m['episodes']} | {m['collision_rate']:.2f} | {m['offroad_rate']:.2f} | "
             f"{m['progress_m']:.0f} | {m['hard_brake_rate']:.2f} | {m['mean_abs_jerk']:.2f} | "
-            f"{labels_used(rounds)} |"
+            f"{labels_used(rounds)} | {wall_minutes(rounds)} |"
         )
 
 
 if __name__ == "__main__":
-    main(sys.argv[1] if len(sys.argv) > 1 else "runs/eval30")
+    main(sys.argv[1] if len(sys.argv) > 1 else "runs/v3/eval100")

@@ -248,14 +248,14 @@ def test_series_shapes():
 # ---------------------------------------------------------------- open-loop metrics
 
 
-def lanes_window():
+def lanes_window(lanes=(0, 1, 2, 3)):
     from motionlm.features import FeatureConfig, make_window
 
     A, T = 4, 100
     t = np.arange(T) * DT
     xy = np.zeros((A, T, 2), np.float32)
     xy[:, :, 0] = 20.0 * t[None] + 15.0 * np.arange(A)[:, None]
-    xy[:, :, 1] = 4.0 * np.arange(A)[:, None]  # one lane each
+    xy[:, :, 1] = 4.0 * np.asarray(lanes)[:, None]  # lane of each agent (default: one each)
     scene = Scene(
         scene_id="ol",
         env="hand",
@@ -341,3 +341,29 @@ def test_box_sat_and_speed_scale():
     np.testing.assert_allclose(
         speed_scale(np.array([0.0, 1.4, 6.2, 11.0, 30.0])), [0.5, 0.5, 0.75, 1.0, 1.0]
     )
+
+
+def test_lead_response_moves_the_car_ahead_and_reads_the_ego_speed():
+    """A fake model whose ego drives at min(20, x of the car ahead) m/s: the metric must
+    report 20 / 20 / 15 / 10 m/s at 40 / 20 / 10 / 5 m bumper gaps (centres 5 m further)."""
+    from motionlm.eval.open_loop import lead_in_lane, lead_response, moved_lead
+
+    w = lanes_window(lanes=(0, 1, 0, 3))  # agent 2 is 30 m ahead of the ego, same lane
+    assert lead_in_lane(w) == 2 and lead_in_lane(lanes_window()) == -1
+    assert moved_lead(w, 2, 10.0).start_xy[2, 0] == pytest.approx(15.0)
+    assert moved_lead(w, 2, 10.0).agent_feat[2, -1, 0] == pytest.approx(15.0)
+    assert np.array_equal(moved_lead(w, 2, 10.0).agent_feat[1], w.agent_feat[1])
+
+    def fake(batch):
+        B, A, T = batch["start_xy"].shape[0], 4, 16
+        v = np.clip(batch["start_xy"][:, 2, 0], 0.0, 20.0)  # (B,)
+        t = 0.5 * np.arange(1, T + 1)
+        xy = np.zeros((B, 2, A, T, 2))
+        xy[:, :, 0, :, 0] = v[:, None, None] * t
+        return xy
+
+    res = lead_response([w, lanes_window()], fake, token_dt=0.5)
+    assert res["windows"] == 1  # the window without a car ahead is skipped
+    assert res["speed_by_gap_m"] == pytest.approx({"40": 20.0, "20": 20.0, "10": 15.0, "5": 10.0})
+    assert res["slowdown_m_s"] == pytest.approx(10.0)
+    assert res["current_speed"] == pytest.approx(20.0, abs=0.05)
