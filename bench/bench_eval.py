@@ -2,6 +2,7 @@
 
     python -m bench.bench_eval            # full sizes
     python -m bench.bench_eval --quick    # shorter episodes
+    python -m bench.bench_eval --workers-only --out bench/results/eval_workers.json
 
 1. Policy time share: the fraction of episode wall time spent inside `policy.act` for the
    model policy with 16 rollouts per replan (every 0.5 s) on highway-v0 with its default 30
@@ -172,6 +173,12 @@ def run(quick: bool) -> list[dict]:
 if __name__ == "__main__":
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--workers-only", action="store_true", help="only the worker scaling part")
+    ap.add_argument("--out", type=Path, default=None, help="also write the rows as JSON here")
     args = ap.parse_args()
-    for row in run(args.quick):
+    rows = bench_workers(args.quick) if args.workers_only else run(args.quick)
+    for row in rows:
         print(json.dumps(row))
+    if args.out:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps(rows, indent=1) + "\n")
