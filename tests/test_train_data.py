@@ -185,3 +185,18 @@ def test_oversample_repeats_only_the_masked_rows(ds):
     assert oversample(index, hot, 1) is index
     with pytest.raises(WindowError, match="oversample factor"):
         oversample(index, hot, 0)
+
+
+def test_first_t0_adds_partial_history_windows(ds):
+    """first_t0=0: windows from the scene start, the missing history masked (closed loop's
+    first second)."""
+    full = WindowIndex.build([Source(ds)], FEAT, window_stride=10, min_future_tokens=8)
+    early = WindowIndex.build([Source(ds)], FEAT, window_stride=10, min_future_tokens=8, first_t0=0)
+    assert set(np.unique(early.t0)) == set(range(0, 80, 10))
+    assert len(early) > len(full) and (early.t0 == 0).any()
+    data = WindowData(early.subset(early.t0 == 0), FEAT)
+    b = data.windows(range(min(4, len(data))))
+    # Only the current step (the last of H) is valid at t0 = 0.
+    assert not b["agent_valid"][:, :, :-1].any() and b["agent_valid"][:, 0, -1].all()
+    with pytest.raises(WindowError, match="first_t0"):
+        WindowIndex.build([Source(ds)], FEAT, first_t0=-1)

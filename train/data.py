@@ -107,10 +107,18 @@ class WindowIndex:
         features: FeatureConfig,
         window_stride: int = 10,
         min_future_tokens: int = 8,
+        first_t0: int | None = None,
     ) -> WindowIndex:
-        """Enumerate windows; raises WindowError if a "good" source yields none."""
+        """Enumerate windows; raises WindowError if a "good" source yields none.
+
+        `first_t0` (default `features.history_steps`): the first window start in each scene.
+        Smaller values add windows with a partial history (masked), which is what a policy
+        sees in closed loop during an episode's first second."""
         if window_stride < 1:
             raise WindowError(f"window_stride must be >= 1, got {window_stride}")
+        start = features.history_steps if first_t0 is None else int(first_t0)
+        if start < 0:
+            raise WindowError(f"first_t0 must be >= 0, got {first_t0}")
         if not 1 <= min_future_tokens <= features.future_tokens:
             raise WindowError(
                 f"min_future_tokens={min_future_tokens} must be in 1..{features.future_tokens}"
@@ -127,7 +135,7 @@ class WindowIndex:
             for i in range(len(ds)):
                 valid, good = scene_masks(ds, i, src.good_labels)
                 A, T = valid.shape
-                t0s = np.arange(features.history_steps, T - need, window_stride)
+                t0s = np.arange(start, T - need, window_stride)
                 if t0s.size == 0 or A == 0:
                     continue
                 ok = valid[:, t0s] & valid[:, t0s + need]  # (A, W0)

@@ -132,6 +132,10 @@ class TrainConfig:
     tokenize_in: Literal["worker", "main"] = "worker"
     window_stride: int = 10
     """Scene steps between window start times (10 = 1 s)."""
+    window_start_step: int | None = None
+    """First window start (scene step) in each scene; None = history_steps (a full history).
+    0 adds windows with a partial history: what the policy sees in an episode's first second,
+    when highway-env's spawn conflicts ask for the hardest braking."""
     oversample_interactions: int = 1
     """Training windows in which the centre agent brakes (>= 3 m/s within 3 s) or moves
     sideways (>= 1.5 m) appear this many times per epoch (1 = uniform). Highway logs are mostly
@@ -647,7 +651,9 @@ def _train(
     all_sources = open_sources(dirs, centre, cfg.good_labels) + list(sources or [])
     if not all_sources:
         raise WindowError("train: no data (give data_dir or sources)")
-    index = WindowIndex.build(all_sources, features, cfg.window_stride, cfg.min_future_tokens)
+    index = WindowIndex.build(
+        all_sources, features, cfg.window_stride, cfg.min_future_tokens, cfg.window_start_step
+    )
     train_ix, val_ix = index.split(cfg.val_fraction, cfg.seed)
     if cfg.oversample_interactions > 1:
         hot = interaction_mask(train_ix, features)
