@@ -2,9 +2,11 @@
 # The results behind the README tables, end to end on the default configuration.
 #   bash scripts/experiments.sh [EPISODES]        (EPISODES held-out seeds per policy; default 30)
 #   python scripts/results_table.py runs/v3/eval100   (the closed-loop table)
+# (The README's DAgger runs were stopped after round 1 for time; this script runs all three
+# rounds, and rounds 0-1 are the same as the README's: beta depends on --rounds, so keep 3.)
 # Steps already done (a run directory with checkpoints) are skipped, so a rerun continues.
 # Wall times on the 2-core dev machine: collect 50 min, pretrain 9 min, finetune 5 min,
-# each DAgger run (3 rounds x 12 episodes) 25-35 min, CAT-K 5 min, 100-seed evals 3-8 min each.
+# each DAgger round (12 episodes) 20-25 min under load, CAT-K 5 min, 100-seed evals 3-8 min each.
 set -euo pipefail
 EP=${1:-30}
 M=.venv/bin/motionlm
