@@ -103,13 +103,15 @@ class ModelConfig:
     marginal: bool = False  # True: no cross-agent attention in the decoder (marginal model)
     max_agents: int = 8  # size of the slot embedding: decode_step accepts any A <= max_agents
     fuse_tokens: bool = True  # modeled agents read the raw agent / map tokens besides the
-    # latents: a direct path from the car ahead to the ego's embedding. Without it (the v1
-    # model) a held-out braking test showed the ego's predictions unchanged when the lead car
-    # was removed: the 32-latent bottleneck had not learned to carry the gap.
+    # latents: a direct path from the car ahead to the ego's embedding, not only through the
+    # 32-latent bottleneck.
     neighbour_mlp: bool = True  # each modeled agent max-pools an MLP of every other agent's
     # state relative to its own (position and velocity in its heading frame): the gap and
-    # closing speed to the car ahead in one layer. Without it a trained v1 model's ego plan did
-    # not change when the car ahead was moved from 30 m to 4 m (closed loop, seed 100000).
+    # closing speed to the car ahead in one layer.
+    # Both were added because a trained v1 model's ego plan did not change when the car ahead
+    # moved from 30 m to 4 m. On data/highway500 the v3 model does not react either (README,
+    # "lead response"): close following is 0.1 % of those logs, so the path is there but the
+    # data does not teach it.
 
     def __post_init__(self) -> None:
         positive = (
