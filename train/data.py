@@ -174,6 +174,7 @@ class WindowIndex:
         return cls(tuple(sources), table[:, 0], table[:, 1], table[:, 2], table[:, 3])
 
     def subset(self, mask: np.ndarray) -> WindowIndex:
+        """The rows selected by a bool mask or an int array of row indices (in its order)."""
         return WindowIndex(
             self.sources, self.source[mask], self.scene[mask], self.t0[mask], self.centre[mask]
         )
@@ -242,10 +243,7 @@ def oversample(index: WindowIndex, mask: np.ndarray, factor: int) -> WindowIndex
     if factor == 1 or not mask.any():
         return index
     extra = np.tile(np.nonzero(mask)[0], factor - 1)
-    rows = np.concatenate([np.arange(len(index)), extra])
-    return WindowIndex(
-        index.sources, index.source[rows], index.scene[rows], index.t0[rows], index.centre[rows]
-    )
+    return index.subset(np.concatenate([np.arange(len(index)), extra]))  # rows, in this order
 
 
 def _hash01(key: np.ndarray, seed: int) -> np.ndarray:
