@@ -599,10 +599,10 @@ def _label_repeat(
         return cfg.label_repeat
     from motionlm.train.data import WindowIndex, open_sources
 
-    good = WindowIndex.build(
-        open_sources([data_dir], "good", tcfg.good_labels), features, tcfg.window_stride
-    )
-    labels = WindowIndex.build(sources, features, tcfg.window_stride, tcfg.min_future_tokens)
+    # The same enumeration as the training loop's, so the share is of what it will sample.
+    args = (features, tcfg.window_stride, tcfg.min_future_tokens, tcfg.window_start_step)
+    good = WindowIndex.build(open_sources([data_dir], "good", tcfg.good_labels), *args)
+    labels = WindowIndex.build(sources, *args)
     want = cfg.label_share / (1.0 - cfg.label_share) * len(good) / max(1, len(labels))
     repeat = max(1, round(want))
     log.info(
