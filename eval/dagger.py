@@ -540,7 +540,7 @@ def _make_env(cfg: DaggerConfig) -> Any:
     )
 
 
-def default_hooks(data_dir: str | Path | None) -> RoundHooks:
+def default_hooks(data_dir: str | Path | Sequence[str | Path] | None) -> RoundHooks:
     """The real learner (`load_policy`), fine-tuning (`train`) and evaluation (`evaluate`)."""
 
     def make_learner(ckpt: str, cfg: DaggerConfig) -> Any:
@@ -555,7 +555,11 @@ def default_hooks(data_dir: str | Path | None) -> RoundHooks:
 
 
 def finetune_round(
-    rdir: Path, init: str, round_dirs: list[Path], data_dir: str | Path | None, cfg: DaggerConfig
+    rdir: Path,
+    init: str,
+    round_dirs: list[Path],
+    data_dir: str | Path | Sequence[str | Path] | None,
+    cfg: DaggerConfig,
 ) -> str:
     """train/loop.train from `init` on the good data + all rounds' labelled windows."""
     from motionlm.checkpoint import load_pretrained
@@ -601,7 +605,8 @@ def _label_repeat(
 
     # The same enumeration as the training loop's, so the share is of what it will sample.
     args = (features, tcfg.window_stride, tcfg.min_future_tokens, tcfg.window_start_step)
-    good = WindowIndex.build(open_sources([data_dir], "good", tcfg.good_labels), *args)
+    dirs = list(data_dir) if isinstance(data_dir, (list, tuple)) else [data_dir]
+    good = WindowIndex.build(open_sources(dirs, "good", tcfg.good_labels), *args)
     labels = WindowIndex.build(sources, *args)
     want = cfg.label_share / (1.0 - cfg.label_share) * len(good) / max(1, len(labels))
     repeat = max(1, round(want))
@@ -680,7 +685,7 @@ def run_dagger(
     cfg: DaggerConfig,
     init: str | Path,
     out_dir: str | Path,
-    data_dir: str | Path | None = None,
+    data_dir: str | Path | Sequence[str | Path] | None = None,
     hooks: RoundHooks | None = None,
     stop_after: int | None = None,
 ) -> list[dict[str, Any]]:
@@ -934,7 +939,12 @@ def add_cli(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--init", required=True, help="checkpoint (run / step / pretrained_model dir)"
     )
-    parser.add_argument("--data", required=True, help="good-driving dataset the fine-tuning keeps")
+    parser.add_argument(
+        "--data",
+        required=True,
+        action="append",
+        help="good-driving dataset the fine-tuning keeps (repeat to concatenate several)",
+    )
     parser.add_argument("--rounds", type=int, default=None)
     parser.add_argument("--episodes", type=int, default=None, help="rollout episodes per round")
     parser.add_argument("--out", required=True, help="run directory (rerun it to resume)")
@@ -970,9 +980,10 @@ def config_from_args(args: argparse.Namespace) -> DaggerConfig:
 
 def run_cli(args: argparse.Namespace) -> int:
     cfg = config_from_args(args)
-    data = Path(args.data)
-    if not (data / "meta" / "info.json").is_file():
-        raise DaggerError(f"--data {data} is not a dataset (no meta/info.json)")
-    rows = run_dagger(cfg, args.init, args.out, data_dir=data)
+    data = [Path(d) for d in args.data]
+    for d in data:
+        if not (d / "meta" / "info.json").is_file():
+            raise DaggerError(f"--data {d} is not a dataset (no meta/info.json)")
+    rows = run_dagger(cfg, args.init, args.out, data_dir=data[0] if len(data) == 1 else data)
     print(Path(args.out, "rounds.md").read_text())
     return 0 if rows else 1

@@ -223,6 +223,7 @@ def _exported_predictors(
     return {"joint": fn}, model.feature_config, model, note
 
 
+LEAD_CLOSING_M_S: tuple[float, ...] = (0.0, 5.0)  # m/s: lead speed = own - closing
 LEAD_GAPS_M: tuple[float, ...] = (40.0, 20.0, 10.0, 5.0)
 
 
@@ -237,9 +238,21 @@ def lead_in_lane(w: Window, half_width: float = 2.0) -> int:
     return int(np.where(ok, x, np.inf).argmin())
 
 
-def moved_lead(w: Window, slot: int, gap_m: float) -> Window:
+def moved_lead(
+    w: Window,
+    slot: int,
+    gap_m: float,
+    closing_m_s: float | None = None,
+    dt: float = 0.1,
+    token_dt: float = 0.5,
+) -> Window:
     """The window with agent `slot` shifted along x (its whole history) so that its centre is
-    `gap_m` + the two half lengths ahead of the centre agent: a bumper-to-bumper gap of gap_m."""
+    `gap_m` + the two half lengths ahead of the centre agent: a bumper-to-bumper gap of gap_m.
+
+    closing_m_s: also set the car's speed to the centre agent's speed minus closing_m_s
+    (along x, history rewritten consistently backwards from its current position; `dt` is
+    the history step, `token_dt` the tokenizer's step for prev_xy), i.e. the centre agent
+    approaches it at closing_m_s."""
     half = 0.5 * (w.agent_feat[0, -1, 6] + w.agent_feat[slot, -1, 6])
     dx = np.float32(gap_m + half - w.start_xy[slot, 0])
     feat = w.agent_feat.copy()
@@ -247,6 +260,14 @@ def moved_lead(w: Window, slot: int, gap_m: float) -> Window:
     start, prev = w.start_xy.copy(), w.prev_xy.copy()
     start[slot, 0] += dx
     prev[slot, 0] += dx
+    if closing_m_s is not None:
+        H = feat.shape[1]
+        v_new = max(0.0, float(np.hypot(*w.agent_feat[0, -1, 4:6])) - float(closing_m_s))
+        dv = np.float32(float(feat[slot, -1, 4]) - v_new)  # speed removed along x
+        back = np.arange(H - 1, -1, -1, dtype=np.float32) * np.float32(dt)  # (H,) s before t0
+        feat[slot, :, 0] += dv * back * w.agent_valid[slot]
+        feat[slot, :, 4] -= dv * w.agent_valid[slot]
+        prev[slot, 0] += dv * np.float32(token_dt)
     return dataclasses.replace(w, agent_feat=feat, start_xy=start, prev_xy=prev)
 
 
@@ -258,30 +279,41 @@ def lead_response(
     horizon_s: float = 2.0,
     max_windows: int = 64,
     batch_size: int = 8,
+    closing_m_s: tuple[float, ...] = LEAD_CLOSING_M_S,
+    dt: float = 0.1,
 ) -> dict[str, Any]:
     """Does the model react to the car ahead? In windows that have one, the car ahead of the
     centre agent is moved to each bumper gap (its own speed and history unchanged, everything
     else as logged) and the centre agent's predicted mean speed over the first `horizon_s` is
     averaged over rollouts and windows. An IDM-like driver slows down sharply at 5 m; a model
     that ignores other agents predicts the same speed at every gap.
-    Returns {"windows", "current_speed", "speed_by_gap_m": {gap: m/s}, "slowdown_m_s"} where
-    slowdown = speed at the largest gap - speed at the smallest."""
+    Second probe ("closing"): the car ahead is also given the centre agent's speed minus each
+    of `closing_m_s` (0 = same speed) and the same speed is read at each gap: in the data, good
+    drivers 20-45 m behind a car they close on at > 5 m/s slow by 2-5 m/s within 2 s.
+    Returns {"windows", "current_speed", "speed_by_gap_m": {gap: m/s}, "slowdown_m_s",
+    "closing": {closing: {gap: m/s}}} where slowdown = speed at the largest gap - speed at the
+    smallest (logged lead speed)."""
     k = max(1, round(horizon_s / token_dt))
     picked = [(w, s) for w in windows if (s := lead_in_lane(w)) >= 0][:max_windows]
     out: dict[str, Any] = {"windows": len(picked), "horizon_s": k * token_dt}
     if not picked:
         return out
-    speed = {}
-    for g in gaps_m:
+
+    def mean_speed(closing: float | None, g: float) -> float:
         vals = []
         for b in range(0, len(picked), batch_size):
-            chunk = [moved_lead(w, s, g) for w, s in picked[b : b + batch_size]]
+            chunk = [
+                moved_lead(w, s, g, closing, dt, token_dt) for w, s in picked[b : b + batch_size]
+            ]
             xy = np.asarray(predictor(stack_windows(chunk)))  # (B, R, A, T, 2), frame origin
             vals.append(np.linalg.norm(xy[:, :, 0, k - 1], axis=-1).mean(axis=1) / (k * token_dt))
-        speed[f"{g:g}"] = float(np.concatenate(vals).mean())
+        return float(np.concatenate(vals).mean())
+
+    speed = {f"{g:g}": mean_speed(None, g) for g in gaps_m}
     out["current_speed"] = float(np.mean([np.hypot(*w.agent_feat[0, -1, 4:6]) for w, _ in picked]))
     out["speed_by_gap_m"] = speed
     out["slowdown_m_s"] = speed[f"{max(gaps_m):g}"] - speed[f"{min(gaps_m):g}"]
+    out["closing"] = {f"{c:g}": {f"{g:g}": mean_speed(c, g) for g in gaps_m} for c in closing_m_s}
     return out
 
 
@@ -336,7 +368,7 @@ def evaluate_open_loop(
         results[name] = _summarise(rows)
         log.info("open loop (%s): %s", name, {k: round(v, 3) for k, v in results[name].items()})
     first = next(iter(predictors))
-    results["lead_response"] = lead_response(windows, predictors[first], cfg.token_dt)
+    results["lead_response"] = lead_response(windows, predictors[first], cfg.token_dt, dt=cfg.dt)
     results["lead_response"]["decoding"] = first
     log.info("lead response: %s", results["lead_response"])
     out: dict[str, Any] = {

@@ -316,6 +316,63 @@ def check_feeds(
 # Sampling from logits (numpy)
 
 
+_SEARCH_BLOCK = 32  # tokens per block of the blocked inverse-CDF search
+
+
+def _first_above(w: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """(N, V) non-negative weights, (N, 1) targets -> (N, 1) int64: the first index i with
+    sum(w[:, :i+1]) > target (clamped to V - 1).
+
+    A blocked search instead of a full cumsum (numpy's cumsum is a slow scalar loop): sum
+    blocks of 32, cumsum the block sums, then cumsum only inside the block that holds the
+    crossing. Same result as the full cumsum up to float32 summation order.
+    """
+    N, V = w.shape
+    bs = _SEARCH_BLOCK
+    nb = -(-V // bs)
+    if nb * bs != V:
+        w = np.concatenate([w, np.zeros((N, nb * bs - V), w.dtype)], axis=1)
+    wb = w.reshape(N, nb, bs)
+    bsum = wb.sum(axis=-1)  # (N, nb)
+    bcum = np.cumsum(bsum, axis=-1)
+    blk = np.minimum((bcum <= target).sum(axis=-1, keepdims=True), nb - 1)  # (N, 1)
+    before = np.take_along_axis(bcum - bsum, blk, axis=-1)  # (N, 1) mass of earlier blocks
+    inner = np.take_along_axis(wb, blk[:, :, None], axis=1)[:, 0]  # (N, bs)
+    j = (before + np.cumsum(inner, axis=-1) <= target).sum(axis=-1, keepdims=True)
+    return np.minimum(blk * bs + np.minimum(j, bs - 1), V - 1).astype(np.int64)
+
+
+def _nucleus_weights(
+    logits: np.ndarray, temperature: float, top_k: int, top_p: float
+) -> np.ndarray:
+    """(N, V) logits -> (N, V) float32 *unnormalised* weights after temperature, top-k, top-p.
+
+    One exp and one sort per call; the cut is found on the unnormalised weights (the first
+    sorted token whose inclusive mass exceeds top_p * row total is the last one kept), so no
+    row is divided before sampling.
+    """
+    if temperature <= 0:
+        raise ValueError(f"temperature must be > 0 for sampling, got {temperature}")
+    if not 0.0 < top_p <= 1.0:
+        raise ValueError(f"top_p must be in (0, 1], got {top_p}")
+    if top_k < 0:
+        raise ValueError(f"top_k must be >= 0, got {top_k}")
+    z = np.asarray(logits, np.float32)
+    if temperature != 1.0:
+        z = z / np.float32(temperature)  # (N, V)
+    V = z.shape[-1]
+    if 0 < top_k < V:
+        kth = np.partition(z, V - top_k, axis=-1)[:, V - top_k : V - top_k + 1]  # (N, 1)
+        z = np.where(z < kth, -np.inf, z)
+    w = np.exp(z - z.max(axis=-1, keepdims=True))  # (N, V), max weight 1
+    if top_p < 1.0:
+        ws = np.ascontiguousarray(np.sort(w, axis=-1)[:, ::-1])  # (N, V) descending
+        last = _first_above(ws, np.float32(top_p) * w.sum(axis=-1, keepdims=True))
+        cut = np.take_along_axis(ws, last, axis=-1)  # least likely kept weight (N, 1)
+        w = np.where(w >= cut, w, np.float32(0.0))
+    return w
+
+
 def filter_logits(
     logits: np.ndarray, temperature: float = 1.0, top_k: int = 0, top_p: float = 1.0
 ) -> np.ndarray:
@@ -326,27 +383,8 @@ def filter_logits(
     the least likely kept one are kept too). A sort of the probabilities finds each row's cut;
     there is no argsort / scatter back.
     """
-    if temperature <= 0:
-        raise ValueError(f"temperature must be > 0 for sampling, got {temperature}")
-    if not 0.0 < top_p <= 1.0:
-        raise ValueError(f"top_p must be in (0, 1], got {top_p}")
-    if top_k < 0:
-        raise ValueError(f"top_k must be >= 0, got {top_k}")
-    z = logits.astype(np.float32) / np.float32(temperature)  # (N, V)
-    V = z.shape[-1]
-    if 0 < top_k < V:
-        kth = np.partition(z, V - top_k, axis=-1)[:, V - top_k : V - top_k + 1]  # (N, 1)
-        z = np.where(z < kth, -np.inf, z)
-    p = np.exp(z - z.max(axis=-1, keepdims=True))
-    p /= p.sum(axis=-1, keepdims=True)
-    if top_p < 1.0:
-        ps = -np.sort(-p, axis=-1)  # (N, V) descending
-        before = np.cumsum(ps, axis=-1) - ps  # mass of the more likely tokens
-        keep = (before < top_p).sum(axis=-1, keepdims=True)  # (N, 1), >= 1
-        cut = np.take_along_axis(ps, keep - 1, axis=-1)  # least likely kept probability
-        p = np.where(p >= cut, p, 0.0)
-        p /= p.sum(axis=-1, keepdims=True)
-    return p
+    w = _nucleus_weights(logits, temperature, top_k, top_p)
+    return w / w.sum(axis=-1, keepdims=True)
 
 
 def sample_tokens(
@@ -357,17 +395,21 @@ def sample_tokens(
     top_p: float = 1.0,
     greedy: bool = False,
 ) -> np.ndarray:
-    """(..., V) logits -> (...) int64 tokens; greedy (or temperature 0) takes the argmax."""
+    """(..., V) logits -> (...) int64 tokens; greedy (or temperature 0) takes the argmax.
+
+    Inverse-CDF sampling on the unnormalised nucleus weights (one uniform per row): the
+    sampler of a 16-rollout replan is ~1/4 of the onnxruntime path, so it avoids every pass
+    over the (N, V) array it can (N = 64 rows, V = 589).
+    """
     shape = logits.shape[:-1]
     flat = logits.reshape(-1, logits.shape[-1])  # (N, V)
     if greedy or temperature == 0:
         return flat.argmax(axis=-1).astype(np.int64).reshape(shape)
-    p = filter_logits(flat, temperature, top_k, top_p)
-    cdf = np.cumsum(p, axis=-1)  # (N, V)
-    u = rng.random((flat.shape[0], 1)) * cdf[:, -1:]
-    # Index of the first cdf entry > u: never a zero-probability token (its cdf step is flat).
-    tok = (cdf <= u).sum(axis=-1)
-    return np.minimum(tok, flat.shape[-1] - 1).astype(np.int64).reshape(shape)
+    w = _nucleus_weights(flat, temperature, top_k, top_p)
+    u = rng.random((flat.shape[0], 1), dtype=np.float32) * w.sum(axis=-1, keepdims=True)
+    # The first token whose cumulative weight exceeds u: never a zero-weight token (its
+    # cumulative step is flat).
+    return _first_above(w, u)[:, 0].reshape(shape)
 
 
 def as_generator(seed: int | np.random.Generator | None) -> np.random.Generator:
@@ -750,16 +792,22 @@ class ExportedModel:
         first = self._scene_inputs[0]
         B = enc[first].shape[self._batch_axis[first]]
         R, A = num_rollouts, d.num_modeled
+        # Step 0 is the same for every rollout (BOS tokens, empty cache): run it once per scene
+        # and repeat its logits and cache R times (1/T of the decoder's work saved).
+        cache = np.zeros((d.num_layers, B, d.num_heads, 0, d.head_dim), np.float32)
+        prev = np.full((B, A), d.bos_token, np.int64)
+        res = self.decode_step(prev, 0, enc, cache, cache)
         scene = {n: np.repeat(enc[n], R, axis=self._batch_axis[n]) for n in self._scene_inputs}
-        cache = np.zeros((d.num_layers, B * R, d.num_heads, 0, d.head_dim), np.float32)
-        k_cache, v_cache = cache, cache
-        prev = np.full((B * R, A), d.bos_token, np.int64)  # (BR, A)
+        logits = np.repeat(res["logits"], R, axis=0)  # (BR, A, V), scene-major like `scene`
+        k_cache = np.repeat(res["new_k"], R, axis=1)  # (L, BR, H, A, dh)
+        v_cache = np.repeat(res["new_v"], R, axis=1)
         out = np.empty((B * R, A, T), np.int64)
         for t in range(T):
-            res = self.decode_step(prev, t, scene, k_cache, v_cache)
-            prev = sample_tokens(res["logits"], rng, temperature, top_k, top_p, greedy)
+            if t > 0:
+                res = self.decode_step(prev, t, scene, k_cache, v_cache)
+                logits, k_cache, v_cache = res["logits"], res["new_k"], res["new_v"]
+            prev = sample_tokens(logits, rng, temperature, top_k, top_p, greedy)
             out[:, :, t] = prev
-            k_cache, v_cache = res["new_k"], res["new_v"]
         return out.reshape(B, R, A, T)
 
     def predict(

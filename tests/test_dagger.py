@@ -154,6 +154,22 @@ def test_config_rejects_seed_overlap_and_cli_overrides():
         config_from_args(p.parse_args("--init x --data d --out o gate_kinds=1".split()))
 
 
+def test_cli_takes_several_good_datasets_and_names_one_that_is_not(tmp_path):
+    import argparse
+
+    from motionlm.eval.dagger import DaggerError, add_cli, run_cli
+
+    good = tmp_path / "good"
+    (good / "meta").mkdir(parents=True)
+    (good / "meta" / "info.json").write_text("{}")
+    p = argparse.ArgumentParser()
+    add_cli(p)
+    args = p.parse_args(f"--init x --data {good} --data {tmp_path / 'nope'} --out o".split())
+    assert args.data == [str(good), str(tmp_path / "nope")]
+    with pytest.raises(DaggerError, match=r"--data .*nope is not a dataset"):
+        run_cli(args)
+
+
 # ---------------------------------------------------------------- closed loop (small env)
 
 ENV_OVERRIDES = {"vehicles_count": 10, "duration": 4}

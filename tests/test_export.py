@@ -54,6 +54,48 @@ def test_top_k_and_top_p_never_sample_outside_the_kept_set():
     np.testing.assert_allclose(p[0], [1.0, 0, 0, 0])
 
 
+def test_blocked_search_equals_a_full_cumsum_search():
+    """_first_above (block sums, then one block's cumsum) returns the first index whose
+    inclusive cumulative weight exceeds the target, for V below, at and above a block
+    multiple, targets at block edges and beyond the total (clamped)."""
+    from motionlm.inference import _first_above
+
+    rng = np.random.default_rng(4)
+    for V in (5, 32, 64, 589):
+        w = rng.random((40, V)).astype(np.float32)
+        w[:, rng.random(V) < 0.3] = 0.0  # zero-weight tokens are never returned
+        w[:, 0] += 1e-3
+        cs = np.cumsum(w.astype(np.float64), axis=-1)
+        targets = np.concatenate(
+            [
+                rng.random((40, 1)) * cs[:, -1:],
+                cs[:, min(31, V - 1)][:, None] + 1e-4,
+                cs[:, -1:] * 2.0,
+            ],
+            axis=1,
+        ).astype(np.float32)
+        for j in range(targets.shape[1]):
+            t = targets[:, j : j + 1]
+            want = np.minimum((cs <= t).sum(-1), V - 1)
+            got = _first_above(w, t)[:, 0]
+            assert np.array_equal(got, want), (V, j)
+            inside = t[:, 0] < cs[:, -1]
+            assert (w[inside, got[inside]] > 0).all()
+
+
+def test_sampled_frequencies_match_the_nucleus_probabilities_on_a_large_vocabulary():
+    """V = 589 (the default Verlet vocabulary): the empirical token frequencies of 40k draws
+    match filter_logits' probabilities: total variation < 0.04 (sampling noise over the 165
+    kept tokens is ~0.02; an off-by-one token index gives ~0.9)."""
+    logits = np.random.default_rng(5).normal(size=(1, 589)).astype(np.float32) * 2.0
+    p = filter_logits(logits, top_p=0.9)[0]
+    tok = sample_tokens(np.repeat(logits, 40000, axis=0), np.random.default_rng(6), top_p=0.9)
+    freq = np.bincount(tok, minlength=589) / tok.size
+    assert set(np.nonzero(freq)[0]) <= set(np.nonzero(p)[0])
+    assert 0.5 * np.abs(freq - p).sum() < 0.04
+    assert 0.5 * np.abs(np.roll(freq, 1) - p).sum() > 0.5  # the check can fail
+
+
 def test_sampling_frequencies_follow_the_temperature():
     logits = np.log(np.array([[0.6, 0.4]] * 20000))
     tok = sample_tokens(logits, np.random.default_rng(2), temperature=0.5)
@@ -197,7 +239,9 @@ def test_loop_grows_the_cache_by_a_per_step_and_repeats_scenes_per_rollout():
     assert pred.tokens.shape == (2, 3, A, T) and pred.xy.shape == (2, 3, A, T, 2)
     assert [s for s, _ in seen] == list(range(T))
     assert [shape[3] for _, shape in seen] == [A * t for t in range(T)]
-    assert all(shape[1] == 6 for _, shape in seen)  # B * R rows
+    # Step 0 (BOS, empty cache) is the same for every rollout: it runs once per scene and
+    # is repeated; later steps run B * R rows.
+    assert [shape[1] for _, shape in seen] == [2] + [6] * (T - 1)
     # Greedy: every rollout of a scene is the same, and equal to a one-scene run.
     assert (pred.tokens == pred.tokens[:, :1]).all()
     one = m.predict({k: v[1:] for k, v in batch.items()}, num_rollouts=1, greedy=True)

@@ -367,3 +367,22 @@ def test_lead_response_moves_the_car_ahead_and_reads_the_ego_speed():
     assert res["speed_by_gap_m"] == pytest.approx({"40": 20.0, "20": 20.0, "10": 15.0, "5": 10.0})
     assert res["slowdown_m_s"] == pytest.approx(10.0)
     assert res["current_speed"] == pytest.approx(20.0, abs=0.05)
+    # The closing probe only changes the car's speed, not where it is: same speeds here.
+    assert res["closing"]["5"] == pytest.approx(res["speed_by_gap_m"])
+
+
+def test_closing_lead_has_a_consistent_slower_history():
+    """closing_m_s=5: the car ahead moves 5 m/s slower than the ego, and its history (one
+    sample per dt) and prev_xy (one token step back) are rewritten from its current position
+    at that speed."""
+    from motionlm.eval.open_loop import moved_lead
+
+    w = lanes_window(lanes=(0, 1, 0, 3))
+    v_ego = float(np.hypot(*w.agent_feat[0, -1, 4:6]))
+    m = moved_lead(w, 2, 20.0, closing_m_s=5.0, dt=0.1, token_dt=0.5)
+    assert m.agent_feat[2, -1, 4] == pytest.approx(v_ego - 5.0, abs=1e-4)
+    x = m.agent_feat[2, :, 0][w.agent_valid[2]]
+    steps = np.diff(x) / 0.1  # finite-difference speed of the rewritten history
+    np.testing.assert_allclose(steps, v_ego - 5.0, atol=1e-3)
+    assert m.start_xy[2, 0] == pytest.approx(moved_lead(w, 2, 20.0).start_xy[2, 0])
+    assert (m.start_xy[2, 0] - m.prev_xy[2, 0]) / 0.5 == pytest.approx(v_ego - 5.0, abs=1e-3)
