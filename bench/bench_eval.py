@@ -11,7 +11,9 @@
    dir (timing does not depend on the weights; random plans end episodes early, which does
    not change the per-step cost). Baseline: simulator ms per step in the same episodes.
    Measured on CPU with one torch thread (as evaluation workers run), also with 6-token
-   (3 s) plans (`plan_tokens`, cost roughly proportional), and on CUDA if present.
+   (3 s) plans (`plan_tokens`, cost roughly proportional), with the ONNX export of the same
+   model driving (`motionlm eval --model EXPORT_DIR`, onnxruntime, 1 thread), and on CUDA if
+   present.
    The machine's 1-minute load average is recorded: on a shared machine both numbers move.
 2. Worker scaling: expert episodes/s with 2 worker processes vs 1 (goal >= 1.7x). Both sides
    use a warm pool of spawned processes (start-up, one highway-env import per process, is
@@ -49,8 +51,15 @@ def _random_checkpoint(directory: Path) -> Path:
     return save_pretrained(directory / "pretrained_model", model, tok, f)
 
 
+def _onnx_export(checkpoint: str, directory: Path) -> str:
+    from motionlm.checkpoint import load_pretrained
+    from motionlm.export import export_model
+
+    return str(export_model(load_pretrained(checkpoint), directory / "onnx", "onnx"))
+
+
 def bench_policy_share(
-    quick: bool, device: str = "cpu", plan_tokens: int | None = None
+    quick: bool, device: str = "cpu", plan_tokens: int | None = None, backend: str = "eager"
 ) -> list[dict]:
     duration = 5 if quick else 15
     seeds = [100000] if quick else [100000, 100001, 100002]
@@ -58,10 +67,13 @@ def bench_policy_share(
     with tempfile.TemporaryDirectory() as tmp:
         source = spec or "random default-size model"
         path = spec or str(_random_checkpoint(Path(tmp)))
+        if backend == "onnxruntime":
+            path = _onnx_export(path, Path(tmp))
         threads = torch.get_num_threads()
         torch.set_num_threads(1)  # as in evaluation workers
         try:
-            policy = load_policy(path, num_rollouts=16, device=device, plan_tokens=plan_tokens)
+            kw = {"device": device, "plan_tokens": plan_tokens} if backend == "eager" else {}
+            policy = load_policy(path, num_rollouts=16, **kw)
             n_params = sum(p.numel() for p in policy_params(policy))
             env = cl.make_eval_env("highway-v0", {"duration": duration}, cl.DEFAULT_MIX)
             rows = [
@@ -79,7 +91,8 @@ def bench_policy_share(
     return [
         {
             "name": f"policy_time_share_16_rollouts_{device}"
-            + (f"_{plan_tokens}_tokens" if plan_tokens else ""),
+            + (f"_{plan_tokens}_tokens" if plan_tokens else "")
+            + ("_onnxruntime" if backend == "onnxruntime" else ""),
             "value": share,
             "unit": "fraction of episode wall time",
             "goal": "< 0.25",
@@ -88,6 +101,7 @@ def bench_policy_share(
             "ratio": pol_ms / sim_ms,
             "config": {
                 "model": source,
+                "backend": backend,
                 "parameters": n_params,
                 "rollouts": 16,
                 "plan_tokens": plan_tokens or "all (16 = 8 s)",
@@ -165,6 +179,7 @@ def bench_workers(quick: bool) -> list[dict]:
 def run(quick: bool) -> list[dict]:
     rows = bench_policy_share(quick)
     rows += bench_policy_share(quick, plan_tokens=6)  # 3 s plans: the cost knob
+    rows += bench_policy_share(quick, backend="onnxruntime")  # the exported runtime in the loop
     if torch.cuda.is_available():
         rows += bench_policy_share(quick, device="cuda")
     return rows + bench_workers(quick)

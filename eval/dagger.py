@@ -101,6 +101,10 @@ class DaggerConfig:
     eval_init: bool = True  # also evaluate the --init checkpoint (row "init")
     num_rollouts: int = 8  # learner policy: sampled futures per replan
     train_steps: int = 300  # fine-tuning steps per round
+    # Where each round's fine-tuning starts: "previous" = the last round's checkpoint (the
+    # policy that just drove), "init" = the --init checkpoint, retrained on the whole
+    # aggregate every round (Ross et al.'s DAgger retrains on D; no drift across rounds).
+    train_from: Literal["previous", "init"] = "previous"
     train_overrides: tuple[str, ...] = ()  # TrainConfig key=value for the fine-tuning
     # Each round's labelled windows enter the sample stream this many times: a round has
     # ~10^2-10^3 labelled states against ~10^4-10^5 good-data windows, so 1 lets them drown.
@@ -124,6 +128,10 @@ class DaggerConfig:
             raise DaggerError("DaggerConfig: label_repeat must be >= 1")
         if self.label_share is not None and not 0.0 < self.label_share < 1.0:
             raise DaggerError("DaggerConfig: label_share must be in (0, 1) or None")
+        if self.train_from not in ("previous", "init"):
+            raise DaggerError(
+                f"DaggerConfig: train_from must be 'previous' or 'init', got {self.train_from!r}"
+            )
         if self.eval_episodes < 0 or self.train_steps < 0:
             raise DaggerError("DaggerConfig: eval_episodes and train_steps must be >= 0")
         lo, hi = self.seed, self.seed + 10_000 * self.episodes
@@ -666,12 +674,16 @@ def _finished_rounds(run: Path) -> list[int]:
     return done
 
 
+_LEGACY_CONFIG: dict[str, Any] = {"train_from": "previous"}
+
+
 def _check_config(run: Path, cfg: DaggerConfig, init: str) -> None:
     """A rerun must use the same config (only `rounds` may grow)."""
     p = run / "config.json"
     if not p.is_file():
         return
-    old = json.loads(p.read_text())
+    # Runs started before a key existed ran with its legacy value.
+    old = {**_LEGACY_CONFIG, **json.loads(p.read_text())}
     new = {"init": str(init), **to_dict(cfg)}
     diff = sorted(k for k in set(old) | set(new) if k != "rounds" and old.get(k) != new.get(k))
     if diff:
@@ -719,7 +731,7 @@ def run_dagger(
         if rdir.exists():
             log.warning("removing unfinished round %s", rdir)
             shutil.rmtree(rdir)
-        ckpt, row = run_round(cfg, r, ckpt, run, hooks)
+        ckpt, row = run_round(cfg, r, ckpt, run, hooks, init=str(init))
         rows = [x for x in rows if x.get("round") != r] + [row]
         _write_report(run, rows)
         finished_now += 1
@@ -727,9 +739,11 @@ def run_dagger(
 
 
 def run_round(
-    cfg: DaggerConfig, r: int, ckpt: str, run: Path, hooks: RoundHooks
+    cfg: DaggerConfig, r: int, ckpt: str, run: Path, hooks: RoundHooks, init: str | None = None
 ) -> tuple[str, dict[str, Any]]:
-    """One round: rollouts + labels -> round dataset -> fine-tune -> evaluate -> DONE."""
+    """One round: rollouts + labels -> round dataset -> fine-tune -> evaluate -> DONE.
+    `ckpt` drives the rollouts; fine-tuning starts from it, or from `init` when
+    cfg.train_from == "init"."""
     from motionlm.dataset import write_dataset
 
     rdir = run / "rounds" / f"{r:03d}"
@@ -768,7 +782,8 @@ def run_round(
     # Fine-tune on all rounds so far, then evaluate.
     t1 = time.perf_counter()
     round_dirs = [run / "rounds" / f"{i:03d}" for i in range(r + 1)]
-    new_ckpt = str(hooks.finetune(rdir, ckpt, round_dirs, cfg)) if cfg.train_steps > 0 else ckpt
+    start = init if cfg.train_from == "init" and init is not None else ckpt
+    new_ckpt = str(hooks.finetune(rdir, start, round_dirs, cfg)) if cfg.train_steps > 0 else ckpt
     t_train = time.perf_counter() - t1
     t2 = time.perf_counter()
     metrics = hooks.evaluate(new_ckpt, rdir / "eval", cfg)

@@ -24,6 +24,11 @@ and the ego's predicted 2 s mean speed is reported per gap: a direct check that 
 reacts to the car it follows (the logged data hardly ever shows close following, so a low
 NLL does not imply it).
 
+Closing response (`closing_response`): on logged windows where a good driver is 8-35 m behind
+a car it closes on at > 4 m/s, the predicted mean speed change over 2 s against the logged
+one (the probe above moves a car without the rest of the scene that goes with it; these are
+the real states).
+
 Joint vs marginal decoding: the marginal run uses the same weights with cross-agent attention
 removed (`ModelConfig.marginal`, a mask-only switch, so the checkpoint loads unchanged). A
 model trained jointly then runs out of its training regime, which is the point of the
@@ -46,6 +51,7 @@ import numpy as np
 from motionlm.config import save_json
 from motionlm.eval.viz import box_corners
 from motionlm.features import FeatureConfig, Window, make_window, stack_windows
+from motionlm.scene import GOOD_DRIVERS
 
 log = logging.getLogger(__name__)
 
@@ -317,6 +323,70 @@ def lead_response(
     return out
 
 
+def closing_windows(
+    ds: Any,
+    cfg: FeatureConfig,
+    max_windows: int = 48,
+    gap_m: tuple[float, float] = (8.0, 35.0),
+    min_closing_m_s: float = 4.0,
+    horizon_s: float = 2.0,
+    stride_steps: int = 5,
+    good_labels: tuple[str, ...] = GOOD_DRIVERS,
+) -> list[Window]:
+    """Logged windows where a good driver closes on the car ahead in its lane: bumper gap in
+    `gap_m`, own speed - its speed > `min_closing_m_s`, the next `horizon_s` logged and no
+    crash. These are the states where the data shows braking (good drivers 8-35 m behind a car
+    they close on at > 4 m/s slow by ~4 m/s within 2 s in data/dense300)."""
+    from motionlm.scene import DRIVER_LABELS
+
+    good = np.array([DRIVER_LABELS.index(g) for g in good_labels])
+    fut = round(horizon_s / cfg.dt)
+    out: list[Window] = []
+    for i in range(len(ds)):
+        sc = ds[i]
+        tr = sc.tracks
+        for t in range(cfg.history_steps, tr.num_steps - fut, stride_steps):
+            x, y, v = tr.xy[:, t, 0], tr.xy[:, t, 1], tr.speed[:, t]
+            cand = tr.valid[:, t] & tr.valid[:, t + fut] & ~tr.crashed[:, t + fut]
+            cand &= np.isin(tr.driver, good)
+            for a in np.flatnonzero(cand):
+                ahead = tr.valid[:, t] & (x > x[a]) & (np.abs(y - y[a]) < 2.0)
+                ahead[a] = False
+                if not ahead.any():
+                    continue
+                b = int(np.where(ahead, x, np.inf).argmin())
+                gap = x[b] - x[a] - 0.5 * (tr.length[a] + tr.length[b])
+                if gap_m[0] < gap < gap_m[1] and v[a] - v[b] > min_closing_m_s:
+                    out.append(make_window(sc, t, int(a), cfg))
+                    if len(out) >= max_windows:
+                        return out
+    return out
+
+
+def closing_response(
+    windows: list[Window], predictor: Predictor, token_dt: float, horizon_s: float = 2.0
+) -> dict[str, Any]:
+    """On `closing_windows`: the centre agent's mean speed change over the first `horizon_s`
+    (distance covered / horizon - current speed), logged vs predicted (mean over rollouts).
+    ratio = predicted / logged: 1 brakes like the data, 0 ignores the car ahead."""
+    k = max(1, round(horizon_s / token_dt))
+    out: dict[str, Any] = {"windows": len(windows), "horizon_s": k * token_dt}
+    if not windows:
+        return out
+    v0 = np.array([np.hypot(*w.agent_feat[0, -1, 4:6]) for w in windows])
+    logged = np.array([np.hypot(*w.future_xy[0, k - 1]) for w in windows]) / (k * token_dt)
+    pred = []
+    for b in range(0, len(windows), 8):
+        xy = np.asarray(predictor(stack_windows(windows[b : b + 8])))  # (B, R, A, T, 2)
+        pred.append(np.linalg.norm(xy[:, :, 0, k - 1], axis=-1).mean(axis=1) / (k * token_dt))
+    p = np.concatenate(pred)
+    out["current_speed"] = float(v0.mean())
+    out["logged_dv_m_s"] = float((logged - v0).mean())
+    out["predicted_dv_m_s"] = float((p - v0).mean())
+    out["ratio"] = out["predicted_dv_m_s"] / out["logged_dv_m_s"] if out["logged_dv_m_s"] else None
+    return out
+
+
 def evaluate_open_loop(
     model_spec: str | Path,
     data_dir: str | Path,
@@ -371,6 +441,11 @@ def evaluate_open_loop(
     results["lead_response"] = lead_response(windows, predictors[first], cfg.token_dt, dt=cfg.dt)
     results["lead_response"]["decoding"] = first
     log.info("lead response: %s", results["lead_response"])
+    results["closing_response"] = closing_response(
+        closing_windows(ds, cfg), predictors[first], cfg.token_dt
+    )
+    results["closing_response"]["decoding"] = first
+    log.info("closing response: %s", results["closing_response"])
     out: dict[str, Any] = {
         "windows": len(windows),
         **results,

@@ -360,6 +360,31 @@ def test_rounds_append_only_and_resume_equals_uninterrupted(tmp_path):
         run_dagger(_cfg(episodes=3), "init-ckpt", run, hooks=Fakes().hooks())
 
 
+def test_train_from_init_retrains_the_init_checkpoint_on_the_aggregate(tmp_path):
+    """train_from="init": every round fine-tunes --init on all rounds so far (rollouts still
+    use the last round's policy); a run whose config.json predates the key resumes as
+    "previous"."""
+    import json
+
+    from motionlm.eval.dagger import DaggerError, run_dagger
+
+    fakes = Fakes()
+    run_dagger(_cfg(train_from="init"), "init-ckpt", tmp_path / "a", hooks=fakes.hooks())
+    assert fakes.finetuned == [("init-ckpt", ["000"]), ("init-ckpt", ["000", "001"])]
+    with pytest.raises(DaggerError, match="train_from must be"):
+        _cfg(train_from="scratch")
+    # A legacy config (no train_from key) resumes with the default, refuses "init".
+    b = tmp_path / "b"
+    run_dagger(_cfg(rounds=1), "init-ckpt", b, hooks=Fakes().hooks())
+    cfg_file = b / "config.json"
+    cfg_file.write_text(
+        json.dumps({k: v for k, v in json.loads(cfg_file.read_text()).items() if k != "train_from"})
+    )
+    run_dagger(_cfg(rounds=2), "init-ckpt", b, hooks=Fakes().hooks())
+    with pytest.raises(ValueError, match="different 'train_from'"):
+        run_dagger(_cfg(rounds=3, train_from="init"), "init-ckpt", b, hooks=Fakes().hooks())
+
+
 def test_hg_dagger_logs_interventions_labels_only_them_and_scenarios_replay(tmp_path):
     import json
 

@@ -386,3 +386,77 @@ def test_closing_lead_has_a_consistent_slower_history():
     np.testing.assert_allclose(steps, v_ego - 5.0, atol=1e-3)
     assert m.start_xy[2, 0] == pytest.approx(moved_lead(w, 2, 20.0).start_xy[2, 0])
     assert (m.start_xy[2, 0] - m.prev_xy[2, 0]) / 0.5 == pytest.approx(v_ego - 5.0, abs=1e-3)
+
+
+def closing_scene():
+    """Agent 0 (an expert) at 25 m/s brakes at 3 m/s^2 behind agent 1 (idm, 18 m/s, 20 m
+    ahead at t = 1 s); agent 2 is in the next lane (never a lead)."""
+    from motionlm.scene import DRIVER_LABELS
+
+    A, T = 3, 60
+    t = np.arange(T) * DT
+    v0 = np.maximum(25.0 - 3.0 * np.maximum(t - 1.0, 0.0), 18.0)
+    x0 = np.concatenate([[0.0], np.cumsum(v0[:-1] * DT)])
+    xy = np.zeros((A, T, 2), np.float32)
+    xy[0, :, 0] = x0
+    xy[1, :, 0] = 25.0 + 25.0 * 1.0 - 18.0 * 1.0 + 18.0 * t  # 25 m centre gap at t = 1 s
+    xy[2, :, 0], xy[2, :, 1] = 30.0 + 25.0 * t, 4.0
+    speed = np.stack([v0, np.full(T, 18.0), np.full(T, 25.0)]).astype(np.float32)
+    return Scene(
+        scene_id="closing",
+        env="hand",
+        seed=0,
+        dt=DT,
+        ego=0,
+        tracks=AgentTracks(
+            xy=xy,
+            heading=np.zeros((A, T), np.float32),
+            speed=speed,
+            valid=np.ones((A, T), bool),
+            crashed=np.zeros((A, T), bool),
+            on_road=np.ones((A, T), bool),
+            length=np.full(A, 5.0, np.float32),
+            width=np.full(A, 2.0, np.float32),
+            agent_type=np.zeros(A, np.int8),
+            driver=np.array([DRIVER_LABELS.index(d) for d in ("expert", "idm", "expert")], np.int8),
+            track_id=np.arange(A, dtype=np.int32),
+        ),
+        road=RoadMap(
+            points=np.stack([np.linspace(0, 300, 10), np.zeros(10)], -1)[None].astype(np.float32),
+            valid=np.ones((1, 10), bool),
+            kind=np.zeros(1, np.int8),
+            speed_limit=np.full(1, 30.0, np.float32),
+        ),
+    ).validate()
+
+
+def test_closing_response_compares_predicted_and_logged_braking():
+    """closing_windows finds the expert closing on the slower car (not the one in the next
+    lane, not the idm car); a predictor that replays the log scores ratio 1, one that keeps
+    the current speed scores 0."""
+    from motionlm.eval.open_loop import closing_response, closing_windows
+    from motionlm.features import FeatureConfig
+
+    cfg = FeatureConfig(future_tokens=4)
+    ws = closing_windows([closing_scene()], cfg, stride_steps=5)
+    assert ws and all(int(w.agent_index[0]) == 0 for w in ws)
+    # Every window: gap 8-35 m and closing > 4 m/s at t0 (the expert is still > 22 m/s).
+    assert all(np.hypot(*w.agent_feat[0, -1, 4:6]) > 22.0 for w in ws)
+
+    def replay(batch):  # the logged future of each window, R = 2 rollouts
+        xy = np.stack([w.future_xy for w in batch_windows[: len(batch["start_xy"])]])
+        del batch_windows[: len(batch["start_xy"])]
+        return np.repeat(xy[:, None], 2, axis=1)
+
+    def constant(batch):
+        v = np.hypot(*np.moveaxis(batch["agent_feat"][:, 0, -1, 4:6], -1, 0))  # (B,)
+        tk = 0.5 * np.arange(1, 5)
+        xy = np.zeros((len(v), 2, 4, 4, 2))
+        xy[:, :, 0, :, 0] = v[:, None, None] * tk
+        return xy
+
+    batch_windows = list(ws)
+    r = closing_response(ws, replay, token_dt=0.5)
+    assert r["windows"] == len(ws) and r["logged_dv_m_s"] < -1.0
+    assert r["ratio"] == pytest.approx(1.0, abs=1e-5)
+    assert closing_response(ws, constant, token_dt=0.5)["ratio"] == pytest.approx(0.0, abs=1e-4)
