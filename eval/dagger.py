@@ -24,7 +24,8 @@ Each round r (0-based) of R:
    expert future xy / heading / speed at 10 Hz in the world frame over the horizon, valid;
    provenance round / seed / step), interventions.jsonl, and new regression scenarios in
    RUN/scenarios/ (`motionlm.eval.scenarios`).
-4. Fine-tune (`motionlm.train.loop.train`) from the previous round's checkpoint on the good
+4. Fine-tune (`motionlm.train.loop.train`) from the previous round's checkpoint
+   (``train_from=init``: from the --init checkpoint, i.e. retrain on the aggregate) on the good
    data plus every round's labelled windows so far (`LabelledWindows`: the window of a
    labelled state whose ego future is *replaced* by the expert continuation, tokenised with
    the checkpoint's tokenizer by the ordinary data pipeline; the other agents' futures are

@@ -40,4 +40,21 @@ for r in 0 1 2; do ev hg-r$r "$(ckpt $R/hg/rounds/00$r)"; done
 ev catk $R/catk
 [ -f $E/open_loop_ft/open_loop.json ] || { log open-loop; $M eval --model $R/ft --open-loop --data $D --out $E/open_loop_ft --max-windows 300 > logs/v3_ol_ft.log 2>&1; }
 [ -f $E/tokenizer_verlet.json ] || { log tokenizer; $M tokenizer stats --data $D --max-windows 3000 --json $E/tokenizer_verlet.json > logs/v3_tok.log 2>&1; }
+# Session 3 rows of the README (SESSION3=1 bash scripts/experiments.sh 100): BC with windows
+# from the first second and encoder lr 1.0 (v4), + denser data, HG-DAgger from v4 continuing
+# from the previous round vs retraining --init on the aggregate (train_from=init).
+if [ "${SESSION3:-0}" = 1 ]; then
+  V4="oversample_interactions=4 window_start_step=0 encoder_lr_scale=1.0"
+  TO='train_overrides=["oversample_interactions=4","window_start_step=0","encoder_lr_scale=1.0"]'
+  HG="--rounds 3 --episodes 12 --gate ttc,discrepancy train_steps=400 eval_episodes=10 eval_workers=2 eval_init=false"
+  [ -d data/dense300/shards ] || { log collect dense; $M collect --env highway --scenes 300 --out data/dense300 --workers 2 --seed 400000 --duration 40 --env-config vehicles_density=2; }
+  [ -d runs/ft_v4/checkpoints ] || { log ft_v4; $M finetune --init $R/pre --data $D --out runs/ft_v4 max_steps=800 $V4 > logs/ft_v4.log 2>&1; }
+  [ -d runs/ft_d1/checkpoints ] || { log ft_d1; $M finetune --init $R/pre --data $D --data data/dense300 --out runs/ft_d1 max_steps=1500 eval_every=1500 save_every=500 $V4 > logs/ft_d1.log 2>&1; }
+  [ -f runs/hg_v4/rounds/002/DONE ] || { log hg_v4; $M dagger --init runs/ft_v4 --data $D --out runs/hg_v4 $HG "$TO" > logs/hg_v4.log 2>&1; }
+  [ -f runs/hg_v5/rounds/002/DONE ] || { log hg_v5; $M dagger --init runs/ft_v4 --data $D --out runs/hg_v5 $HG train_from=init "$TO" > logs/hg_v5.log 2>&1; }
+  ev finetuned-v4 runs/ft_v4
+  ev finetuned-d1 runs/ft_d1
+  for r in 0 1 2; do ev hg-v4-r$r "$(ckpt runs/hg_v4/rounds/00$r)"; done
+  for r in 1 2; do ev hg-v5-r$r "$(ckpt runs/hg_v5/rounds/00$r)"; done
+fi
 log done

@@ -22,6 +22,15 @@ ROWS = [
     ("HG-DAgger round 1", "hg-r1", "runs/v3/hg/rounds/001"),
     ("HG-DAgger round 2", "hg-r2", "runs/v3/hg/rounds/002"),
     ("CAT-K (from pretrained)", "catk", "runs/v3/catk"),
+    # Session 3 (see the README): BC with windows from the first second + encoder lr 1.0,
+    # the same plus data/dense300, HG-DAgger from v4 BC continuing vs retraining each round.
+    ("BC v4 (first-second windows, encoder lr 1.0)", "finetuned-v4", "runs/ft_v4"),
+    ("BC v4 + dense300 data", "finetuned-d1", "runs/ft_d1"),
+    ("HG-DAgger v4 round 0", "hg-v4-r0", "runs/hg_v4/rounds/000"),
+    ("HG-DAgger v4 round 1 (from previous)", "hg-v4-r1", "runs/hg_v4/rounds/001"),
+    ("HG-DAgger v4 round 2 (from previous)", "hg-v4-r2", "runs/hg_v4/rounds/002"),
+    ("HG-DAgger v4 round 1 (retrain from init)", "hg-v5-r1", "runs/hg_v5/rounds/001"),
+    ("HG-DAgger v4 round 2 (retrain from init)", "hg-v5-r2", "runs/hg_v5/rounds/002"),
 ]
 
 
