@@ -248,31 +248,26 @@ def test_series_shapes():
 # ---------------------------------------------------------------- open-loop metrics
 
 
-def lanes_window(lanes=(0, 1, 2, 3)):
-    from motionlm.features import FeatureConfig, make_window
-
-    A, T = 4, 100
-    t = np.arange(T) * DT
-    xy = np.zeros((A, T, 2), np.float32)
-    xy[:, :, 0] = 20.0 * t[None] + 15.0 * np.arange(A)[:, None]
-    xy[:, :, 1] = 4.0 * np.asarray(lanes)[:, None]  # lane of each agent (default: one each)
-    scene = Scene(
-        scene_id="ol",
+def straight_scene(xy, speed, driver=None, scene_id="ol"):
+    """A scene on a straight 300 m road: xy (A, T, 2), speed (A, T); heading 0, 5 x 2 m cars."""
+    A, T = xy.shape[:2]
+    return Scene(
+        scene_id=scene_id,
         env="hand",
         seed=0,
         dt=DT,
         ego=0,
         tracks=AgentTracks(
-            xy=xy,
+            xy=np.asarray(xy, np.float32),
             heading=np.zeros((A, T), np.float32),
-            speed=np.full((A, T), 20.0, np.float32),
+            speed=np.asarray(speed, np.float32),
             valid=np.ones((A, T), bool),
             crashed=np.zeros((A, T), bool),
             on_road=np.ones((A, T), bool),
             length=np.full(A, 5.0, np.float32),
             width=np.full(A, 2.0, np.float32),
             agent_type=np.zeros(A, np.int8),
-            driver=np.zeros(A, np.int8),
+            driver=np.zeros(A, np.int8) if driver is None else np.asarray(driver, np.int8),
             track_id=np.arange(A, dtype=np.int32),
         ),
         road=RoadMap(
@@ -282,6 +277,17 @@ def lanes_window(lanes=(0, 1, 2, 3)):
             speed_limit=np.full(1, 30.0, np.float32),
         ),
     ).validate()
+
+
+def lanes_window(lanes=(0, 1, 2, 3)):
+    from motionlm.features import FeatureConfig, make_window
+
+    A, T = 4, 100
+    t = np.arange(T) * DT
+    xy = np.zeros((A, T, 2), np.float32)
+    xy[:, :, 0] = 20.0 * t[None] + 15.0 * np.arange(A)[:, None]
+    xy[:, :, 1] = 4.0 * np.asarray(lanes)[:, None]  # lane of each agent (default: one each)
+    scene = straight_scene(xy, np.full((A, T), 20.0))
     return make_window(scene, 10, 0, FeatureConfig())
 
 
@@ -401,33 +407,9 @@ def closing_scene():
     xy[0, :, 0] = x0
     xy[1, :, 0] = 25.0 + 25.0 * 1.0 - 18.0 * 1.0 + 18.0 * t  # 25 m centre gap at t = 1 s
     xy[2, :, 0], xy[2, :, 1] = 30.0 + 25.0 * t, 4.0
-    speed = np.stack([v0, np.full(T, 18.0), np.full(T, 25.0)]).astype(np.float32)
-    return Scene(
-        scene_id="closing",
-        env="hand",
-        seed=0,
-        dt=DT,
-        ego=0,
-        tracks=AgentTracks(
-            xy=xy,
-            heading=np.zeros((A, T), np.float32),
-            speed=speed,
-            valid=np.ones((A, T), bool),
-            crashed=np.zeros((A, T), bool),
-            on_road=np.ones((A, T), bool),
-            length=np.full(A, 5.0, np.float32),
-            width=np.full(A, 2.0, np.float32),
-            agent_type=np.zeros(A, np.int8),
-            driver=np.array([DRIVER_LABELS.index(d) for d in ("expert", "idm", "expert")], np.int8),
-            track_id=np.arange(A, dtype=np.int32),
-        ),
-        road=RoadMap(
-            points=np.stack([np.linspace(0, 300, 10), np.zeros(10)], -1)[None].astype(np.float32),
-            valid=np.ones((1, 10), bool),
-            kind=np.zeros(1, np.int8),
-            speed_limit=np.full(1, 30.0, np.float32),
-        ),
-    ).validate()
+    speed = np.stack([v0, np.full(T, 18.0), np.full(T, 25.0)])
+    drivers = [DRIVER_LABELS.index(d) for d in ("expert", "idm", "expert")]
+    return straight_scene(xy, speed, drivers, scene_id="closing")
 
 
 def test_closing_response_compares_predicted_and_logged_braking():
