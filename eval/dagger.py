@@ -732,7 +732,7 @@ def run_dagger(
         if rdir.exists():
             log.warning("removing unfinished round %s", rdir)
             shutil.rmtree(rdir)
-        ckpt, row = run_round(cfg, r, ckpt, run, hooks, init=str(init))
+        ckpt, row = run_round(cfg, r, ckpt, str(init), run, hooks)
         rows = [x for x in rows if x.get("round") != r] + [row]
         _write_report(run, rows)
         finished_now += 1
@@ -740,7 +740,7 @@ def run_dagger(
 
 
 def run_round(
-    cfg: DaggerConfig, r: int, ckpt: str, run: Path, hooks: RoundHooks, init: str | None = None
+    cfg: DaggerConfig, r: int, ckpt: str, init: str, run: Path, hooks: RoundHooks
 ) -> tuple[str, dict[str, Any]]:
     """One round: rollouts + labels -> round dataset -> fine-tune -> evaluate -> DONE.
     `ckpt` drives the rollouts; fine-tuning starts from it, or from `init` when
@@ -783,7 +783,7 @@ def run_round(
     # Fine-tune on all rounds so far, then evaluate.
     t1 = time.perf_counter()
     round_dirs = [run / "rounds" / f"{i:03d}" for i in range(r + 1)]
-    start = init if cfg.train_from == "init" and init is not None else ckpt
+    start = init if cfg.train_from == "init" else ckpt
     new_ckpt = str(hooks.finetune(rdir, start, round_dirs, cfg)) if cfg.train_steps > 0 else ckpt
     t_train = time.perf_counter() - t1
     t2 = time.perf_counter()

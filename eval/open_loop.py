@@ -332,17 +332,19 @@ def closing_windows(
     horizon_s: float = 2.0,
     stride_steps: int = 5,
     good_labels: tuple[str, ...] = GOOD_DRIVERS,
+    max_scenes: int = 200,
 ) -> list[Window]:
     """Logged windows where a good driver closes on the car ahead in its lane: bumper gap in
     `gap_m`, own speed - its speed > `min_closing_m_s`, the next `horizon_s` logged and no
     crash. These are the states where the data shows braking (good drivers 8-35 m behind a car
-    they close on at > 4 m/s slow by ~4 m/s within 2 s in data/dense300)."""
+    they close on at > 4 m/s slow by ~4 m/s within 2 s in data/dense300). At most
+    `max_scenes` scenes are read (a dataset without such states is not read whole)."""
     from motionlm.scene import DRIVER_LABELS
 
     good = np.array([DRIVER_LABELS.index(g) for g in good_labels])
     fut = round(horizon_s / cfg.dt)
     out: list[Window] = []
-    for i in range(len(ds)):
+    for i in range(min(len(ds), max_scenes)):
         sc = ds[i]
         tr = sc.tracks
         for t in range(cfg.history_steps, tr.num_steps - fut, stride_steps):
