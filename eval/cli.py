@@ -68,6 +68,14 @@ def add_cli(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--plan-tokens", type=int, default=None, help="tokens sampled per replan (default: all)"
     )
+    parser.add_argument(
+        "--replan-every",
+        type=float,
+        default=0.5,
+        metavar="S",
+        help="seconds between replans (a multiple of the 0.1 s simulation step; default: the "
+        "0.5 s token rate)",
+    )
     parser.add_argument("--temperature", type=float, default=1.0, help="sampling temperature")
     parser.add_argument("--top-p", type=float, default=0.95, help="nucleus sampling mass")
     parser.add_argument("--open-loop", action="store_true", help="open-loop metrics on --data")
@@ -100,6 +108,7 @@ def run_cli(args: argparse.Namespace) -> int:
         "plan_choice": args.plan_choice,
         "temperature": args.temperature,
         "top_p": args.top_p,
+        "replan_every_s": args.replan_every,
     }
     if args.plan_tokens is not None:
         model_kw["plan_tokens"] = args.plan_tokens

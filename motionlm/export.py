@@ -23,12 +23,17 @@ A decoded agents, S cached positions = step * A; L latents, D width, h heads, dh
                 map_valid (B, M, P), start_xy (B, N, 2), start_heading (B, N), start_valid (B, N)
              -> memory (B, L, D), memory_valid (B, L), agent_emb (B, A, D),
                 modeled_valid (B, A) = start_valid[:, :A],
-                cross_k / cross_v (layers, B, h, L, dh): the decoder's cross-attention keys and
-                values of the memory, computed once per scene instead of once per step.
+                cross_k_i / cross_v_i (B, h, L, dh) for each decoder layer i: the layer's
+                cross-attention keys and values of the memory, computed once per scene instead
+                of once per step.
   decoder_step: step_tokens (B, A) int64 (previous tokens, or the BOS id at step 0), step ()
-                int64, agent_emb, modeled_valid, memory_valid, cross_k, cross_v,
-                k_cache / v_cache (layers, B, h, S, dh)
-             -> logits (B, A, V) float32, new_k / new_v (layers, B, h, S + A, dh).
+                int64, agent_emb, modeled_valid, memory_valid, cross_k_i, cross_v_i,
+                k_cache_i / v_cache_i (B, h, S, dh)
+             -> logits (B, A, V) float32, new_k_i / new_v_i (B, h, S + A, dh).
+
+One tensor per layer, not a stacked (layers, ...) one (format_version 2): slicing a stacked
+cache or cross K/V inside the graph copied it every step (Split nodes; with the final Concat
+that stacks the outputs, a third of a step's kernel time under onnxruntime).
 
 Dynamic: B, M, P for the encoder (N is FeatureConfig.num_context); B, A (<= max_agents) and S (including an empty cache,
 S = 0) for the decoder step. Example sizes are >= 2 everywhere (sizes 0 and 1 are specialised
@@ -70,7 +75,10 @@ from motionlm.inference import (
     ExportError,
     GraphSpec,
     TensorSpec,
+    cache_names,
+    cross_names,
     make_token_decoder,
+    new_cache_names,
     read_spec,
     sha256_file,
     token_decoder_for,
@@ -88,26 +96,24 @@ ENCODER_INPUTS: tuple[str, ...] = (
     "start_heading",
     "start_valid",
 )
-ENCODER_OUTPUTS: tuple[str, ...] = (
-    "memory",
-    "memory_valid",
-    "agent_emb",
-    "modeled_valid",
-    "cross_k",
-    "cross_v",
-)
-DECODER_INPUTS: tuple[str, ...] = (
-    "step_tokens",
-    "step",
-    "agent_emb",
-    "modeled_valid",
-    "memory_valid",
-    "cross_k",
-    "cross_v",
-    "k_cache",
-    "v_cache",
-)
-DECODER_OUTPUTS: tuple[str, ...] = ("logits", "new_k", "new_v")
+SCENE_OUTPUTS: tuple[str, ...] = ("memory", "memory_valid", "agent_emb", "modeled_valid")
+STEP_SCENE_INPUTS: tuple[str, ...] = ("agent_emb", "modeled_valid", "memory_valid")
+
+
+def encoder_outputs(layers: int) -> tuple[str, ...]:
+    """Encoder output names: the scene tensors, then cross_k_0.., cross_v_0.."""
+    return (*SCENE_OUTPUTS, *cross_names(layers))
+
+
+def decoder_inputs(layers: int) -> tuple[str, ...]:
+    """Decoder-step input names, in the traced module's positional order."""
+    return ("step_tokens", "step", *STEP_SCENE_INPUTS, *cross_names(layers), *cache_names(layers))
+
+
+def decoder_outputs(layers: int) -> tuple[str, ...]:
+    return ("logits", *new_cache_names(layers))
+
+
 MAX_BATCH = 1 << 16
 MAX_CACHE = 1 << 14
 
@@ -117,7 +123,7 @@ MAX_CACHE = 1 << 14
 
 
 class EncoderGraph(nn.Module):
-    """ModelInputs fields (positional, in ENCODER_INPUTS order) -> ENCODER_OUTPUTS."""
+    """ModelInputs fields (positional, in ENCODER_INPUTS order) -> `encoder_outputs(layers)`."""
 
     def __init__(self, model: nn.Module):
         super().__init__()
@@ -145,13 +151,20 @@ class EncoderGraph(nn.Module):
             start_valid=start_valid,
         )
         memory, memory_valid, agent_emb = self.model.encode(inputs)
-        cross_k, cross_v = self.model.decoder.cross_kv(memory)
+        kv = [blk.cross_attn.kv(memory) for blk in self.model.decoder.layers]
         modeled_valid = start_valid[:, : self.model.cfg.num_modeled]
-        return memory, memory_valid, agent_emb, modeled_valid, cross_k, cross_v
+        return (
+            memory,
+            memory_valid,
+            agent_emb,
+            modeled_valid,
+            *[k for k, _ in kv],  # cross_k_i (B, h, L, dh)
+            *[v for _, v in kv],  # cross_v_i
+        )
 
 
 class DecoderStepGraph(nn.Module):
-    """One decoder step with precomputed cross-attention K/V (DECODER_INPUTS order)."""
+    """One decoder step with precomputed cross-attention K/V (`decoder_inputs` order)."""
 
     def __init__(self, model: nn.Module):
         super().__init__()
@@ -164,33 +177,46 @@ class DecoderStepGraph(nn.Module):
         agent_emb: Tensor,  # (B, A, D)
         modeled_valid: Tensor,  # (B, A) bool
         memory_valid: Tensor,  # (B, L) bool
-        cross_k: Tensor,  # (layers, B, h, L, dh)
-        cross_v: Tensor,
-        k_cache: Tensor,  # (layers, B, h, S, dh)
-        v_cache: Tensor,
-    ) -> tuple[Tensor, Tensor, Tensor]:
+        *per_layer: Tensor,  # cross_k_i, cross_v_i (B, h, L, dh); k_cache_i, v_cache_i (B, h, S, dh)
+    ) -> tuple[Tensor, ...]:
+        n = self.model.cfg.dec_layers
+        if len(per_layer) != 4 * n:
+            raise ValueError(
+                f"decoder step: expected {4 * n} per-layer tensors, got {len(per_layer)}"
+            )
+        ck, cv, kc, vc = (per_layer[i * n : (i + 1) * n] for i in range(4))
         logits, k, v = self.model.decoder.run(
             step_tokens[:, :, None],
             step.reshape(()),
             agent_emb,
             modeled_valid,
             None,
-            cross_k,
-            cross_v,
+            ck,
+            cv,
             memory_valid,
-            k_cache,
-            v_cache,
+            kc,
+            vc,
+            explicit=True,
         )
-        return logits[:, :, 0], _stacked(k), _stacked(v)
+        return (logits[:, :, 0], *k, *v)
 
 
-def _stacked(x: Tensor | list[Tensor] | tuple[Tensor, ...]) -> Tensor:
-    """The per-layer caches as one (layers, B, h, S, dh) tensor (run() may return a list)."""
-    return x if isinstance(x, Tensor) else torch.stack(list(x))
+def layer_tensors(stacked: Tensor | np.ndarray) -> list:
+    """(layers, ...) -> a list of per-layer views (no copy)."""
+    return [stacked[i] for i in range(stacked.shape[0])]
 
 
-# --------------------------------------------------------------------------------------------
-# Example inputs (random but well-formed) and the I/O spec
+def step_feeds(ex: dict[str, Tensor], layers: int) -> dict[str, np.ndarray]:
+    """An `example_step` dict (stacked cross K/V and caches) -> decoder-step feeds by name."""
+    feeds = {n: ex[n].numpy() for n in ("step_tokens", "step", *STEP_SCENE_INPUTS)}
+    for stacked, names in (
+        ("cross_k", cross_names(layers)[:layers]),
+        ("cross_v", cross_names(layers)[layers:]),
+        ("k_cache", cache_names(layers)[:layers]),
+        ("v_cache", cache_names(layers)[layers:]),
+    ):
+        feeds.update(zip(names, (t.numpy() for t in layer_tensors(ex[stacked]))))
+    return feeds
 
 
 def example_batch(
@@ -225,7 +251,8 @@ def example_batch(
 def example_step(
     model: nn.Module, batch: int = 2, agents: int = 3, cache: int = 6, seed: int = 0
 ) -> dict[str, Tensor]:
-    """Random DECODER_INPUTS with S = `cache` cached positions."""
+    """Random decoder-step inputs with S = `cache` cached positions; cross_k / cross_v and
+    k_cache / v_cache stacked (layers, B, h, ., dh) (`step_feeds` splits them per layer)."""
     cfg = model.cfg
     g = torch.Generator().manual_seed(seed)
     d, h = cfg.d_model, cfg.num_heads
@@ -254,7 +281,7 @@ def graph_specs(model_cfg: Any, features: FeatureConfig, backend: str) -> dict[s
     dh, A, H, N = d // h, c.num_modeled, features.history_steps + 1, features.num_context
     f32, i64, b = "float32", "int64", "bool"
     t = TensorSpec
-    kv = (layers, "B", h, L, dh)
+    kv = ("B", h, L, dh)
     ext = "onnx" if backend == "onnx" else "pt2"
     enc = GraphSpec(
         name="encoder",
@@ -273,8 +300,7 @@ def graph_specs(model_cfg: Any, features: FeatureConfig, backend: str) -> dict[s
             t("memory_valid", b, ("B", L)),
             t("agent_emb", f32, ("B", A, d)),
             t("modeled_valid", b, ("B", A)),
-            t("cross_k", f32, kv),
-            t("cross_v", f32, kv),
+            *(t(n, f32, kv) for n in cross_names(layers)),
         ),
     )
     dec = GraphSpec(
@@ -286,21 +312,18 @@ def graph_specs(model_cfg: Any, features: FeatureConfig, backend: str) -> dict[s
             t("agent_emb", f32, ("B", "A", d)),
             t("modeled_valid", b, ("B", "A")),
             t("memory_valid", b, ("B", L)),
-            t("cross_k", f32, kv),
-            t("cross_v", f32, kv),
-            t("k_cache", f32, (layers, "B", h, "S", dh)),
-            t("v_cache", f32, (layers, "B", h, "S", dh)),
+            *(t(n, f32, kv) for n in cross_names(layers)),
+            *(t(n, f32, ("B", h, "S", dh)) for n in cache_names(layers)),
         ),
         outputs=(
             t("logits", f32, ("B", "A", c.vocab_size)),
-            t("new_k", f32, (layers, "B", h, "S+A", dh)),
-            t("new_v", f32, (layers, "B", h, "S+A", dh)),
+            *(t(n, f32, ("B", h, "S+A", dh)) for n in new_cache_names(layers)),
         ),
     )
     return {"encoder": enc, "decoder_step": dec}
 
 
-def _dynamic_shapes(model_cfg: Any) -> tuple[dict[str, Any], dict[str, Any]]:
+def _dynamic_shapes(model_cfg: Any) -> tuple[dict[str, Any], tuple[Any, ...]]:
     from torch.export import Dim
 
     B = Dim("B", min=1, max=MAX_BATCH)
@@ -318,17 +341,16 @@ def _dynamic_shapes(model_cfg: Any) -> tuple[dict[str, Any], dict[str, Any]]:
     }
     A = Dim("A", min=1, max=model_cfg.max_agents)
     S = Dim("S", min=0, max=MAX_CACHE)
-    dec = {
-        "step_tokens": {0: B, 1: A},
-        "step": None,
-        "agent_emb": {0: B, 1: A},
-        "modeled_valid": {0: B, 1: A},
-        "memory_valid": {0: B},
-        "cross_k": {1: B},
-        "cross_v": {1: B},
-        "k_cache": {1: B, 3: S},
-        "v_cache": {1: B, 3: S},
-    }
+    n = model_cfg.dec_layers
+    # Positional, as DecoderStepGraph.forward: the five fixed inputs, then the per-layer ones.
+    dec = (
+        {0: B, 1: A},  # step_tokens
+        None,  # step
+        {0: B, 1: A},  # agent_emb
+        {0: B, 1: A},  # modeled_valid
+        {0: B},  # memory_valid
+        tuple([{0: B}] * (2 * n) + [{0: B, 2: S}] * (2 * n)),  # cross K/V, caches
+    )
     return enc, dec
 
 
@@ -371,7 +393,15 @@ def trace_graphs(model: nn.Module, features: FeatureConfig) -> TracedGraphs:
     enc_args = tuple(torch.from_numpy(batch[n]) for n in ENCODER_INPUTS)
     A = min(3, cfg.max_agents)
     step = example_step(model, batch=2, agents=A, cache=2 * A)
-    dec_args = tuple(step[n] for n in DECODER_INPUTS)
+    n = cfg.dec_layers
+    dec_args = (
+        *(step[k] for k in ("step_tokens", "step", *STEP_SCENE_INPUTS)),
+        *layer_tensors(step["cross_k"]),
+        *layer_tensors(step["cross_v"]),
+        *layer_tensors(step["k_cache"]),
+        *layer_tensors(step["v_cache"]),
+    )
+    assert len(dec_args) == len(decoder_inputs(n))
     t0 = time.perf_counter()
     with torch.no_grad():
         enc = torch.export.export(EncoderGraph(model).eval(), enc_args, dynamic_shapes=enc_ds)
@@ -380,28 +410,16 @@ def trace_graphs(model: nn.Module, features: FeatureConfig) -> TracedGraphs:
     return TracedGraphs(encoder=enc, decoder_step=dec)
 
 
-def _remainder_scalar(self: Any, other: Any) -> Any:
-    """aten.remainder.Scalar whose divisor may be a symbolic size (e.g. `pos % A` with a dynamic
-    A): onnxscript's own translation (0.7) only accepts a Python number there."""
-    from onnxscript import ir
-    from onnxscript.onnx_opset import opset18 as op
-
-    if isinstance(other, int | float):
-        other = ir.tensor(other, dtype=self.dtype)
-    other = op.CastLike(other, self)
-    if self.dtype is not None and self.dtype.is_integer():
-        return op.Mod(self, other)  # fmod=0: the sign of the divisor, as Python / torch
-    return op.Sub(self, op.Mul(op.Floor(op.Div(self, other)), other))
-
-
-def _onnx_from_program(ep: Any, outs: tuple[str, ...], path: Path) -> None:
-    """ExportedProgram -> a single-file ONNX model, checked by onnx.checker."""
+def _onnx_from_program(ep: Any, ins: tuple[str, ...], outs: tuple[str, ...], path: Path) -> None:
+    """ExportedProgram -> a single-file ONNX model with these input / output names, checked by
+    onnx.checker."""
     import onnx
 
     prog = torch.onnx.export(
         ep,
         (),
         dynamo=True,
+        input_names=list(ins),
         output_names=list(outs),
         optimize=True,
         custom_translation_table={torch.ops.aten.remainder.Scalar: _remainder_scalar},
@@ -461,12 +479,13 @@ def encoder_parity(model: nn.Module, run: Callable, batch: dict[str, np.ndarray]
     enc = EncoderGraph(model).eval()
     want = enc(*[torch.from_numpy(batch[n]) for n in ENCODER_INPUTS])
     got = run({n: batch[n] for n in ENCODER_INPUTS})
-    return max(_max_diff(got[n], w.numpy()) for n, w in zip(ENCODER_OUTPUTS, want))
+    names = encoder_outputs(model.cfg.dec_layers)
+    return max(_max_diff(got[n], w.numpy()) for n, w in zip(names, want, strict=True))
 
 
 @torch.no_grad()
 def decoder_parity(model: nn.Module, run: Callable, ex: dict[str, Tensor]) -> float:
-    """Max abs difference of logits / new_k / new_v, exported step vs eager `decode_step`."""
+    """Max abs difference of logits / new_k_i / new_v_i, exported step vs eager `decode_step`."""
     want = model.decode_step(
         ex["step_tokens"],
         ex["step"],
@@ -477,8 +496,11 @@ def decoder_parity(model: nn.Module, run: Callable, ex: dict[str, Tensor]) -> fl
         ex["v_cache"],
         ex["modeled_valid"],
     )
-    got = run({n: ex[n].numpy() for n in DECODER_INPUTS})
-    return max(_max_diff(got[n], w.numpy()) for n, w in zip(DECODER_OUTPUTS, want))
+    n = model.cfg.dec_layers
+    got = run(step_feeds(ex, n))
+    logits, k, v = want  # k / v stacked (layers, B, h, S + A, dh)
+    pairs = [("logits", logits), *zip(new_cache_names(n), [*layer_tensors(k), *layer_tensors(v)])]
+    return max(_max_diff(got[name], w.numpy()) for name, w in pairs)
 
 
 def token_decode_parity(tokenizer: Any, seed: int = 0, T: int = 16) -> float:
@@ -558,8 +580,10 @@ def export_model(
         for name, ep in (("encoder", traced.encoder), ("decoder_step", traced.decoder_step)):
             path = tmp / specs[name].file
             if fmt == "onnx":
-                outs = ENCODER_OUTPUTS if name == "encoder" else DECODER_OUTPUTS
-                _onnx_from_program(ep, outs, path)
+                g = specs[name]
+                _onnx_from_program(
+                    ep, tuple(t.name for t in g.inputs), tuple(t.name for t in g.outputs), path
+                )
             else:
                 torch.export.save(ep, str(path))
         log.info("exported %s graphs in %.1f s", fmt, time.perf_counter() - t0)
@@ -683,13 +707,13 @@ def run_cli(args: argparse.Namespace) -> int:
 
 
 __all__ = [
-    "DECODER_INPUTS",
-    "DECODER_OUTPUTS",
     "ENCODER_INPUTS",
-    "ENCODER_OUTPUTS",
     "DecoderStepGraph",
     "EncoderGraph",
+    "decoder_inputs",
+    "decoder_outputs",
     "decoder_parity",
+    "encoder_outputs",
     "encoder_parity",
     "example_batch",
     "example_step",

@@ -44,7 +44,7 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -61,11 +61,28 @@ if TYPE_CHECKING:
 log = logging.getLogger(__name__)
 
 EXPORT_FORMAT = "motionlm-export"
-FORMAT_VERSION = 1
+# 2: one cross K/V and cache tensor per decoder layer (cross_k_i, k_cache_i, new_k_i, ...)
+# instead of stacked (layers, ...) ones.
+FORMAT_VERSION = 2
 SPEC_FILE = "export.json"
 GRAPH_NAMES: tuple[str, ...] = ("encoder", "decoder_step")
-# Decoder-step inputs the runtime makes itself; every other decoder input is an encoder output.
-STEP_INPUTS: tuple[str, ...] = ("step_tokens", "step", "k_cache", "v_cache")
+
+
+def cross_names(layers: int) -> tuple[str, ...]:
+    """cross_k_0 .. cross_k_{n-1}, cross_v_0 .. : encoder outputs, decoder-step inputs."""
+    return (*(f"cross_k_{i}" for i in range(layers)), *(f"cross_v_{i}" for i in range(layers)))
+
+
+def cache_names(layers: int) -> tuple[str, ...]:
+    """k_cache_0 .., v_cache_0 ..: the decoder step's self-attention cache inputs."""
+    return (*(f"k_cache_{i}" for i in range(layers)), *(f"v_cache_{i}" for i in range(layers)))
+
+
+def new_cache_names(layers: int) -> tuple[str, ...]:
+    """new_k_0 .., new_v_0 ..: the grown caches the decoder step returns."""
+    return (*(f"new_k_{i}" for i in range(layers)), *(f"new_v_{i}" for i in range(layers)))
+
+
 DTYPES: dict[str, np.dtype] = {
     "float32": np.dtype(np.float32),
     "int64": np.dtype(np.int64),
@@ -369,7 +386,7 @@ def _nucleus_weights(
         ws = np.ascontiguousarray(np.sort(w, axis=-1)[:, ::-1])  # (N, V) descending
         last = _first_above(ws, np.float32(top_p) * w.sum(axis=-1, keepdims=True))
         cut = np.take_along_axis(ws, last, axis=-1)  # least likely kept weight (N, 1)
-        w = np.where(w >= cut, w, np.float32(0.0))
+        w = w * (w >= cut)  # float32; 5x faster than np.where on a random mask
     return w
 
 
@@ -640,6 +657,15 @@ def onnx_graph_fn(path: Path, spec: GraphSpec, threads: int = 1) -> GraphFn:
 
 
 @dataclass(frozen=True)
+class StepOutput:
+    """One decoder step's results."""
+
+    logits: np.ndarray  # (B, A, V) float32
+    k: tuple[np.ndarray, ...]  # per layer (B, H, S + A, dh): the grown self-attention cache
+    v: tuple[np.ndarray, ...]
+
+
+@dataclass(frozen=True)
 class Prediction:
     """Sampled futures in the window frame; unpacks as (tokens, xy, heading)."""
 
@@ -676,7 +702,23 @@ class ExportedModel:
             )
         enc, dec = spec.graphs["encoder"], spec.graphs["decoder_step"]
         enc_out = {t.name for t in enc.outputs}
-        self._scene_inputs = [t.name for t in dec.inputs if t.name not in STEP_INPUTS]
+        n = spec.decoding.num_layers
+        self._k_in, self._v_in = cache_names(n)[:n], cache_names(n)[n:]
+        self._k_out, self._v_out = new_cache_names(n)[:n], new_cache_names(n)[n:]
+        dec_in = [t.name for t in dec.inputs]
+        for names, where, have in (
+            (cache_names(n), "inputs", dec_in),
+            (new_cache_names(n), "outputs", [t.name for t in dec.outputs]),
+        ):
+            missing = [m for m in names if m not in have]
+            if missing:
+                raise ExportError(
+                    f"decoder_step {where} lack {missing} (decoding.num_layers = {n}); "
+                    "re-export the model with this version of motionlm"
+                )
+        # Decoder-step inputs the runtime makes itself; every other one is an encoder output.
+        made_here = {"step_tokens", "step", *cache_names(n)}
+        self._scene_inputs = [m for m in dec_in if m not in made_here]
         lacking = sorted(set(self._scene_inputs) - enc_out)
         if lacking:
             raise ExportError(f"decoder_step inputs {lacking} are not encoder outputs")
@@ -721,18 +763,38 @@ class ExportedModel:
         step_tokens: np.ndarray,
         step: int,
         scene: Mapping[str, np.ndarray],
-        k_cache: np.ndarray,
-        v_cache: np.ndarray,
-    ) -> dict[str, np.ndarray]:
-        """One decoder step: logits (B, A, V), new_k / new_v (L, B, H, S + A, dh)."""
+        k_cache: Sequence[np.ndarray],
+        v_cache: Sequence[np.ndarray],
+        check: bool = True,
+    ) -> StepOutput:
+        """One decoder step. k_cache / v_cache: one (B, H, S, dh) array per layer (a stacked
+        (layers, B, H, S, dh) array works too: its rows are per-layer views, no copy).
+        -> StepOutput: logits (B, A, V), k / v grown to (B, H, S + A, dh) per layer.
+
+        `check=False` skips the export.json input check: only for feeds this runtime made
+        itself from checked ones (the sampling loop's later steps; ~5% of a replan)."""
+        n = self.decoding.num_layers
+        if len(k_cache) != n or len(v_cache) != n:
+            raise InputSpecError(
+                f"decode_step: k_cache / v_cache need {n} layers, got {len(k_cache)} / "
+                f"{len(v_cache)}"
+            )
         feeds = {
             "step_tokens": step_tokens,
             "step": np.asarray(step, np.int64),
-            "k_cache": k_cache,
-            "v_cache": v_cache,
-            **{n: scene[n] for n in self._scene_inputs},
+            **dict(zip(self._k_in, k_cache)),
+            **dict(zip(self._v_in, v_cache)),
+            **{m: scene[m] for m in self._scene_inputs},
         }
-        return self.run_graph("decoder_step", feeds)
+        if check:
+            out = self.run_graph("decoder_step", feeds)
+        else:
+            out = self._graphs["decoder_step"](feeds)
+        return StepOutput(
+            logits=out["logits"],
+            k=tuple(out[m] for m in self._k_out),
+            v=tuple(out[m] for m in self._v_out),
+        )
 
     def decode_tokens(
         self,
@@ -794,18 +856,19 @@ class ExportedModel:
         R, A = num_rollouts, d.num_modeled
         # Step 0 is the same for every rollout (BOS tokens, empty cache): run it once per scene
         # and repeat its logits and cache R times (1/T of the decoder's work saved).
-        cache = np.zeros((d.num_layers, B, d.num_heads, 0, d.head_dim), np.float32)
+        empty = [np.zeros((B, d.num_heads, 0, d.head_dim), np.float32)] * d.num_layers
         prev = np.full((B, A), d.bos_token, np.int64)
-        res = self.decode_step(prev, 0, enc, cache, cache)
+        res = self.decode_step(prev, 0, enc, empty, empty)
         scene = {n: np.repeat(enc[n], R, axis=self._batch_axis[n]) for n in self._scene_inputs}
-        logits = np.repeat(res["logits"], R, axis=0)  # (BR, A, V), scene-major like `scene`
-        k_cache = np.repeat(res["new_k"], R, axis=1)  # (L, BR, H, A, dh)
-        v_cache = np.repeat(res["new_v"], R, axis=1)
+        logits = np.repeat(res.logits, R, axis=0)  # (BR, A, V), scene-major like `scene`
+        k_cache = [np.repeat(k, R, axis=0) for k in res.k]  # per layer (BR, H, A, dh)
+        v_cache = [np.repeat(v, R, axis=0) for v in res.v]
         out = np.empty((B * R, A, T), np.int64)
         for t in range(T):
             if t > 0:
-                res = self.decode_step(prev, t, scene, k_cache, v_cache)
-                logits, k_cache, v_cache = res["logits"], res["new_k"], res["new_v"]
+                # Inputs made here from the checked step-0 / encoder arrays: no re-check.
+                res = self.decode_step(prev, t, scene, k_cache, v_cache, check=t == 1)
+                logits, k_cache, v_cache = res.logits, list(res.k), list(res.v)
             prev = sample_tokens(logits, rng, temperature, top_k, top_p, greedy)
             out[:, :, t] = prev
         return out.reshape(B, R, A, T)
@@ -944,13 +1007,17 @@ __all__ = [
     "InputSpecError",
     "KDisksDecoder",
     "Prediction",
+    "StepOutput",
     "TensorSpec",
     "VerletDecoder",
+    "cache_names",
     "check_feeds",
+    "cross_names",
     "filter_logits",
     "load_exported",
     "load_tokenizer_tensors",
     "make_token_decoder",
+    "new_cache_names",
     "plan_fn_for",
     "read_spec",
     "sample_tokens",

@@ -295,6 +295,14 @@ class AttnMask:
 
     safe: Tensor | None  # (B, 1, Sq, Sk) bool, True = attend; None = attend everything
     row_ok: Tensor | None  # (B, 1, Sq, 1) float: 1 where the row had a valid key
+    bias: Tensor | None = None  # (B, 1, Sq, Sk) float: 0 / -inf form of `safe` (explicit path)
+
+    def with_bias(self, dtype: torch.dtype = torch.float32) -> AttnMask:
+        """The same mask with its additive form computed once (for `explicit` attention)."""
+        if self.safe is None:
+            return self
+        bias = torch.zeros(self.safe.shape, dtype=dtype, device=self.safe.device)
+        return AttnMask(self.safe, self.row_ok, bias.masked_fill(~self.safe, float("-inf")))
 
     @staticmethod
     def build(mask: Tensor, dtype: torch.dtype = torch.float32) -> AttnMask:
@@ -308,9 +316,32 @@ class AttnMask:
         return AttnMask(safe=None, row_ok=None)
 
 
-def masked_sdpa(q: Tensor, k: Tensor, v: Tensor, mask: AttnMask, dropout_p: float = 0.0) -> Tensor:
-    """q (B, h, Sq, dh), k/v (B, h, Sk, dh) -> (B, h, Sq, dh), masked rows zero."""
-    out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask.safe, dropout_p=dropout_p)
+def masked_sdpa(
+    q: Tensor,
+    k: Tensor,
+    v: Tensor,
+    mask: AttnMask,
+    dropout_p: float = 0.0,
+    explicit: bool = False,
+) -> Tensor:
+    """q (B, h, Sq, dh), k/v (B, h, Sk, dh) -> (B, h, Sq, dh), masked rows zero.
+
+    `explicit` spells attention out as matmul / softmax / matmul with the mask's additive
+    bias (dropout must be 0): the same function, for export. Traced to ONNX it is a third
+    fewer nodes than the exporter's decomposition of scaled_dot_product_attention (no
+    per-layer mask conversion or scale on both q and k), which matters for a decoder step of
+    a few hundred rows where node overhead, not arithmetic, is most of the time.
+    """
+    if explicit:
+        if dropout_p:
+            raise ValueError("explicit attention has no dropout (it is the inference path)")
+        s = (q * (q.shape[-1] ** -0.5)) @ k.transpose(-1, -2)  # (B, h, Sq, Sk)
+        if mask.safe is not None:
+            bias = mask.bias if mask.bias is not None else mask.with_bias(s.dtype).bias
+            s = s + bias.to(s.dtype)
+        out = torch.softmax(s, dim=-1) @ v
+    else:
+        out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask.safe, dropout_p=dropout_p)
     return out if mask.row_ok is None else out * mask.row_ok.to(out.dtype)
 
 
@@ -345,9 +376,11 @@ class Attention(nn.Module):
         k, v = rearrange(self.kv_proj(m), "b s (two h e) -> two b h s e", two=2, h=self.heads)
         return k, v  # (B, h, S, dh) each
 
-    def attend(self, q: Tensor, k: Tensor, v: Tensor, mask: AttnMask) -> Tensor:
+    def attend(
+        self, q: Tensor, k: Tensor, v: Tensor, mask: AttnMask, explicit: bool = False
+    ) -> Tensor:
         p = self.dropout if self.training else 0.0
-        out = masked_sdpa(q, k, v, mask, p)  # (B, h, Sq, dh)
+        out = masked_sdpa(q, k, v, mask, p, explicit)  # (B, h, Sq, dh)
         return self.out_proj(rearrange(out, "b h s e -> b s (h e)"))
 
     def forward(self, x: Tensor, m: Tensor, mask: AttnMask) -> Tensor:
@@ -536,6 +569,7 @@ class DecoderBlock(nn.Module):
         cross_v: Tensor,  # (B, h, L, dh)
         mem_mask: AttnMask,  # (B, 1, 1, L)
         cache_len: int | None = None,
+        explicit: bool = False,  # masked_sdpa's explicit form (export)
     ) -> tuple[Tensor, Tensor, Tensor]:
         """cache_len None: the cache is k_past/v_past and grows by concatenation (export).
         cache_len S: k_past/v_past are preallocated (B, h, S_max, dh) buffers holding S
@@ -550,9 +584,10 @@ class DecoderBlock(nn.Module):
             k_past[:, :, cache_len:end] = k_new
             v_past[:, :, cache_len:end] = v_new
             k, v = k_past[:, :, :end], v_past[:, :, :end]  # views into the buffers
-        x = x + self.drop(self.self_attn.attend(self.self_attn.q(h), k, v, self_mask))
+        x = x + self.drop(self.self_attn.attend(self.self_attn.q(h), k, v, self_mask, explicit))
         h = self.ln_cross(x)
-        x = x + self.drop(self.cross_attn.attend(self.cross_attn.q(h), cross_k, cross_v, mem_mask))
+        q = self.cross_attn.q(h)
+        x = x + self.drop(self.cross_attn.attend(q, cross_k, cross_v, mem_mask, explicit))
         x = x + self.drop(self.ffn(self.ln_ffn(x)))
         return x, k, v
 
@@ -597,6 +632,7 @@ class JointDecoder(nn.Module):
         v_cache: Sequence[Tensor],
         cache_len: int | None = None,  # set: k/v_cache are preallocated buffers holding S
         dense: bool = False,  # caller guarantees agent_valid and memory_valid are all True
+        explicit: bool = False,  # spelled-out attention (export; see masked_sdpa)
     ) -> tuple[Tensor, list[Tensor], list[Tensor]]:
         """-> logits (B, A, t, V) float32 and the per-layer caches grown to S + t*A positions.
         With the defaults these are pure tensor ops (what export traces); `cache_len` and
@@ -626,11 +662,21 @@ class JointDecoder(nn.Module):
         else:
             self_mask = AttnMask.build((allowed[None] & key_ok[:, None, :]).unsqueeze(1))
         mem_mask = AttnMask.dense() if dense else AttnMask.build(memory_valid[:, None, None, :])
+        if explicit:  # the additive masks once for all layers
+            self_mask, mem_mask = self_mask.with_bias(x.dtype), mem_mask.with_bias(x.dtype)
 
         ks, vs = [], []
         for i, blk in enumerate(self.layers):
             x, k, v = blk(
-                x, self_mask, k_cache[i], v_cache[i], cross_k[i], cross_v[i], mem_mask, cache_len
+                x,
+                self_mask,
+                k_cache[i],
+                v_cache[i],
+                cross_k[i],
+                cross_v[i],
+                mem_mask,
+                cache_len,
+                explicit,
             )
             ks.append(k)
             vs.append(v)

@@ -15,9 +15,11 @@ from motionlm.inference import (
     ExportedModel,
     ExportError,
     InputSpecError,
+    cache_names,
     check_feeds,
     filter_logits,
     make_token_decoder,
+    new_cache_names,
     parse_spec,
     read_spec,
     sample_tokens,
@@ -173,13 +175,11 @@ def fake_spec_dict() -> dict:
                     _t("step", "int64"),
                     _t("memory", "float32", "B", 2, D),
                     _t("agent_emb", "float32", "B", "A", D),
-                    _t("k_cache", "float32", L_, "B", H_, "S", DH),
-                    _t("v_cache", "float32", L_, "B", H_, "S", DH),
+                    *(_t(n, "float32", "B", H_, "S", DH) for n in cache_names(L_)),
                 ],
                 "outputs": [
                     _t("logits", "float32", "B", "A", V),
-                    _t("new_k", "float32", L_, "B", H_, "S1", DH),
-                    _t("new_v", "float32", L_, "B", H_, "S1", DH),
+                    *(_t(n, "float32", "B", H_, "S1", DH) for n in new_cache_names(L_)),
                 ],
             },
         },
@@ -198,9 +198,10 @@ def fake_model(seen: list | None = None) -> ExportedModel:
 
     def dec(f):
         if seen is not None:
-            seen.append((int(f["step"]), f["k_cache"].shape))
+            seen.append((int(f["step"]), f["k_cache_0"].shape))
         B = f["step_tokens"].shape[0]
-        S = f["k_cache"].shape[3]
+        S = f["k_cache_0"].shape[2]
+        assert all(f[n].shape == f["k_cache_0"].shape for n in cache_names(L_))
         score = (
             f["memory"][:, 0, 0, None, None] * 0.37
             + f["step_tokens"][..., None] * 1.3
@@ -209,12 +210,9 @@ def fake_model(seen: list | None = None) -> ExportedModel:
             + S * 0.11
         )
         logits = np.sin(score).astype(np.float32)
-        new = np.ones((L_, B, H_, A, DH), np.float32)
-        return {
-            "logits": logits,
-            "new_k": np.concatenate([f["k_cache"], new], axis=3),
-            "new_v": np.concatenate([f["v_cache"], new], axis=3),
-        }
+        new = np.ones((B, H_, A, DH), np.float32)
+        grown = [np.concatenate([f[n], new], axis=2) for n in cache_names(L_)]
+        return {"logits": logits, **dict(zip(new_cache_names(L_), grown))}
 
     spec = parse_spec(fake_spec_dict(), "fake")
     tokdec = make_token_decoder(FAKE_TOKENIZER, {"delta_centres": np.linspace(-2, 2, 21)})
@@ -238,10 +236,10 @@ def test_loop_grows_the_cache_by_a_per_step_and_repeats_scenes_per_rollout():
     pred = m.predict(batch, num_rollouts=3, greedy=True)
     assert pred.tokens.shape == (2, 3, A, T) and pred.xy.shape == (2, 3, A, T, 2)
     assert [s for s, _ in seen] == list(range(T))
-    assert [shape[3] for _, shape in seen] == [A * t for t in range(T)]
+    assert [shape[2] for _, shape in seen] == [A * t for t in range(T)]
     # Step 0 (BOS, empty cache) is the same for every rollout: it runs once per scene and
     # is repeated; later steps run B * R rows.
-    assert [shape[1] for _, shape in seen] == [2] + [6] * (T - 1)
+    assert [shape[0] for _, shape in seen] == [2] + [6] * (T - 1)
     # Greedy: every rollout of a scene is the same, and equal to a one-scene run.
     assert (pred.tokens == pred.tokens[:, :1]).all()
     one = m.predict({k: v[1:] for k, v in batch.items()}, num_rollouts=1, greedy=True)
@@ -300,8 +298,7 @@ def test_wrong_input_shape_and_dtype_name_the_input():
         "step": np.int64(0),
         "memory": np.zeros((3, 2, D), np.float32),
         "agent_emb": np.zeros((2, A, D), np.float32),
-        "k_cache": np.zeros((L_, 2, H_, 0, DH), np.float32),
-        "v_cache": np.zeros((L_, 2, H_, 0, DH), np.float32),
+        **{n: np.zeros((2, H_, 0, DH), np.float32) for n in cache_names(L_)},
     }
     with pytest.raises(InputSpecError, match=r"input 'memory'.*axis 0 \(B\) is 3 but B is 2"):
         check_feeds(g, feeds)
@@ -528,9 +525,12 @@ def test_cache_chain_through_the_runtime_matches_eager(exported, runtimes):
             el, ek, ev = pre.model.decode_step(
                 torch.from_numpy(prev), t, agent_emb, memory, memory_valid, ek, ev, valid
             )
-        assert np.abs(out["logits"] - el.numpy()).max() <= 1e-4, t
-        assert out["new_k"].shape[3] == (t + 1) * d.num_modeled
-        k, v = out["new_k"], out["new_v"]
+        assert np.abs(out.logits - el.numpy()).max() <= 1e-4, t
+        assert len(out.k) == d.num_layers
+        assert all(x.shape[2] == (t + 1) * d.num_modeled for x in (*out.k, *out.v))
+        for got, want in zip((*out.k, *out.v), (*ek, *ev)):
+            assert np.abs(got - want.numpy()).max() <= 1e-4, t
+        k, v = out.k, out.v
         prev = tokens[:, :, t]
 
 
@@ -573,8 +573,8 @@ def test_export_json_describes_the_files_and_graphs(exported):
         sess = ort.InferenceSession(str(onnx_dir / g.file), providers=["CPUExecutionProvider"])
         assert [i.name for i in sess.get_inputs()] == [t.name for t in g.inputs], name
         assert [o.name for o in sess.get_outputs()] == [t.name for t in g.outputs], name
-        k = next(i for i in sess.get_inputs() if i.name in ("agent_feat", "k_cache"))
-        assert isinstance(k.shape[0 if name == "encoder" else 1], str)  # a symbolic batch dim
+        k = next(i for i in sess.get_inputs() if i.name in ("agent_feat", "k_cache_0"))
+        assert isinstance(k.shape[0], str)  # a symbolic batch dim
 
 
 def test_joint_futures_and_plan_fn_in_the_world_frame(exported, runtimes):
@@ -694,3 +694,21 @@ def test_closed_loop_metrics_match_eager_with_greedy_decoding(exported):
         }
         np.testing.assert_allclose(ep_e.controls, ep_o.controls, atol=1e-4)
         np.testing.assert_allclose(ep_e.scene.tracks.xy, ep_o.scene.tracks.xy, atol=1e-3)
+
+
+def test_decoder_step_reads_per_layer_tensors_without_splitting_them(exported):
+    """format_version 2: one cache / cross K/V tensor per layer, consumed directly (a stacked
+    (layers, ...) input was split, i.e. copied, every step)."""
+    import onnx
+
+    from motionlm.inference import cross_names
+
+    _, onnx_dir, _ = exported
+    n = read_spec(onnx_dir).decoding.num_layers
+    m = onnx.load(str(onnx_dir / "decoder_step.onnx"))
+    per_layer = set(cache_names(n)) | set(cross_names(n))
+    assert per_layer <= {i.name for i in m.graph.input}
+    assert set(new_cache_names(n)) <= {o.name for o in m.graph.output}
+    for node in m.graph.node:
+        if node.op_type in ("Split", "Slice", "Gather"):
+            assert not set(node.input) & per_layer, (node.op_type, list(node.input))

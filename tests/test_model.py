@@ -9,11 +9,13 @@ import torch
 from motionlm.config import ConfigError
 from motionlm.features import AGENT_FEATURES, MAP_FEATURES
 from motionlm.model import (
+    AttnMask,
     ModelConfig,
     ModelInputError,
     ModelInputs,
     MotionLM,
     filter_logits,
+    masked_sdpa,
     sample_logits,
 )
 
@@ -121,6 +123,43 @@ def test_marginal_mode_has_no_cross_agent_attention():
 
 
 # ---- KV cache ---------------------------------------------------------------------------
+
+
+def test_explicit_attention_equals_sdpa_including_fully_masked_rows():
+    g = torch.Generator().manual_seed(0)
+    q, k, v = (torch.randn(3, 2, 5, 8, generator=g) for _ in range(3))
+    k, v = torch.randn(3, 2, 7, 8, generator=g), torch.randn(3, 2, 7, 8, generator=g)
+    mask = torch.rand(3, 1, 5, 7, generator=g) < 0.5
+    mask[0, 0, 2] = False  # a row with no valid key: output zero on both paths
+    for m in (AttnMask.build(mask), AttnMask.build(mask).with_bias(), AttnMask.dense()):
+        want = masked_sdpa(q, k, v, m)
+        got = masked_sdpa(q, k, v, m, explicit=True)
+        torch.testing.assert_close(got, want, atol=1e-6, rtol=0)
+    assert masked_sdpa(q, k, v, AttnMask.build(mask), explicit=True)[0, :, 2].abs().max() == 0
+    with pytest.raises(ValueError, match="no dropout"):
+        masked_sdpa(q, k, v, AttnMask.dense(), 0.1, explicit=True)
+
+
+@pytest.mark.parametrize("marginal", [False, True])
+def test_explicit_decoder_run_equals_the_training_path(marginal):
+    model, batch = make_model(marginal=marginal), make_batch()
+    inputs = ModelInputs.from_batch(batch)
+    with torch.no_grad():
+        memory, memory_valid, agent_emb = model.encode(inputs)
+        ck, cv = model.decoder.cross_kv(memory)
+        k, v = model.decoder.empty_cache(2, memory.device, memory.dtype)
+        prev = torch.full((2, A, 1), model.bos_id, dtype=torch.long)
+        valid = inputs.start_valid[:, :A].clone()
+        valid[1, 2] = False
+        for t in range(3):
+            args = (prev, torch.tensor(t), agent_emb, valid, None, ck, cv, memory_valid, k, v)
+            want, wk, wv = model.decoder.run(*args)
+            got, gk, gv = model.decoder.run(*args, explicit=True)
+            torch.testing.assert_close(got, want, atol=1e-5, rtol=0)
+            for a, b in zip((*gk, *gv), (*wk, *wv)):
+                torch.testing.assert_close(a, b, atol=1e-6, rtol=0)
+            k, v = torch.stack(wk), torch.stack(wv)
+            prev = want.argmax(-1)
 
 
 @pytest.mark.parametrize("marginal", [False, True])
