@@ -10,10 +10,12 @@
    else a randomly initialised default-size model saved with `save_pretrained` into a temp
    dir (timing does not depend on the weights; random plans end episodes early, which does
    not change the per-step cost). Baseline: simulator ms per step in the same episodes.
-   Measured on CPU with one torch thread (as evaluation workers run), also with 6-token
-   (3 s) plans (`plan_tokens`, cost roughly proportional), with the ONNX export of the same
-   model driving (`motionlm eval --model EXPORT_DIR`, onnxruntime, 1 thread), and on CUDA if
-   present.
+   Measured on CPU with one torch thread (as evaluation workers run), with the ONNX export of
+   the same model driving (`motionlm eval --model EXPORT_DIR`, onnxruntime, 1 thread), each
+   also with 5-token (2.5 s) plans (`--plan-tokens 5`, cost roughly proportional: the ego
+   follows 0.5 s of a plan and sets its target speed from the first 2 s, and the spline
+   through the first 2 s of a plan does not depend on tokens after the fifth, so greedy
+   driving is unchanged by it), and on CUDA if present.
    The machine's 1-minute load average is recorded: on a shared machine both numbers move.
 2. Worker scaling: expert episodes/s with 2 worker processes vs 1 (goal >= 1.7x). Both sides
    use a warm pool of spawned processes (start-up, one highway-env import per process, is
@@ -72,8 +74,8 @@ def bench_policy_share(
         threads = torch.get_num_threads()
         torch.set_num_threads(1)  # as in evaluation workers
         try:
-            kw = {"device": device, "plan_tokens": plan_tokens} if backend == "eager" else {}
-            policy = load_policy(path, num_rollouts=16, **kw)
+            kw = {"device": device} if backend == "eager" else {}
+            policy = load_policy(path, num_rollouts=16, plan_tokens=plan_tokens, **kw)
             n_params = sum(p.numel() for p in policy_params(policy))
             env = cl.make_eval_env("highway-v0", {"duration": duration}, cl.DEFAULT_MIX)
             rows = [
@@ -178,8 +180,9 @@ def bench_workers(quick: bool) -> list[dict]:
 
 def run(quick: bool) -> list[dict]:
     rows = bench_policy_share(quick)
-    rows += bench_policy_share(quick, plan_tokens=6)  # 3 s plans: the cost knob
+    rows += bench_policy_share(quick, plan_tokens=5)  # 2.5 s plans: the cost knob
     rows += bench_policy_share(quick, backend="onnxruntime")  # the exported runtime in the loop
+    rows += bench_policy_share(quick, plan_tokens=5, backend="onnxruntime")
     if torch.cuda.is_available():
         rows += bench_policy_share(quick, device="cuda")
     return rows + bench_workers(quick)

@@ -19,6 +19,7 @@ import json
 from typing import Any
 
 from motionlm.eval.closed_loop import DEFAULT_MIX, EVAL_SEED
+from motionlm.eval.policy import PLAN_CHOICES
 
 
 def parse_env_config(items: list[str] | None) -> dict[str, Any]:
@@ -63,7 +64,12 @@ def add_cli(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--rollouts", type=int, default=16, help="rollouts per replan")
     parser.add_argument(
-        "--plan-choice", default="mode", choices=("mode", "greedy", "sample"), help="ego plan"
+        "--plan-choice",
+        default="mode",
+        choices=PLAN_CHOICES,
+        help="ego plan: most likely mode of the ego's futures, greedy tokens, one sample, or "
+        "checked (the most likely mode of the futures that do not run into another car "
+        "within 3 s: a planner on the model's proposals, see motionlm.eval.plan_check)",
     )
     parser.add_argument(
         "--plan-tokens", type=int, default=None, help="tokens sampled per replan (default: all)"

@@ -101,6 +101,9 @@ class DaggerConfig:
     eval_workers: int = 1
     eval_init: bool = True  # also evaluate the --init checkpoint (row "init")
     num_rollouts: int = 8  # learner policy: sampled futures per replan
+    # Learner plan choice in rollouts and round evaluation (motionlm.eval.policy.PLAN_CHOICES):
+    # "greedy" (argmax tokens, 1 rollout) visits the states the greedy policy drives into.
+    plan_choice: Literal["mode", "greedy", "sample"] = "mode"
     train_steps: int = 300  # fine-tuning steps per round
     # Where each round's fine-tuning starts: "previous" = the last round's checkpoint (the
     # policy that just drove), "init" = the --init checkpoint, retrained on the whole
@@ -129,6 +132,11 @@ class DaggerConfig:
             raise DaggerError("DaggerConfig: label_repeat must be >= 1")
         if self.label_share is not None and not 0.0 < self.label_share < 1.0:
             raise DaggerError("DaggerConfig: label_share must be in (0, 1) or None")
+        if self.plan_choice not in ("mode", "greedy", "sample"):
+            raise DaggerError(
+                f"DaggerConfig: plan_choice must be mode, greedy or sample, got "
+                f"{self.plan_choice!r}"
+            )
         if self.train_from not in ("previous", "init"):
             raise DaggerError(
                 f"DaggerConfig: train_from must be 'previous' or 'init', got {self.train_from!r}"
@@ -555,7 +563,7 @@ def default_hooks(data_dir: str | Path | Sequence[str | Path] | None) -> RoundHo
     def make_learner(ckpt: str, cfg: DaggerConfig) -> Any:
         from motionlm.eval.policy import load_policy
 
-        return load_policy(str(ckpt), num_rollouts=cfg.num_rollouts)
+        return load_policy(str(ckpt), **_learner_kwargs(cfg))
 
     def finetune(rdir: Path, init: str, round_dirs: list[Path], cfg: DaggerConfig) -> str:
         return finetune_round(rdir, init, round_dirs, data_dir, cfg)
@@ -651,10 +659,14 @@ def evaluate_checkpoint(ckpt: str, out: Path, cfg: DaggerConfig) -> dict[str, An
         env_overrides=dict(cfg.env_overrides),
         workers=cfg.eval_workers,
         out_dir=out,
-        policy_kwargs={"num_rollouts": cfg.num_rollouts} if _is_model(ckpt) else None,
+        policy_kwargs=_learner_kwargs(cfg) if _is_model(ckpt) else None,
         mix=_mix_spec(cfg.mix),
     )
     return {k: v for k, v in res.items() if not k.startswith("_")}
+
+
+def _learner_kwargs(cfg: DaggerConfig) -> dict[str, Any]:
+    return {"num_rollouts": cfg.num_rollouts, "plan_choice": cfg.plan_choice}
 
 
 def _mix_spec(mix: dict[str, float] | None) -> str:
@@ -675,7 +687,7 @@ def _finished_rounds(run: Path) -> list[int]:
     return done
 
 
-_LEGACY_CONFIG: dict[str, Any] = {"train_from": "previous"}
+_LEGACY_CONFIG: dict[str, Any] = {"train_from": "previous", "plan_choice": "mode"}
 
 
 def _check_config(run: Path, cfg: DaggerConfig, init: str) -> None:

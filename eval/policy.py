@@ -37,8 +37,10 @@ from motionlm.eval.controller import ControllerConfig, VehicleState, interpolate
 log = logging.getLogger(__name__)
 
 PlanFn = Callable[[Mapping[str, np.ndarray]], tuple[np.ndarray, np.ndarray]]
-PlanChoice = Literal["mode", "greedy", "sample"]
-PLAN_CHOICES: tuple[str, ...] = ("mode", "greedy", "sample")
+PlanChoice = Literal["mode", "greedy", "sample", "checked"]
+# checked: the most likely mode of the rollouts whose ego future does not run into another
+# car within 3 s (motionlm.eval.plan_check): a planner on the model's proposals.
+PLAN_CHOICES: tuple[str, ...] = ("mode", "greedy", "sample", "checked")
 BUILTIN_POLICIES: dict[str, str] = {
     "expert": "expert",
     "constant-velocity": "constant-velocity",
@@ -296,18 +298,34 @@ class ModelPolicy(PlanFollower):
         w = make_window(scene, scene.tracks.num_steps - 1, scene.ego, f)
         xy, _tokens = self._plan_fn(stack_windows([w]))  # (R, A, T, 2) window frame
         xy = np.asarray(xy, np.float64)
-        K = min(self.num_modes, len(xy))
+        keep = np.ones(len(xy), bool)
+        if self.plan_choice == "checked":
+            from motionlm.eval.plan_check import (
+                CheckConfig,
+                checked_steps,
+                first_overlap_step,
+                safe_rollouts,
+            )
+
+            check = CheckConfig()
+            first = first_overlap_step(xy, w.agent_feat, w.agent_valid, self.token_dt, check)
+            keep = safe_rollouts(first, checked_steps(xy.shape[2], self.token_dt, check))
+        K = min(self.num_modes, int(keep.sum()))
         # The ego's plan is the most likely mode of the ego's own futures (its marginal), not
         # of the joint futures: with 16 rollouts of 4 agents almost no two rollouts agree on
         # *every* agent, so the top joint mode is close to a random rollout (measured: 6/6
         # crashes on seeds 100000-100005 choosing the joint mode, 4/6 the ego's own mode).
-        ego_modes = aggregate_modes(xy[:, :1].astype(np.float32), w.start_valid[:1], num_modes=K)
+        kept = xy[keep]
+        ego_modes = aggregate_modes(kept[:, :1].astype(np.float32), w.start_valid[:1], num_modes=K)
         ego_world = from_frame(xy[:, 0], w.origin)  # (R, T, 2)
         modes_world = from_frame(ego_modes.xy[:, 0].astype(np.float64), w.origin)  # (K, T, 2)
-        chosen = modes_world[0] if self.plan_choice == "mode" else ego_world[0]
+        chosen = modes_world[0] if self.plan_choice in ("mode", "checked") else ego_world[0]
+        assignment = np.full(len(xy), -1, np.int64)  # -1: dropped by the check
+        assignment[keep] = np.asarray(ego_modes.assignment, np.int64)
         return {
             "futures": ego_world.astype(np.float32),
-            "assignment": np.asarray(ego_modes.assignment, np.int64),
+            "assignment": assignment,
+            "kept": keep,
             "mode_prob": np.asarray(ego_modes.prob, np.float32),
             "modes": modes_world.astype(np.float32),
             "chosen": chosen,

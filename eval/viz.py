@@ -184,7 +184,8 @@ def _rollout_prob(plan: dict, R: int) -> np.ndarray:
     """(R,) the probability of each rollout's mode (uniform when the plan has no modes)."""
     if "mode_prob" in plan and "assignment" in plan:
         mp = np.asarray(plan["mode_prob"], np.float64)
-        return mp[np.asarray(plan["assignment"], np.int64)]
+        a = np.asarray(plan["assignment"], np.int64)  # -1: dropped by the `checked` plan choice
+        return np.where(a >= 0, mp[np.maximum(a, 0)], 0.0)
     if "rollout_prob" in plan:
         return np.asarray(plan["rollout_prob"], np.float64)
     return np.full(R, 1.0 / max(R, 1))

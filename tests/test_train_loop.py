@@ -19,6 +19,7 @@ from motionlm.train.loop import (
     lr_lambda,
     model_inputs,
     param_groups,
+    step_weights,
     token_loss,
     train,
 )
@@ -249,3 +250,24 @@ def test_bad_inputs_give_clear_errors(data_dir, tmp_path, capsys):
     assert "vocab mismatch" in capsys.readouterr().err
     with pytest.raises(CheckpointError):
         load_pretrained(pre)
+
+
+def test_step_weights_halve_every_halflife_and_weight_the_loss():
+    assert step_weights(None, 4, 0.5) is None
+    w = step_weights(1.0, 5, 0.5)
+    torch.testing.assert_close(w, torch.tensor([1.0, 2**-0.5, 0.5, 2**-1.5, 0.25]))
+    # Loss on a hand-made case: CE of token t is t (via logits), weights w_t -> sum w_t * t.
+    V = 3
+    logits = torch.zeros(1, 1, 5, V)
+    targets = torch.zeros(1, 1, 5, dtype=torch.long)
+    for t in range(5):  # CE_t = log(1 + 2 e^{t}) - 0: grows with t
+        logits[0, 0, t, 1:] = float(t)
+    ce = torch.log1p(2 * torch.exp(torch.arange(5.0)))
+    valid = torch.ones(1, 1, 5, dtype=torch.bool)
+    s, n, _ = token_loss(logits, targets, valid, step_weight=w)
+    torch.testing.assert_close(s, (ce * w).sum())
+    torch.testing.assert_close(n, w.sum())
+    s0, n0, _ = token_loss(logits, targets, valid)
+    assert s / n < s0 / n0  # the late (high-CE) tokens weigh less
+    with pytest.raises(ConfigError, match="step_weight_halflife_s"):
+        TrainConfig(step_weight_halflife_s=0.0)

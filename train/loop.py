@@ -147,6 +147,12 @@ class TrainConfig:
     """Which agents become centre agents; auto = all for pretrain, good for finetune."""
     loss_agents: Literal["all", "centre"] = "all"
     """Loss on every modeled agent, or on the centre agent (slot 0) only."""
+    step_weight_halflife_s: float | None = None
+    """None: every future token weighs the same in the training loss. A value h: token t
+    (at t * token_dt s) weighs 2 ** -(t * token_dt / h). In closed loop the ego executes only
+    the first 0.5 s of each plan; fine-tuned models plan to brake later than the data does
+    (eval.open_loop.closing_response at 0.5 s vs 4 s) and this puts the loss where the
+    executed tokens are. The validation loss stays unweighted."""
     freeze_encoder: bool = False
     encoder_lr_scale: float = 1.0
     """Multiplier on the encoder's learning rate (fine-tuning)."""
@@ -176,6 +182,11 @@ class TrainConfig:
             )
         if self.encoder_lr_scale < 0:
             raise ConfigError("config key 'encoder_lr_scale' must be >= 0")
+        if self.step_weight_halflife_s is not None and not self.step_weight_halflife_s > 0:
+            raise ConfigError(
+                "config key 'step_weight_halflife_s' must be > 0 or null, got "
+                f"{self.step_weight_halflife_s}"
+            )
         try:
             check_good_labels(self.good_labels)
         except WindowError as e:
@@ -327,6 +338,7 @@ def token_loss(
     valid: torch.Tensor,  # (B, A, T) bool
     agent_weight: torch.Tensor | None = None,  # (B, A)
     label_smoothing: float = 0.0,
+    step_weight: torch.Tensor | None = None,  # (T,)
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """(sum of weighted CE over valid targets, weight sum, correct argmax count)."""
     V = logits.shape[-1]
@@ -339,6 +351,8 @@ def token_loss(
     w = valid.float()
     if agent_weight is not None:
         w = w * agent_weight[..., None]
+    if step_weight is not None:
+        w = w * step_weight
     correct = ((logits.argmax(-1) == targets).float() * w).sum()
     return (ce * w).sum(), w.sum(), correct
 
@@ -352,6 +366,16 @@ def _centre_weight(B: int, A: int, device: torch.device) -> torch.Tensor:
 
 def _agent_weight(cfg: TrainConfig, B: int, A: int, device: torch.device) -> torch.Tensor | None:
     return None if cfg.loss_agents == "all" else _centre_weight(B, A, device)
+
+
+def step_weights(
+    halflife_s: float | None, T: int, token_dt: float, device: torch.device | None = None
+) -> torch.Tensor | None:
+    """(T,) loss weight per future token: 2 ** -(t * token_dt / halflife_s); None = uniform."""
+    if halflife_s is None:
+        return None
+    t = torch.arange(T, dtype=torch.float32, device=device)
+    return torch.exp2(-t * token_dt / halflife_s)
 
 
 def _to_device(batch: dict[str, torch.Tensor], device: torch.device) -> dict[str, torch.Tensor]:
@@ -790,7 +814,12 @@ def _train(
         with autocast(device):
             logits, _ = net(inputs, inp_tok, tgt_valid)
         loss_sum, count, _ = token_loss(
-            logits, tgt_tok, tgt_valid, _agent_weight(cfg, B, A, device), cfg.label_smoothing
+            logits,
+            tgt_tok,
+            tgt_valid,
+            _agent_weight(cfg, B, A, device),
+            cfg.label_smoothing,
+            step_weights(cfg.step_weight_halflife_s, tgt_tok.shape[2], features.token_dt, device),
         )
         stats = torch.stack([loss_sum.detach(), count.detach()])
         if dist_info.enabled:

@@ -1,0 +1,100 @@
+"""Collision check of sampled ego plans (the `checked` plan choice of motionlm.eval.policy).
+
+A motion model proposes R joint futures per replan; the policy usually follows the most likely
+mode of the ego's futures. With `plan_choice="checked"` it first drops the rollouts whose ego
+future overlaps another car within `horizon_s`:
+
+* the other modeled agents (window slots 1..A-1) move as the same rollout predicts them (the
+  joint future the ego's plan was sampled with),
+* every other car of the window's context moves at constant velocity from its last state,
+
+and takes the most likely mode of the rollouts that remain (if none remains, the rollout
+whose first overlap comes latest). Cars are three discs along their length (radius half the
+width plus `margin_m`), oriented by their direction of motion. This is a planner built on the
+model's proposals, not the model: evaluation reports name the plan choice, and the model's
+own numbers are the `mode` / `greedy` rows.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+# Window agent features (motionlm.features.AGENT_FEATURES): x, y, cos h, sin h, vx, vy, L, W.
+_X, _Y, _COS, _SIN, _VX, _VY, _LEN, _WID = range(8)
+
+
+@dataclass(frozen=True)
+class CheckConfig:
+    horizon_s: float = 3.0  # overlaps later than this are not counted
+    margin_m: float = 0.3  # added to every disc radius
+
+    def __post_init__(self) -> None:
+        if not self.horizon_s > 0 or self.margin_m < 0:
+            raise ValueError(f"CheckConfig: horizon_s > 0 and margin_m >= 0, got {self}")
+
+
+def _headings(xy: np.ndarray, start_xy: np.ndarray, start_heading: np.ndarray) -> np.ndarray:
+    """(..., T, 2) positions after (..., 2) start -> (..., T) direction of motion of each step
+    (the start heading where a car moves less than 5 cm in a step)."""
+    prev = np.concatenate([start_xy[..., None, :], xy[..., :-1, :]], axis=-2)
+    d = xy - prev
+    moving = np.hypot(d[..., 0], d[..., 1]) > 0.05
+    return np.where(moving, np.arctan2(d[..., 1], d[..., 0]), start_heading[..., None])
+
+
+def _discs(xy: np.ndarray, heading: np.ndarray, length: np.ndarray) -> np.ndarray:
+    """Centres of 3 discs per car: (..., T, 2) + (..., T) + (...) -> (..., T, 3, 2)."""
+    off = (np.array([-1.0, 0.0, 1.0]) * (length[..., None] / 3.0))[..., None, :]  # (..., 1, 3)
+    u = np.stack([np.cos(heading), np.sin(heading)], axis=-1)  # (..., T, 2)
+    return xy[..., None, :] + off[..., None] * u[..., None, :]
+
+
+def checked_steps(T: int, token_dt: float, cfg: CheckConfig) -> int:
+    """Future steps the check looks at: those within cfg.horizon_s (at least 1, at most T)."""
+    return max(1, min(T, round(cfg.horizon_s / token_dt)))
+
+
+def first_overlap_step(
+    rollout_xy: np.ndarray,  # (R, A, T, 2) window frame, slot 0 = ego
+    agent_feat: np.ndarray,  # (N, H, F) window agent features (slots 0..A-1 = modeled)
+    agent_valid: np.ndarray,  # (N, H) bool
+    token_dt: float,
+    cfg: CheckConfig | None = None,
+) -> np.ndarray:
+    """(R,) int: index of the first future step at which the rollout's ego overlaps another car
+    (modeled agents as the rollout predicts them, the rest at constant velocity); T_check (the
+    number of checked steps) where it does not within cfg.horizon_s."""
+    cfg = cfg or CheckConfig()
+    R, A, T, _ = rollout_xy.shape
+    Tc = checked_steps(T, token_dt, cfg)
+    last = agent_feat[:, -1]  # (N, F)
+    here = agent_valid[:, -1]
+    length = np.where(here, last[:, _LEN], 0.0).astype(np.float64)
+    radius = np.where(here, 0.5 * last[:, _WID], 0.0).astype(np.float64) + cfg.margin_m
+    start_h = np.arctan2(last[:, _SIN], last[:, _COS]).astype(np.float64)
+    xy = rollout_xy[:, :, :Tc].astype(np.float64)  # (R, A, Tc, 2)
+    start_xy = np.broadcast_to(last[:A, _X : _Y + 1].astype(np.float64), (R, A, 2))
+    mod_h = _headings(xy, start_xy, np.broadcast_to(start_h[:A], (R, A)))
+    mod = _discs(xy, mod_h, np.broadcast_to(length[:A], (R, A)))  # (R, A, Tc, 3, 2)
+    ego, mod = mod[:, 0], mod[:, 1:]  # (R, Tc, 3, 2), (R, A-1, Tc, 3, 2)
+    N = len(last)
+    t = token_dt * np.arange(1, Tc + 1)  # (Tc,)
+    cv_xy = last[A:, None, _X : _Y + 1] + t[None, :, None] * last[A:, None, _VX : _VY + 1]
+    cv_h = np.broadcast_to(start_h[A:, None], (N - A, Tc))
+    cv = _discs(cv_xy.astype(np.float64), cv_h, length[A:])  # (N-A, Tc, 3, 2)
+    others = np.concatenate([mod, np.broadcast_to(cv[None], (R, *cv.shape))], axis=1)
+    ok = np.broadcast_to(here[1:], (R, N - 1))
+    # (R, N-1, Tc, 3, 3) pairwise disc distances -> overlap per (R, N-1, Tc)
+    d = np.linalg.norm(ego[:, None, :, :, None, :] - others[:, :, :, None, :, :], axis=-1)
+    reach = radius[0] + radius[1:]  # (N-1,)
+    hit = (d < reach[None, :, None, None, None]).any(axis=(-1, -2)) & ok[:, :, None]
+    hit_t = hit.any(axis=1)  # (R, Tc)
+    return np.where(hit_t.any(axis=1), hit_t.argmax(axis=1), Tc)
+
+
+def safe_rollouts(first_overlap: np.ndarray, checked_steps: int) -> np.ndarray:
+    """(R,) bool: rollouts without an overlap; if there is none, the latest-overlapping ones."""
+    free = first_overlap >= checked_steps
+    return free if free.any() else first_overlap == first_overlap.max()

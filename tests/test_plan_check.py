@@ -1,0 +1,105 @@
+"""The `checked` plan choice: overlap times on hand-built futures, and the policy's choice."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from motionlm.eval.plan_check import CheckConfig, first_overlap_step, safe_rollouts
+from motionlm.eval.policy import ModelPolicy
+from motionlm.features import FeatureConfig
+
+DT, T, A, N, H = 0.5, 16, 4, 16, 11
+t = DT * np.arange(1, T + 1)
+
+
+def straight_road(lead_gap: float | None = 30.0, lead_speed: float = 10.0):
+    """Window features: the ego at the origin at 20 m/s, modeled agents 1-3 far off to the
+    side, a context car (slot 5) `lead_gap` m ahead (centre to centre) at `lead_speed`."""
+    f = np.zeros((N, H, 8), np.float32)
+    v = np.zeros((N, H), bool)
+    f[..., 2], f[..., 6], f[..., 7] = 1.0, 5.0, 2.0  # heading 0, 5 m x 2 m cars
+    f[0, -1, 4] = 20.0
+    v[0] = True
+    for j in (1, 2, 3):
+        f[j, -1, 1] = 100.0 + 10 * j
+        v[j] = True
+    if lead_gap is not None:
+        f[5, -1, 0], f[5, -1, 4] = lead_gap, lead_speed
+        v[5] = True
+    xy = np.zeros((1, A, T, 2))
+    xy[:, 1:, :, 1] = f[1:4, -1, 1][None, :, None]
+    return f, v, xy
+
+
+def test_overlap_with_a_constant_velocity_car_ahead_comes_when_the_boxes_touch():
+    f, v, base = straight_road()
+    xy = np.repeat(base, 3, axis=0)
+    xy[0, 0, :, 0] = 20 * t  # keeps 20 m/s into a car 30 m ahead at 10 m/s
+    xy[1, 0, :, 0] = np.minimum(20 * t, 10 * t + 15)  # settles 15 m behind it
+    xy[2, 0, :, 0], xy[2, 0, :, 1] = 20 * t, 4.0  # the next lane: nobody there
+    first = first_overlap_step(xy, f, v, DT)
+    # Centre gap 30 - 10 t; discs 1.67 m from the centres, radius 1 + 0.3: touching below
+    # 30 - 10 t = 2 * 1.67 + 2.6, i.e. t > 2.41 s: the first checked step after is 2.5 s.
+    assert first.tolist() == [4, 6, 6]  # 6 = the 3 s horizon's steps: no overlap
+    assert first_overlap_step(xy, f, v, DT, CheckConfig(horizon_s=2.0)).tolist() == [4, 4, 4]
+    assert first_overlap_step(xy, f, v, DT, CheckConfig(margin_m=2.0))[1] == 6  # still free
+
+
+def test_modeled_agents_move_as_the_rollout_predicts_and_padding_is_ignored():
+    f, v, base = straight_road(lead_gap=None)
+    xy = np.repeat(base, 2, axis=0)
+    xy[:, 0, :, 0] = 20 * t
+    xy[0, 1, :, 0], xy[0, 1, :, 1] = 20 * t + 3.0, 0.0  # rollout 0: agent 1 cuts in, 3 m ahead
+    first = first_overlap_step(xy, f, v, DT)
+    assert first.tolist() == [0, 6]  # the same car, elsewhere in rollout 1
+    v[1] = False  # a padded slot never collides, wherever its numbers put it
+    assert first_overlap_step(xy, f, v, DT).tolist() == [6, 6]
+
+
+def test_safe_rollouts_keeps_the_free_ones_else_the_latest_overlap():
+    assert safe_rollouts(np.array([6, 2, 6]), 6).tolist() == [True, False, True]
+    assert safe_rollouts(np.array([1, 3, 3, 0]), 6).tolist() == [False, True, True, False]
+    with pytest.raises(ValueError, match="horizon_s"):
+        CheckConfig(horizon_s=0.0)
+
+
+def _two_cluster_factory(seed: int):
+    """10 rollouts whose agent 1 sits on the ego's path at 1 s, 6 slower ones without it."""
+
+    def plan_fn(batch):
+        v = float(np.hypot(*batch["agent_feat"][0, 0, -1, 4:6]))
+        xy = np.zeros((16, A, T, 2))
+        xy[:, 1:, :, 1] = 50.0  # modeled agents far to the side ...
+        xy[:10, 0, :, 0] = v * t
+        xy[:10, 1, :, 0], xy[:10, 1, :, 1] = v * 1.0, 0.0  # ... except a stopped car in 10
+        xy[10:, 0, :, 0] = 0.5 * v * t
+        return xy.astype(np.float32), np.zeros((16, A, T), np.int64)
+
+    return plan_fn
+
+
+@pytest.mark.parametrize("choice", ["mode", "checked"])
+def test_checked_policy_avoids_the_colliding_majority(choice):
+    from motionlm.sim.env import make_env
+
+    env = make_env("highway", {"vehicles_count": 4, "duration": 2})
+    env.reset(seed=100001)
+    p = ModelPolicy(
+        plan_fn_factory=_two_cluster_factory,
+        features=FeatureConfig(),
+        plan_choice=choice,
+        name=choice,
+    )
+    p.reset(env, 100001)
+    p.act(env)
+    plan = p.last_plan
+    v = env.unwrapped.vehicle
+    travelled = float(np.linalg.norm(plan["chosen"][-1] - v.position))
+    full = v.speed * T * DT
+    if choice == "mode":  # the majority cluster (which the check would drop)
+        assert travelled == pytest.approx(full, rel=0.02) and plan["kept"].all()
+    else:
+        assert travelled == pytest.approx(0.5 * full, rel=0.02)
+        assert plan["kept"].tolist() == [False] * 10 + [True] * 6
+        assert (plan["assignment"][:10] == -1).all() and (plan["assignment"][10:] >= 0).all()
