@@ -8,8 +8,11 @@ future overlaps another car within `horizon_s`:
   joint future the ego's plan was sampled with),
 * every other car of the window's context moves at constant velocity from its last state,
 
-and takes the most likely mode of the rollouts that remain (if none remains, the rollout
-whose first overlap comes latest). Cars are three discs along their length (radius half the
+and, among the rest, the rollouts whose ego leaves the lanes (its centre farther than
+`lane_half_width_m` from every lane-centre polyline of the window's map; highway-env lanes are
+4 m wide and count as off-road outside them). It takes the most likely mode of the rollouts
+that remain (if every rollout overlaps, those whose first overlap comes latest; if every
+collision-free one leaves the road, the collision-free ones). Cars are three discs along their length (radius half the
 width plus `margin_m`), oriented by their direction of motion. This is a planner built on the
 model's proposals, not the model: evaluation reports name the plan choice, and the model's
 own numbers are the `mode` / `greedy` rows.
@@ -29,10 +32,13 @@ _X, _Y, _COS, _SIN, _VX, _VY, _LEN, _WID = range(8)
 class CheckConfig:
     horizon_s: float = 3.0  # overlaps later than this are not counted
     margin_m: float = 0.3  # added to every disc radius
+    lane_half_width_m: float | None = 2.0  # None: no road check
 
     def __post_init__(self) -> None:
         if not self.horizon_s > 0 or self.margin_m < 0:
             raise ValueError(f"CheckConfig: horizon_s > 0 and margin_m >= 0, got {self}")
+        if self.lane_half_width_m is not None and not self.lane_half_width_m > 0:
+            raise ValueError(f"CheckConfig: lane_half_width_m must be > 0, got {self}")
 
 
 def _headings(xy: np.ndarray, start_xy: np.ndarray, start_heading: np.ndarray) -> np.ndarray:
@@ -94,7 +100,45 @@ def first_overlap_step(
     return np.where(hit_t.any(axis=1), hit_t.argmax(axis=1), Tc)
 
 
-def safe_rollouts(first_overlap: np.ndarray, checked_steps: int) -> np.ndarray:
-    """(R,) bool: rollouts without an overlap; if there is none, the latest-overlapping ones."""
+def leaves_road(
+    ego_xy: np.ndarray,  # (R, T, 2) window frame
+    map_feat: np.ndarray,  # (M, P, F) window map features
+    map_valid: np.ndarray,  # (M, P) bool
+    token_dt: float,
+    cfg: CheckConfig | None = None,
+) -> np.ndarray:
+    """(R,) bool: the ego's centre is farther than cfg.lane_half_width_m from every lane-centre
+    segment of the map at some checked step (False everywhere when the window has no lane
+    centres or the road check is off)."""
+    from motionlm.scene import MAP_KINDS
+
+    cfg = cfg or CheckConfig()
+    R, T, _ = ego_xy.shape
+    if cfg.lane_half_width_m is None:
+        return np.zeros(R, bool)
+    Tc = checked_steps(T, token_dt, cfg)
+    centre = map_feat[:, 0, 4 + MAP_KINDS.index("centre")] > 0.5  # (M,)
+    a, b = map_feat[centre, :-1, :2], map_feat[centre, 1:, :2]  # (Mc, P-1, 2)
+    ok = (map_valid[centre, :-1] & map_valid[centre, 1:]).reshape(-1)
+    a, b = a.reshape(-1, 2)[ok].astype(np.float64), b.reshape(-1, 2)[ok].astype(np.float64)
+    if len(a) == 0:
+        return np.zeros(R, bool)
+    seg = b - a  # (G, 2)
+    len2 = np.maximum((seg**2).sum(-1), 1e-9)
+    p = ego_xy[:, :Tc, None, :].astype(np.float64)  # (R, Tc, 1, 2)
+    u = np.clip(((p - a) * seg).sum(-1) / len2, 0.0, 1.0)  # (R, Tc, G)
+    d = np.linalg.norm(p - (a + u[..., None] * seg), axis=-1).min(axis=-1)  # (R, Tc)
+    return (d > cfg.lane_half_width_m).any(axis=1)
+
+
+def safe_rollouts(
+    first_overlap: np.ndarray, checked_steps: int, off_road: np.ndarray | None = None
+) -> np.ndarray:
+    """(R,) bool: the rollouts without an overlap that stay on the road; if none stays on the
+    road, those without an overlap; if every rollout overlaps, the latest-overlapping ones."""
     free = first_overlap >= checked_steps
-    return free if free.any() else first_overlap == first_overlap.max()
+    if not free.any():
+        return first_overlap == first_overlap.max()
+    if off_road is not None and (free & ~off_road).any():
+        return free & ~off_road
+    return free

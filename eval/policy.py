@@ -39,7 +39,8 @@ log = logging.getLogger(__name__)
 PlanFn = Callable[[Mapping[str, np.ndarray]], tuple[np.ndarray, np.ndarray]]
 PlanChoice = Literal["mode", "greedy", "sample", "checked"]
 # checked: the most likely mode of the rollouts whose ego future does not run into another
-# car within 3 s (motionlm.eval.plan_check): a planner on the model's proposals.
+# car or leave the lanes within 3 s (motionlm.eval.plan_check): a planner on the model's
+# proposals.
 PLAN_CHOICES: tuple[str, ...] = ("mode", "greedy", "sample", "checked")
 BUILTIN_POLICIES: dict[str, str] = {
     "expert": "expert",
@@ -304,12 +305,14 @@ class ModelPolicy(PlanFollower):
                 CheckConfig,
                 checked_steps,
                 first_overlap_step,
+                leaves_road,
                 safe_rollouts,
             )
 
             check = CheckConfig()
             first = first_overlap_step(xy, w.agent_feat, w.agent_valid, self.token_dt, check)
-            keep = safe_rollouts(first, checked_steps(xy.shape[2], self.token_dt, check))
+            off = leaves_road(xy[:, 0], w.map_feat, w.map_valid, self.token_dt, check)
+            keep = safe_rollouts(first, checked_steps(xy.shape[2], self.token_dt, check), off)
         K = min(self.num_modes, int(keep.sum()))
         # The ego's plan is the most likely mode of the ego's own futures (its marginal), not
         # of the joint futures: with 16 rollouts of 4 agents almost no two rollouts agree on

@@ -18,6 +18,10 @@ This module loads it, checks it, and runs the autoregressive sampling loop in nu
 
     greedy = model.predict(batch, num_rollouts=1, greedy=True)  # deterministic, = eager argmax
 
+One step by hand: `scene = model.encode(batch)`, then `out = model.decode_step(prev_tokens, t,
+scene, k_cache, v_cache)` with one (B, H, S, dh) cache array per decoder layer (empty, S = 0,
+at t = 0); `out.logits` (B, A, V), and `out.k` / `out.v` are the caches grown by A positions.
+
 Closed loop: `plan_fn_for(model, ...)` gives the `plan_fn(batch) -> (xy (R, A, T, 2), tokens
 (R, A, T))` that `motionlm.eval.policy` calls at every replan.
 
@@ -352,11 +356,12 @@ def _first_above(w: np.ndarray, target: np.ndarray) -> np.ndarray:
     wb = w.reshape(N, nb, bs)
     bsum = wb.sum(axis=-1)  # (N, nb)
     bcum = np.cumsum(bsum, axis=-1)
-    blk = np.minimum((bcum <= target).sum(axis=-1, keepdims=True), nb - 1)  # (N, 1)
-    before = np.take_along_axis(bcum - bsum, blk, axis=-1)  # (N, 1) mass of earlier blocks
-    inner = np.take_along_axis(wb, blk[:, :, None], axis=1)[:, 0]  # (N, bs)
-    j = (before + np.cumsum(inner, axis=-1) <= target).sum(axis=-1, keepdims=True)
-    return np.minimum(blk * bs + np.minimum(j, bs - 1), V - 1).astype(np.int64)
+    blk = np.minimum((bcum <= target).sum(axis=-1), nb - 1)  # (N,)
+    rows = np.arange(N)  # plain fancy indexing: take_along_axis costs 3x more at this size
+    before = (bcum[rows, blk] - bsum[rows, blk])[:, None]  # (N, 1) mass of earlier blocks
+    inner = wb[rows, blk]  # (N, bs)
+    j = (before + np.cumsum(inner, axis=-1) <= target).sum(axis=-1)
+    return np.minimum(blk * bs + np.minimum(j, bs - 1), V - 1).astype(np.int64)[:, None]
 
 
 def _nucleus_weights(
@@ -385,7 +390,7 @@ def _nucleus_weights(
     if top_p < 1.0:
         ws = np.ascontiguousarray(np.sort(w, axis=-1)[:, ::-1])  # (N, V) descending
         last = _first_above(ws, np.float32(top_p) * w.sum(axis=-1, keepdims=True))
-        cut = np.take_along_axis(ws, last, axis=-1)  # least likely kept weight (N, 1)
+        cut = ws[np.arange(len(ws)), last[:, 0]][:, None]  # least likely kept weight (N, 1)
         w = w * (w >= cut)  # float32; 5x faster than np.where on a random mask
     return w
 

@@ -57,4 +57,24 @@ if [ "${SESSION3:-0}" = 1 ]; then
   for r in 0 1 2; do ev hg-v4-r$r "$(ckpt runs/hg_v4/rounds/00$r)"; done
   for r in 1 2; do ev hg-v5-r$r "$(ckpt runs/hg_v5/rounds/00$r)"; done
 fi
+# Session 4 rows (SESSION4=1 bash scripts/experiments.sh 100): the same checkpoints with other
+# plan choices (greedy tokens; `checked` = the most likely mode of the rollouts that do not run
+# into another car within 3 s), BC with the loss weighted toward the executed first tokens, and
+# HG-DAgger whose rollouts drive greedily.
+if [ "${SESSION4:-0}" = 1 ]; then
+  V4="oversample_interactions=4 window_start_step=0 encoder_lr_scale=1.0"
+  TO='train_overrides=["oversample_interactions=4","window_start_step=0","encoder_lr_scale=1.0"]'
+  HG="--rounds 2 --episodes 12 --gate ttc,discrepancy train_steps=400 eval_episodes=10 eval_workers=1 eval_init=false"
+  evx() { local n=$1 m=$2; shift 2; [ -f "$E/$n/metrics.json" ] || { log "eval $n"; $M eval --model "$m" --episodes "$EP" --seed 100000 --out "$E/$n" --workers 2 "$@" >/dev/null; }; }
+  [ -d runs/ft_sw1/checkpoints ] || { log ft_sw1; $M finetune --init $R/pre --data $D --out runs/ft_sw1 max_steps=800 $V4 step_weight_halflife_s=1.0 > logs/ft_sw1.log 2>&1; }
+  [ -f runs/hg_g1/rounds/001/DONE ] || { log hg_g1; $M dagger --init runs/ft_v4 --data $D --out runs/hg_g1 $HG plan_choice=greedy "$TO" > logs/hg_g1.log 2>&1; }
+  H0="$(ckpt runs/hg_v4/rounds/000)"
+  evx hg-v4-r0-greedy "$H0" --plan-choice greedy
+  evx hg-v4-r0-checked "$H0" --plan-choice checked
+  evx finetuned-v4-greedy runs/ft_v4 --plan-choice greedy
+  evx finetuned-v4-checked runs/ft_v4 --plan-choice checked
+  evx finetuned-sw1 runs/ft_sw1
+  evx finetuned-sw1-greedy runs/ft_sw1 --plan-choice greedy
+  for r in 0 1; do evx hg-g1-r$r-greedy "$(ckpt runs/hg_g1/rounds/00$r)" --plan-choice greedy; done
+fi
 log done

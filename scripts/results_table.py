@@ -31,6 +31,16 @@ ROWS = [
     ("HG-DAgger v4 round 2 (from previous)", "hg-v4-r2", "runs/hg_v4/rounds/002"),
     ("HG-DAgger v4 round 1 (retrain from init)", "hg-v5-r1", "runs/hg_v5/rounds/001"),
     ("HG-DAgger v4 round 2 (retrain from init)", "hg-v5-r2", "runs/hg_v5/rounds/002"),
+    # Session 4: other plan choices for the same checkpoints, BC with early-token loss weights,
+    # HG-DAgger with greedy rollouts.
+    ("BC v4, greedy tokens", "finetuned-v4-greedy", "runs/ft_v4"),
+    ("BC v4, checked modes (planner)", "finetuned-v4-checked", "runs/ft_v4"),
+    ("HG-DAgger v4 round 0, greedy tokens", "hg-v4-r0-greedy", "runs/hg_v4/rounds/000"),
+    ("HG-DAgger v4 round 0, checked modes (planner)", "hg-v4-r0-checked", "runs/hg_v4/rounds/000"),
+    ("BC, loss half-life 1 s", "finetuned-sw1", "runs/ft_sw1"),
+    ("BC, loss half-life 1 s, greedy tokens", "finetuned-sw1-greedy", "runs/ft_sw1"),
+    ("HG-DAgger greedy rollouts round 0, greedy", "hg-g1-r0-greedy", "runs/hg_g1/rounds/000"),
+    ("HG-DAgger greedy rollouts round 1, greedy", "hg-g1-r1-greedy", "runs/hg_g1/rounds/001"),
 ]
 
 

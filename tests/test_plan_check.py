@@ -103,3 +103,67 @@ def test_checked_policy_avoids_the_colliding_majority(choice):
         assert travelled == pytest.approx(0.5 * full, rel=0.02)
         assert plan["kept"].tolist() == [False] * 10 + [True] * 6
         assert (plan["assignment"][:10] == -1).all() and (plan["assignment"][10:] >= 0).all()
+
+
+def _lane_map(centres_y=(0.0, 4.0)):
+    from motionlm.scene import MAP_KINDS
+
+    M, P = 32, 10
+    f = np.zeros((M, P, 8), np.float32)
+    v = np.zeros((M, P), bool)
+    x = np.linspace(-50.0, 150.0, P)
+    for i, y in enumerate(centres_y):
+        f[i, :, 0], f[i, :, 1], f[i, :, 2] = x, y, 1.0
+        f[i, :, 4 + MAP_KINDS.index("centre")] = 1.0
+        v[i] = True
+    j = len(centres_y)  # a road edge at y = -2: not a lane centre, never counts as road
+    f[j, :, 0], f[j, :, 1], f[j, :, 4 + MAP_KINDS.index("boundary_solid")] = x, -6.0, 1.0
+    v[j] = True
+    return f, v
+
+
+def test_leaving_the_lanes_is_flagged_from_the_lane_centres():
+    from motionlm.eval.plan_check import leaves_road
+
+    f, v = _lane_map()
+    ego = np.zeros((4, T, 2))
+    ego[..., 0] = 20 * t
+    ego[1, :, 1] = 2.0  # on the lane line between the two lanes: still on the road
+    ego[2, :, 1] = np.minimum(t, 3.0) * 2.2  # drifts off the left lane (y > 6) by t = 3 s
+    ego[3, :, 1] = -2.5  # right of the right lane
+    assert leaves_road(ego, f, v, DT).tolist() == [False, False, True, True]
+    assert not leaves_road(ego, f, v, DT, CheckConfig(horizon_s=2.5))[2]  # y = 5.5 at 2.5 s
+    assert not leaves_road(ego, f, v, DT, CheckConfig(lane_half_width_m=None)).any()
+    assert not leaves_road(ego, np.zeros_like(f), np.zeros_like(v), DT).any()  # no map
+    # The tiers: collision-free and on the road; else collision-free; else latest overlap.
+    assert safe_rollouts(np.array([6, 6, 2]), 6, np.array([True, False, False])).tolist() == [
+        False,
+        True,
+        False,
+    ]
+    assert safe_rollouts(np.array([6, 2]), 6, np.array([True, False])).tolist() == [True, False]
+
+
+def test_a_straight_plan_on_a_real_highway_stays_on_the_road():
+    from motionlm.eval.plan_check import leaves_road
+    from motionlm.features import make_window
+    from motionlm.sim.env import make_env
+    from motionlm.sim.recorder import SceneRecorder
+
+    cfg = FeatureConfig()
+    env = make_env("highway", {"vehicles_count": 10, "duration": 2})
+    for seed in (100000, 100001, 100002):
+        env.reset(seed=seed)
+        rec = SceneRecorder(env, ego_label="learner")
+        rec.record()
+        scene = rec.recent_scene(cfg.history_steps)
+        w = make_window(scene, scene.tracks.num_steps - 1, scene.ego, cfg)
+        speed = float(np.hypot(*w.agent_feat[0, -1, 4:6]))
+        ego = np.zeros((2, T, 2))
+        ego[:, :, 0] = speed * t
+        ego[1, :, 1] = 8.0  # two lanes over from wherever the ego is: off a 4-lane road
+        off = leaves_road(ego, w.map_feat, w.map_valid, DT)
+        lane = env.unwrapped.vehicle.lane_index[2]
+        assert not off[0], seed
+        if lane >= 2:  # two lanes to the left of lanes 2 and 3 is off the road
+            assert off[1], seed
