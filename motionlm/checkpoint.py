@@ -338,7 +338,10 @@ def load_pretrained(path: str | os.PathLike, device: str | torch.device = "cpu")
             {"fuse_tokens": False, "neighbour_mlp": False, **meta["model"]},
             _prefix="model.",
         )
-        features = from_dict(FeatureConfig, meta["features"], _prefix="features.")
+        # ... and FeatureConfig.map_kinds: they were trained on the legacy map encoding.
+        features = from_dict(
+            FeatureConfig, {"map_kinds": "v1", **meta["features"]}, _prefix="features."
+        )
     except (ConfigError, TypeError) as e:
         raise CheckpointError(f"{d / 'config.json'}: {e}") from None
     tok_tensors = load_file(str(d / "tokenizer.safetensors"))

@@ -24,6 +24,7 @@ import numpy as np
 from motionlm.scene import MAP_KINDS, Scene, wrap_angle
 
 AGENT_FEATURES = 8  # x, y, cos h, sin h, vx, vy, length, width
+MAP_KIND_ENCODINGS: tuple[str, ...] = ("one_hot", "v1")
 MAP_FEATURES = 4 + len(MAP_KINDS) + 1  # x, y, dir_x, dir_y, kind one-hot, speed_limit / 30
 
 
@@ -39,6 +40,12 @@ class FeatureConfig:
     num_context: int = 16  # N >= A: agents the encoder sees (modeled ones first)
     num_polylines: int = 32  # M: map polylines nearest the centre agent (+-70 m of highway)
     agent_radius: float = 120.0  # metres: farther agents are not context
+    map_kinds: str = "one_hot"
+    """How a polyline's kind (lane centre, solid / striped line) reaches the encoder: "one_hot"
+    (its own kind) or "v1": the encoding of checkpoints written before this key existed, in
+    which an indexing slip set every kind present among the window's polylines on every
+    polyline (such a model cannot tell a lane centre from a road edge). Checkpoints without
+    the key load as "v1", so they keep seeing what they were trained on."""
 
     @property
     def steps_per_token(self) -> int:
@@ -62,6 +69,10 @@ class FeatureConfig:
             or self.history_steps < 0
         ):
             raise ValueError("FeatureConfig: counts must be positive")
+        if self.map_kinds not in MAP_KIND_ENCODINGS:
+            raise ValueError(
+                f"FeatureConfig: map_kinds={self.map_kinds!r}, expected one of {MAP_KIND_ENCODINGS}"
+            )
         _ = self.steps_per_token
 
 
@@ -117,7 +128,7 @@ def select_agents(scene: Scene, t0: int, centre: int, cfg: FeatureConfig) -> np.
 
 
 def map_features(
-    scene: Scene, origin: np.ndarray, num_polylines: int
+    scene: Scene, origin: np.ndarray, num_polylines: int, kinds: str = "one_hot"
 ) -> tuple[np.ndarray, np.ndarray]:
     """The `num_polylines` polylines nearest the origin, as (M, P, F) features and (M, P) mask."""
     road = scene.road
@@ -142,7 +153,13 @@ def map_features(
     m = len(order)
     feat[:m, :, 0:2] = sel
     feat[:m, :, 2:4] = direction
-    feat[:m, :, 4 + road.kind[order].astype(np.int64)] = 1.0  # one-hot over the row's points
+    kind = road.kind[order].astype(np.int64)  # (m,)
+    if kinds == "v1":  # legacy (see FeatureConfig.map_kinds): every selected kind on every row
+        feat[:m, :, 4 + kind] = 1.0
+    else:
+        feat[:m, :, 4 : 4 + len(MAP_KINDS)] = np.eye(len(MAP_KINDS), dtype=np.float32)[kind][
+            :, None
+        ]
     feat[:m, :, 4 + len(MAP_KINDS)] = road.speed_limit[order, None] / 30.0
     valid[:m] = sel_valid
     feat[~valid] = 0.0
@@ -210,7 +227,7 @@ def make_window(scene: Scene, t0: int, centre: int, cfg: FeatureConfig) -> Windo
     # An agent that disappears stays masked afterwards (no resurrection mid-future).
     fval = np.cumprod(fval, axis=1).astype(bool) & start_valid[:A, None]
 
-    mfeat, mvalid = map_features(scene, origin, cfg.num_polylines)
+    mfeat, mvalid = map_features(scene, origin, cfg.num_polylines, cfg.map_kinds)
     return Window(
         agent_feat=feat,
         agent_valid=hval,

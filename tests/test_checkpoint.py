@@ -199,3 +199,13 @@ def test_dataset_dt_check(tmp_path, setup):
     with pytest.raises(ck.CheckpointError, match=r"data/x: dataset dt=0.2"):
         ck.check_dataset_compatible(pre, 0.2, "data/x")
     assert isinstance(pre.path, Path)
+
+
+def test_checkpoints_without_map_kinds_keep_the_legacy_map_encoding(tmp_path, setup):
+    tok, model, *_ = setup
+    d = ck.save_pretrained(tmp_path / "m", model, tok, FEAT)
+    assert ck.load_pretrained(d).features.map_kinds == "one_hot"  # new checkpoints
+    meta = json.loads((d / "config.json").read_text())
+    meta["features"].pop("map_kinds")
+    (d / "config.json").write_text(json.dumps(meta))
+    assert ck.load_pretrained(d).features.map_kinds == "v1"  # trained on the legacy encoding

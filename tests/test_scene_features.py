@@ -133,3 +133,36 @@ def test_window_masks_future_past_the_end_and_early_history():
 def test_window_rejects_wrong_dt():
     with pytest.raises(ValueError, match="dt"):
         make_window(straight_scene(dt=0.2), 20, 0, FeatureConfig())
+
+
+def test_map_kind_is_each_polylines_own_one_hot():
+    """A lane centre and two kinds of lines: each polyline carries its own kind (the legacy
+    "v1" encoding of older checkpoints set every present kind on every polyline)."""
+    import dataclasses
+
+    from motionlm.scene import MAP_KINDS
+
+    sc = straight_scene()
+    pts = np.concatenate([sc.road.points, sc.road.points[:1] + np.float32([0, 2])])  # 3 rows
+    road = RoadMap(
+        points=pts,
+        valid=np.ones((3, 10), bool),
+        kind=np.array([0, 1, 2], np.int8),  # centre, boundary_solid, boundary_striped
+        speed_limit=np.full(3, 30.0, np.float32),
+    )
+    sc = dataclasses.replace(sc, road=road)
+    cfg = FeatureConfig(num_modeled=2, num_context=3, num_polylines=4, future_tokens=4)
+    w = make_window(sc, t0=20, centre=0, cfg=cfg)
+    k = len(MAP_KINDS)
+    onehot = w.map_feat[:3, :, 4 : 4 + k]  # rows in distance order: find each by its y
+    y = w.map_feat[:3, 0, 1]
+    got = {round(float(yy)): onehot[i] for i, yy in enumerate(y)}
+    np.testing.assert_array_equal(got[0], np.tile([1, 0, 0], (10, 1)))  # centre, y = 0
+    np.testing.assert_array_equal(got[4], np.tile([0, 1, 0], (10, 1)))
+    np.testing.assert_array_equal(got[2], np.tile([0, 0, 1], (10, 1)))
+    assert (w.map_feat[3] == 0).all()  # the padding row stays empty
+    legacy = make_window(sc, 20, 0, dataclasses.replace(cfg, map_kinds="v1"))
+    assert (legacy.map_feat[:3, :, 4 : 4 + k] == 1).all()
+    np.testing.assert_array_equal(legacy.map_feat[..., :4], w.map_feat[..., :4])
+    with pytest.raises(ValueError, match="map_kinds"):
+        FeatureConfig(map_kinds="two_hot")
