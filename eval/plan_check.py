@@ -9,7 +9,7 @@ future overlaps another car within `horizon_s`:
 * every other car of the window's context moves at constant velocity from its last state,
 
 and, among the rest, the rollouts whose ego leaves the lanes (its centre farther than
-`lane_half_width_m` from every lane-centre polyline of the window's map; highway-env lanes are
+`lane_half_width_m` from every lane-centre polyline of the scene's road; highway-env lanes are
 4 m wide and count as off-road outside them). It takes the most likely mode of the rollouts
 that remain (if every rollout overlaps, those whose first overlap comes latest; if every
 collision-free one leaves the road, the collision-free ones). Cars are three discs along their length (radius half the
@@ -21,6 +21,7 @@ own numbers are the `mode` / `greedy` rows.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -100,34 +101,46 @@ def first_overlap_step(
     return np.where(hit_t.any(axis=1), hit_t.argmax(axis=1), Tc)
 
 
+def lane_centre_segments(road: Any, origin: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A scene's lane-centre polylines as (G, 2) segment starts and ends in the frame of
+    `origin` = (x, y, heading) (read from the scene's own road, not the window's features, so
+    the check does not depend on how a checkpoint encodes map kinds)."""
+    from motionlm.features import to_frame
+    from motionlm.scene import MAP_KINDS
+
+    centre = np.asarray(road.kind) == MAP_KINDS.index("centre")
+    pts = np.asarray(road.points, np.float64)[centre]  # (Mc, P, 2)
+    ok = (np.asarray(road.valid)[centre, :-1] & np.asarray(road.valid)[centre, 1:]).reshape(-1)
+    a = to_frame(pts[:, :-1].reshape(-1, 2)[ok], origin)
+    b = to_frame(pts[:, 1:].reshape(-1, 2)[ok], origin)
+    return a, b
+
+
 def leaves_road(
-    ego_xy: np.ndarray,  # (R, T, 2) window frame
-    map_feat: np.ndarray,  # (M, P, F) window map features
-    map_valid: np.ndarray,  # (M, P) bool
+    ego_xy: np.ndarray,  # (R, T, 2)
+    seg_a: np.ndarray,  # (G, 2) lane-centre segment starts, same frame
+    seg_b: np.ndarray,  # (G, 2) ends
     token_dt: float,
     cfg: CheckConfig | None = None,
 ) -> np.ndarray:
     """(R,) bool: the ego's centre is farther than cfg.lane_half_width_m from every lane-centre
-    segment of the map at some checked step (False everywhere when the window has no lane
-    centres or the road check is off)."""
-    from motionlm.scene import MAP_KINDS
-
+    segment at some checked step (False everywhere without segments or with the check off)."""
     cfg = cfg or CheckConfig()
     R, T, _ = ego_xy.shape
-    if cfg.lane_half_width_m is None:
+    if cfg.lane_half_width_m is None or len(seg_a) == 0:
         return np.zeros(R, bool)
     Tc = checked_steps(T, token_dt, cfg)
-    centre = map_feat[:, 0, 4 + MAP_KINDS.index("centre")] > 0.5  # (M,)
-    a, b = map_feat[centre, :-1, :2], map_feat[centre, 1:, :2]  # (Mc, P-1, 2)
-    ok = (map_valid[centre, :-1] & map_valid[centre, 1:]).reshape(-1)
-    a, b = a.reshape(-1, 2)[ok].astype(np.float64), b.reshape(-1, 2)[ok].astype(np.float64)
+    p = ego_xy[:, :Tc].astype(np.float64)  # (R, Tc, 2)
+    a, b = np.asarray(seg_a, np.float64), np.asarray(seg_b, np.float64)
+    near = np.linalg.norm(a - p[:, :1].mean(axis=0), axis=-1) < 300.0  # skip far segments
+    a, b = a[near], b[near]
     if len(a) == 0:
-        return np.zeros(R, bool)
+        return np.ones(R, bool)  # no lane within 300 m: everything is off the road
     seg = b - a  # (G, 2)
     len2 = np.maximum((seg**2).sum(-1), 1e-9)
-    p = ego_xy[:, :Tc, None, :].astype(np.float64)  # (R, Tc, 1, 2)
-    u = np.clip(((p - a) * seg).sum(-1) / len2, 0.0, 1.0)  # (R, Tc, G)
-    d = np.linalg.norm(p - (a + u[..., None] * seg), axis=-1).min(axis=-1)  # (R, Tc)
+    q = p[:, :, None, :]  # (R, Tc, 1, 2)
+    u = np.clip(((q - a) * seg).sum(-1) / len2, 0.0, 1.0)  # (R, Tc, G)
+    d = np.linalg.norm(q - (a + u[..., None] * seg), axis=-1).min(axis=-1)  # (R, Tc)
     return (d > cfg.lane_half_width_m).any(axis=1)
 
 

@@ -305,13 +305,15 @@ class ModelPolicy(PlanFollower):
                 CheckConfig,
                 checked_steps,
                 first_overlap_step,
+                lane_centre_segments,
                 leaves_road,
                 safe_rollouts,
             )
 
             check = CheckConfig()
             first = first_overlap_step(xy, w.agent_feat, w.agent_valid, self.token_dt, check)
-            off = leaves_road(xy[:, 0], w.map_feat, w.map_valid, self.token_dt, check)
+            seg_a, seg_b = lane_centre_segments(scene.road, w.origin)
+            off = leaves_road(xy[:, 0], seg_a, seg_b, self.token_dt, check)
             keep = safe_rollouts(first, checked_steps(xy.shape[2], self.token_dt, check), off)
         K = min(self.num_modes, int(keep.sum()))
         # The ego's plan is the most likely mode of the ego's own futures (its marginal), not

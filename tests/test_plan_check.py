@@ -105,36 +105,43 @@ def test_checked_policy_avoids_the_colliding_majority(choice):
         assert (plan["assignment"][:10] == -1).all() and (plan["assignment"][10:] >= 0).all()
 
 
-def _lane_map(centres_y=(0.0, 4.0)):
-    from motionlm.scene import MAP_KINDS
+def _lane_road(centres_y=(0.0, 4.0)):
+    """A RoadMap with two lane centres along x and a road edge (not a centre) at y = -6."""
+    from motionlm.scene import MAP_KINDS, RoadMap
 
-    M, P = 32, 10
-    f = np.zeros((M, P, 8), np.float32)
-    v = np.zeros((M, P), bool)
-    x = np.linspace(-50.0, 150.0, P)
-    for i, y in enumerate(centres_y):
-        f[i, :, 0], f[i, :, 1], f[i, :, 2] = x, y, 1.0
-        f[i, :, 4 + MAP_KINDS.index("centre")] = 1.0
-        v[i] = True
-    j = len(centres_y)  # a road edge at y = -2: not a lane centre, never counts as road
-    f[j, :, 0], f[j, :, 1], f[j, :, 4 + MAP_KINDS.index("boundary_solid")] = x, -6.0, 1.0
-    v[j] = True
-    return f, v
+    x = np.linspace(-50.0, 150.0, 10)
+    ys = [*centres_y, -6.0]
+    pts = np.stack([np.stack([x, np.full(10, y)], -1) for y in ys]).astype(np.float32)
+    kind = [MAP_KINDS.index("centre")] * len(centres_y) + [MAP_KINDS.index("boundary_solid")]
+    return RoadMap(
+        points=pts,
+        valid=np.ones((len(ys), 10), bool),
+        kind=np.array(kind, np.int8),
+        speed_limit=np.full(len(ys), 30.0, np.float32),
+    )
 
 
 def test_leaving_the_lanes_is_flagged_from_the_lane_centres():
-    from motionlm.eval.plan_check import leaves_road
+    from motionlm.eval.plan_check import lane_centre_segments, leaves_road
 
-    f, v = _lane_map()
+    a, b = lane_centre_segments(_lane_road(), np.zeros(3))
+    assert len(a) == 2 * 9  # the two centres' segments, not the edge
     ego = np.zeros((4, T, 2))
     ego[..., 0] = 20 * t
     ego[1, :, 1] = 2.0  # on the lane line between the two lanes: still on the road
     ego[2, :, 1] = np.minimum(t, 3.0) * 2.2  # drifts off the left lane (y > 6) by t = 3 s
     ego[3, :, 1] = -2.5  # right of the right lane
-    assert leaves_road(ego, f, v, DT).tolist() == [False, False, True, True]
-    assert not leaves_road(ego, f, v, DT, CheckConfig(horizon_s=2.5))[2]  # y = 5.5 at 2.5 s
-    assert not leaves_road(ego, f, v, DT, CheckConfig(lane_half_width_m=None)).any()
-    assert not leaves_road(ego, np.zeros_like(f), np.zeros_like(v), DT).any()  # no map
+    assert leaves_road(ego, a, b, DT).tolist() == [False, False, True, True]
+    assert not leaves_road(ego, a, b, DT, CheckConfig(horizon_s=2.5))[2]  # y = 5.5 at 2.5 s
+    assert not leaves_road(ego, a, b, DT, CheckConfig(lane_half_width_m=None)).any()
+    assert not leaves_road(ego, a[:0], b[:0], DT).any()  # no map: no check
+    # In another frame (origin 10 m up, turned 90 degrees) the same points are judged alike.
+    origin = np.array([0.0, 10.0, np.pi / 2])
+    a2, b2 = lane_centre_segments(_lane_road(), origin)
+    from motionlm.features import to_frame
+
+    ego2 = to_frame(ego, origin)
+    assert leaves_road(ego2, a2, b2, DT).tolist() == [False, False, True, True]
     # The tiers: collision-free and on the road; else collision-free; else latest overlap.
     assert safe_rollouts(np.array([6, 6, 2]), 6, np.array([True, False, False])).tolist() == [
         False,
@@ -145,7 +152,7 @@ def test_leaving_the_lanes_is_flagged_from_the_lane_centres():
 
 
 def test_a_straight_plan_on_a_real_highway_stays_on_the_road():
-    from motionlm.eval.plan_check import leaves_road
+    from motionlm.eval.plan_check import lane_centre_segments, leaves_road
     from motionlm.features import make_window
     from motionlm.sim.env import make_env
     from motionlm.sim.recorder import SceneRecorder
@@ -162,7 +169,8 @@ def test_a_straight_plan_on_a_real_highway_stays_on_the_road():
         ego = np.zeros((2, T, 2))
         ego[:, :, 0] = speed * t
         ego[1, :, 1] = 8.0  # two lanes over from wherever the ego is: off a 4-lane road
-        off = leaves_road(ego, w.map_feat, w.map_valid, DT)
+        a, b = lane_centre_segments(scene.road, w.origin)
+        off = leaves_road(ego, a, b, DT)
         lane = env.unwrapped.vehicle.lane_index[2]
         assert not off[0], seed
         if lane >= 2:  # two lanes to the left of lanes 2 and 3 is off the road
