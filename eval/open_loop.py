@@ -366,26 +366,45 @@ def closing_windows(
 
 
 def closing_response(
-    windows: list[Window], predictor: Predictor, token_dt: float, horizon_s: float = 2.0
+    windows: list[Window],
+    predictor: Predictor,
+    token_dt: float,
+    horizon_s: float = 2.0,
+    horizons_s: tuple[float, ...] = (0.5, 1.0, 2.0, 4.0),
 ) -> dict[str, Any]:
     """On `closing_windows`: the centre agent's mean speed change over the first `horizon_s`
     (distance covered / horizon - current speed), logged vs predicted (mean over rollouts).
-    ratio = predicted / logged: 1 brakes like the data, 0 ignores the car ahead."""
-    k = max(1, round(horizon_s / token_dt))
-    out: dict[str, Any] = {"windows": len(windows), "horizon_s": k * token_dt}
+    ratio = predicted / logged: 1 brakes like the data, 0 ignores the car ahead.
+
+    `by_horizon` repeats it for each of `horizons_s` (from the same rollouts): the ego executes
+    only the first 0.5 s of a plan, so a model whose ratio grows with the horizon plans to
+    brake later than the data does (measured: BC greedy 0.35 at 0.5 s, 0.90 at 4 s)."""
+    out: dict[str, Any] = {
+        "windows": len(windows),
+        "horizon_s": max(1, round(horizon_s / token_dt)) * token_dt,
+    }
     if not windows:
         return out
     v0 = np.array([np.hypot(*w.agent_feat[0, -1, 4:6]) for w in windows])
-    logged = np.array([np.hypot(*w.future_xy[0, k - 1]) for w in windows]) / (k * token_dt)
-    pred = []
-    for b in range(0, len(windows), 8):
-        xy = np.asarray(predictor(stack_windows(windows[b : b + 8])))  # (B, R, A, T, 2)
-        pred.append(np.linalg.norm(xy[:, :, 0, k - 1], axis=-1).mean(axis=1) / (k * token_dt))
-    p = np.concatenate(pred)
+    xy = np.concatenate(
+        [
+            np.asarray(predictor(stack_windows(windows[b : b + 8])))[:, :, 0]  # (B, R, T, 2)
+            for b in range(0, len(windows), 8)
+        ]
+    )
+    T = xy.shape[2]
+
+    def at(h: float) -> dict[str, Any]:
+        k = min(max(1, round(h / token_dt)), T)
+        logged = np.array([np.hypot(*w.future_xy[0, k - 1]) for w in windows]) / (k * token_dt)
+        pred = np.linalg.norm(xy[:, :, k - 1], axis=-1).mean(axis=1) / (k * token_dt)
+        dl, dp = float((logged - v0).mean()), float((pred - v0).mean())
+        return {"logged_dv_m_s": dl, "predicted_dv_m_s": dp, "ratio": dp / dl if dl else None}
+
+    main = at(horizon_s)
     out["current_speed"] = float(v0.mean())
-    out["logged_dv_m_s"] = float((logged - v0).mean())
-    out["predicted_dv_m_s"] = float((p - v0).mean())
-    out["ratio"] = out["predicted_dv_m_s"] / out["logged_dv_m_s"] if out["logged_dv_m_s"] else None
+    out.update(main)
+    out["by_horizon"] = {f"{h:g}": at(h) for h in horizons_s}
     return out
 
 

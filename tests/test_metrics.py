@@ -442,3 +442,12 @@ def test_closing_response_compares_predicted_and_logged_braking():
     assert r["windows"] == len(ws) and r["logged_dv_m_s"] < -1.0
     assert r["ratio"] == pytest.approx(1.0, abs=1e-5)
     assert closing_response(ws, constant, token_dt=0.5)["ratio"] == pytest.approx(0.0, abs=1e-4)
+    # Per horizon, from the same rollouts: replay is 1 at every horizon, constant speed 0.
+    batch_windows = list(ws)
+    by = closing_response(ws, replay, token_dt=0.5, horizons_s=(0.5, 1.0, 2.0))["by_horizon"]
+    assert list(by) == ["0.5", "1", "2"]
+    assert all(v["ratio"] == pytest.approx(1.0, abs=1e-5) for v in by.values())
+    assert by["0.5"]["logged_dv_m_s"] > by["2"]["logged_dv_m_s"]  # braking grows with time
+    by = closing_response(ws, constant, token_dt=0.5)["by_horizon"]
+    assert list(by) == ["0.5", "1", "2", "4"]  # 4 s is past T = 4 tokens: clamped to 2 s
+    assert all(v["ratio"] == pytest.approx(0.0, abs=1e-4) for v in by.values())
