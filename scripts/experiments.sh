@@ -76,5 +76,13 @@ if [ "${SESSION4:-0}" = 1 ]; then
   evx finetuned-sw1 runs/ft_sw1
   evx finetuned-sw1-greedy runs/ft_sw1 --plan-choice greedy
   for r in 0 1; do evx hg-g1-r$r-greedy "$(ckpt runs/hg_g1/rounds/00$r)" --plan-choice greedy; done
+  # The map-kind fix (FeatureConfig.map_kinds=one_hot): pretrain, BC and one HG-DAgger round again.
+  [ -d runs/pre_v5/checkpoints ] || { log pre_v5; $M pretrain --data $D --out runs/pre_v5 max_steps=1500 eval_every=500 save_every=500 oversample_interactions=3 > logs/pre_v5.log 2>&1; }
+  [ -d runs/ft_v5/checkpoints ] || { log ft_v5; $M finetune --init runs/pre_v5 --data $D --out runs/ft_v5 max_steps=800 $V4 > logs/ft_v5.log 2>&1; }
+  [ -f runs/hg_v6/rounds/000/DONE ] || { log hg_v6; $M dagger --init runs/ft_v5 --data $D --out runs/hg_v6 --rounds 1 --episodes 12 --gate ttc,discrepancy train_steps=400 eval_episodes=10 eval_workers=1 eval_init=false "$TO" > logs/hg_v6.log 2>&1; }
+  evx finetuned-v5 runs/ft_v5
+  evx finetuned-v5-greedy runs/ft_v5 --plan-choice greedy
+  evx hg-v6-r0 "$(ckpt runs/hg_v6/rounds/000)"
+  evx hg-v6-r0-greedy "$(ckpt runs/hg_v6/rounds/000)" --plan-choice greedy
 fi
 log done

@@ -41,6 +41,10 @@ ROWS = [
     ("BC, loss half-life 1 s, greedy tokens", "finetuned-sw1-greedy", "runs/ft_sw1"),
     ("HG-DAgger greedy rollouts round 0, greedy", "hg-g1-r0-greedy", "runs/hg_g1/rounds/000"),
     ("HG-DAgger greedy rollouts round 1, greedy", "hg-g1-r1-greedy", "runs/hg_g1/rounds/001"),
+    ("BC v5 (map kinds fixed)", "finetuned-v5", "runs/ft_v5"),
+    ("BC v5, greedy tokens", "finetuned-v5-greedy", "runs/ft_v5"),
+    ("HG-DAgger v5 round 0", "hg-v6-r0", "runs/hg_v6/rounds/000"),
+    ("HG-DAgger v5 round 0, greedy tokens", "hg-v6-r0-greedy", "runs/hg_v6/rounds/000"),
 ]
 
 
