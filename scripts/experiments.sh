@@ -84,5 +84,9 @@ if [ "${SESSION4:-0}" = 1 ]; then
   evx finetuned-v5-greedy runs/ft_v5 --plan-choice greedy
   evx hg-v6-r0 "$(ckpt runs/hg_v6/rounds/000)"
   evx hg-v6-r0-greedy "$(ckpt runs/hg_v6/rounds/000)" --plan-choice greedy
+  # Run-to-run variance: HG-DAgger round 0 of runs/hg_v4 again with training seed 1 (same labels).
+  [ -f runs/hg_v4s1/rounds/000/DONE ] || { log hg_v4s1; $M dagger --init runs/ft_v4 --data $D --out runs/hg_v4s1 --rounds 1 --episodes 12 --gate ttc,discrepancy train_steps=400 eval_episodes=10 eval_workers=1 eval_init=false 'train_overrides=["oversample_interactions=4","window_start_step=0","encoder_lr_scale=1.0","seed=1"]' > logs/hg_v4s1.log 2>&1; }
+  evx hg-v4s1-r0 "$(ckpt runs/hg_v4s1/rounds/000)"
+  evx hg-v4s1-r0-greedy "$(ckpt runs/hg_v4s1/rounds/000)" --plan-choice greedy
 fi
 log done

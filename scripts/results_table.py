@@ -45,6 +45,12 @@ ROWS = [
     ("BC v5, greedy tokens", "finetuned-v5-greedy", "runs/ft_v5"),
     ("HG-DAgger v5 round 0", "hg-v6-r0", "runs/hg_v6/rounds/000"),
     ("HG-DAgger v5 round 0, greedy tokens", "hg-v6-r0-greedy", "runs/hg_v6/rounds/000"),
+    ("HG-DAgger v4 round 0, training seed 1", "hg-v4s1-r0", "runs/hg_v4s1/rounds/000"),
+    (
+        "HG-DAgger v4 round 0, training seed 1, greedy",
+        "hg-v4s1-r0-greedy",
+        "runs/hg_v4s1/rounds/000",
+    ),
 ]
 
 
