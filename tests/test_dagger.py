@@ -577,3 +577,24 @@ def test_label_share_sets_the_repeat_of_the_labelled_windows(tmp_path):
     )
     with pytest.raises(DaggerError, match="label_share"):
         DaggerConfig(label_share=1.0)
+
+
+def test_plan_choice_reaches_the_learner_and_legacy_runs_resume_as_mode(tmp_path):
+    import json
+
+    from motionlm.eval.dagger import DaggerError, _learner_kwargs, run_dagger
+
+    assert _learner_kwargs(_cfg(plan_choice="greedy")) == {
+        "num_rollouts": 8,
+        "plan_choice": "greedy",
+    }
+    with pytest.raises(DaggerError, match="plan_choice must be"):
+        _cfg(plan_choice="best")
+    b = tmp_path / "b"
+    run_dagger(_cfg(rounds=1), "init-ckpt", b, hooks=Fakes().hooks())
+    cfg_file = b / "config.json"
+    old = {k: v for k, v in json.loads(cfg_file.read_text()).items() if k != "plan_choice"}
+    cfg_file.write_text(json.dumps(old))  # a run from before the key: it rolled out "mode"
+    run_dagger(_cfg(rounds=2), "init-ckpt", b, hooks=Fakes().hooks())
+    with pytest.raises(ValueError, match="different 'plan_choice'"):
+        run_dagger(_cfg(rounds=3, plan_choice="greedy"), "init-ckpt", b, hooks=Fakes().hooks())
