@@ -88,5 +88,8 @@ if [ "${SESSION4:-0}" = 1 ]; then
   [ -f runs/hg_v4s1/rounds/000/DONE ] || { log hg_v4s1; $M dagger --init runs/ft_v4 --data $D --out runs/hg_v4s1 --rounds 1 --episodes 12 --gate ttc,discrepancy train_steps=400 eval_episodes=10 eval_workers=1 eval_init=false 'train_overrides=["oversample_interactions=4","window_start_step=0","encoder_lr_scale=1.0","seed=1"]' > logs/hg_v4s1.log 2>&1; }
   evx hg-v4s1-r0 "$(ckpt runs/hg_v4s1/rounds/000)"
   evx hg-v4s1-r0-greedy "$(ckpt runs/hg_v4s1/rounds/000)" --plan-choice greedy
+  [ -f runs/hg_v4s2/rounds/000/DONE ] || { log hg_v4s2; $M dagger --init runs/ft_v4 --data $D --out runs/hg_v4s2 --rounds 1 --episodes 12 --gate ttc,discrepancy train_steps=400 eval_episodes=10 eval_workers=1 eval_init=false 'train_overrides=["oversample_interactions=4","window_start_step=0","encoder_lr_scale=1.0","seed=2"]' > logs/hg_v4s2.log 2>&1; }
+  evx hg-v4s2-r0 "$(ckpt runs/hg_v4s2/rounds/000)"
+  evx hg-v4s2-r0-greedy "$(ckpt runs/hg_v4s2/rounds/000)" --plan-choice greedy
 fi
 log done

@@ -46,6 +46,8 @@ ROWS = [
     ("HG-DAgger v5 round 0", "hg-v6-r0", "runs/hg_v6/rounds/000"),
     ("HG-DAgger v5 round 0, greedy tokens", "hg-v6-r0-greedy", "runs/hg_v6/rounds/000"),
     ("HG-DAgger v4 round 0, training seed 1", "hg-v4s1-r0", "runs/hg_v4s1/rounds/000"),
+    ("HG-DAgger v4 round 0, training seed 2", "hg-v4s2-r0", "runs/hg_v4s2/rounds/000"),
+    ("HG-DAgger v4 round 0, seed 2, greedy", "hg-v4s2-r0-greedy", "runs/hg_v4s2/rounds/000"),
     (
         "HG-DAgger v4 round 0, training seed 1, greedy",
         "hg-v4s1-r0-greedy",
