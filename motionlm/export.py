@@ -110,10 +110,6 @@ def decoder_inputs(layers: int) -> tuple[str, ...]:
     return ("step_tokens", "step", *STEP_SCENE_INPUTS, *cross_names(layers), *cache_names(layers))
 
 
-def decoder_outputs(layers: int) -> tuple[str, ...]:
-    return ("logits", *new_cache_names(layers))
-
-
 MAX_BATCH = 1 << 16
 MAX_CACHE = 1 << 14
 
@@ -711,7 +707,6 @@ __all__ = [
     "DecoderStepGraph",
     "EncoderGraph",
     "decoder_inputs",
-    "decoder_outputs",
     "decoder_parity",
     "encoder_outputs",
     "encoder_parity",

@@ -798,6 +798,10 @@ def _train(
     net.train()
     step = start_step
     end = cfg.max_steps if stop_at is None else min(stop_at, cfg.max_steps)
+    # (T,) loss weight per future token, built once (None: uniform).
+    token_w = step_weights(
+        cfg.step_weight_halflife_s, features.future_tokens, features.token_dt, device
+    )
     while step < end:
         t0 = time.perf_counter()
         batch = next(it)
@@ -819,7 +823,7 @@ def _train(
             tgt_valid,
             _agent_weight(cfg, B, A, device),
             cfg.label_smoothing,
-            step_weights(cfg.step_weight_halflife_s, tgt_tok.shape[2], features.token_dt, device),
+            token_w,
         )
         stats = torch.stack([loss_sum.detach(), count.detach()])
         if dist_info.enabled:
