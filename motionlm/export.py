@@ -26,21 +26,25 @@ A decoded agents, S cached positions = step * A; L latents, D width, h heads, dh
                 cross_k_i / cross_v_i (B, h, L, dh) for each decoder layer i: the layer's
                 cross-attention keys and values of the memory, computed once per scene instead
                 of once per step.
-  decoder_step: step_tokens (B, A) int64 (previous tokens, or the BOS id at step 0), step ()
-                int64, agent_emb, modeled_valid, memory_valid, cross_k_i, cross_v_i,
-                k_cache_i / v_cache_i (B, h, S, dh)
-             -> logits (B, A, V) float32, new_k_i / new_v_i (B, h, S + A, dh).
+  decoder_step: step_tokens (BR, A) int64 (previous tokens, or the BOS id at step 0), step ()
+                int64, agent_emb (BR, A, D), modeled_valid (BR, A), memory_valid (B, L),
+                cross_k_i / cross_v_i (B, h, L, dh), k_cache_i / v_cache_i (BR, h, S, dh)
+             -> logits (BR, A, V) float32, new_k_i / new_v_i (BR, h, S + A, dh).
+                BR = B scenes x R rollouts, scene-major (scene b's rows b*R .. b*R+R-1).
 
 One tensor per layer, not a stacked (layers, ...) one (format_version 2): slicing a stacked
 cache or cross K/V inside the graph copied it every step (Split nodes; with the final Concat
-that stacks the outputs, a third of a step's kernel time under onnxruntime).
+that stacks the outputs, a third of a step's kernel time under onnxruntime). The memory's
+tensors stay per scene (format_version 3): the step attends each scene's memory once for all
+its R rollouts' queries (4 matmuls of R*A rows per layer instead of B*R*h tiny ones) and the
+runtime no longer repeats them R times.
 
-Dynamic: B, M, P for the encoder (N is FeatureConfig.num_context); B, A (<= max_agents) and S (including an empty cache,
-S = 0) for the decoder step. Example sizes are >= 2 everywhere (sizes 0 and 1 are specialised
-to constants by torch.export). Exporting checks the graphs against the eager model on random
-inputs and the numpy tokenizer decode against `tokenizer.decode`; any difference above the
-tolerance is an error, and nothing is written then (the directory appears complete or not
-at all).
+Dynamic: B, M, P for the encoder (N is FeatureConfig.num_context); B, BR (a multiple of B),
+A (<= max_agents) and S (including an empty cache, S = 0) for the decoder step. Example
+sizes are >= 2 everywhere (sizes 0 and 1 are specialised to constants by torch.export).
+Exporting checks the graphs against the eager model on random inputs and the numpy tokenizer
+decode against `tokenizer.decode`; any difference above the tolerance is an error, and
+nothing is written then (the directory appears complete or not at all).
 
 Normalisation: the graphs take the raw `motionlm.features` window arrays (metres, m/s,
 radians in the centre agent's frame at t0); the fixed input scales live inside the encoder.
@@ -160,7 +164,10 @@ class EncoderGraph(nn.Module):
 
 
 class DecoderStepGraph(nn.Module):
-    """One decoder step with precomputed cross-attention K/V (`decoder_inputs` order)."""
+    """One decoder step of R rollouts per scene with precomputed cross-attention K/V
+    (`decoder_inputs` order). The scene tensors stay per scene: the memory is attended once
+    for all of a scene's rollouts (`DecoderBlock`'s `rollouts`), agent_emb / modeled_valid
+    are broadcast to the rollouts inside the graph."""
 
     def __init__(self, model: nn.Module):
         super().__init__()
@@ -168,12 +175,12 @@ class DecoderStepGraph(nn.Module):
 
     def forward(
         self,
-        step_tokens: Tensor,  # (B, A) int64
+        step_tokens: Tensor,  # (B, R, A) int64
         step: Tensor,  # () int64
         agent_emb: Tensor,  # (B, A, D)
         modeled_valid: Tensor,  # (B, A) bool
         memory_valid: Tensor,  # (B, L) bool
-        *per_layer: Tensor,  # cross_k_i, cross_v_i (B, h, L, dh); k_cache_i, v_cache_i (B, h, S, dh)
+        *per_layer: Tensor,  # cross_k_i, cross_v_i (B, h, L, dh); k_cache_i, v_cache_i (B, R, h, S, dh)
     ) -> tuple[Tensor, ...]:
         n = self.model.cfg.dec_layers
         if len(per_layer) != 4 * n:
@@ -181,20 +188,40 @@ class DecoderStepGraph(nn.Module):
                 f"decoder step: expected {4 * n} per-layer tensors, got {len(per_layer)}"
             )
         ck, cv, kc, vc = (per_layer[i * n : (i + 1) * n] for i in range(4))
+        B, R, A = step_tokens.shape
+        h, S, dh = kc[0].shape[2:]
+        # One symbol per size from the start (torch.export would otherwise relate the inputs'
+        # own symbols later, in guards that R = 1, A = 1 or S = 0 fail).
+        for x in (agent_emb, modeled_valid, memory_valid, *ck, *cv, *kc, *vc):
+            torch._check(x.shape[0] == B)
+        for x in (*kc, *vc):
+            torch._check(x.shape[1] == R)
+            torch._check(x.shape[3] == S)
+        torch._check(agent_emb.shape[1] == A)
+        torch._check(modeled_valid.shape[1] == A)
+
+        # (B, R, ...) -> (B * R, ...) by flatten (a merge of two input dims: no guards), and
+        # back through 1-D with explicit sizes (a direct reshape makes torch.export guard on
+        # relations of the symbolic sizes that R = 1, A = 1 or S = 0 then fail).
+        def per_rollout(x: Tensor) -> Tensor:  # (B, ...) -> (B * R, ...)
+            return x.unsqueeze(1).expand(B, R, *x.shape[1:]).flatten(0, 1)
+
         logits, k, v = self.model.decoder.run(
-            step_tokens[:, :, None],
+            step_tokens.flatten(0, 1)[:, :, None],
             step.reshape(()),
-            agent_emb,
-            modeled_valid,
+            per_rollout(agent_emb),
+            per_rollout(modeled_valid),
             None,
             ck,
             cv,
             memory_valid,
-            kc,
-            vc,
+            [x.flatten(0, 1) for x in kc],
+            [x.flatten(0, 1) for x in vc],
             explicit=True,
+            rollouts=R,
         )
-        return (logits[:, :, 0], *k, *v)
+        grown = [x.reshape(-1).view(B, R, h, S + A, dh) for x in (*k, *v)]
+        return (logits.reshape(-1).view(B, R, A, logits.shape[-1]), *grown)
 
 
 def layer_tensors(stacked: Tensor | np.ndarray) -> list:
@@ -245,28 +272,38 @@ def example_batch(
 
 
 def example_step(
-    model: nn.Module, batch: int = 2, agents: int = 3, cache: int = 6, seed: int = 0
+    model: nn.Module,
+    batch: int = 2,
+    agents: int = 3,
+    cache: int = 6,
+    seed: int = 0,
+    rollouts: int = 1,
 ) -> dict[str, Tensor]:
-    """Random decoder-step inputs with S = `cache` cached positions; cross_k / cross_v and
-    k_cache / v_cache stacked (layers, B, h, ., dh) (`step_feeds` splits them per layer)."""
+    """Random decoder-step inputs (graph shapes) with S = `cache` cached positions for
+    `batch` scenes x `rollouts` rollouts: step_tokens (B, R, A), the scene tensors per scene,
+    cross_k / cross_v stacked (layers, B, h, L, dh) and k_cache / v_cache stacked (layers, B,
+    R, h, S, dh) (`step_feeds` splits them per layer)."""
     cfg = model.cfg
     g = torch.Generator().manual_seed(seed)
     d, h = cfg.d_model, cfg.num_heads
     dh, L, layers = d // h, cfg.num_latents, cfg.dec_layers
-    memory = torch.randn(batch, L, d, generator=g)
+    B, R = batch, rollouts
+    memory = torch.randn(B, L, d, generator=g)
+    memory_valid = torch.rand(B, L, generator=g) < 0.9
+    memory_valid[:, 0] = True
     with torch.no_grad():
         ck, cv = model.decoder.cross_kv(memory)
     step = cache // max(agents, 1)
     return {
-        "step_tokens": torch.randint(0, cfg.vocab_size + 1, (batch, agents), generator=g),
+        "step_tokens": torch.randint(0, cfg.vocab_size + 1, (B, R, agents), generator=g),
         "step": torch.tensor(min(step, cfg.future_tokens - 1), dtype=torch.int64),
-        "agent_emb": torch.randn(batch, agents, d, generator=g),
-        "modeled_valid": torch.rand(batch, agents, generator=g) < 0.8,
-        "memory_valid": torch.ones(batch, L, dtype=torch.bool),
+        "agent_emb": torch.randn(B, agents, d, generator=g),
+        "modeled_valid": torch.rand(B, agents, generator=g) < 0.8,
+        "memory_valid": memory_valid,
         "cross_k": ck,
         "cross_v": cv,
-        "k_cache": torch.randn(layers, batch, h, cache, dh, generator=g),
-        "v_cache": torch.randn(layers, batch, h, cache, dh, generator=g),
+        "k_cache": torch.randn(layers, B, R, h, cache, dh, generator=g),
+        "v_cache": torch.randn(layers, B, R, h, cache, dh, generator=g),
         "memory": memory,  # for the eager decode_step reference (not a graph input)
     }
 
@@ -303,17 +340,17 @@ def graph_specs(model_cfg: Any, features: FeatureConfig, backend: str) -> dict[s
         name="decoder_step",
         file=f"decoder_step.{ext}",
         inputs=(
-            t("step_tokens", i64, ("B", "A")),
+            t("step_tokens", i64, ("B", "R", "A")),
             t("step", i64, ()),
             t("agent_emb", f32, ("B", "A", d)),
             t("modeled_valid", b, ("B", "A")),
             t("memory_valid", b, ("B", L)),
             *(t(n, f32, kv) for n in cross_names(layers)),
-            *(t(n, f32, ("B", h, "S", dh)) for n in cache_names(layers)),
+            *(t(n, f32, ("B", "R", h, "S", dh)) for n in cache_names(layers)),
         ),
         outputs=(
-            t("logits", f32, ("B", "A", c.vocab_size)),
-            *(t(n, f32, ("B", h, "S+A", dh)) for n in new_cache_names(layers)),
+            t("logits", f32, ("B", "R", "A", c.vocab_size)),
+            *(t(n, f32, ("B", "R", h, "S+A", dh)) for n in new_cache_names(layers)),
         ),
     )
     return {"encoder": enc, "decoder_step": dec}
@@ -337,15 +374,16 @@ def _dynamic_shapes(model_cfg: Any) -> tuple[dict[str, Any], tuple[Any, ...]]:
     }
     A = Dim("A", min=1, max=model_cfg.max_agents)
     S = Dim("S", min=0, max=MAX_CACHE)
+    R = Dim("R", min=1, max=MAX_BATCH)  # rollouts per scene
     n = model_cfg.dec_layers
     # Positional, as DecoderStepGraph.forward: the five fixed inputs, then the per-layer ones.
     dec = (
-        {0: B, 1: A},  # step_tokens
+        {0: B, 1: R, 2: A},  # step_tokens
         None,  # step
         {0: B, 1: A},  # agent_emb
         {0: B, 1: A},  # modeled_valid
         {0: B},  # memory_valid
-        tuple([{0: B}] * (2 * n) + [{0: B, 2: S}] * (2 * n)),  # cross K/V, caches
+        tuple([{0: B}] * (2 * n) + [{0: B, 1: R, 3: S}] * (2 * n)),  # cross K/V, caches
     )
     return enc, dec
 
@@ -388,7 +426,7 @@ def trace_graphs(model: nn.Module, features: FeatureConfig) -> TracedGraphs:
     batch = example_batch(features, cfg, batch=2, points=4)
     enc_args = tuple(torch.from_numpy(batch[n]) for n in ENCODER_INPUTS)
     A = min(3, cfg.max_agents)
-    step = example_step(model, batch=2, agents=A, cache=2 * A)
+    step = example_step(model, batch=2, agents=A, cache=2 * A, rollouts=3)  # BR = 6
     n = cfg.dec_layers
     dec_args = (
         *(step[k] for k in ("step_tokens", "step", *STEP_SCENE_INPUTS)),
@@ -482,21 +520,27 @@ def encoder_parity(model: nn.Module, run: Callable, batch: dict[str, np.ndarray]
 @torch.no_grad()
 def decoder_parity(model: nn.Module, run: Callable, ex: dict[str, Tensor]) -> float:
     """Max abs difference of logits / new_k_i / new_v_i, exported step vs eager `decode_step`."""
-    want = model.decode_step(
-        ex["step_tokens"],
-        ex["step"],
-        ex["agent_emb"],
-        ex["memory"],
-        ex["memory_valid"],
-        ex["k_cache"],
-        ex["v_cache"],
-        ex["modeled_valid"],
-    )
+    B, R, A = ex["step_tokens"].shape
+
+    def rows(x: Tensor) -> Tensor:  # per scene (B, ...) -> per rollout row (B * R, ...)
+        return x.repeat_interleave(R, 0)
+
     n = model.cfg.dec_layers
+    kc, vc = (ex[k].flatten(1, 2) for k in ("k_cache", "v_cache"))  # (layers, B * R, h, S, dh)
+    logits, k, v = model.decode_step(  # the eager reference: every row with its scene copied
+        ex["step_tokens"].reshape(B * R, A),
+        ex["step"],
+        rows(ex["agent_emb"]),
+        rows(ex["memory"]),
+        rows(ex["memory_valid"]),
+        kc,
+        vc,
+        rows(ex["modeled_valid"]),
+    )
     got = run(step_feeds(ex, n))
-    logits, k, v = want  # k / v stacked (layers, B, h, S + A, dh)
-    pairs = [("logits", logits), *zip(new_cache_names(n), [*layer_tensors(k), *layer_tensors(v)])]
-    return max(_max_diff(got[name], w.numpy()) for name, w in pairs)
+    want = {"logits": logits.unflatten(0, (B, R))}  # k / v stacked (layers, B * R, h, S + A, dh)
+    want.update(zip(new_cache_names(n), [x.unflatten(0, (B, R)) for x in (*k, *v)]))
+    return max(_max_diff(got[name], w.numpy()) for name, w in want.items())
 
 
 def token_decode_parity(tokenizer: Any, seed: int = 0, T: int = 16) -> float:
@@ -599,9 +643,15 @@ def export_model(
                 for b, p, s in ((1, 3, 1), (3, 5, 2))
             )
             checks["decoder_step_max_abs_diff"] = max(
-                decoder_parity(model, fns["decoder_step"], example_step(model, b, a, s, seed=k))
-                for k, (b, a, s) in enumerate(
-                    ((1, cfg.num_modeled, 0), (2, cfg.num_modeled, 2 * cfg.num_modeled), (3, 1, 5))
+                decoder_parity(
+                    model, fns["decoder_step"], example_step(model, b, a, s, seed=k, rollouts=r)
+                )
+                for k, (b, a, s, r) in enumerate(
+                    (
+                        (1, cfg.num_modeled, 0, 1),
+                        (2, cfg.num_modeled, 2 * cfg.num_modeled, 3),
+                        (3, 1, 5, 2),
+                    )
                 )
                 if a <= cfg.max_agents
             )

@@ -45,6 +45,7 @@ environment without torch.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import logging
@@ -67,7 +68,7 @@ log = logging.getLogger(__name__)
 EXPORT_FORMAT = "motionlm-export"
 # 2: one cross K/V and cache tensor per decoder layer (cross_k_i, k_cache_i, new_k_i, ...)
 # instead of stacked (layers, ...) ones.
-FORMAT_VERSION = 2
+FORMAT_VERSION = 3
 SPEC_FILE = "export.json"
 GRAPH_NAMES: tuple[str, ...] = ("encoder", "decoder_step")
 
@@ -337,30 +338,43 @@ def check_feeds(
 # Sampling from logits (numpy)
 
 
-_SEARCH_BLOCK = 32  # tokens per block of the blocked inverse-CDF search
+_SEARCH_BLOCK = (
+    32  # tokens per block of the blocked inverse-CDF search (V with no divisor near sqrt V)
+)
 
 
-def _first_above(w: np.ndarray, target: np.ndarray) -> np.ndarray:
+@functools.lru_cache(maxsize=64)
+def _search_block(V: int) -> int:
+    """Block size of the blocked search for V tokens: a divisor of V in 8..64 nearest sqrt(V)
+    (no padding copy per call; 589 = 19 x 31), else _SEARCH_BLOCK with padding."""
+    divisors = [b for b in range(8, 65) if V % b == 0 and V // b > 1]
+    if not divisors:
+        return _SEARCH_BLOCK
+    return min(divisors, key=lambda b: abs(b * b - V))
+
+
+def _first_above(w: np.ndarray, target: np.ndarray, inclusive: bool = False) -> np.ndarray:
     """(N, V) non-negative weights, (N, 1) targets -> (N, 1) int64: the first index i with
-    sum(w[:, :i+1]) > target (clamped to V - 1).
+    sum(w[:, :i+1]) > target (>= target with `inclusive`), clamped to V - 1.
 
     A blocked search instead of a full cumsum (numpy's cumsum is a slow scalar loop): sum
-    blocks of 32, cumsum the block sums, then cumsum only inside the block that holds the
-    crossing. Same result as the full cumsum up to float32 summation order.
+    blocks of ~sqrt(V), cumsum the block sums, then cumsum only inside the block that holds
+    the crossing. Same result as the full cumsum up to float32 summation order.
     """
     N, V = w.shape
-    bs = _SEARCH_BLOCK
+    bs = _search_block(V)
     nb = -(-V // bs)
     if nb * bs != V:
         w = np.concatenate([w, np.zeros((N, nb * bs - V), w.dtype)], axis=1)
     wb = w.reshape(N, nb, bs)
     bsum = wb.sum(axis=-1)  # (N, nb)
     bcum = np.cumsum(bsum, axis=-1)
-    blk = np.minimum((bcum <= target).sum(axis=-1), nb - 1)  # (N,)
+    below = np.less if inclusive else np.less_equal  # "not yet crossed"
+    blk = np.minimum(below(bcum, target).sum(axis=-1), nb - 1)  # (N,)
     rows = np.arange(N)  # plain fancy indexing: take_along_axis costs 3x more at this size
-    before = (bcum[rows, blk] - bsum[rows, blk])[:, None]  # (N, 1) mass of earlier blocks
-    inner = wb[rows, blk]  # (N, bs)
-    j = (before + np.cumsum(inner, axis=-1) <= target).sum(axis=-1)
+    inner = np.cumsum(wb[rows, blk], axis=-1)  # (N, bs)
+    inner += (bcum[rows, blk] - bsum[rows, blk])[:, None]  # + mass of the earlier blocks
+    j = below(inner, target).sum(axis=-1)
     return np.minimum(blk * bs + np.minimum(j, bs - 1), V - 1).astype(np.int64)[:, None]
 
 
@@ -369,9 +383,11 @@ def _nucleus_weights(
 ) -> np.ndarray:
     """(N, V) logits -> (N, V) float32 *unnormalised* weights after temperature, top-k, top-p.
 
-    One exp and one sort per call; the cut is found on the unnormalised weights (the first
-    sorted token whose inclusive mass exceeds top_p * row total is the last one kept), so no
-    row is divided before sampling.
+    One exp and one ascending sort per call, no row divided: the dropped tokens are the
+    least likely ones whose inclusive mass stays below (1 - top_p) * row total, so the cut
+    (the least likely kept weight) is the first sorted weight at which that mass is reached.
+    The same set as "the smallest most-likely-first prefix with mass > top_p", up to float32
+    summation order, without reversing the sorted array.
     """
     if temperature <= 0:
         raise ValueError(f"temperature must be > 0 for sampling, got {temperature}")
@@ -379,19 +395,21 @@ def _nucleus_weights(
         raise ValueError(f"top_p must be in (0, 1], got {top_p}")
     if top_k < 0:
         raise ValueError(f"top_k must be >= 0, got {top_k}")
-    z = np.asarray(logits, np.float32)
+    z = np.array(logits, np.float32)  # (N, V), a copy: worked on in place below
     if temperature != 1.0:
-        z = z / np.float32(temperature)  # (N, V)
+        z /= np.float32(temperature)
     V = z.shape[-1]
     if 0 < top_k < V:
         kth = np.partition(z, V - top_k, axis=-1)[:, V - top_k : V - top_k + 1]  # (N, 1)
-        z = np.where(z < kth, -np.inf, z)
-    w = np.exp(z - z.max(axis=-1, keepdims=True))  # (N, V), max weight 1
+        z[z < kth] = -np.inf
+    z -= z.max(axis=-1, keepdims=True)
+    w = np.exp(z, out=z)  # (N, V), max weight 1
     if top_p < 1.0:
-        ws = np.ascontiguousarray(np.sort(w, axis=-1)[:, ::-1])  # (N, V) descending
-        last = _first_above(ws, np.float32(top_p) * w.sum(axis=-1, keepdims=True))
-        cut = ws[np.arange(len(ws)), last[:, 0]][:, None]  # least likely kept weight (N, 1)
-        w = w * (w >= cut)  # float32; 5x faster than np.where on a random mask
+        wa = np.sort(w, axis=-1)  # (N, V) ascending
+        drop = np.float32(1.0 - top_p) * w.sum(axis=-1, keepdims=True)  # (N, 1)
+        first = _first_above(wa, drop, inclusive=True)  # (N, 1) first kept sorted position
+        cut = wa[np.arange(len(wa)), first[:, 0]][:, None]  # least likely kept weight (N, 1)
+        w *= w >= cut  # float32; 5x faster than np.where on a random mask
     return w
 
 
@@ -409,6 +427,13 @@ def filter_logits(
     return w / w.sum(axis=-1, keepdims=True)
 
 
+def _draw(w: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """(N, V) unnormalised weights, (N, 1) uniforms in [0, 1) -> (N,) int64: one inverse-CDF
+    draw per row, the first token whose cumulative weight exceeds u * row total: never a
+    zero-weight token (its cumulative step is flat)."""
+    return _first_above(w, u * w.sum(axis=-1, keepdims=True))[:, 0]
+
+
 def sample_tokens(
     logits: np.ndarray,
     rng: np.random.Generator,
@@ -416,22 +441,41 @@ def sample_tokens(
     top_k: int = 0,
     top_p: float = 1.0,
     greedy: bool = False,
+    repeats: int = 1,
 ) -> np.ndarray:
     """(..., V) logits -> (...) int64 tokens; greedy (or temperature 0) takes the argmax.
+
+    `repeats` = R > 1 draws R tokens per row from one filtering of it: logits (B, ..., V) ->
+    tokens (B * R, ...), row b's draws at b*R .. b*R+R-1 (the first step of R rollouts, whose
+    logits are all the same): the same tokens as sampling np.repeat(logits, R, axis=0).
 
     Inverse-CDF sampling on the unnormalised nucleus weights (one uniform per row): the
     sampler of a 16-rollout replan is ~1/4 of the onnxruntime path, so it avoids every pass
     over the (N, V) array it can (N = 64 rows, V = 589).
     """
-    shape = logits.shape[:-1]
-    flat = logits.reshape(-1, logits.shape[-1])  # (N, V)
-    if greedy or temperature == 0:
-        return flat.argmax(axis=-1).astype(np.int64).reshape(shape)
-    w = _nucleus_weights(flat, temperature, top_k, top_p)
-    u = rng.random((flat.shape[0], 1), dtype=np.float32) * w.sum(axis=-1, keepdims=True)
-    # The first token whose cumulative weight exceeds u: never a zero-weight token (its
-    # cumulative step is flat).
-    return _first_above(w, u)[:, 0].reshape(shape)
+    if repeats < 1:
+        raise ValueError(f"repeats must be >= 1, got {repeats}")
+    logits = np.asarray(logits)
+    if repeats > 1 and logits.ndim < 2:
+        raise ValueError(f"repeats > 1 needs logits (B, ..., V), got shape {logits.shape}")
+    V = logits.shape[-1]
+    flat = logits.reshape(-1, V)  # (N, V)
+    greedy = greedy or temperature == 0
+    if greedy:
+        tok = flat.argmax(axis=-1).astype(np.int64)  # (N,)
+    else:
+        w = _nucleus_weights(flat, temperature, top_k, top_p)  # (N, V)
+    if repeats == 1:
+        if greedy:
+            return tok.reshape(logits.shape[:-1])
+        u = rng.random((flat.shape[0], 1), dtype=np.float32)
+        return _draw(w, u).reshape(logits.shape[:-1])
+    B = logits.shape[0]
+    shape = (B * repeats, *logits.shape[1:-1])
+    if greedy:
+        return np.repeat(tok.reshape(B, -1), repeats, axis=0).reshape(shape)
+    w = np.repeat(w.reshape(B, -1, V), repeats, axis=0).reshape(-1, V)  # filtered once
+    return _draw(w, rng.random((w.shape[0], 1), dtype=np.float32)).reshape(shape)
 
 
 def as_generator(seed: int | np.random.Generator | None) -> np.random.Generator:
@@ -518,19 +562,23 @@ class VerletDecoder:
         idx = idx.astype(np.int64)
         change = np.stack([tokens // self.bins_y - hx, tokens % self.bins_y - hy], -1)
         yaw0 = np.arctan2(s, c)
-        local = np.zeros_like(xy0)
-        lh = np.zeros_like(h0)
         T = tokens.shape[-1]
-        xy = np.empty((*tokens.shape, 2), np.float32)
-        heading = np.empty(tokens.shape, np.float32)
-        for k in range(T):  # T steps, each over the whole batch (the walk is clamped)
+        # The clamped walk of the delta index is sequential (integers, T tiny steps); the rest
+        # is vectorised over T with the loop's float32 arithmetic (cumsum adds in order).
+        walk = np.empty((*tokens.shape, 2), np.int64)  # (..., T, 2)
+        for k in range(T):
             idx = np.clip(idx + change[..., k, :], 0, n - 1)
-            delta = self.centres[idx]  # (..., 2)
-            local = local + delta
-            moving = np.sqrt((delta * delta).sum(-1)) >= np.float32(self.heading_min_step)
-            lh = np.where(moving, np.arctan2(delta[..., 1], delta[..., 0]), lh)
-            xy[..., k, :] = xy0 + _rotate(local, c, s)
-            heading[..., k] = _wrap32(yaw0 + lh)
+            walk[..., k, :] = idx
+        delta = self.centres[walk]  # (..., T, 2)
+        local = np.cumsum(delta, axis=-2, dtype=np.float32)
+        moving = np.sqrt((delta * delta).sum(-1)) >= np.float32(self.heading_min_step)
+        # Heading of the last moving step so far (0 before the first): a forward fill.
+        last = np.maximum.accumulate(np.where(moving, np.arange(T), -1), axis=-1)  # (..., T)
+        ang = np.arctan2(delta[..., 1], delta[..., 0])  # (..., T)
+        lh = np.where(last >= 0, np.take_along_axis(ang, np.maximum(last, 0), -1), 0)
+        lh = lh.astype(np.float32)
+        xy = xy0[..., None, :] + _rotate(local, c[..., None], s[..., None])
+        heading = _wrap32(yaw0[..., None] + lh)
         return xy, heading
 
 
@@ -727,13 +775,18 @@ class ExportedModel:
         lacking = sorted(set(self._scene_inputs) - enc_out)
         if lacking:
             raise ExportError(f"decoder_step inputs {lacking} are not encoder outputs")
-        # Batch axis of each scene tensor, to repeat it for the rollouts.
+        # Batch axis of each scene tensor: the step takes them per scene (format_version 3).
         self._batch_axis = {}
         for name in self._scene_inputs:
             shape = enc.output(name).shape
             if "B" not in shape:
                 raise ExportError(f"encoder output {name!r} has no batch axis 'B': {shape}")
             self._batch_axis[name] = shape.index("B")
+        if dec.inputs[dec_in.index("step_tokens")].shape[:2] != ("B", "R"):
+            raise ExportError(
+                "decoder_step input 'step_tokens' is not (B, R, A) (rollouts per scene); "
+                "re-export the model with this version of motionlm"
+            )
 
     # ---- properties
 
@@ -772,9 +825,13 @@ class ExportedModel:
         v_cache: Sequence[np.ndarray],
         check: bool = True,
     ) -> StepOutput:
-        """One decoder step. k_cache / v_cache: one (B, H, S, dh) array per layer (a stacked
-        (layers, B, H, S, dh) array works too: its rows are per-layer views, no copy).
-        -> StepOutput: logits (B, A, V), k / v grown to (B, H, S + A, dh) per layer.
+        """One decoder step for B scenes x R rollouts (BR rows, scene-major: scene b's
+        rollouts are rows b*R .. b*R+R-1).
+
+        step_tokens (BR, A); `scene`: encoder outputs (per scene, B); k_cache / v_cache: one
+        (BR, H, S, dh) array per layer (a stacked (layers, BR, H, S, dh) array works too: its
+        rows are per-layer views). -> StepOutput: logits (BR, A, V), k / v grown to
+        (BR, H, S + A, dh) per layer. The graph sees (B, R, ...) views of the same arrays.
 
         `check=False` skips the export.json input check: only for feeds this runtime made
         itself from checked ones (the sampling loop's later steps; ~5% of a replan)."""
@@ -784,21 +841,42 @@ class ExportedModel:
                 f"decode_step: k_cache / v_cache need {n} layers, got {len(k_cache)} / "
                 f"{len(v_cache)}"
             )
+        first = self._scene_inputs[0]
+        scenes = np.shape(scene[first])[self._batch_axis[first]]
+        step_tokens = np.asarray(step_tokens)
+        rows = step_tokens.shape[0] if step_tokens.ndim else 0
+        if step_tokens.ndim != 2 or scenes == 0 or rows % scenes:
+            raise InputSpecError(
+                f"decode_step: step_tokens has shape {step_tokens.shape}; expected (B * R, A) "
+                f"rows, R rollouts of each of the {scenes} scenes of {first!r}"
+            )
+        R = rows // scenes
+
+        def split(x: np.ndarray) -> np.ndarray:  # (B * R, ...) -> (B, R, ...), a view
+            x = np.asarray(x)
+            if x.ndim == 0 or x.shape[0] != rows:
+                return x  # the spec check names it
+            return x.reshape(scenes, R, *x.shape[1:])
+
         feeds = {
-            "step_tokens": step_tokens,
+            "step_tokens": split(step_tokens),
             "step": np.asarray(step, np.int64),
-            **dict(zip(self._k_in, k_cache)),
-            **dict(zip(self._v_in, v_cache)),
+            **{m: split(x) for m, x in zip(self._k_in, k_cache)},
+            **{m: split(x) for m, x in zip(self._v_in, v_cache)},
             **{m: scene[m] for m in self._scene_inputs},
         }
         if check:
             out = self.run_graph("decoder_step", feeds)
         else:
             out = self._graphs["decoder_step"](feeds)
+
+        def merge(x: np.ndarray) -> np.ndarray:  # (B, R, ...) -> (B * R, ...), a view
+            return x.reshape(rows, *x.shape[2:])
+
         return StepOutput(
-            logits=out["logits"],
-            k=tuple(out[m] for m in self._k_out),
-            v=tuple(out[m] for m in self._v_out),
+            logits=merge(out["logits"]),
+            k=tuple(merge(out[m]) for m in self._k_out),
+            v=tuple(merge(out[m]) for m in self._v_out),
         )
 
     def decode_tokens(
@@ -864,17 +942,19 @@ class ExportedModel:
         empty = [np.zeros((B, d.num_heads, 0, d.head_dim), np.float32)] * d.num_layers
         prev = np.full((B, A), d.bos_token, np.int64)
         res = self.decode_step(prev, 0, enc, empty, empty)
-        scene = {n: np.repeat(enc[n], R, axis=self._batch_axis[n]) for n in self._scene_inputs}
-        logits = np.repeat(res.logits, R, axis=0)  # (BR, A, V), scene-major like `scene`
+        out = np.empty((B * R, A, T), np.int64)  # scene-major: scene b's rollouts b*R ..
+        # Step 0's logits are filtered once per scene and drawn R times.
+        prev = sample_tokens(res.logits, rng, temperature, top_k, top_p, greedy, repeats=R)
+        out[:, :, 0] = prev
+        if T == 1:
+            return out.reshape(B, R, A, T)
         k_cache = [np.repeat(k, R, axis=0) for k in res.k]  # per layer (BR, H, A, dh)
         v_cache = [np.repeat(v, R, axis=0) for v in res.v]
-        out = np.empty((B * R, A, T), np.int64)
-        for t in range(T):
-            if t > 0:
-                # Inputs made here from the checked step-0 / encoder arrays: no re-check.
-                res = self.decode_step(prev, t, scene, k_cache, v_cache, check=t == 1)
-                logits, k_cache, v_cache = res.logits, list(res.k), list(res.v)
-            prev = sample_tokens(logits, rng, temperature, top_k, top_p, greedy)
+        for t in range(1, T):
+            # Inputs made here from the checked step-0 / encoder arrays: no re-check.
+            res = self.decode_step(prev, t, enc, k_cache, v_cache, check=t == 1)
+            k_cache, v_cache = res.k, res.v
+            prev = sample_tokens(res.logits, rng, temperature, top_k, top_p, greedy)
             out[:, :, t] = prev
         return out.reshape(B, R, A, T)
 

@@ -570,10 +570,16 @@ class DecoderBlock(nn.Module):
         mem_mask: AttnMask,  # (B, 1, 1, L)
         cache_len: int | None = None,
         explicit: bool = False,  # masked_sdpa's explicit form (export)
+        rollouts: int | None = None,  # set: cross_k / cross_v / mem_mask per scene, see below
     ) -> tuple[Tensor, Tensor, Tensor]:
         """cache_len None: the cache is k_past/v_past and grows by concatenation (export).
         cache_len S: k_past/v_past are preallocated (B, h, S_max, dh) buffers holding S
-        positions; the new ones are written in place (sampling: no O(T^2) copies)."""
+        positions; the new ones are written in place (sampling: no O(T^2) copies).
+
+        rollouts = R: x has B * R rows, R rollouts of each of the B scenes of cross_k /
+        cross_v / mem_mask (scene-major: scene b's rows are b*R .. b*R+R-1). The
+        cross-attention then runs once per scene over all its R * Sq queries: the same
+        result as repeating the memory R times, in fewer, larger matmuls (export)."""
         h = self.ln_self(x)
         k_new, v_new = self.self_attn.kv(h)
         if cache_len is None:
@@ -586,8 +592,14 @@ class DecoderBlock(nn.Module):
             k, v = k_past[:, :, :end], v_past[:, :, :end]  # views into the buffers
         x = x + self.drop(self.self_attn.attend(self.self_attn.q(h), k, v, self_mask, explicit))
         h = self.ln_cross(x)
-        q = self.cross_attn.q(h)
-        x = x + self.drop(self.cross_attn.attend(q, cross_k, cross_v, mem_mask, explicit))
+        if rollouts is not None:  # (B * R, Sq, D) -> (B, R * Sq, D): a scene's rows together
+            # Through 1-D with explicit sizes: a direct reshape between the symbolic batch
+            # sizes makes torch.export guard on B != B * R, which R = 1 then fails.
+            h = h.reshape(-1).view(cross_k.shape[0], rollouts * h.shape[1], h.shape[2])
+        att = self.cross_attn.attend(self.cross_attn.q(h), cross_k, cross_v, mem_mask, explicit)
+        if rollouts is not None:
+            att = att.reshape(-1).view(x.shape)  # back to (B * R, Sq, D)
+        x = x + self.drop(att)
         x = x + self.drop(self.ffn(self.ln_ffn(x)))
         return x, k, v
 
@@ -633,6 +645,7 @@ class JointDecoder(nn.Module):
         cache_len: int | None = None,  # set: k/v_cache are preallocated buffers holding S
         dense: bool = False,  # caller guarantees agent_valid and memory_valid are all True
         explicit: bool = False,  # spelled-out attention (export; see masked_sdpa)
+        rollouts: int | None = None,  # set: cross_k / cross_v / memory_valid per scene
     ) -> tuple[Tensor, list[Tensor], list[Tensor]]:
         """-> logits (B, A, t, V) float32 and the per-layer caches grown to S + t*A positions.
         With the defaults these are pure tensor ops (what export traces); `cache_len` and
@@ -650,16 +663,22 @@ class JointDecoder(nn.Module):
         S = k_cache[0].shape[2] if cache_len is None else cache_len
         kpos = torch.arange(S + t * A, device=dev)  # (Sk,)
         qpos = S + torch.arange(t * A, device=dev)  # (Sq,)
-        allowed = (kpos // A)[None, :] <= (qpos // A)[:, None]  # (Sq, Sk)
-        if self.cfg.marginal:
-            allowed = allowed & ((kpos % A)[None, :] == (qpos % A)[:, None])
+        one_step = t == 1 and not self.cfg.marginal
         key_ok = agent_valid[:, kpos % A]  # (B, Sk)
         if in_valid is not None:
             new_ok = rearrange(in_valid, "b a t -> b (t a)")
             key_ok = key_ok & torch.cat([torch.ones_like(key_ok[:, :S]), new_ok], dim=1)
-        if dense and in_valid is None and t == 1 and not self.cfg.marginal:
+        if dense and in_valid is None and one_step:
             self_mask = AttnMask.dense()  # one step, all agents valid: nothing is masked
+        elif one_step:
+            # One step after a cache of whole steps: every key is at or before the query's
+            # step, so only key validity masks: (B, 1, 1, Sk), shared by the A queries (a
+            # third fewer nodes in an exported step than the staircase below).
+            self_mask = AttnMask.build(key_ok[:, None, None, :])
         else:
+            allowed = (kpos // A)[None, :] <= (qpos // A)[:, None]  # (Sq, Sk)
+            if self.cfg.marginal:
+                allowed = allowed & ((kpos % A)[None, :] == (qpos % A)[:, None])
             self_mask = AttnMask.build((allowed[None] & key_ok[:, None, :]).unsqueeze(1))
         mem_mask = AttnMask.dense() if dense else AttnMask.build(memory_valid[:, None, None, :])
         if explicit:  # the additive masks once for all layers
@@ -677,10 +696,13 @@ class JointDecoder(nn.Module):
                 mem_mask,
                 cache_len,
                 explicit,
+                rollouts,
             )
             ks.append(k)
             vs.append(v)
         logits = self.head(self.ln_out(x)).float()  # (B, t*A, V)
+        if t == 1:  # positions are the agents: no transpose (an exported step's last copy)
+            return logits.unsqueeze(2), ks, vs
         logits = rearrange(logits, "b (t a) v -> b a t v", a=A)
         return logits, ks, vs
 

@@ -83,6 +83,23 @@ def test_blocked_search_equals_a_full_cumsum_search():
             assert np.array_equal(got, want), (V, j)
             inside = t[:, 0] < cs[:, -1]
             assert (w[inside, got[inside]] > 0).all()
+            # inclusive: the first index whose cumulative weight reaches the target
+            want = np.minimum((cs < t).sum(-1), V - 1)
+            assert np.array_equal(_first_above(w, t, inclusive=True)[:, 0], want), (V, j)
+
+
+def test_repeated_draws_equal_sampling_repeated_logits():
+    """sample_tokens(..., repeats=R) filters each row once and draws R tokens: the same
+    tokens, with the same generator, as sampling np.repeat(logits, R, axis=0)."""
+    logits = np.random.default_rng(9).normal(size=(2, 3, 589)).astype(np.float32)
+    for kw in ({"top_p": 0.9}, {"top_k": 20}, {"temperature": 0.7}, {"greedy": True}):
+        a = sample_tokens(logits, np.random.default_rng(1), repeats=5, **kw)
+        b = sample_tokens(np.repeat(logits, 5, axis=0), np.random.default_rng(1), **kw)
+        assert a.shape == (10, 3) and np.array_equal(a, b), kw
+    with pytest.raises(ValueError, match="repeats must be >= 1"):
+        sample_tokens(logits, np.random.default_rng(1), repeats=0)
+    with pytest.raises(ValueError, match=r"needs logits \(B, ..., V\)"):
+        sample_tokens(logits[0, 0], np.random.default_rng(1), repeats=2)
 
 
 def test_sampled_frequencies_match_the_nucleus_probabilities_on_a_large_vocabulary():
@@ -170,16 +187,16 @@ def fake_spec_dict() -> dict:
             },
             "decoder_step": {
                 "file": "dec",
-                "inputs": [
-                    _t("step_tokens", "int64", "B", "A"),
+                "inputs": [  # R rollouts of each of B scenes; the scene tensors per scene
+                    _t("step_tokens", "int64", "B", "R", "A"),
                     _t("step", "int64"),
                     _t("memory", "float32", "B", 2, D),
                     _t("agent_emb", "float32", "B", "A", D),
-                    *(_t(n, "float32", "B", H_, "S", DH) for n in cache_names(L_)),
+                    *(_t(n, "float32", "B", "R", H_, "S", DH) for n in cache_names(L_)),
                 ],
                 "outputs": [
-                    _t("logits", "float32", "B", "A", V),
-                    *(_t(n, "float32", "B", H_, "S1", DH) for n in new_cache_names(L_)),
+                    _t("logits", "float32", "B", "R", "A", V),
+                    *(_t(n, "float32", "B", "R", H_, "S1", DH) for n in new_cache_names(L_)),
                 ],
             },
         },
@@ -198,20 +215,20 @@ def fake_model(seen: list | None = None) -> ExportedModel:
 
     def dec(f):
         if seen is not None:
-            seen.append((int(f["step"]), f["k_cache_0"].shape))
-        B = f["step_tokens"].shape[0]
-        S = f["k_cache_0"].shape[2]
+            seen.append((int(f["step"]), f["k_cache_0"].shape, len(f["memory"])))
+        B, R = f["step_tokens"].shape[:2]
+        S = f["k_cache_0"].shape[3]
         assert all(f[n].shape == f["k_cache_0"].shape for n in cache_names(L_))
         score = (
-            f["memory"][:, 0, 0, None, None] * 0.37
+            f["memory"][:, None, 0, 0, None, None] * 0.37  # (B, 1, 1, 1): per scene
             + f["step_tokens"][..., None] * 1.3
-            + np.arange(V)[None, None] * (int(f["step"]) + 1)
-            + np.arange(A)[None, :, None] * 2.1
+            + np.arange(V) * (int(f["step"]) + 1)
+            + np.arange(A)[:, None] * 2.1
             + S * 0.11
         )
-        logits = np.sin(score).astype(np.float32)
-        new = np.ones((B, H_, A, DH), np.float32)
-        grown = [np.concatenate([f[n], new], axis=2) for n in cache_names(L_)]
+        logits = np.sin(score).astype(np.float32)  # (B, R, A, V)
+        new = np.ones((B, R, H_, A, DH), np.float32)
+        grown = [np.concatenate([f[n], new], axis=3) for n in cache_names(L_)]
         return {"logits": logits, **dict(zip(new_cache_names(L_), grown))}
 
     spec = parse_spec(fake_spec_dict(), "fake")
@@ -235,11 +252,13 @@ def test_loop_grows_the_cache_by_a_per_step_and_repeats_scenes_per_rollout():
     batch = fake_batch(B=2)
     pred = m.predict(batch, num_rollouts=3, greedy=True)
     assert pred.tokens.shape == (2, 3, A, T) and pred.xy.shape == (2, 3, A, T, 2)
-    assert [s for s, _ in seen] == list(range(T))
-    assert [shape[2] for _, shape in seen] == [A * t for t in range(T)]
+    assert [s for s, _, _ in seen] == list(range(T))
+    assert [shape[3] for _, shape, _ in seen] == [A * t for t in range(T)]
     # Step 0 (BOS, empty cache) is the same for every rollout: it runs once per scene and
-    # is repeated; later steps run B * R rows.
-    assert [shape[0] for _, shape in seen] == [2] + [6] * (T - 1)
+    # is repeated; later steps run R = 3 rollouts of each scene, against the 2 scenes'
+    # memory (not repeated).
+    assert [shape[:2] for _, shape, _ in seen] == [(2, 1)] + [(2, 3)] * (T - 1)
+    assert [scenes for _, _, scenes in seen] == [2] * T
     # Greedy: every rollout of a scene is the same, and equal to a one-scene run.
     assert (pred.tokens == pred.tokens[:, :1]).all()
     one = m.predict({k: v[1:] for k, v in batch.items()}, num_rollouts=1, greedy=True)
@@ -294,16 +313,21 @@ def test_wrong_input_shape_and_dtype_name_the_input():
     with pytest.raises(InputSpecError, match=r"input 'step_tokens' has dtype float32"):
         check_feeds(g, {"step_tokens": np.zeros((2, A), np.float32)})
     feeds = {
-        "step_tokens": np.zeros((2, A), np.int64),
+        "step_tokens": np.zeros((2, 1, A), np.int64),
         "step": np.int64(0),
         "memory": np.zeros((3, 2, D), np.float32),
         "agent_emb": np.zeros((2, A, D), np.float32),
-        **{n: np.zeros((2, H_, 0, DH), np.float32) for n in cache_names(L_)},
+        **{n: np.zeros((2, 1, H_, 0, DH), np.float32) for n in cache_names(L_)},
     }
     with pytest.raises(InputSpecError, match=r"input 'memory'.*axis 0 \(B\) is 3 but B is 2"):
         check_feeds(g, feeds)
     feeds["memory"] = np.zeros((2, 2, D), np.float64)  # float64 is cast, not rejected
     assert check_feeds(g, feeds)["memory"].dtype == np.float32
+    # The runtime's rows must be a whole number of rollouts per scene.
+    caches = [np.zeros((2, H_, 0, DH), np.float32)] * L_
+    scene = {"memory": np.zeros((3, 2, D), np.float32), "agent_emb": np.zeros((3, A, D))}
+    with pytest.raises(InputSpecError, match=r"R rollouts of each of the 3 scenes of 'memory'"):
+        m.decode_step(np.zeros((2, A), np.int64), 0, scene, caches, caches)
 
 
 def _write_export_dir(tmp_path: Path) -> Path:
@@ -493,10 +517,13 @@ def test_encoder_and_decoder_step_match_eager(exported, runtimes, backend):
         batch = example_batch(pre.features, pre.model_cfg, B, P, seed)
         assert encoder_parity(pre.model, enc, batch) <= 1e-4, (B, P)
     A = pre.model_cfg.num_modeled
-    # Empty cache (S = 0), prefilled caches (S > 0), other agent counts (A = 1, 2, 4).
-    for k, (B, a, S) in enumerate(((1, A, 0), (2, A, 2 * A), (4, 2, 8), (3, 1, 5), (2, 4, 0))):
-        ex = example_step(pre.model, B, a, S, seed=k)
-        assert decoder_parity(pre.model, dec, ex) <= 1e-4, (B, a, S)
+    # Empty cache (S = 0), prefilled caches (S > 0), other agent counts (A = 1, 2, 4), one or
+    # several rollouts per scene (R; the eager reference copies each scene's memory R times).
+    cases = ((1, A, 0, 1), (2, A, 2 * A, 1), (4, 2, 8, 1), (3, 1, 5, 1), (2, 4, 0, 1))
+    cases += ((2, A, 2 * A, 3), (1, 1, 0, 4), (3, 2, 8, 2), (1, A, 0, 16))
+    for k, (B, a, S, R) in enumerate(cases):
+        ex = example_step(pre.model, B, a, S, seed=k, rollouts=R)
+        assert decoder_parity(pre.model, dec, ex) <= 1e-4, (B, a, S, R)
 
 
 def test_cache_chain_through_the_runtime_matches_eager(exported, runtimes):
