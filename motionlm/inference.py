@@ -353,9 +353,12 @@ def _search_block(V: int) -> int:
     return min(divisors, key=lambda b: abs(b * b - V))
 
 
-def _first_above(w: np.ndarray, target: np.ndarray, inclusive: bool = False) -> np.ndarray:
+def _first_above(
+    w: np.ndarray, target: np.ndarray, inclusive: bool = False, relative: bool = False
+) -> np.ndarray:
     """(N, V) non-negative weights, (N, 1) targets -> (N, 1) int64: the first index i with
-    sum(w[:, :i+1]) > target (>= target with `inclusive`), clamped to V - 1.
+    sum(w[:, :i+1]) > target (>= target with `inclusive`), clamped to V - 1. `relative`:
+    the targets are fractions of each row's total (no separate pass to sum the row).
 
     A blocked search instead of a full cumsum (numpy's cumsum is a slow scalar loop): sum
     blocks of ~sqrt(V), cumsum the block sums, then cumsum only inside the block that holds
@@ -369,6 +372,8 @@ def _first_above(w: np.ndarray, target: np.ndarray, inclusive: bool = False) -> 
     wb = w.reshape(N, nb, bs)
     bsum = wb.sum(axis=-1)  # (N, nb)
     bcum = np.cumsum(bsum, axis=-1)
+    if relative:
+        target = target * bcum[:, -1:]
     below = np.less if inclusive else np.less_equal  # "not yet crossed"
     blk = np.minimum(below(bcum, target).sum(axis=-1), nb - 1)  # (N,)
     rows = np.arange(N)  # plain fancy indexing: take_along_axis costs 3x more at this size
@@ -406,8 +411,8 @@ def _nucleus_weights(
     w = np.exp(z, out=z)  # (N, V), max weight 1
     if top_p < 1.0:
         wa = np.sort(w, axis=-1)  # (N, V) ascending
-        drop = np.float32(1.0 - top_p) * w.sum(axis=-1, keepdims=True)  # (N, 1)
-        first = _first_above(wa, drop, inclusive=True)  # (N, 1) first kept sorted position
+        drop = np.full((len(wa), 1), 1.0 - top_p, np.float32)  # of each row's total
+        first = _first_above(wa, drop, inclusive=True, relative=True)  # first kept position
         cut = wa[np.arange(len(wa)), first[:, 0]][:, None]  # least likely kept weight (N, 1)
         w *= w >= cut  # float32; 5x faster than np.where on a random mask
     return w
@@ -431,7 +436,7 @@ def _draw(w: np.ndarray, u: np.ndarray) -> np.ndarray:
     """(N, V) unnormalised weights, (N, 1) uniforms in [0, 1) -> (N,) int64: one inverse-CDF
     draw per row, the first token whose cumulative weight exceeds u * row total: never a
     zero-weight token (its cumulative step is flat)."""
-    return _first_above(w, u * w.sum(axis=-1, keepdims=True))[:, 0]
+    return _first_above(w, u, relative=True)[:, 0]
 
 
 def sample_tokens(
