@@ -568,12 +568,15 @@ class VerletDecoder:
         change = np.stack([tokens // self.bins_y - hx, tokens % self.bins_y - hy], -1)
         yaw0 = np.arctan2(s, c)
         T = tokens.shape[-1]
-        # The clamped walk of the delta index is sequential (integers, T tiny steps); the rest
-        # is vectorised over T with the loop's float32 arithmetic (cumsum adds in order).
-        walk = np.empty((*tokens.shape, 2), np.int64)  # (..., T, 2)
-        for k in range(T):
-            idx = np.clip(idx + change[..., k, :], 0, n - 1)
-            walk[..., k, :] = idx
+        # The walk of the delta index is clamped to the grid at every step. When the unclamped
+        # walk never leaves the grid (almost always) it is the clamped one; otherwise the
+        # clamps are applied step by step (integers, T tiny steps). The rest is vectorised
+        # over T with the loop's float32 arithmetic (cumsum adds in order).
+        walk = idx[..., None, :] + np.cumsum(change, axis=-2)  # (..., T, 2)
+        if walk.size and (walk.min() < 0 or walk.max() > n - 1):
+            for k in range(T):
+                idx = np.clip(idx + change[..., k, :], 0, n - 1)
+                walk[..., k, :] = idx
         delta = self.centres[walk]  # (..., T, 2)
         local = np.cumsum(delta, axis=-2, dtype=np.float32)
         moving = np.sqrt((delta * delta).sum(-1)) >= np.float32(self.heading_min_step)
@@ -955,11 +958,22 @@ class ExportedModel:
             return out.reshape(B, R, A, T)
         k_cache = [np.repeat(k, R, axis=0) for k in res.k]  # per layer (BR, H, A, dh)
         v_cache = [np.repeat(v, R, axis=0) for v in res.v]
+        # Step 1 goes through decode_step's checks; later steps reuse the feeds, replacing
+        # the tokens, the step and the caches (the graph's own (B, R, ...) outputs go back in).
+        res = self.decode_step(prev, 1, enc, k_cache, v_cache)
+        logits = res.logits
+        kv = [x.reshape(B, R, *x.shape[1:]) for x in (*res.k, *res.v)]
+        feeds = {m: enc[m] for m in self._scene_inputs}
+        run = self._graphs["decoder_step"]
         for t in range(1, T):
-            # Inputs made here from the checked step-0 / encoder arrays: no re-check.
-            res = self.decode_step(prev, t, enc, k_cache, v_cache, check=t == 1)
-            k_cache, v_cache = res.k, res.v
-            prev = sample_tokens(res.logits, rng, temperature, top_k, top_p, greedy)
+            if t > 1:
+                feeds["step_tokens"] = prev.reshape(B, R, A)
+                feeds["step"] = np.asarray(t, np.int64)
+                feeds.update(zip((*self._k_in, *self._v_in), kv))
+                o = run(feeds)
+                logits = o["logits"].reshape(B * R, A, -1)
+                kv = [o[m] for m in (*self._k_out, *self._v_out)]
+            prev = sample_tokens(logits, rng, temperature, top_k, top_p, greedy)
             out[:, :, t] = prev
         return out.reshape(B, R, A, T)
 

@@ -92,4 +92,14 @@ if [ "${SESSION4:-0}" = 1 ]; then
   evx hg-v4s2-r0 "$(ckpt runs/hg_v4s2/rounds/000)"
   evx hg-v4s2-r0-greedy "$(ckpt runs/hg_v4s2/rounds/000)" --plan-choice greedy
 fi
+# Session 5 rows (SESSION5=1 ...): the BC row's run-to-run spread: the v5 fine-tuning recipe
+# again with training seeds 1 and 2 (same data, same pretrained init).
+if [ "${SESSION5:-0}" = 1 ]; then
+  V4="oversample_interactions=4 window_start_step=0 encoder_lr_scale=1.0"
+  evx() { local n=$1 m=$2; shift 2; [ -f "$E/$n/metrics.json" ] || { log "eval $n"; $M eval --model "$m" --episodes "$EP" --seed 100000 --out "$E/$n" --workers 2 "$@" >/dev/null; }; }
+  for s in 1 2; do
+    [ -d runs/ft_v5s$s/checkpoints ] || { log ft_v5s$s; $M finetune --init runs/pre_v5 --data $D --out runs/ft_v5s$s max_steps=800 $V4 seed=$s > logs/ft_v5s$s.log 2>&1; }
+    evx finetuned-v5s$s runs/ft_v5s$s
+  done
+fi
 log done

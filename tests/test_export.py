@@ -415,12 +415,17 @@ def test_numpy_token_decode_matches_the_tokenizer(kind):
     tokens = rng.integers(0, tok.vocab_size, (3, 5, 4, 16))
     if kind.startswith("verlet"):  # mostly "repeat the last delta", as real driving is
         tokens[rng.random(tokens.shape) < 0.6] = tok.centre_token
-    want_xy, want_h = tok.decode(torch.from_numpy(tokens), StartState.from_numpy(xy0, h0, prev))
-    got_xy, got_h = dec.decode(tokens, xy0, h0, prev)
-    assert got_xy.shape == (3, 5, 4, 16, 2) and got_h.shape == (3, 5, 4, 16)
-    assert np.abs(got_xy - want_xy.numpy()).max() <= 1e-4
-    dh = np.angle(np.exp(1j * (got_h.astype(np.float64) - want_h.numpy())))
-    assert np.abs(dh).max() <= 1e-4
+    cases = [tokens]
+    if kind.startswith("verlet"):  # only "repeat the last delta": the walk never clamps
+        cases.append(np.full_like(tokens, tok.centre_token))
+    for toks in cases:
+        st = StartState.from_numpy(xy0, h0, prev)
+        want_xy, want_h = tok.decode(torch.from_numpy(toks), st)
+        got_xy, got_h = dec.decode(toks, xy0, h0, prev)
+        assert got_xy.shape == (3, 5, 4, 16, 2) and got_h.shape == (3, 5, 4, 16)
+        assert np.abs(got_xy - want_xy.numpy()).max() <= 1e-4
+        dh = np.angle(np.exp(1j * (got_h.astype(np.float64) - want_h.numpy())))
+        assert np.abs(dh).max() <= 1e-4
 
 
 def test_token_decoder_config_errors():
