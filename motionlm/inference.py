@@ -383,6 +383,29 @@ def _first_above(
     return np.minimum(blk * bs + np.minimum(j, bs - 1), V - 1).astype(np.int64)[:, None]
 
 
+def _check_sampling(temperature: float, top_k: int, top_p: float) -> None:
+    if temperature <= 0:
+        raise ValueError(f"temperature must be > 0 for sampling, got {temperature}")
+    if not 0.0 < top_p <= 1.0:
+        raise ValueError(f"top_p must be in (0, 1], got {top_p}")
+    if top_k < 0:
+        raise ValueError(f"top_k must be >= 0, got {top_k}")
+
+
+def _weights(logits: np.ndarray, temperature: float, top_k: int) -> np.ndarray:
+    """(N, V) logits -> (N, V) float32 unnormalised weights exp(z - max) after temperature
+    and top-k (max weight 1; tokens outside the top k weigh 0)."""
+    z = np.array(logits, np.float32)  # (N, V), a copy: worked on in place below
+    if temperature != 1.0:
+        z /= np.float32(temperature)
+    V = z.shape[-1]
+    if 0 < top_k < V:
+        kth = np.partition(z, V - top_k, axis=-1)[:, V - top_k : V - top_k + 1]  # (N, 1)
+        z[z < kth] = -np.inf
+    z -= z.max(axis=-1, keepdims=True)
+    return np.exp(z, out=z)
+
+
 def _nucleus_weights(
     logits: np.ndarray, temperature: float, top_k: int, top_p: float
 ) -> np.ndarray:
@@ -394,21 +417,8 @@ def _nucleus_weights(
     The same set as "the smallest most-likely-first prefix with mass > top_p", up to float32
     summation order, without reversing the sorted array.
     """
-    if temperature <= 0:
-        raise ValueError(f"temperature must be > 0 for sampling, got {temperature}")
-    if not 0.0 < top_p <= 1.0:
-        raise ValueError(f"top_p must be in (0, 1], got {top_p}")
-    if top_k < 0:
-        raise ValueError(f"top_k must be >= 0, got {top_k}")
-    z = np.array(logits, np.float32)  # (N, V), a copy: worked on in place below
-    if temperature != 1.0:
-        z /= np.float32(temperature)
-    V = z.shape[-1]
-    if 0 < top_k < V:
-        kth = np.partition(z, V - top_k, axis=-1)[:, V - top_k : V - top_k + 1]  # (N, 1)
-        z[z < kth] = -np.inf
-    z -= z.max(axis=-1, keepdims=True)
-    w = np.exp(z, out=z)  # (N, V), max weight 1
+    _check_sampling(temperature, top_k, top_p)
+    w = _weights(logits, temperature, top_k)
     if top_p < 1.0:
         wa = np.sort(w, axis=-1)  # (N, V) ascending
         drop = np.full((len(wa), 1), 1.0 - top_p, np.float32)  # of each row's total
@@ -416,6 +426,43 @@ def _nucleus_weights(
         cut = wa[np.arange(len(wa)), first[:, 0]][:, None]  # least likely kept weight (N, 1)
         w *= w >= cut  # float32; 5x faster than np.where on a random mask
     return w
+
+
+# top_p at or above this: sample the nucleus by rejection (no sort); below, filter by a sort.
+# Each round accepts a row with probability >= top_p.
+_REJECTION_MIN_TOP_P = 0.8
+_REJECTION_ROUNDS = 32
+
+
+def _draw_nucleus(w: np.ndarray, top_p: float, rng: np.random.Generator) -> np.ndarray:
+    """(N, V) weights (temperature and top-k applied) -> (N,) int64 tokens of the top-p nucleus,
+    without sorting: propose a token from all of w (inverse CDF), keep it iff it is in the
+    nucleus, else propose again for that row. Token i is in the nucleus iff the mass of the
+    tokens no heavier than it, sum(w[w <= w_i]), reaches (1 - top_p) * total: the same set
+    (ties included) as `_nucleus_weights`, whose cut is the first ascending weight where that
+    mass is reached. Accepted proposals are distributed as w restricted to the nucleus,
+    exactly the filtered distribution; each round costs a search and one masked sum instead
+    of a sort (~40 % of the sampler at 64 x 589). Rows still rejected after
+    _REJECTION_ROUNDS rounds (probability <= (1 - top_p) ** 32) fall back to the sort."""
+    N = w.shape[0]
+    drop = np.float32(1.0 - top_p) * w.sum(axis=-1)  # (N,)
+    tok = np.empty(N, np.int64)
+    todo = np.arange(N)
+    for _ in range(_REJECTION_ROUNDS):
+        ww = w if len(todo) == N else w[todo]
+        cand = _first_above(ww, rng.random((len(todo), 1), dtype=np.float32), relative=True)
+        wc = ww[np.arange(len(todo)), cand[:, 0]][:, None]  # (n, 1) proposed weight
+        ok = (ww * (ww <= wc)).sum(axis=-1) >= drop[todo]
+        tok[todo[ok]] = cand[ok, 0]
+        todo = todo[~ok]
+        if not len(todo):
+            return tok
+    wr = w[todo]  # the sort-based filter for what is left
+    wa = np.sort(wr, axis=-1)
+    first = _first_above(wa, np.full((len(todo), 1), 1.0 - top_p, np.float32), True, True)
+    wr *= wr >= wa[np.arange(len(todo)), first[:, 0]][:, None]
+    tok[todo] = _draw(wr, rng.random((len(todo), 1), dtype=np.float32))
+    return tok
 
 
 def filter_logits(
@@ -465,21 +512,24 @@ def sample_tokens(
         raise ValueError(f"repeats > 1 needs logits (B, ..., V), got shape {logits.shape}")
     V = logits.shape[-1]
     flat = logits.reshape(-1, V)  # (N, V)
-    greedy = greedy or temperature == 0
-    if greedy:
+    shape = logits.shape[:-1] if repeats == 1 else (logits.shape[0] * repeats, *logits.shape[1:-1])
+    if greedy or temperature == 0:
         tok = flat.argmax(axis=-1).astype(np.int64)  # (N,)
-    else:
-        w = _nucleus_weights(flat, temperature, top_k, top_p)  # (N, V)
-    if repeats == 1:
-        if greedy:
-            return tok.reshape(logits.shape[:-1])
-        u = rng.random((flat.shape[0], 1), dtype=np.float32)
-        return _draw(w, u).reshape(logits.shape[:-1])
-    B = logits.shape[0]
-    shape = (B * repeats, *logits.shape[1:-1])
-    if greedy:
-        return np.repeat(tok.reshape(B, -1), repeats, axis=0).reshape(shape)
-    w = np.repeat(w.reshape(B, -1, V), repeats, axis=0).reshape(-1, V)  # filtered once
+        if repeats > 1:
+            tok = np.repeat(tok.reshape(logits.shape[0], -1), repeats, axis=0)
+        return tok.reshape(shape)
+    _check_sampling(temperature, top_k, top_p)
+    rejection = _REJECTION_MIN_TOP_P <= top_p < 1.0
+    # Filtered once per row; with repeats, the weights are repeated (not the work).
+    w = (
+        _weights(flat, temperature, top_k)
+        if rejection
+        else _nucleus_weights(flat, temperature, top_k, top_p)
+    )
+    if repeats > 1:
+        w = np.repeat(w.reshape(logits.shape[0], -1, V), repeats, axis=0).reshape(-1, V)
+    if rejection:
+        return _draw_nucleus(w, top_p, rng).reshape(shape)
     return _draw(w, rng.random((w.shape[0], 1), dtype=np.float32)).reshape(shape)
 
 

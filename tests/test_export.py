@@ -88,6 +88,27 @@ def test_blocked_search_equals_a_full_cumsum_search():
             assert np.array_equal(_first_above(w, t, inclusive=True)[:, 0], want), (V, j)
 
 
+@pytest.mark.parametrize("rounds", [32, 0])
+def test_rejection_sampled_nucleus_matches_the_sorted_filter(monkeypatch, rounds):
+    """top_p >= 0.8 samples the nucleus by rejection (no sort): the tokens stay inside the
+    sorted filter's nucleus, tied weights at the cut included, and their frequencies match
+    its probabilities. rounds = 0 forces every row through the sort fallback."""
+    import motionlm.inference as inf
+
+    monkeypatch.setattr(inf, "_REJECTION_ROUNDS", rounds)
+    rng = np.random.default_rng(11)
+    logits = rng.normal(size=(3, 40)).astype(np.float32) * 1.5
+    logits[1, :10] = logits[1, 10]  # ties, some of them at the cut
+    logits[2] = np.round(logits[2])  # many ties
+    for top_p in (0.8, 0.9, 0.97):
+        p = filter_logits(logits, top_p=top_p)
+        tok = sample_tokens(np.repeat(logits, 20000, axis=0), rng, top_p=top_p).reshape(3, -1)
+        for row in range(3):
+            freq = np.bincount(tok[row], minlength=40) / tok.shape[1]
+            assert set(np.nonzero(freq)[0]) <= set(np.nonzero(p[row])[0]), (top_p, row)
+            assert 0.5 * np.abs(freq - p[row]).sum() < 0.03, (top_p, row)
+
+
 def test_repeated_draws_equal_sampling_repeated_logits():
     """sample_tokens(..., repeats=R) filters each row once and draws R tokens: the same
     tokens, with the same generator, as sampling np.repeat(logits, R, axis=0)."""
