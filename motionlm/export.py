@@ -29,8 +29,8 @@ A decoded agents, S cached positions = step * A; L latents, D width, h heads, dh
   decoder_step: step_tokens (BR, A) int64 (previous tokens, or the BOS id at step 0), step ()
                 int64, agent_emb (BR, A, D), modeled_valid (BR, A), memory_valid (B, L),
                 cross_k_i / cross_v_i (B, h, L, dh), k_cache_i / v_cache_i (BR, h, S, dh)
-             -> logits (BR, A, V) float32, new_k_i / new_v_i (BR, h, S + A, dh).
-                BR = B scenes x R rollouts, scene-major (scene b's rows b*R .. b*R+R-1).
+             -> logits (B*R, A, V) float32, new_k_i / new_v_i (B*R, h, S + A, dh): rows,
+                scene-major (scene b's rollouts are rows b*R .. b*R+R-1).
 
 One tensor per layer, not a stacked (layers, ...) one (format_version 2): slicing a stacked
 cache or cross K/V inside the graph copied it every step (Split nodes; with the final Concat
@@ -189,7 +189,7 @@ class DecoderStepGraph(nn.Module):
             )
         ck, cv, kc, vc = (per_layer[i * n : (i + 1) * n] for i in range(4))
         B, R, A = step_tokens.shape
-        h, S, dh = kc[0].shape[2:]
+        S = kc[0].shape[3]
         # One symbol per size from the start (torch.export would otherwise relate the inputs'
         # own symbols later, in guards that R = 1, A = 1 or S = 0 fail).
         for x in (agent_emb, modeled_valid, memory_valid, *ck, *cv, *kc, *vc):
@@ -220,8 +220,8 @@ class DecoderStepGraph(nn.Module):
             explicit=True,
             rollouts=R,
         )
-        grown = [x.reshape(-1).view(B, R, h, S + A, dh) for x in (*k, *v)]
-        return (logits.reshape(-1).view(B, R, A, logits.shape[-1]), *grown)
+        # Outputs stay rows (B * R, ...): no reshape nodes (the runtime views them as it needs).
+        return (logits.squeeze(2), *k, *v)
 
 
 def layer_tensors(stacked: Tensor | np.ndarray) -> list:
@@ -349,8 +349,8 @@ def graph_specs(model_cfg: Any, features: FeatureConfig, backend: str) -> dict[s
             *(t(n, f32, ("B", "R", h, "S", dh)) for n in cache_names(layers)),
         ),
         outputs=(
-            t("logits", f32, ("B", "R", "A", c.vocab_size)),
-            *(t(n, f32, ("B", "R", h, "S+A", dh)) for n in new_cache_names(layers)),
+            t("logits", f32, ("B*R", "A", c.vocab_size)),
+            *(t(n, f32, ("B*R", h, "S+A", dh)) for n in new_cache_names(layers)),
         ),
     )
     return {"encoder": enc, "decoder_step": dec}
@@ -537,9 +537,9 @@ def decoder_parity(model: nn.Module, run: Callable, ex: dict[str, Tensor]) -> fl
         vc,
         rows(ex["modeled_valid"]),
     )
-    got = run(step_feeds(ex, n))
-    want = {"logits": logits.unflatten(0, (B, R))}  # k / v stacked (layers, B * R, h, S + A, dh)
-    want.update(zip(new_cache_names(n), [x.unflatten(0, (B, R)) for x in (*k, *v)]))
+    got = run(step_feeds(ex, n))  # outputs are rows (B * R, ...), as the eager reference
+    want = {"logits": logits}  # k / v stacked (layers, B * R, h, S + A, dh)
+    want.update(zip(new_cache_names(n), [*k, *v]))
     return max(_max_diff(got[name], w.numpy()) for name, w in want.items())
 
 

@@ -215,9 +215,9 @@ def fake_spec_dict() -> dict:
                     _t("agent_emb", "float32", "B", "A", D),
                     *(_t(n, "float32", "B", "R", H_, "S", DH) for n in cache_names(L_)),
                 ],
-                "outputs": [
-                    _t("logits", "float32", "B", "R", "A", V),
-                    *(_t(n, "float32", "B", "R", H_, "S1", DH) for n in new_cache_names(L_)),
+                "outputs": [  # rows: B * R
+                    _t("logits", "float32", "B*R", "A", V),
+                    *(_t(n, "float32", "B*R", H_, "S1", DH) for n in new_cache_names(L_)),
                 ],
             },
         },
@@ -247,9 +247,12 @@ def fake_model(seen: list | None = None) -> ExportedModel:
             + np.arange(A)[:, None] * 2.1
             + S * 0.11
         )
-        logits = np.sin(score).astype(np.float32)  # (B, R, A, V)
+        logits = np.sin(score).astype(np.float32).reshape(B * R, A, V)
         new = np.ones((B, R, H_, A, DH), np.float32)
-        grown = [np.concatenate([f[n], new], axis=3) for n in cache_names(L_)]
+        grown = [
+            np.concatenate([f[n], new], axis=3).reshape(B * R, H_, S + A, DH)
+            for n in cache_names(L_)
+        ]
         return {"logits": logits, **dict(zip(new_cache_names(L_), grown))}
 
     spec = parse_spec(fake_spec_dict(), "fake")
