@@ -408,7 +408,7 @@ def _remainder_scalar(self: Any, other: Any) -> Any:
 
 @dataclasses.dataclass(frozen=True)
 class TracedGraphs:
-    """The two torch.export programs of a model (dynamic B, M, P / B, A, S)."""
+    """The two torch.export programs of a model (dynamic B, M, P / B, R, A, S)."""
 
     encoder: Any  # torch.export.ExportedProgram
     decoder_step: Any
@@ -417,8 +417,8 @@ class TracedGraphs:
 def trace_graphs(model: nn.Module, features: FeatureConfig) -> TracedGraphs:
     """torch.export the encoder and the decoder step with explicit dynamic dims.
 
-    Example sizes are >= 2 (B=2, P=4, A=3 or max_agents, S=2*A): torch.export specialises
-    example sizes 0 and 1 to constants.
+    Example sizes are >= 2 (B=2, R=3, P=4, A=3 or max_agents, S=2*A): torch.export
+    specialises example sizes 0 and 1 to constants.
     """
     cfg = model.cfg
     model = model.eval()

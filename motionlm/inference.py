@@ -338,9 +338,8 @@ def check_feeds(
 # Sampling from logits (numpy)
 
 
-_SEARCH_BLOCK = (
-    32  # tokens per block of the blocked inverse-CDF search (V with no divisor near sqrt V)
-)
+# Tokens per block of the blocked inverse-CDF search when V has no divisor near sqrt(V).
+_SEARCH_BLOCK = 32
 
 
 @functools.lru_cache(maxsize=64)
@@ -511,9 +510,10 @@ def sample_tokens(
     tokens (B * R, ...), row b's draws at b*R .. b*R+R-1 (the first step of R rollouts, whose
     logits are all the same): the same tokens as sampling np.repeat(logits, R, axis=0).
 
-    Inverse-CDF sampling on the unnormalised nucleus weights (one uniform per row): the
-    sampler of a 16-rollout replan is ~1/4 of the onnxruntime path, so it avoids every pass
-    over the (N, V) array it can (N = 64 rows, V = 589).
+    Inverse-CDF sampling on unnormalised weights (one uniform per row and try); top_p >= 0.8
+    by rejection from the whole softmax (`_draw_nucleus`, no sort), smaller top_p from the
+    sorted filter. The sampler is ~1/5 of an onnxruntime replan, so it avoids every pass over
+    the (N, V) array it can (N = 64 rows, V = 589).
     """
     if repeats < 1:
         raise ValueError(f"repeats must be >= 1, got {repeats}")
@@ -1017,7 +1017,7 @@ class ExportedModel:
         k_cache = [np.repeat(k, R, axis=0) for k in res.k]  # per layer (BR, H, A, dh)
         v_cache = [np.repeat(v, R, axis=0) for v in res.v]
         # Step 1 goes through decode_step's checks; later steps reuse the feeds, replacing
-        # the tokens, the step and the caches (the graph's own (B, R, ...) outputs go back in).
+        # the tokens, the step and the caches (the graph's row outputs, viewed (B, R, ...)).
         res = self.decode_step(prev, 1, enc, k_cache, v_cache)
         logits = res.logits
         kv = [x.reshape(B, R, *x.shape[1:]) for x in (*res.k, *res.v)]
