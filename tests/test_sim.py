@@ -256,6 +256,15 @@ def test_road_map_highway_kinds_and_shapes() -> None:
     assert np.all(rm.speed_limit == 30.0)
     solid_y = np.unique(np.round(rm.points[rm.kind == 1][..., 1][rm.valid[rm.kind == 1]], 3))
     assert solid_y.tolist() == [-2.0, 10.0]  # edges of lanes at y = 0, 4, 8
+    # Cropping kept lines (the recorder's per-episode cache) gives the same map.
+    from motionlm.sim.roadmap import road_lines
+
+    lines = road_lines(env, spacing=5.0)
+    for x_range in ((0.0, 90.0), (37.0, 212.0), None):
+        a = road_map(env, x_range=x_range, spacing=5.0, points=10)
+        b = road_map(env, x_range=x_range, spacing=5.0, points=10, lines=lines)
+        for f in ("points", "valid", "kind", "speed_limit"):
+            assert np.array_equal(getattr(a, f), getattr(b, f)), (x_range, f)
 
 
 def test_road_map_curved_lanes() -> None:

@@ -25,7 +25,7 @@ import numpy as np
 
 from motionlm.scene import AGENT_TYPES, DRIVER_LABELS, AgentTracks, RoadMap, Scene, wrap_angle
 from motionlm.sim.drivers import driver_label
-from motionlm.sim.roadmap import road_map
+from motionlm.sim.roadmap import road_lines, road_map
 
 log = logging.getLogger(__name__)
 
@@ -86,6 +86,7 @@ class SceneRecorder:
         self._ego_id = -1
         self._map_cache: dict[Any, RoadMap] = {}
         self._full_map: RoadMap | None = None
+        self._lines: list | None = None  # the road's sampled lines, cropped per replan
         self._straight = self._is_straight()
         self.record()
 
@@ -191,7 +192,9 @@ class SceneRecorder:
         if rm is None:
             if len(self._map_cache) > 64:
                 self._map_cache.clear()
-            rm = road_map(self.env, x_range=(key[0] * q, key[1] * q))
+            if self._lines is None:
+                self._lines = road_lines(self.env)
+            rm = road_map(self.env, x_range=(key[0] * q, key[1] * q), lines=self._lines)
             self._map_cache[key] = rm
         return rm
 

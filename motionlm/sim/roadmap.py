@@ -59,39 +59,51 @@ def _split(xy: np.ndarray, keep: np.ndarray, points: int) -> list[np.ndarray]:
     return out
 
 
+Line = tuple[np.ndarray, int, float]  # (S, 2) sampled points, kind, speed limit
+
+
+def road_lines(env: Any, spacing: float = 5.0) -> list[Line]:
+    """Every drawn line of `env`'s road network sampled at `spacing` metres along its lane:
+    what `road_map` crops and cuts. Computing them is most of `road_map`'s cost (the 10 km
+    highway lanes), so callers that crop one static road many times keep them."""
+    lines: list[Line] = []
+    for lane in env.unwrapped.road.network.lanes_list():
+        s = _lane_samples(lane, spacing)
+        half = 0.5 * float(lane.width_at(0.0))
+        offsets = [(0.0, _CENTRE)]
+        for side, r in ((0, -half), (1, half)):
+            lt = lane.line_types[side] if lane.line_types is not None else LineType.NONE
+            if lt in _KIND:
+                offsets.append((r, _KIND[lt]))
+        limit = float(lane.speed_limit or 0.0)
+        lines.extend((_line_xy(lane, s, r), kind, limit) for r, kind in offsets)
+    return lines
+
+
 def road_map(
     env: Any,
     x_range: tuple[float, float] | None = None,
     spacing: float = 5.0,
     points: int = 10,
+    lines: list[Line] | None = None,
 ) -> RoadMap:
-    """RoadMap of `env.unwrapped.road.network` (see module docstring)."""
+    """RoadMap of `env.unwrapped.road.network` (see module docstring). `lines`: the network's
+    `road_lines(env, spacing)`, if the caller kept them (the same result, faster)."""
     if points < 2:
         raise ValueError(f"road_map: points must be >= 2, got {points}")
-    net = env.unwrapped.road.network
     pieces: list[np.ndarray] = []
     kinds: list[int] = []
     limits: list[float] = []
-    for lane in net.lanes_list():
-        s = _lane_samples(lane, spacing)
-        half = 0.5 * float(lane.width_at(0.0))
-        lines = [(0.0, _CENTRE)]
-        for side, r in ((0, -half), (1, half)):
-            lt = lane.line_types[side] if lane.line_types is not None else LineType.NONE
-            if lt in _KIND:
-                lines.append((r, _KIND[lt]))
-        limit = float(lane.speed_limit or 0.0)
-        for r, kind in lines:
-            xy = _line_xy(lane, s, r)
-            keep = (
-                np.ones(len(xy), bool)
-                if x_range is None
-                else (xy[:, 0] >= x_range[0]) & (xy[:, 0] <= x_range[1])
-            )
-            got = _split(xy, keep, points)
-            pieces.extend(got)
-            kinds.extend([kind] * len(got))
-            limits.extend([limit] * len(got))
+    for xy, kind, limit in road_lines(env, spacing) if lines is None else lines:
+        keep = (
+            np.ones(len(xy), bool)
+            if x_range is None
+            else (xy[:, 0] >= x_range[0]) & (xy[:, 0] <= x_range[1])
+        )
+        got = _split(xy, keep, points)
+        pieces.extend(got)
+        kinds.extend([kind] * len(got))
+        limits.extend([limit] * len(got))
     M = len(pieces)
     pts = np.zeros((M, points, 2), np.float32)  # (M, P, 2)
     valid = np.zeros((M, points), bool)  # (M, P)
