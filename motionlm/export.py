@@ -26,9 +26,10 @@ A decoded agents, S cached positions = step * A; L latents, D width, h heads, dh
                 cross_k_i / cross_v_i (B, h, L, dh) for each decoder layer i: the layer's
                 cross-attention keys and values of the memory, computed once per scene instead
                 of once per step.
-  decoder_step: step_tokens (BR, A) int64 (previous tokens, or the BOS id at step 0), step ()
-                int64, agent_emb (BR, A, D), modeled_valid (BR, A), memory_valid (B, L),
-                cross_k_i / cross_v_i (B, h, L, dh), k_cache_i / v_cache_i (BR, h, S, dh)
+  decoder_step: R rollouts of each of B scenes: step_tokens (B, R, A) int64 (previous
+                tokens, or the BOS id at step 0), step () int64, per scene agent_emb
+                (B, A, D), modeled_valid (B, A), memory_valid (B, L), cross_k_i / cross_v_i
+                (B, h, L, dh); per rollout k_cache_i / v_cache_i (B, R, h, S, dh)
              -> logits (B*R, A, V) float32, new_k_i / new_v_i (B*R, h, S + A, dh): rows,
                 scene-major (scene b's rollouts are rows b*R .. b*R+R-1).
 
@@ -39,8 +40,8 @@ tensors stay per scene (format_version 3): the step attends each scene's memory 
 its R rollouts' queries (4 matmuls of R*A rows per layer instead of B*R*h tiny ones) and the
 runtime no longer repeats them R times.
 
-Dynamic: B, M, P for the encoder (N is FeatureConfig.num_context); B, BR (a multiple of B),
-A (<= max_agents) and S (including an empty cache, S = 0) for the decoder step. Example
+Dynamic: B, M, P for the encoder (N is FeatureConfig.num_context); B, R, A (<= max_agents)
+and S (including an empty cache, S = 0) for the decoder step. Example
 sizes are >= 2 everywhere (sizes 0 and 1 are specialised to constants by torch.export).
 Exporting checks the graphs against the eager model on random inputs and the numpy tokenizer
 decode against `tokenizer.decode`; any difference above the tolerance is an error, and
@@ -426,7 +427,7 @@ def trace_graphs(model: nn.Module, features: FeatureConfig) -> TracedGraphs:
     batch = example_batch(features, cfg, batch=2, points=4)
     enc_args = tuple(torch.from_numpy(batch[n]) for n in ENCODER_INPUTS)
     A = min(3, cfg.max_agents)
-    step = example_step(model, batch=2, agents=A, cache=2 * A, rollouts=3)  # BR = 6
+    step = example_step(model, batch=2, agents=A, cache=2 * A, rollouts=3)
     n = cfg.dec_layers
     dec_args = (
         *(step[k] for k in ("step_tokens", "step", *STEP_SCENE_INPUTS)),
