@@ -93,13 +93,21 @@ if [ "${SESSION4:-0}" = 1 ]; then
   evx hg-v4s2-r0-greedy "$(ckpt runs/hg_v4s2/rounds/000)" --plan-choice greedy
 fi
 # Session 5 rows (SESSION5=1 ...): the BC row's run-to-run spread: the v5 fine-tuning recipe
-# again with training seeds 1 and 2 (same data, same pretrained init).
+# again with training seeds 1 and 2 (same data, same pretrained init), and with the dense scenes.
 if [ "${SESSION5:-0}" = 1 ]; then
+  [ -d data/dense300/shards ] || { log collect dense; $M collect --env highway --scenes 300 --out data/dense300 --workers 2 --seed 400000 --duration 40 --env-config vehicles_density=2; }
+  [ -d runs/pre_v5/checkpoints ] || { log pre_v5; $M pretrain --data $D --out runs/pre_v5 max_steps=1500 eval_every=500 save_every=500 oversample_interactions=3 > logs/pre_v5.log 2>&1; }
   V4="oversample_interactions=4 window_start_step=0 encoder_lr_scale=1.0"
   evx() { local n=$1 m=$2; shift 2; [ -f "$E/$n/metrics.json" ] || { log "eval $n"; $M eval --model "$m" --episodes "$EP" --seed 100000 --out "$E/$n" --workers 2 "$@" >/dev/null; }; }
   for s in 1 2; do
     [ -d runs/ft_v5s$s/checkpoints ] || { log ft_v5s$s; $M finetune --init runs/pre_v5 --data $D --out runs/ft_v5s$s max_steps=800 $V4 seed=$s > logs/ft_v5s$s.log 2>&1; }
     evx finetuned-v5s$s runs/ft_v5s$s
+  done
+  # The dense-traffic scenes added to the fine-tuning data (data/dense300, as in the SESSION3
+  # block), as session 3's ft_d1 but from the map-fixed pretraining: seeds 0 and 1.
+  for s in 0 1; do
+    [ -d runs/ft_v5d$s/checkpoints ] || { log ft_v5d$s; $M finetune --init runs/pre_v5 --data $D --data data/dense300 --out runs/ft_v5d$s max_steps=800 $V4 seed=$s > logs/ft_v5d$s.log 2>&1; }
+    evx finetuned-v5d$s runs/ft_v5d$s
   done
 fi
 log done

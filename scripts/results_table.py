@@ -45,6 +45,8 @@ ROWS = [
     ("BC v5, greedy tokens", "finetuned-v5-greedy", "runs/ft_v5"),
     ("BC v5, training seed 1", "finetuned-v5s1", "runs/ft_v5s1"),
     ("BC v5, training seed 2", "finetuned-v5s2", "runs/ft_v5s2"),
+    ("BC v5 + dense scenes, seed 0", "finetuned-v5d0", "runs/ft_v5d0"),
+    ("BC v5 + dense scenes, seed 1", "finetuned-v5d1", "runs/ft_v5d1"),
     ("HG-DAgger v5 round 0", "hg-v6-r0", "runs/hg_v6/rounds/000"),
     ("HG-DAgger v5 round 0, greedy tokens", "hg-v6-r0-greedy", "runs/hg_v6/rounds/000"),
     ("HG-DAgger v4 round 0, training seed 1", "hg-v4s1-r0", "runs/hg_v4s1/rounds/000"),
