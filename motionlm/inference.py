@@ -426,12 +426,16 @@ def _nucleus_weights(
     """
     _check_sampling(temperature, top_k, top_p)
     w = _weights(logits, temperature, top_k)
-    if top_p < 1.0:
-        wa = np.sort(w, axis=-1)  # (N, V) ascending
-        drop = np.full((len(wa), 1), 1.0 - top_p, np.float32)  # of each row's total
-        first = _first_above(wa, drop, inclusive=True, relative=True)  # first kept position
-        cut = wa[np.arange(len(wa)), first[:, 0]][:, None]  # least likely kept weight (N, 1)
-        w *= w >= cut  # float32; 5x faster than np.where on a random mask
+    return _top_p_filter(w, top_p) if top_p < 1.0 else w
+
+
+def _top_p_filter(w: np.ndarray, top_p: float) -> np.ndarray:
+    """Zero, in place, the weights outside each row's top-p nucleus (see _nucleus_weights)."""
+    wa = np.sort(w, axis=-1)  # (N, V) ascending
+    drop = np.full((len(wa), 1), 1.0 - top_p, np.float32)  # of each row's total
+    first = _first_above(wa, drop, inclusive=True, relative=True)  # first kept position
+    cut = wa[np.arange(len(wa)), first[:, 0]][:, None]  # least likely kept weight (N, 1)
+    w *= w >= cut  # float32; 5x faster than np.where on a random mask
     return w
 
 
@@ -466,10 +470,7 @@ def _draw_nucleus(w: np.ndarray, top_p: float, rng: np.random.Generator) -> np.n
         todo = todo[~ok]
         if not len(todo):
             return tok
-    wr = w[todo]  # the sort-based filter for what is left
-    wa = np.sort(wr, axis=-1)
-    first = _first_above(wa, np.full((len(todo), 1), 1.0 - top_p, np.float32), True, True)
-    wr *= wr >= wa[np.arange(len(todo)), first[:, 0]][:, None]
+    wr = _top_p_filter(w[todo], top_p)  # the sort-based filter for what is left
     tok[todo] = _draw(wr, rng.random((len(todo), 1), dtype=np.float32))
     return tok
 
