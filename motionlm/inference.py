@@ -532,11 +532,9 @@ def sample_tokens(
     _check_sampling(temperature, top_k, top_p)
     rejection = _REJECTION_MIN_TOP_P <= top_p < 1.0
     # Filtered once per row; with repeats, the weights are repeated (not the work).
-    w = (
-        _weights(flat, temperature, top_k)
-        if rejection
-        else _nucleus_weights(flat, temperature, top_k, top_p)
-    )
+    w = _weights(flat, temperature, top_k)
+    if top_p < 1.0 and not rejection:
+        w = _top_p_filter(w, top_p)
     if repeats > 1:
         w = np.repeat(w.reshape(logits.shape[0], -1, V), repeats, axis=0).reshape(-1, V)
     if rejection:
