@@ -8,7 +8,9 @@
     motionlm eval --model runs/ft --open-loop --data data/highway --max-windows 500 --out /tmp/ol
     motionlm eval --model runs/ft --scenarios runs/dagger/scenarios --out /tmp/s
 
---model: "expert", "constant-velocity", a run / checkpoint dir, or an export dir.
+--model: "expert", "constant-velocity", a run / checkpoint dir, or an export dir; the
+diagnostics "expert-plan" / "expert-tokens" follow the expert's own continuation through the
+plan interface (raw / through the tokenizer): the ceiling of replanning + tracking.
 Evaluation seeds default to 100000.. (held out: collection uses 0..).
 """
 
@@ -40,7 +42,7 @@ def add_cli(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--model",
         required=True,
-        help="expert | constant-velocity | run/checkpoint dir | export dir",
+        help="expert | constant-velocity | expert-plan | expert-tokens | run/checkpoint dir | export dir",
     )
     parser.add_argument("--out", required=True, help="output directory")
     parser.add_argument("--episodes", type=int, default=10, help="closed-loop episodes")
@@ -118,13 +120,13 @@ def run_cli(args: argparse.Namespace) -> int:
     }
     if args.plan_tokens is not None:
         model_kw["plan_tokens"] = args.plan_tokens
-    builtin = args.model.strip().lower() in (
-        "expert",
-        "constant-velocity",
-        "constant_velocity",
-        "cv",
-    )
-    policy_kwargs = {} if builtin else model_kw
+    from motionlm.eval.policy import BUILTIN_POLICIES
+
+    builtin = BUILTIN_POLICIES.get(args.model.strip().lower())
+    if builtin in ("expert-plan", "expert-tokens"):
+        policy_kwargs: dict = {"replan_every_s": args.replan_every}
+    else:
+        policy_kwargs = {} if builtin else model_kw
     if args.scenarios:
         from motionlm.eval.scenarios import evaluate_scenarios
 

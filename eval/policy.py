@@ -47,6 +47,11 @@ BUILTIN_POLICIES: dict[str, str] = {
     "constant-velocity": "constant-velocity",
     "constant_velocity": "constant-velocity",
     "cv": "constant-velocity",
+    # Diagnostics: the expert's own 8-s continuation (simulated on a copy of the env at
+    # every replan) followed through the plan interface, raw or through the Verlet tokenizer.
+    # They bound what any model can reach with this replan rate, tokenizer and controller.
+    "expert-plan": "expert-plan",
+    "expert-tokens": "expert-tokens",
 }
 
 
@@ -194,6 +199,79 @@ class ConstantVelocityPolicy(PlanFollower):
         k = np.arange(1, self.horizon_tokens + 1) * self.token_dt * max(state.speed, 0.0)
         d = np.array([math.cos(state.heading), math.sin(state.heading)])
         return {"chosen": state.xy + k[:, None] * d}
+
+
+class ExpertPlanPolicy(PlanFollower):
+    """Diagnostic: the expert's plan, followed like a model's (the pipeline's ceiling).
+
+    At every replan the IDM + MOBIL expert drives a copy of the env for `horizon_tokens`
+    token steps (`Expert.continuation`, the same label DAgger uses); its positions at the
+    token rate are the plan. With `tokenize=True` the plan first goes through `tokenizer`
+    (default: the default Verlet tokenizer) from the ego's start state, exactly as a model's
+    tokens would be decoded. The gap to `expert` is the cost of replanning every
+    `replan_every_s` and tracking; the gap between the two is the tokenizer's.
+    """
+
+    ego_label = "learner"
+
+    def __init__(
+        self,
+        name: str = "expert-plan",
+        horizon_tokens: int = 16,
+        tokenize: bool = False,
+        tokenizer: Any = None,
+        **kw: Any,
+    ) -> None:
+        super().__init__(name, **kw)
+        self.horizon_tokens = int(horizon_tokens)
+        self.tokenize = bool(tokenize)
+        self._tokenizer = tokenizer
+        self._expert: Any = None
+        self._hist: list[np.ndarray] = []
+
+    def reset(self, env: Any, seed: int, recorder: Any = None) -> None:
+        from motionlm.sim.expert import Expert
+
+        super().reset(env, seed, recorder)
+        self._expert = Expert(env)
+        self._hist = []
+        if self.tokenize and self._tokenizer is None:
+            from motionlm.tokenizer import build_tokenizer
+
+            self._tokenizer = build_tokenizer()
+
+    def act(self, env: Any) -> np.ndarray:
+        self._hist.append(np.array(env.unwrapped.vehicle.position, np.float64))
+        return super().act(env)
+
+    def make_plan(self, env: Any, state: VehicleState) -> dict[str, Any]:
+        if self._expert is None:
+            raise PolicyError(f"{self.name}: act() before reset()")
+        k = round(self.token_dt / self.controller.dt)
+        xy, _, _ = self._expert.continuation(env, self.horizon_tokens * k)
+        plan = xy[k - 1 :: k]  # (T, 2) world frame at the token rate
+        if not self.tokenize:
+            return {"chosen": plan}
+        import torch
+
+        from motionlm.tokenizer import StartState
+
+        if len(self._hist) > k:
+            prev = self._hist[-1 - k]
+        else:  # less than one token of history: extrapolate back at the current velocity
+            d = np.array([math.cos(state.heading), math.sin(state.heading)])
+            prev = state.xy - state.speed * self.token_dt * d
+        o = state.xy  # tokenise around the ego (float32 keeps centimetres)
+        start = StartState.from_numpy((state.xy - o)[None], [state.heading], (prev - o)[None])
+        fut = torch.as_tensor(plan - o, dtype=torch.float32)[None]  # (1, T, 2)
+        enc = self._tokenizer.encode(fut, torch.ones(1, len(plan), dtype=torch.bool), start)
+        dec, _ = self._tokenizer.decode(enc.tokens, start)
+        return {
+            "chosen": dec[0].double().numpy() + o,
+            "expert_plan": plan,
+            "tokens": enc.tokens[0].numpy(),
+            "clipped": int(enc.clipped.sum()),
+        }
 
 
 class ModelPolicy(PlanFollower):
@@ -416,6 +494,9 @@ def load_policy(spec: str | Path, **kwargs: Any) -> Any:
         return ExpertPolicy()
     if kind == "constant-velocity":
         return ConstantVelocityPolicy()
+    if kind in ("expert-plan", "expert-tokens"):
+        every = kwargs.get("replan_every_s", 0.5)
+        return ExpertPlanPolicy(kind, tokenize=kind == "expert-tokens", replan_every_s=every)
     if kind == "export":
         return ExportedPolicy(Path(str(spec).strip()), **kwargs)
     return ModelPolicy(Path(str(spec).strip()), **kwargs)

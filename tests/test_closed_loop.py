@@ -93,6 +93,41 @@ def test_model_policy_with_a_plugged_runtime_is_seeded_and_tracks_its_plan():
     assert np.ptp(y) < 0.05
 
 
+def test_expert_plan_diagnostics_follow_the_experts_continuation():
+    """expert-plan / expert-tokens: the expert's 8-s continuation through the plan interface.
+
+    The raw plan is the expert's own future at the token rate; the tokenised one is within the
+    Verlet grid's rounding of it; followed by the controller, the ego stays on the plan."""
+    from motionlm.sim.env import make_env
+
+    cfg = {"vehicles_count": 6, "duration": 3}
+    raw, tok = load_policy("expert-plan"), load_policy("expert-tokens")
+    assert raw.name == "expert-plan" and tok.tokenize and not raw.tokenize
+    env = make_env("highway", cfg)
+    env.reset(seed=11)
+    raw.reset(env, 11)
+    raw.act(env)
+    plan = raw.last_plan["chosen"]
+    assert plan.shape == (16, 2)
+    v = env.unwrapped.vehicle
+    assert np.linalg.norm(plan[0] - v.position) == pytest.approx(v.speed * 0.5, rel=0.2)
+    assert np.all(np.diff(plan[:, 0]) > 0)  # drives forward along the highway
+    env.reset(seed=11)
+    tok.reset(env, 11)
+    tok.act(env)
+    tp = tok.last_plan
+    err = np.linalg.norm(tp["chosen"] - tp["expert_plan"], axis=-1)
+    assert tp["clipped"] == 0 and err.max() < 0.25, err  # grid step 0.2 m on the 2nd difference
+    np.testing.assert_allclose(tp["expert_plan"], plan, atol=1e-9)  # same state, same expert
+    for p in (raw, tok):
+        row, ep = run_episode(p, "highway", 11, cfg, record=True)
+        assert row["collision"] == 0.0 and row["steps"] == 30 and len(ep.plans) == 6
+        # The controller lands on the plan: after 0.5 s the ego is at the first waypoint.
+        xy = ep.scene.tracks.xy[ep.scene.ego]
+        first = ep.plans[1]["chosen"][0]
+        assert np.linalg.norm(xy[10] - first) < 0.3
+
+
 @pytest.mark.slow
 def test_checkpoint_policy_runs_a_real_model(tmp_path):
     import torch
