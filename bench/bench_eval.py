@@ -15,7 +15,8 @@
    also with 5-token (2.5 s) plans (`--plan-tokens 5`, cost roughly proportional: the ego
    follows 0.5 s of a plan and sets its target speed from the first 2 s, and the spline
    through the first 2 s of a plan does not depend on tokens after the fifth, so greedy
-   driving is unchanged by it), and on CUDA if present.
+   driving is unchanged by it), the 5-token onnxruntime run once more with int8 weights
+   (`motionlm export --quantize int8`), and on CUDA if present.
    The machine's 1-minute load average is recorded: on a shared machine both numbers move.
 2. Worker scaling: expert episodes/s with 2 worker processes vs 1 (goal >= 1.7x). Both sides
    use a warm pool of spawned processes (start-up, one highway-env import per process, is
@@ -53,15 +54,20 @@ def _random_checkpoint(directory: Path) -> Path:
     return save_pretrained(directory / "pretrained_model", model, tok, f)
 
 
-def _onnx_export(checkpoint: str, directory: Path) -> str:
+def _onnx_export(checkpoint: str, directory: Path, quantize: str | None = None) -> str:
     from motionlm.checkpoint import load_pretrained
     from motionlm.export import export_model
 
-    return str(export_model(load_pretrained(checkpoint), directory / "onnx", "onnx"))
+    out = directory / ("onnx" if quantize is None else f"onnx-{quantize}")
+    return str(export_model(load_pretrained(checkpoint), out, "onnx", quantize=quantize))
 
 
 def bench_policy_share(
-    quick: bool, device: str = "cpu", plan_tokens: int | None = None, backend: str = "eager"
+    quick: bool,
+    device: str = "cpu",
+    plan_tokens: int | None = None,
+    backend: str = "eager",
+    quantize: str | None = None,
 ) -> list[dict]:
     duration = 5 if quick else 15
     seeds = [100000] if quick else [100000, 100001, 100002]
@@ -70,7 +76,7 @@ def bench_policy_share(
         source = spec or "random default-size model"
         path = spec or str(_random_checkpoint(Path(tmp)))
         if backend == "onnxruntime":
-            path = _onnx_export(path, Path(tmp))
+            path = _onnx_export(path, Path(tmp), quantize)
         threads = torch.get_num_threads()
         torch.set_num_threads(1)  # as in evaluation workers
         try:
@@ -94,7 +100,8 @@ def bench_policy_share(
         {
             "name": f"policy_time_share_16_rollouts_{device}"
             + (f"_{plan_tokens}_tokens" if plan_tokens else "")
-            + ("_onnxruntime" if backend == "onnxruntime" else ""),
+            + ("_onnxruntime" if backend == "onnxruntime" else "")
+            + (f"_{quantize}" if quantize else ""),
             "value": share,
             "unit": "fraction of episode wall time",
             "goal": "< 0.25",
@@ -104,6 +111,7 @@ def bench_policy_share(
             "config": {
                 "model": source,
                 "backend": backend,
+                "quantization": quantize,
                 "parameters": n_params,
                 "rollouts": 16,
                 "plan_tokens": plan_tokens or "all (16 = 8 s)",
@@ -183,6 +191,8 @@ def run(quick: bool) -> list[dict]:
     rows += bench_policy_share(quick, plan_tokens=5)  # 2.5 s plans: the cost knob
     rows += bench_policy_share(quick, backend="onnxruntime")  # the exported runtime in the loop
     rows += bench_policy_share(quick, plan_tokens=5, backend="onnxruntime")
+    # int8 weights (`motionlm export --quantize int8`): the fastest runtime configuration.
+    rows += bench_policy_share(quick, plan_tokens=5, backend="onnxruntime", quantize="int8")
     if torch.cuda.is_available():
         rows += bench_policy_share(quick, device="cuda")
     return rows + bench_workers(quick)

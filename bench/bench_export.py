@@ -11,7 +11,9 @@ A = 4 agents, T = 16 tokens, 16 rollouts, top-p 0.95) is timed for
   * eager torch: `motionlm.rollout.predict` (the model's own KV-cached sampler + tokenizer),
   * torch.export: the .pt2 programs via `ep.module()` driven by the numpy loop of
     `motionlm.inference` (`motionlm.export.load_pt2`),
-  * onnxruntime: `motionlm.inference.load_exported` (sequential, no spinning pool threads).
+  * onnxruntime: `motionlm.inference.load_exported` (sequential, no spinning pool threads),
+  * onnxruntime with int8 weights (`export_model(..., quantize="int8")`, random weights: the
+    speed, not the accuracy, which the export's own distributional check reports).
 
 Each is timed with 1 and with 2 threads (torch.set_num_threads / intra-op threads, the same
 for all backends): on this 2-core shared machine 1 thread is the faster setting for all of
@@ -88,6 +90,7 @@ def run(quick: bool) -> list[dict]:
         t0 = time.perf_counter()
         traced = trace_graphs(model, features)
         onnx_dir = export_model(pre, Path(tmp) / "onnx", "onnx", traced=traced)
+        int8_dir = export_model(pre, Path(tmp) / "int8", "onnx", traced=traced, quantize="int8")
         pt2_dir = export_model(pre, Path(tmp) / "pt2", "pt2", traced=traced, check=False)
         export_s = time.perf_counter() - t0
         pt2 = load_pt2(pt2_dir)
@@ -99,14 +102,16 @@ def run(quick: bool) -> list[dict]:
             # torch (eager and the .pt2 programs) and onnxruntime get the same thread count.
             torch.set_num_threads(threads)
             ort = load_exported(onnx_dir, threads=threads)
+            ort8 = load_exported(int8_dir, threads=threads)
             fns = {
                 "eager": lambda: predict(model, tok, batch, ROLLOUTS, gen, top_p=0.95),
                 "pt2": lambda: pt2.predict(batch, ROLLOUTS, rng, top_p=0.95),
                 "onnxruntime": lambda ort=ort: ort.predict(batch, ROLLOUTS, rng, top_p=0.95),
+                "onnxruntime_int8": lambda m=ort8: m.predict(batch, ROLLOUTS, rng, top_p=0.95),
             }
             times = _time_round_robin(fns, reps)
             ms = {k: 1e3 * statistics.median(v) for k, v in times.items()}
-            for name in ("eager", "pt2", "onnxruntime"):
+            for name in ("eager", "pt2", "onnxruntime", "onnxruntime_int8"):
                 ratio = ms["eager"] / ms[name]
                 is_ort = name == "onnxruntime"
                 out.append(
@@ -133,7 +138,11 @@ def run(quick: bool) -> list[dict]:
                         np.asarray(predict(model, tok, batch, 2, gen, temperature=0.0).tokens),
                     )
                 )
-        sizes = {"onnx": _dir_bytes(onnx_dir), "pt2": _dir_bytes(pt2_dir)}
+        sizes = {
+            "onnx": _dir_bytes(onnx_dir),
+            "onnx_int8": _dir_bytes(int8_dir),
+            "pt2": _dir_bytes(pt2_dir),
+        }
     for fmt, size in sizes.items():
         out.append(
             {

@@ -75,6 +75,7 @@ from motionlm.features import FeatureConfig
 from motionlm.inference import (
     EXPORT_FORMAT,
     FORMAT_VERSION,
+    QUANTIZATIONS,
     SPEC_FILE,
     ExportedModel,
     ExportError,
@@ -544,6 +545,79 @@ def decoder_parity(model: nn.Module, run: Callable, ex: dict[str, Tensor]) -> fl
     return max(_max_diff(got[name], w.numpy()) for name, w in want.items())
 
 
+# A quantised export is checked by what the sampler sees: the next-token distributions of
+# a few greedy steps, exported encoder + decoder vs eager, must be this close on average
+# (total variation). Measured for int8 on 40 logged windows of a trained model: 0.056, with
+# 94 % of the argmax tokens equal.
+QUANTIZED_MAX_MEAN_TV = 0.1
+
+
+def quantize_graph(path: Path, kind: str) -> None:
+    """Replace the ONNX graph at `path` by its `kind` quantisation (see QUANTIZATIONS)."""
+    if kind != "int8":
+        raise ExportError(f"--quantize {kind!r} is not one of {list(QUANTIZATIONS)}")
+    from onnxruntime.quantization import QuantType, quantize_dynamic
+
+    src = path.with_name(path.stem + ".float32.onnx")
+    path.rename(src)
+    root = logging.getLogger()
+    level = root.level
+    root.setLevel(logging.ERROR)  # quantize_dynamic logs a generic pre-processing hint there
+    try:
+        quantize_dynamic(str(src), str(path), weight_type=QuantType.QInt8, per_channel=True)
+    finally:
+        root.setLevel(level)
+        src.unlink(missing_ok=True)
+
+
+@torch.no_grad()
+def rollout_parity(
+    model: nn.Module, fns: dict[str, Callable], batch: dict[str, np.ndarray], steps: int = 3
+) -> dict[str, float]:
+    """End to end, exported vs eager graphs: `steps` decoder steps (one rollout per scene,
+    both sides fed the eager model's greedy tokens, each side its own encoder output and
+    caches). Returns the mean and max total-variation distance of the next-token
+    distributions over all (row, agent, step) and the fraction of equal argmax tokens."""
+    layers = model.cfg.dec_layers
+    names = encoder_outputs(layers)
+    ins = [torch.from_numpy(batch[n]) for n in ENCODER_INPUTS]
+    want = dict(zip(names, (t.numpy() for t in EncoderGraph(model).eval()(*ins)), strict=True))
+    got = fns["encoder"]({n: batch[n] for n in ENCODER_INPUTS})
+    step_graph = DecoderStepGraph(model).eval()
+    B, A = want["agent_emb"].shape[:2]
+    h, dh = model.cfg.num_heads, model.cfg.d_model // model.cfg.num_heads
+    empty = np.zeros((B, 1, h, 0, dh), np.float32)
+    caches = {side: dict.fromkeys(cache_names(layers), empty) for side in ("want", "got")}
+    tokens = np.full((B, 1, A), int(model.bos_id), np.int64)
+    tv, same = [], []
+    for t in range(steps):
+        logits = {}
+        for side, enc in (("want", want), ("got", got)):
+            feeds = {"step_tokens": tokens, "step": np.asarray(t, np.int64)}
+            feeds.update({n: enc[n] for n in (*STEP_SCENE_INPUTS, *cross_names(layers))})
+            feeds.update(caches[side])
+            if side == "want":
+                out = step_graph(*[torch.from_numpy(feeds[n]) for n in decoder_inputs(layers)])
+                res = dict(zip(("logits", *new_cache_names(layers)), (o.numpy() for o in out)))
+            else:
+                res = fns["decoder_step"](feeds)
+            logits[side] = res["logits"].astype(np.float64)  # (B, A, V)
+            caches[side] = {
+                c: res[n][:, None] for c, n in zip(cache_names(layers), new_cache_names(layers))
+            }
+        p, q = (np.exp(x - x.max(-1, keepdims=True)) for x in (logits["want"], logits["got"]))
+        p, q = p / p.sum(-1, keepdims=True), q / q.sum(-1, keepdims=True)
+        tv.append(0.5 * np.abs(p - q).sum(-1).ravel())
+        same.append((p.argmax(-1) == q.argmax(-1)).ravel())
+        tokens = p.argmax(-1)[:, None]  # (B, 1, A): the eager greedy tokens
+    tvs = np.concatenate(tv)
+    return {
+        "rollout_mean_tv": float(tvs.mean()),
+        "rollout_max_tv": float(tvs.max()),
+        "rollout_argmax_agreement": float(np.concatenate(same).mean()),
+    }
+
+
 def token_decode_parity(tokenizer: Any, seed: int = 0, T: int = 16) -> float:
     """Max abs difference of the numpy decode vs `tokenizer.decode` on random tokens: metres
     for positions, radians (wrapped) for headings."""
@@ -588,6 +662,7 @@ def export_model(
     tolerance: float = 1e-4,
     check: bool = True,
     traced: TracedGraphs | None = None,
+    quantize: str | None = None,
 ) -> Path:
     """Export a `motionlm.checkpoint.Pretrained` to `out_dir` (written atomically).
 
@@ -595,9 +670,16 @@ def export_model(
     (torch.export.save). With `check`, the written graphs are reloaded and compared with the
     eager model (max abs diff <= tolerance) and the numpy token decode with the tokenizer's.
     `traced` (from `trace_graphs`) reuses torch.export programs across formats.
+    `quantize="int8"` (ONNX only) stores int8-weight graphs; their check is distributional
+    (`rollout_parity`: mean TV <= QUANTIZED_MAX_MEAN_TV), the max abs diffs are reported.
     """
     if fmt not in FORMATS:
         raise ExportError(f"--format {fmt!r} is not one of {list(FORMATS)}")
+    if quantize is not None:
+        if quantize not in QUANTIZATIONS:
+            raise ExportError(f"--quantize {quantize!r} is not one of {list(QUANTIZATIONS)}")
+        if fmt != "onnx":
+            raise ExportError(f"--quantize {quantize} needs --format onnx (got {fmt!r})")
     out = Path(out_dir)
     _prepare_out(out)
     model = pre.model
@@ -627,6 +709,8 @@ def export_model(
                 )
             else:
                 torch.export.save(ep, str(path))
+            if quantize is not None:
+                quantize_graph(path, quantize)
         log.info("exported %s graphs in %.1f s", fmt, time.perf_counter() - t0)
 
         tok_dir = tmp / "tokenizer"
@@ -659,11 +743,22 @@ def export_model(
             checks["token_decode_max_abs_diff"] = token_decode_parity(
                 tokenizer, T=features.future_tokens
             )
+            if quantize is not None:
+                e2e = rollout_parity(model, fns, example_batch(features, cfg, 4, 5, 3))
+                checks.update(e2e)
             log.info("parity: %s", checks)
-            bad = {k: v for k, v in checks.items() if not v <= tolerance}
+            if quantize is None:
+                bad = {k: v for k, v in checks.items() if not v <= tolerance}
+            else:  # max abs diffs are informative only for quantised weights
+                bad = {k: v for k, v in checks.items() if k.startswith("token_decode")}
+                bad = {k: v for k, v in bad.items() if not v <= tolerance}
+                if not checks["rollout_mean_tv"] <= QUANTIZED_MAX_MEAN_TV:
+                    bad["rollout_mean_tv"] = checks["rollout_mean_tv"]
             if bad:
                 raise ExportError(
-                    f"exported graphs differ from the eager model by more than {tolerance}: {bad}"
+                    f"exported graphs differ from the eager model by more than {tolerance}"
+                    + (f" (mean TV {QUANTIZED_MAX_MEAN_TV} for {quantize})" if quantize else "")
+                    + f": {bad}"
                 )
 
         files = sorted(p.relative_to(tmp).as_posix() for p in tmp.rglob("*") if p.is_file())
@@ -672,6 +767,7 @@ def export_model(
             "format_version": FORMAT_VERSION,
             "motionlm_version": __version__,
             "backend": fmt,
+            "quantization": quantize,
             "created_with": {
                 "torch": torch.__version__,
                 **(
@@ -738,13 +834,21 @@ def add_cli(parser: argparse.ArgumentParser) -> None:
         "--tolerance", type=float, default=1e-4, help="max abs diff allowed vs the eager model"
     )
     parser.add_argument("--no-check", action="store_true", help="skip the parity checks")
+    parser.add_argument(
+        "--quantize",
+        choices=QUANTIZATIONS,
+        default=None,
+        help="int8: onnxruntime dynamic int8 weights (ONNX only; ~1.4-2x faster graphs on CPU)",
+    )
 
 
 def run_cli(args: argparse.Namespace) -> int:
     from motionlm.checkpoint import load_pretrained
 
     pre = load_pretrained(args.model)
-    out = export_model(pre, args.out, args.fmt, args.tolerance, check=not args.no_check)
+    out = export_model(
+        pre, args.out, args.fmt, args.tolerance, check=not args.no_check, quantize=args.quantize
+    )
     spec = json.loads((out / SPEC_FILE).read_text())
     total = sum(f["bytes"] for f in spec["files"].values())
     print(f"exported {args.model} -> {out} ({args.fmt}, {total / 1e6:.2f} MB)")
@@ -766,6 +870,8 @@ __all__ = [
     "export_model",
     "graph_specs",
     "load_pt2",
+    "quantize_graph",
+    "rollout_parity",
     "token_decode_parity",
     "trace_graphs",
 ]

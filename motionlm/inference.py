@@ -71,6 +71,10 @@ EXPORT_FORMAT = "motionlm-export"
 FORMAT_VERSION = 3
 SPEC_FILE = "export.json"
 GRAPH_NAMES: tuple[str, ...] = ("encoder", "decoder_step")
+# Optional weight quantisations of ONNX exports (export.json key "quantization"): "int8" =
+# onnxruntime dynamic quantisation (int8 weights per output channel, activations quantised
+# per call), which onnxruntime's own kernels run; no extra runtime dependency.
+QUANTIZATIONS: tuple[str, ...] = ("int8",)
 
 
 def cross_names(layers: int) -> tuple[str, ...]:
@@ -193,6 +197,7 @@ class ExportSpec:
     feature_config: FeatureConfig
     files: dict[str, str]  # relative path -> sha256 hex
     raw: dict[str, Any] = field(repr=False, compare=False)
+    quantization: str | None = None  # None (float32 graphs) or "int8" (see motionlm.export)
 
 
 def parse_spec(data: Mapping[str, Any], where: str = SPEC_FILE) -> ExportSpec:
@@ -231,6 +236,13 @@ def parse_spec(data: Mapping[str, Any], where: str = SPEC_FILE) -> ExportSpec:
     if not isinstance(files, Mapping):
         raise ExportError(f"{where}: key 'files' must be an object of path -> sha256")
     tok = data["tokenizer"]
+    quant = data.get("quantization")
+    if quant not in (None, *QUANTIZATIONS):
+        raise ExportError(
+            f"{where}: key 'quantization' is {quant!r}, expected null or one of {QUANTIZATIONS}"
+        )
+    if quant is not None and data["backend"] != "onnx":
+        raise ExportError(f"{where}: quantization {quant!r} needs backend 'onnx'")
     return ExportSpec(
         backend=str(data["backend"]),
         motionlm_version=str(data.get("motionlm_version", "?")),
@@ -242,6 +254,7 @@ def parse_spec(data: Mapping[str, Any], where: str = SPEC_FILE) -> ExportSpec:
         feature_config=fcfg,
         files={str(k): str(v["sha256"] if isinstance(v, Mapping) else v) for k, v in files.items()},
         raw=dict(data),
+        quantization=quant,
     )
 
 
@@ -869,7 +882,9 @@ class ExportedModel:
         d = self.decoding
         return (
             f"ExportedModel(backend={self.spec.backend!r}, V={d.vocab_size}, A={d.num_modeled}, "
-            f"T={d.future_tokens}, layers={d.num_layers}, path={str(self.path)!r})"
+            f"T={d.future_tokens}, layers={d.num_layers}, "
+            + (f"quantization={self.spec.quantization!r}, " if self.spec.quantization else "")
+            + f"path={str(self.path)!r})"
         )
 
     # ---- graph calls (checked against the spec)
@@ -1160,6 +1175,7 @@ def plan_fn_for(
 __all__ = [
     "EXPORT_FORMAT",
     "FORMAT_VERSION",
+    "QUANTIZATIONS",
     "DecodingSpec",
     "ExportError",
     "ExportSpec",

@@ -633,6 +633,42 @@ def test_export_json_describes_the_files_and_graphs(exported):
         assert isinstance(k.shape[0], str)  # a symbolic batch dim
 
 
+def test_int8_export_is_checked_by_distribution_and_runs(exported, tmp_path):
+    import onnx
+
+    from motionlm.export import example_batch, export_model
+    from motionlm.inference import load_exported
+
+    pre, onnx_dir, _ = exported
+    q = export_model(pre, tmp_path / "int8", "onnx", quantize="int8")
+    spec = read_spec(q)
+    assert spec.quantization == "int8" and read_spec(onnx_dir).quantization is None
+    ops = {n.op_type for n in onnx.load(str(q / "decoder_step.onnx")).graph.node}
+    assert ops & {"MatMulInteger", "DynamicQuantizeMatMul"}, ops  # integer kernels
+    par = json.loads((q / "export.json").read_text())["parity"]
+    assert par["rollout_mean_tv"] <= 0.1 and par["rollout_argmax_agreement"] >= 0.8, par
+    assert par["token_decode_max_abs_diff"] <= 1e-4
+    m = load_exported(q)
+    assert "quantization='int8'" in repr(m)
+    # Greedy decoding through the runtime mostly agrees with the float32 export.
+    batch = example_batch(pre.features, pre.model_cfg, 3, 4, seed=4)
+    a = load_exported(onnx_dir).predict(batch, num_rollouts=1, greedy=True).tokens
+    b = m.predict(batch, num_rollouts=1, greedy=True).tokens
+    assert a.shape == b.shape and (a == b).mean() >= 0.7
+    with pytest.raises(ExportError, match="needs --format onnx"):
+        export_model(pre, tmp_path / "p", "pt2", quantize="int8")
+    with pytest.raises(ExportError, match="'int4' is not one of"):
+        export_model(pre, tmp_path / "p", "onnx", quantize="int4")
+    assert not (tmp_path / "p").exists()
+    data = json.loads((q / "export.json").read_text())
+    (q / "export.json").write_text(json.dumps({**data, "quantization": "int4"}))
+    with pytest.raises(ExportError, match=r"key 'quantization' is 'int4'"):
+        read_spec(q)
+    (q / "export.json").write_text(json.dumps({**data, "backend": "pt2"}))
+    with pytest.raises(ExportError, match=r"quantization 'int8' needs backend 'onnx'"):
+        read_spec(q)
+
+
 def test_joint_futures_and_plan_fn_in_the_world_frame(exported, runtimes):
     from motionlm.features import from_frame, make_window, stack_windows
     from motionlm.inference import plan_fn_for
