@@ -252,13 +252,19 @@ def stack_windows(windows: list[Window]) -> dict[str, np.ndarray]:
     """Stack windows along a new leading batch axis B. Map P is padded to the largest."""
     if not windows:
         raise ValueError("stack_windows: no windows")
+    if len(windows) == 1:  # the closed-loop case: a copy with a batch axis (np.stack's
+        w = windows[0]  # argument checks and np.pad cost 18x more than the data)
+        return {name: getattr(w, name)[None].copy() for name in WINDOW_FIELDS}
     P = max(w.map_feat.shape[1] for w in windows)
     out: dict[str, np.ndarray] = {}
     for name in WINDOW_FIELDS:
         arrs = [getattr(w, name) for w in windows]
         if name in ("map_feat", "map_valid"):
             arrs = [
-                np.pad(a, [(0, 0), (0, P - a.shape[1])] + [(0, 0)] * (a.ndim - 2)) for a in arrs
+                a
+                if a.shape[1] == P
+                else np.pad(a, [(0, 0), (0, P - a.shape[1])] + [(0, 0)] * (a.ndim - 2))
+                for a in arrs
             ]
         out[name] = np.stack(arrs)
     return out

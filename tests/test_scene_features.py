@@ -128,6 +128,11 @@ def test_window_masks_future_past_the_end_and_early_history():
     assert w.future_valid[0].sum() == 11
     b = stack_windows([w, w])
     assert b["future_xy"].shape == (2, 2, 16, 2)
+    one = stack_windows([w])  # the single-window fast path: the same arrays, copied
+    for name, arr in one.items():
+        assert arr.dtype == b[name].dtype and np.array_equal(arr, b[name][:1]), name
+    one["agent_feat"][:] = 7.0
+    assert not (w.agent_feat == 7.0).all()
 
 
 def test_window_rejects_wrong_dt():
