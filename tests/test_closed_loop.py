@@ -198,6 +198,23 @@ def test_cli_expert_with_baseline(tmp_path):
     assert (out / "ep.rrd").stat().st_size > 0
 
 
+def test_cli_runs_the_expert_plan_diagnostic_at_the_replan_rate(tmp_path):
+    from motionlm.cli import main
+
+    out = tmp_path / "p"
+    rc = main(
+        ["eval", "--model", "expert-tokens", "--episodes", "1", "--seed", "100000", "--out",
+         str(out), "--env-config", "vehicles_count=5", "duration=2", "--replan-every", "1.0"]
+    )  # fmt: skip
+    assert rc == 0
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["policy"] == "expert-tokens" and m["collision_rate"] == 0.0
+    row = json.loads((out / "episodes.jsonl").read_text().splitlines()[0])
+    assert row["steps"] == 20 and row["progress_m"] > 20.0
+    with pytest.raises(PolicyError, match="multiple of dt"):
+        load_policy("expert-plan", replan_every_s=0.25)
+
+
 def test_errors_are_clear(tmp_path):
     with pytest.raises(EvalError, match="--episodes must be >= 1"):
         evaluate("expert", 0, out_dir=tmp_path)
