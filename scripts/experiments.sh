@@ -110,4 +110,26 @@ if [ "${SESSION5:-0}" = 1 ]; then
     evx finetuned-v5d$s runs/ft_v5d$s
   done
 fi
+# Session 6 rows (SESSION6=1 ...): the pipeline's ceiling (the expert's own plans through the
+# plan interface, raw and tokenised), the int8 export in the loop, DAgger / HG-DAgger at 40
+# rollout episodes a round from BC v5.
+if [ "${SESSION6:-0}" = 1 ]; then
+  [ -d runs/pre_v5/checkpoints ] || { log pre_v5; $M pretrain --data $D --out runs/pre_v5 max_steps=1500 eval_every=500 save_every=500 oversample_interactions=3 > logs/pre_v5.log 2>&1; }
+  V4="oversample_interactions=4 window_start_step=0 encoder_lr_scale=1.0"
+  [ -d runs/ft_v5/checkpoints ] || { log ft_v5; $M finetune --init runs/pre_v5 --data $D --out runs/ft_v5 max_steps=800 $V4 > logs/ft_v5.log 2>&1; }
+  evx() { local n=$1 m=$2; shift 2; [ -f "$E/$n/metrics.json" ] || { log "eval $n"; $M eval --model "$m" --episodes "$EP" --seed 100000 --out "$E/$n" --workers 2 "$@" >/dev/null; }; }
+  evx expert-plan expert-plan
+  evx expert-tokens expert-tokens
+  [ -f runs/ft_v5_onnx/export.json ] || $M export --model runs/ft_v5 --format onnx --out runs/ft_v5_onnx
+  [ -f runs/ft_v5_int8/export.json ] || $M export --model runs/ft_v5 --format onnx --quantize int8 --out runs/ft_v5_int8
+  evx finetuned-v5-onnx-5tok runs/ft_v5_onnx --plan-tokens 5
+  evx finetuned-v5-int8-5tok runs/ft_v5_int8 --plan-tokens 5
+  TO='train_overrides=["oversample_interactions=4","window_start_step=0","encoder_lr_scale=1.0"]'
+  [ -f runs/dg_v6/rounds/002/DONE ] || { log dg_v6; $M dagger --init runs/ft_v5 --data $D --out runs/dg_v6 --rounds 3 --episodes 40 --beta0 0.5 train_steps=600 eval_episodes=10 eval_workers=1 eval_init=false "$TO" > logs/dg_v6.log 2>&1; }
+  [ -f runs/hg_v7/rounds/002/DONE ] || { log hg_v7; $M dagger --init runs/ft_v5 --data $D --out runs/hg_v7 --rounds 3 --episodes 40 --gate ttc,discrepancy gate.ttc_threshold=4.0 train_steps=600 eval_episodes=10 eval_workers=1 eval_init=false "$TO" > logs/hg_v7.log 2>&1; }
+  for r in 0 1 2; do
+    if [ -f runs/dg_v6/rounds/00$r/DONE ]; then evx dagger-v6-r$r "$(ckpt runs/dg_v6/rounds/00$r)"; fi
+    if [ -f runs/hg_v7/rounds/00$r/DONE ]; then evx hg-v7-r$r "$(ckpt runs/hg_v7/rounds/00$r)"; fi
+  done
+fi
 log done

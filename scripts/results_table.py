@@ -57,6 +57,17 @@ ROWS = [
         "hg-v4s1-r0-greedy",
         "runs/hg_v4s1/rounds/000",
     ),
+    # Session 6: the pipeline's ceiling, the int8 export in the loop, DAgger at 40 episodes.
+    ("expert plans, followed (diagnostic)", "expert-plan", None),
+    ("expert plans through the tokenizer (diagnostic)", "expert-tokens", None),
+    ("BC v5, ONNX export, 5-token plans", "finetuned-v5-onnx-5tok", "runs/ft_v5"),
+    ("BC v5, int8 export, 5-token plans", "finetuned-v5-int8-5tok", "runs/ft_v5"),
+    ("DAgger v6 round 0 (40 episodes, beta 0.5)", "dagger-v6-r0", "runs/dg_v6/rounds/000"),
+    ("DAgger v6 round 1", "dagger-v6-r1", "runs/dg_v6/rounds/001"),
+    ("DAgger v6 round 2", "dagger-v6-r2", "runs/dg_v6/rounds/002"),
+    ("HG-DAgger v7 round 0 (40 episodes, TTC 4 s)", "hg-v7-r0", "runs/hg_v7/rounds/000"),
+    ("HG-DAgger v7 round 1", "hg-v7-r1", "runs/hg_v7/rounds/001"),
+    ("HG-DAgger v7 round 2", "hg-v7-r2", "runs/hg_v7/rounds/002"),
 ]
 
 
