@@ -484,7 +484,7 @@ class LabelledWindows:
     `len`, `ds[i] -> Scene` (cropped so the only window is the labelled state, see
     `labelled_scene`), `info` (dt) and `index` (ego per item).
 
-        src = Source(LabelledWindows("runs/dagger/rounds/000", history_steps=10), centre="ego")
+        src = Source(LabelledWindows("runs/dagger/rounds/000", 10), centre="ego", window_t0=10)
     """
 
     def __init__(self, round_dir: str | Path, history_steps: int, cache: int = 8) -> None:
@@ -603,7 +603,8 @@ def finetune_round(
     if cfg.train_overrides:
         tcfg = apply_overrides(tcfg, list(cfg.train_overrides))
     sources = [
-        Source(LabelledWindows(d, H), centre="ego", name=f"{d.name} labels")
+        # One window per label, at the labelled state (also with window_start_step=0).
+        Source(LabelledWindows(d, H), centre="ego", name=f"{d.name} labels", window_t0=H)
         for d in round_dirs
         if _num_labels(d) > 0
     ]

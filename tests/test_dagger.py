@@ -314,6 +314,22 @@ def test_expert_label_equals_tokenised_continuation_both_ways(tmp_path):
     # Exactly one window per label, at the labelled state.
     assert len(index) == len(lw) == len(ep.labels)
     assert (index.t0 == feat.history_steps).all()
+    # Windows from the first step (`window_start_step=0`, the v4+ fine-tuning recipe) would
+    # add one 1 s before each label, whose first tokens are the learner's own driving: the
+    # label source pins its window to the labelled state.
+    early = WindowIndex.build(
+        [Source(lw, centre="ego")], feat, window_stride=10, min_future_tokens=8, first_t0=0
+    )
+    assert len(lw) < len(early) <= 2 * len(lw)  # labels in the first second have no t0 = 0
+    assert set(early.t0.tolist()) == {0, feat.history_steps}
+    pinned = WindowIndex.build(
+        [Source(lw, centre="ego", window_t0=feat.history_steps)],
+        feat,
+        window_stride=10,
+        min_future_tokens=8,
+        first_t0=0,
+    )
+    assert len(pinned) == len(lw) and (pinned.t0 == feat.history_steps).all()
     batch = WindowData(index, feat)[list(range(len(index)))]
     encode_batch(tok, batch, feat.num_modeled)
     steps = lw.labels["t0"][index.scene]

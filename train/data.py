@@ -56,13 +56,17 @@ class Source:
     """One dataset and which of its agents become centre agents.
 
     `centre`: "all" | "good" | "ego" or a CentreFilter callable. `good_labels` are the driver
-    labels counted as good for "good" (default: motionlm.scene.GOOD_DRIVERS).
+    labels counted as good for "good" (default: motionlm.scene.GOOD_DRIVERS). `window_t0`
+    set: the only window start of every scene, whatever the index's stride and first start
+    (DAgger label scenes: the labelled state; a window 1 s earlier would teach the learner's
+    own driving as the first tokens).
     """
 
     dataset: Any  # motionlm.dataset.Dataset (len, ds[i] -> Scene, ds.info, ds.index)
     centre: str | CentreFilter = "all"
     good_labels: tuple[str, ...] = GOOD_DRIVERS
     name: str = ""
+    window_t0: int | None = None
 
     @property
     def label(self) -> str:
@@ -135,7 +139,10 @@ class WindowIndex:
             for i in range(len(ds)):
                 valid, good = scene_masks(ds, i, src.good_labels)
                 A, T = valid.shape
-                t0s = np.arange(start, T - need, window_stride)
+                if src.window_t0 is None:
+                    t0s = np.arange(start, T - need, window_stride)
+                else:
+                    t0s = np.arange(src.window_t0, min(src.window_t0 + 1, T - need))
                 if t0s.size == 0 or A == 0:
                     continue
                 ok = valid[:, t0s] & valid[:, t0s + need]  # (A, W0)
