@@ -131,5 +131,11 @@ if [ "${SESSION6:-0}" = 1 ]; then
     if [ -f runs/dg_v6/rounds/00$r/DONE ]; then evx dagger-v6-r$r "$(ckpt runs/dg_v6/rounds/00$r)"; fi
     if [ -f runs/hg_v7/rounds/00$r/DONE ]; then evx hg-v7-r$r "$(ckpt runs/hg_v7/rounds/00$r)"; fi
   done
+  # The label-window fix: DAgger v6's round-0 labels and its whole aggregate, retrained from BC v5.
+  RL=".venv/bin/python scripts/retrain_labels.py --init runs/ft_v5 --data $D"
+  [ -d runs/dg_v6fix/train/checkpoints ] || $RL --out runs/dg_v6fix --rounds runs/dg_v6/rounds/000 --steps 600 > logs/dg_v6fix.log 2>&1
+  evx dagger-v6-r0-fixed runs/dg_v6fix/train/checkpoints/000600
+  [ -d runs/dg_v6agg/train/checkpoints ] || $RL --out runs/dg_v6agg --rounds runs/dg_v6/rounds/00{0,1,2} --steps 800 > logs/dg_v6agg.log 2>&1
+  evx dagger-v6-aggregate-fixed runs/dg_v6agg/train/checkpoints/000800
 fi
 log done

@@ -68,6 +68,8 @@ ROWS = [
     ("HG-DAgger v7 round 0 (40 episodes, TTC 4 s)", "hg-v7-r0", "runs/hg_v7/rounds/000"),
     ("HG-DAgger v7 round 1", "hg-v7-r1", "runs/hg_v7/rounds/001"),
     ("HG-DAgger v7 round 2", "hg-v7-r2", "runs/hg_v7/rounds/002"),
+    ("DAgger v6 round 0 labels, label windows fixed", "dagger-v6-r0-fixed", "runs/dg_v6fix"),
+    ("DAgger v6 rounds 0-2 labels, fixed, from BC", "dagger-v6-aggregate-fixed", "runs/dg_v6agg"),
 ]
 
 
