@@ -127,7 +127,9 @@ if [ "${SESSION6:-0}" = 1 ]; then
   TO='train_overrides=["oversample_interactions=4","window_start_step=0","encoder_lr_scale=1.0"]'
   [ -f runs/dg_v6/rounds/002/DONE ] || { log dg_v6; $M dagger --init runs/ft_v5 --data $D --out runs/dg_v6 --rounds 3 --episodes 40 --beta0 0.5 train_steps=600 eval_episodes=10 eval_workers=1 eval_init=false "$TO" > logs/dg_v6.log 2>&1; }
   [ -f runs/hg_v7/rounds/002/DONE ] || { log hg_v7; $M dagger --init runs/ft_v5 --data $D --out runs/hg_v7 --rounds 3 --episodes 40 --gate ttc,discrepancy gate.ttc_threshold=4.0 train_steps=600 eval_episodes=10 eval_workers=1 eval_init=false "$TO" > logs/hg_v7.log 2>&1; }
-  for r in 0 1 2; do
+  # A fourth round, run after the label-window fix (rounds may grow on a finished run).
+  [ -f runs/dg_v6/rounds/003/DONE ] || { log dg_v6 r3; $M dagger --init runs/ft_v5 --data $D --out runs/dg_v6 --rounds 4 --episodes 40 --beta0 0.5 train_steps=600 eval_episodes=10 eval_workers=1 eval_init=false "$TO" > logs/dg_v6_r3.log 2>&1; }
+  for r in 0 1 2 3; do
     if [ -f runs/dg_v6/rounds/00$r/DONE ]; then evx dagger-v6-r$r "$(ckpt runs/dg_v6/rounds/00$r)"; fi
     if [ -f runs/hg_v7/rounds/00$r/DONE ]; then evx hg-v7-r$r "$(ckpt runs/hg_v7/rounds/00$r)"; fi
   done

@@ -65,6 +65,7 @@ ROWS = [
     ("DAgger v6 round 0 (40 episodes, beta 0.5)", "dagger-v6-r0", "runs/dg_v6/rounds/000"),
     ("DAgger v6 round 1", "dagger-v6-r1", "runs/dg_v6/rounds/001"),
     ("DAgger v6 round 2", "dagger-v6-r2", "runs/dg_v6/rounds/002"),
+    ("DAgger v6 round 3 (--rounds 4, label fix)", "dagger-v6-r3", "runs/dg_v6/rounds/003"),
     ("HG-DAgger v7 round 0 (40 episodes, TTC 4 s)", "hg-v7-r0", "runs/hg_v7/rounds/000"),
     ("HG-DAgger v7 round 1", "hg-v7-r1", "runs/hg_v7/rounds/001"),
     ("HG-DAgger v7 round 2", "hg-v7-r2", "runs/hg_v7/rounds/002"),
