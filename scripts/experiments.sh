@@ -127,6 +127,8 @@ if [ "${SESSION6:-0}" = 1 ]; then
   TO='train_overrides=["oversample_interactions=4","window_start_step=0","encoder_lr_scale=1.0"]'
   [ -f runs/dg_v6/rounds/002/DONE ] || { log dg_v6; $M dagger --init runs/ft_v5 --data $D --out runs/dg_v6 --rounds 3 --episodes 40 --beta0 0.5 train_steps=600 eval_episodes=10 eval_workers=1 eval_init=false "$TO" > logs/dg_v6.log 2>&1; }
   [ -f runs/hg_v7/rounds/002/DONE ] || { log hg_v7; $M dagger --init runs/ft_v5 --data $D --out runs/hg_v7 --rounds 3 --episodes 40 --gate ttc,discrepancy gate.ttc_threshold=4.0 train_steps=600 eval_episodes=10 eval_workers=1 eval_init=false "$TO" > logs/hg_v7.log 2>&1; }
+  # (The README's rounds 0-2 were trained before the label-window fix of this session; a fresh
+  # run of this block trains every round with it, so its rounds 0-2 will differ.)
   # A fourth round, run after the label-window fix (rounds may grow on a finished run).
   [ -f runs/dg_v6/rounds/003/DONE ] || { log dg_v6 r3; $M dagger --init runs/ft_v5 --data $D --out runs/dg_v6 --rounds 4 --episodes 40 --beta0 0.5 train_steps=600 eval_episodes=10 eval_workers=1 eval_init=false "$TO" > logs/dg_v6_r3.log 2>&1; }
   for r in 0 1 2 3; do
