@@ -747,13 +747,11 @@ def export_model(
                 e2e = rollout_parity(model, fns, example_batch(features, cfg, 4, 5, 3))
                 checks.update(e2e)
             log.info("parity: %s", checks)
-            if quantize is None:
-                bad = {k: v for k, v in checks.items() if not v <= tolerance}
-            else:  # max abs diffs are informative only for quantised weights
-                bad = {k: v for k, v in checks.items() if k.startswith("token_decode")}
-                bad = {k: v for k, v in bad.items() if not v <= tolerance}
-                if not checks["rollout_mean_tv"] <= QUANTIZED_MAX_MEAN_TV:
-                    bad["rollout_mean_tv"] = checks["rollout_mean_tv"]
+            # Quantised weights: graph max abs diffs are informative only; the TV bound rules.
+            limits = {k: tolerance for k in checks if quantize is None or k.startswith("token")}
+            if quantize is not None:
+                limits["rollout_mean_tv"] = QUANTIZED_MAX_MEAN_TV
+            bad = {k: checks[k] for k, lim in limits.items() if not checks[k] <= lim}
             if bad:
                 raise ExportError(
                     f"exported graphs differ from the eager model by more than {tolerance}"
