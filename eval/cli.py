@@ -21,7 +21,7 @@ import json
 from typing import Any
 
 from motionlm.eval.closed_loop import DEFAULT_MIX, EVAL_SEED
-from motionlm.eval.policy import PLAN_CHOICES
+from motionlm.eval.policy import PLAN_CHOICES, PLAN_STARTS
 
 
 def parse_env_config(items: list[str] | None) -> dict[str, Any]:
@@ -77,6 +77,13 @@ def add_cli(parser: argparse.ArgumentParser) -> None:
         "--plan-tokens", type=int, default=None, help="tokens sampled per replan (default: all)"
     )
     parser.add_argument(
+        "--plan-start",
+        default="past",
+        choices=PLAN_STARTS,
+        help="where a plan's tokens start: past (the ego's position 0.5 s ago, as in "
+        "training) or velocity (its current velocity: a zero-change token keeps the speed)",
+    )
+    parser.add_argument(
         "--replan-every",
         type=float,
         default=0.5,
@@ -117,6 +124,7 @@ def run_cli(args: argparse.Namespace) -> int:
         "temperature": args.temperature,
         "top_p": args.top_p,
         "replan_every_s": args.replan_every,
+        "plan_start": args.plan_start,
     }
     if args.plan_tokens is not None:
         model_kw["plan_tokens"] = args.plan_tokens

@@ -215,6 +215,13 @@ def offroad(log: EpisodeLog) -> float:
     return float(np.any(~tr.on_road[e] & tr.valid[e]))
 
 
+@register_metric("failure", aggregate="rate")
+def failure(log: EpisodeLog) -> float:
+    """The episode crashed or left the road at some step: failure_rate = 1 - the share of
+    clean episodes (the two rates alone hide a policy that trades one for the other)."""
+    return max(collision(log), offroad(log))
+
+
 @register_metric("progress_m")
 def progress_m(log: EpisodeLog) -> float:
     g = _ego(log)

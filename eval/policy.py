@@ -42,6 +42,11 @@ PlanChoice = Literal["mode", "greedy", "sample", "checked"]
 # car or leave the lanes within 3 s (motionlm.eval.plan_check): a planner on the model's
 # proposals.
 PLAN_CHOICES: tuple[str, ...] = ("mode", "greedy", "sample", "checked")
+# Where a Verlet plan starts (the tokenizer start delta of each modeled agent): "past" = the
+# position one token step before now, as in training; "velocity" = now minus the current
+# velocity times token_dt (motionlm.features.with_velocity_start).
+PlanStart = Literal["past", "velocity"]
+PLAN_STARTS: tuple[str, ...] = ("past", "velocity")
 BUILTIN_POLICIES: dict[str, str] = {
     "expert": "expert",
     "constant-velocity": "constant-velocity",
@@ -298,9 +303,13 @@ class ModelPolicy(PlanFollower):
         features: Any = None,
         device: str = "cpu",
         plan_tokens: int | None = None,
+        plan_start: PlanStart = "past",
     ) -> None:
         if plan_choice not in PLAN_CHOICES:
             raise PolicyError(f"plan_choice={plan_choice!r}: expected one of {PLAN_CHOICES}")
+        if plan_start not in PLAN_STARTS:
+            raise PolicyError(f"plan_start={plan_start!r}: expected one of {PLAN_STARTS}")
+        self.plan_start = plan_start
         if num_rollouts < 1:
             raise PolicyError(f"num_rollouts={num_rollouts}: must be >= 1")
         self.plan_choice = plan_choice
@@ -368,13 +377,15 @@ class ModelPolicy(PlanFollower):
 
     def make_plan(self, env: Any, state: VehicleState) -> dict[str, Any]:
         from motionlm.aggregate import aggregate_modes
-        from motionlm.features import from_frame, make_window, stack_windows
+        from motionlm.features import from_frame, make_window, stack_windows, with_velocity_start
 
         if self._plan_fn is None:
             raise PolicyError(f"{self.name}: act() before reset()")
         f = self.features
         scene = self.recorder.recent_scene(f.history_steps)
         w = make_window(scene, scene.tracks.num_steps - 1, scene.ego, f)
+        if self.plan_start == "velocity":
+            w = with_velocity_start(w, f.token_dt)
         xy, _tokens = self._plan_fn(stack_windows([w]))  # (R, A, T, 2) window frame
         xy = np.asarray(xy, np.float64)
         keep = np.ones(len(xy), bool)

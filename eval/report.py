@@ -29,6 +29,7 @@ log = logging.getLogger(__name__)
 TABLE_ROWS: tuple[tuple[str, str, str, str], ...] = (
     ("collision_rate", "collision rate", "", "lower"),
     ("offroad_rate", "off-road rate", "", "lower"),
+    ("failure_rate", "failure rate (collision or off-road)", "", "lower"),
     ("progress_m", "progress", "m", "higher"),
     ("mean_speed", "mean speed", "m/s", "higher"),
     ("hard_brake_rate", "hard-brake rate (< -4 m/s^2)", "", "lower"),

@@ -17,7 +17,7 @@ T = future_tokens.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -243,6 +243,21 @@ def make_window(scene: Scene, t0: int, centre: int, cfg: FeatureConfig) -> Windo
         future_valid=fval,
         origin=origin,
     )
+
+
+def with_velocity_start(w: Window, token_dt: float) -> Window:
+    """The window with each agent's tokenizer start delta taken from its velocity at t0.
+
+    `prev_xy` becomes start_xy - token_dt * v(t0) (v from the history's last frame, window
+    frame) instead of the position one token step earlier. Only the decoding of tokens to
+    waypoints reads prev_xy (the model does not), so this changes what a Verlet plan's
+    zero-change token means: "keep the current velocity" instead of "keep the last 0.5 s's
+    mean velocity", which lags an agent that just braked or accelerated (see
+    motionlm.eval.policy's `plan_start`).
+    """
+    vel = w.agent_feat[:, -1, 4:6].astype(np.float32)  # (N, 2) m/s, window frame
+    prev = (w.start_xy - np.float32(token_dt) * vel) * w.start_valid[:, None]
+    return replace(w, prev_xy=prev.astype(np.float32))
 
 
 WINDOW_FIELDS: tuple[str, ...] = tuple(Window.__dataclass_fields__)

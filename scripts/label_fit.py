@@ -7,7 +7,7 @@ round's learner, so they are held out for the checkpoints of earlier rounds and 
 each labelled state the model samples 16 rollouts (top-p 0.95), and the ego's most likely mode
 (as the closed-loop policy chooses it) is compared with the expert's continuation: the speed
 change over the first 0.5 s (the part the ego executes) and over 2 s (also the mean of the 16
-rollouts), on all labels and on the labels where the expert slows by more than 2 m/s within
+rollouts, and the mode of their first 5 tokens, as `--plan-tokens 5` chooses it), on all labels and on the labels where the expert slows by more than 2 m/s within
 2 s ("braking labels"). Run on a round's own labels it measures the fit instead.
 """
 
@@ -53,9 +53,21 @@ def main(round_dir: str, *models: str) -> None:
             pred = predict(pre.model, pre.tokenizer, batch, 16, gen, top_p=0.95)
             ego = np.asarray(pred.xy[0])[:, :1]  # (R, 1, T, 2)
             mode = aggregate_modes(ego.astype(np.float32), w.start_valid[:1], 6).xy[0, 0]
+            # the mode of the first 5 tokens only (what `--plan-tokens 5` aggregates)
+            mode5 = aggregate_modes(ego[:, :, :5].astype(np.float32), w.start_valid[:1], 6)
             roll = np.mean([speed_change(s, p, e[0], 4) for e in ego])
+            roll1 = np.mean([speed_change(s, p, e[0], 1) for e in ego])
             rows[m].append(
-                (l1, l4, speed_change(s, p, mode, 1), speed_change(s, p, mode, 4), float(roll))
+                (
+                    l1,
+                    l4,
+                    speed_change(s, p, mode, 1),
+                    speed_change(s, p, mode, 4),
+                    float(roll),
+                    float(roll1),
+                    speed_change(s, p, mode5.xy[0, 0], 1),
+                    speed_change(s, p, mode5.xy[0, 0], 4),
+                )
             )
     for m, r in rows.items():
         a = np.array(r)
@@ -68,6 +80,10 @@ def main(round_dir: str, *models: str) -> None:
                     f"  {name:8s} dv 0.5 s expert {x[:, 0].mean():+.2f} model {x[:, 2].mean():+.2f}"
                     f" | dv 2 s expert {x[:, 1].mean():+.2f} model {x[:, 3].mean():+.2f}"
                     f" (rollout mean {x[:, 4].mean():+.2f}) m/s"
+                )
+                print(
+                    f"  {'':8s} rollout mean dv 0.5 s {x[:, 5].mean():+.2f}; mode of 5 tokens"
+                    f" dv 0.5 s {x[:, 6].mean():+.2f}, 2 s {x[:, 7].mean():+.2f} m/s"
                 )
 
 

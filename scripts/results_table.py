@@ -71,6 +71,12 @@ ROWS = [
     ("HG-DAgger v7 round 2", "hg-v7-r2", "runs/hg_v7/rounds/002"),
     ("DAgger v6 round 0 labels, label windows fixed", "dagger-v6-r0-fixed", "runs/dg_v6fix"),
     ("DAgger v6 rounds 0-2 labels, fixed, from BC", "dagger-v6-aggregate-fixed", "runs/dg_v6agg"),
+    # Session 7: DAgger with the label-window fix from round 0; the v5 recipe trained longer.
+    ("DAgger v8 round 0 (v6 recipe, label fix)", "dagger-v8-r0", "runs/dg_v8/rounds/000"),
+    ("DAgger v8 round 1", "dagger-v8-r1", "runs/dg_v8/rounds/001"),
+    ("DAgger v8 round 2", "dagger-v8-r2", "runs/dg_v8/rounds/002"),
+    ("BC v5L (4000 + 2400 steps)", "finetuned-v5L", "runs/ft_v5L"),
+    ("BC v5 (retrained), plans start at the current velocity", "finetuned-v5-vstart", "runs/ft_v5"),
 ]
 
 
@@ -113,13 +119,25 @@ def wall_minutes(run: str | None) -> str:
     return "-"
 
 
+def failure_rate(eval_sub: Path, m: dict) -> str:
+    """Share of episodes that crashed or left the road (metrics.json since session 7; older
+    directories: from episodes.jsonl)."""
+    if "failure_rate" in m:
+        return f"{m['failure_rate']:.2f}"
+    f = eval_sub / "episodes.jsonl"
+    if not f.exists():
+        return "-"
+    rows = [json.loads(x) for x in f.read_text().splitlines() if x]
+    return f"{sum(bool(r['collision'] or r['offroad']) for r in rows) / len(rows):.2f}"
+
+
 def main(eval_dir: str) -> None:
     root = Path(eval_dir)
     print(
-        "| policy | episodes | collision rate | off-road rate | progress (m) | hard-brake rate "
-        "| mean abs jerk | expert labels used | wall time (min) |"
+        "| policy | episodes | collision rate | off-road rate | failure rate | progress (m) "
+        "| hard-brake rate | mean abs jerk | mean speed | expert labels used | wall time (min) |"
     )
-    print("|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for name, sub, rounds in ROWS:
         f = root / sub / "metrics.json"
         if not f.exists():
@@ -127,8 +145,9 @@ def main(eval_dir: str) -> None:
         m = json.loads(f.read_text())
         print(
             f"| {name} | {m['episodes']} | {m['collision_rate']:.2f} | {m['offroad_rate']:.2f} | "
-            f"{m['progress_m']:.0f} | {m['hard_brake_rate']:.2f} | {m['mean_abs_jerk']:.2f} | "
-            f"{labels_used(rounds)} | {wall_minutes(rounds)} |"
+            f"{failure_rate(f.parent, m)} | {m['progress_m']:.0f} | {m['hard_brake_rate']:.2f} | "
+            f"{m['mean_abs_jerk']:.2f} | {m['mean_speed']:.1f} | {labels_used(rounds)} | "
+            f"{wall_minutes(rounds)} |"
         )
 
 

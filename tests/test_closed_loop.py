@@ -93,6 +93,42 @@ def test_model_policy_with_a_plugged_runtime_is_seeded_and_tracks_its_plan():
     assert np.ptp(y) < 0.05
 
 
+def test_plan_start_velocity_hands_the_runtime_the_current_velocity_as_start_delta():
+    seen: dict[str, list] = {"past": [], "velocity": []}
+
+    def recording(kind: str):
+        inner = cv_factory(0.0)
+
+        def factory(seed: int):
+            fn = inner(seed)
+
+            def plan_fn(batch):
+                seen[kind].append({k: np.array(batch[k][0]) for k in ("prev_xy", "agent_feat")})
+                return fn(batch)
+
+            return plan_fn
+
+        return factory
+
+    for kind in seen:
+        p = ModelPolicy(
+            plan_fn_factory=recording(kind), features=FeatureConfig(), plan_start=kind
+        )
+        run_episode(p, "highway", 100002, TINY)
+    assert len(seen["past"]) == len(seen["velocity"]) == 4
+    for b in seen["velocity"]:  # every valid agent: prev = start - 0.5 s * velocity at t0
+        v = b["agent_feat"][:4, -1, 4:6]
+        start = b["agent_feat"][:4, -1, 0:2]
+        np.testing.assert_allclose(b["prev_xy"][:4], start - 0.5 * v, atol=1e-4)
+    # At the first replan nothing is older than t0: both starts extrapolate the velocity.
+    np.testing.assert_allclose(seen["past"][0]["prev_xy"], seen["velocity"][0]["prev_xy"], 1e-5)
+    # Later the past start is the logged position 0.5 s ago (the ego moved ~0.5 s * speed).
+    ego_back = -seen["past"][2]["prev_xy"][0, 0]
+    assert 0.4 * 20 < ego_back < 0.6 * 35
+    with pytest.raises(PolicyError, match="plan_start"):
+        ModelPolicy(plan_fn_factory=cv_factory(0.0), features=FeatureConfig(), plan_start="x")
+
+
 def test_expert_plan_diagnostics_follow_the_experts_continuation():
     """expert-plan / expert-tokens: the expert's 8-s continuation through the plan interface.
 

@@ -24,6 +24,7 @@ REQUIRED_KEYS = {
     "episodes",
     "collision_rate",
     "offroad_rate",
+    "failure_rate",
     "progress_m",
     "mean_speed",
     "hard_brake_rate",
@@ -138,6 +139,23 @@ def test_known_offroad():
     assert compute_metrics(make_log(np.stack([x, np.zeros(50)], -1), speed, offroad_at=12))[
         "offroad"
     ] == pytest.approx(1.0)
+
+
+def test_failure_is_a_crash_or_leaving_the_road():
+    speed, x = integrate(np.zeros(49), 20.0)
+    xy = np.stack([x, np.zeros(50)], -1)
+    clean, crash, off = (
+        make_log(xy, speed),
+        make_log(xy, speed, crashed_from=30),
+        make_log(xy, speed, offroad_at=12),
+    )
+    both = make_log(xy, speed, crashed_from=30, offroad_at=12)
+    got = [compute_metrics(g)["failure"] for g in (clean, crash, off, both)]
+    assert got == [0.0, 1.0, 1.0, 1.0]
+    rows = [compute_metrics(g) for g in (clean, crash, off, both)]
+    agg = aggregate_metrics(rows)
+    # 2 crashes and 2 off-road episodes, but only 3 of 4 episodes failed (one did both)
+    assert (agg["collision_rate"], agg["offroad_rate"], agg["failure_rate"]) == (0.5, 0.5, 0.75)
 
 
 def test_known_jerk_and_hard_brake():

@@ -171,3 +171,26 @@ def test_map_kind_is_each_polylines_own_one_hot():
     np.testing.assert_array_equal(legacy.map_feat[..., :4], w.map_feat[..., :4])
     with pytest.raises(ValueError, match="map_kinds"):
         FeatureConfig(map_kinds="two_hot")
+
+
+def test_velocity_start_equals_past_start_at_constant_velocity_and_leads_a_braking_agent():
+    from motionlm.features import with_velocity_start
+
+    cfg = FeatureConfig(num_modeled=2, num_context=3, num_polylines=4, future_tokens=4)
+    sc = straight_scene()
+    w = make_window(sc, t0=20, centre=1, cfg=cfg)
+    wv = with_velocity_start(w, cfg.token_dt)
+    np.testing.assert_allclose(wv.prev_xy, w.prev_xy, atol=1e-5)  # 20 m/s: both 10 m back
+    # Agent 1 brakes at 4 m/s^2 from 20 m/s from t = 1 s on: at t0 = 2 s it moves at 16 m/s.
+    # The position 0.5 s ago is 8.5 m back (its mean speed since was 17 m/s); the velocity
+    # start puts prev 8 m back, so a zero-change Verlet token keeps 16 m/s, not 17.
+    t = np.arange(sc.tracks.num_steps) * sc.dt
+    tb = np.clip(t - 1.0, 0.0, None)
+    sc.tracks.xy[1, :, 0] = 10.0 + 20.0 * t - 2.0 * tb**2
+    sc.tracks.speed[1] = 20.0 - 4.0 * tb
+    w = make_window(sc, t0=20, centre=1, cfg=cfg)
+    wv = with_velocity_start(w, cfg.token_dt)
+    np.testing.assert_allclose(w.prev_xy[0], [-8.5, 0], atol=1e-4)
+    np.testing.assert_allclose(wv.prev_xy[0], [-8.0, 0], atol=1e-4)
+    np.testing.assert_allclose(wv.start_xy, w.start_xy)  # only prev_xy changes
+    np.testing.assert_allclose(wv.agent_feat, w.agent_feat)
