@@ -111,9 +111,7 @@ def test_plan_start_velocity_hands_the_runtime_the_current_velocity_as_start_del
         return factory
 
     for kind in seen:
-        p = ModelPolicy(
-            plan_fn_factory=recording(kind), features=FeatureConfig(), plan_start=kind
-        )
+        p = ModelPolicy(plan_fn_factory=recording(kind), features=FeatureConfig(), plan_start=kind)
         run_episode(p, "highway", 100002, TINY)
     assert len(seen["past"]) == len(seen["velocity"]) == 4
     for b in seen["velocity"]:  # every valid agent: prev = start - 0.5 s * velocity at t0
