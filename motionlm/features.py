@@ -25,6 +25,7 @@ from motionlm.scene import MAP_KINDS, Scene, wrap_angle
 
 AGENT_FEATURES = 8  # x, y, cos h, sin h, vx, vy, length, width
 MAP_KIND_ENCODINGS: tuple[str, ...] = ("one_hot", "v1")
+START_DELTAS: tuple[str, ...] = ("past", "velocity")
 MAP_FEATURES = 4 + len(MAP_KINDS) + 1  # x, y, dir_x, dir_y, kind one-hot, speed_limit / 30
 
 
@@ -46,6 +47,12 @@ class FeatureConfig:
     which an indexing slip set every kind present among the window's polylines on every
     polyline (such a model cannot tell a lane centre from a road edge). Checkpoints without
     the key load as "v1", so they keep seeing what they were trained on."""
+    start_delta: str = "past"
+    """The tokenizer start delta of every agent (`Window.prev_xy`): "past" = its position one
+    token step before t0 (MotionLM's Verlet start; checkpoints without the key load so), or
+    "velocity" = start_xy - token_dt * its velocity at t0, so a zero-change token keeps the
+    current velocity. In closed loop the ego's last 0.5 s is its own tracking of the previous
+    plan; "past" then lags a car that just braked (see `with_velocity_start`)."""
 
     @property
     def steps_per_token(self) -> int:
@@ -72,6 +79,10 @@ class FeatureConfig:
         if self.map_kinds not in MAP_KIND_ENCODINGS:
             raise ValueError(
                 f"FeatureConfig: map_kinds={self.map_kinds!r}, expected one of {MAP_KIND_ENCODINGS}"
+            )
+        if self.start_delta not in START_DELTAS:
+            raise ValueError(
+                f"FeatureConfig: start_delta={self.start_delta!r}, expected one of {START_DELTAS}"
             )
         _ = self.steps_per_token
 
@@ -214,7 +225,7 @@ def make_window(scene: Scene, t0: int, centre: int, cfg: FeatureConfig) -> Windo
     back = start_xy - cfg.token_dt * np.stack(
         [sp[:, -1] * np.cos(hd[:, -1]), sp[:, -1] * np.sin(hd[:, -1])], -1
     )
-    prev_xy = np.where(prev_ok[:, None], prev, back)
+    prev_xy = back if cfg.start_delta == "velocity" else np.where(prev_ok[:, None], prev, back)
 
     # Future at the token rate for the modeled agents.
     fut_t = t0 + k * np.arange(1, T + 1)

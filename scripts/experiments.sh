@@ -143,8 +143,9 @@ if [ "${SESSION6:-0}" = 1 ]; then
   evx dagger-v6-aggregate-fixed runs/dg_v6agg/train/checkpoints/000800
 fi
 # Session 7 rows (SESSION7=1 ...): DAgger with the label-window fix from round 0 (the dg_v6
-# command on a fresh run directory), and the v5 recipe with 2.7x the training steps
-# (pre-training 4000, fine-tuning 2400 steps: does the small budget limit closed-loop driving?).
+# command on a fresh run directory), the v5 recipe with 2.7x the training steps (pre-training
+# 4000, fine-tuning 2400 steps: does the small budget limit closed-loop driving?) and DAgger
+# from it, plans decoded from the current velocity (eval flag, then trained so from the start).
 if [ "${SESSION7:-0}" = 1 ]; then
   V4="oversample_interactions=4 window_start_step=0 encoder_lr_scale=1.0"
   TO='train_overrides=["oversample_interactions=4","window_start_step=0","encoder_lr_scale=1.0"]'
@@ -158,5 +159,12 @@ if [ "${SESSION7:-0}" = 1 ]; then
   [ -d runs/pre_v5L/checkpoints ] || { log pre_v5L; $M pretrain --data $D --out runs/pre_v5L max_steps=4000 eval_every=1000 save_every=1000 oversample_interactions=3 > logs/pre_v5L.log 2>&1; }
   [ -d runs/ft_v5L/checkpoints ] || { log ft_v5L; $M finetune --init runs/pre_v5L --data $D --out runs/ft_v5L max_steps=2400 eval_every=800 save_every=800 $V4 > logs/ft_v5L.log 2>&1; }
   evx finetuned-v5L runs/ft_v5L
+  # DAgger from the longer-trained BC (the v8 command with --init runs/ft_v5L).
+  [ -f runs/dg_v9/rounds/002/DONE ] || { log dg_v9; $M dagger --init runs/ft_v5L --data $D --out runs/dg_v9 --rounds 3 --episodes 40 --beta0 0.5 train_steps=600 eval_episodes=10 eval_workers=1 eval_init=false "$TO" > logs/dg_v9.log 2>&1; }
+  for r in 0 1 2; do if [ -f runs/dg_v9/rounds/00$r/DONE ]; then evx dagger-v9-r$r "$(ckpt runs/dg_v9/rounds/00$r)"; fi; done
+  # Tokens relative to the current velocity from pre-training on (features.start_delta).
+  [ -d runs/pre_v7/checkpoints ] || { log pre_v7; $M pretrain --data $D --out runs/pre_v7 max_steps=1500 eval_every=500 save_every=500 oversample_interactions=3 features.start_delta=velocity > logs/pre_v7.log 2>&1; }
+  [ -d runs/ft_v7/checkpoints ] || { log ft_v7; $M finetune --init runs/pre_v7 --data $D --out runs/ft_v7 max_steps=800 $V4 > logs/ft_v7.log 2>&1; }
+  evx finetuned-v7 runs/ft_v7
 fi
 log done

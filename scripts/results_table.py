@@ -77,6 +77,11 @@ ROWS = [
     ("DAgger v8 round 2", "dagger-v8-r2", "runs/dg_v8/rounds/002"),
     ("BC v5L (4000 + 2400 steps)", "finetuned-v5L", "runs/ft_v5L"),
     ("BC v5 (retrained), plans start at the current velocity", "finetuned-v5-vstart", "runs/ft_v5"),
+    ("BC v5 (retrained), 5-token plans", "finetuned-v5-5tok", "runs/ft_v5"),
+    ("DAgger v9 round 0 (from BC v5L)", "dagger-v9-r0", "runs/dg_v9/rounds/000"),
+    ("DAgger v9 round 1", "dagger-v9-r1", "runs/dg_v9/rounds/001"),
+    ("DAgger v9 round 2", "dagger-v9-r2", "runs/dg_v9/rounds/002"),
+    ("BC v7 (tokens from the current velocity)", "finetuned-v7", "runs/ft_v7"),
 ]
 
 

@@ -194,3 +194,25 @@ def test_velocity_start_equals_past_start_at_constant_velocity_and_leads_a_braki
     np.testing.assert_allclose(wv.prev_xy[0], [-8.0, 0], atol=1e-4)
     np.testing.assert_allclose(wv.start_xy, w.start_xy)  # only prev_xy changes
     np.testing.assert_allclose(wv.agent_feat, w.agent_feat)
+
+
+def test_start_delta_velocity_windows_match_with_velocity_start():
+    import dataclasses
+
+    from motionlm.features import with_velocity_start
+
+    cfg = FeatureConfig(num_modeled=2, num_context=3, num_polylines=4, future_tokens=4)
+    sc = straight_scene()
+    t = np.arange(sc.tracks.num_steps) * sc.dt
+    tb = np.clip(t - 1.0, 0.0, None)
+    sc.tracks.xy[1, :, 0] = 10.0 + 20.0 * t - 2.0 * tb**2  # brakes from 1 s on
+    sc.tracks.speed[1] = 20.0 - 4.0 * tb
+    vcfg = dataclasses.replace(cfg, start_delta="velocity")
+    for t0 in (3, 20, 40):  # before the first full token of history, and after
+        w, wv = make_window(sc, t0, 1, cfg), make_window(sc, t0, 1, vcfg)
+        np.testing.assert_allclose(
+            wv.prev_xy, with_velocity_start(w, cfg.token_dt).prev_xy, atol=1e-5
+        )
+        np.testing.assert_allclose(wv.agent_feat, w.agent_feat)
+    with pytest.raises(ValueError, match="start_delta"):
+        FeatureConfig(start_delta="future")

@@ -227,6 +227,17 @@ def test_bad_inputs_give_clear_errors(data_dir, tmp_path, capsys):
             mode="finetune",
         )
 
+    # features.* overrides cannot change an --init checkpoint's features (the model was
+    # trained on them): an error, not a silently ignored key.
+    with pytest.raises(ConfigError, match=r"features.\* overrides .* do not apply"):
+        train(
+            tiny_cfg("features.start_delta=velocity", base=TrainConfig.finetune_defaults()),
+            data_dir,
+            tmp_path / "ft_sd",
+            init=pre,
+            mode="finetune",
+        )
+
     # A dataset at another rate than the checkpoint's features.
     write_dataset(tmp_path / "fast", toy_scenes(2, num_steps=200, dt=0.05))
     with pytest.raises(WindowError, match=r"dataset dt=0.05 does not match features.dt=0.1"):

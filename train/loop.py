@@ -644,6 +644,11 @@ def _train(
         features = cfg.features
         model_cfg = sync_model_config(cfg.model, features, tokenizer)
         weights = None
+    if (resume or init is not None) and cfg.features not in (features, FeatureConfig()):
+        raise ConfigError(
+            f"features.* overrides ({cfg.features}) do not apply: the features come from "
+            f"the checkpoint ({features}); pretrain a new model to change them"
+        )
     if abs(tokenizer.token_dt - features.token_dt) > 1e-6:
         raise ConfigError(
             f"tokenizer token_dt={tokenizer.token_dt} does not match features.token_dt={features.token_dt}"
