@@ -78,10 +78,11 @@ def add_cli(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--plan-start",
-        default="past",
+        default="trained",
         choices=PLAN_STARTS,
-        help="where a plan's tokens start: past (the ego's position 0.5 s ago, as in "
-        "training) or velocity (its current velocity: a zero-change token keeps the speed)",
+        help="where a plan's tokens start: trained (as the checkpoint was trained, "
+        "features.start_delta: by default the ego's position 0.5 s ago) or velocity (its "
+        "current velocity: a zero-change token keeps the current speed)",
     )
     parser.add_argument(
         "--replan-every",

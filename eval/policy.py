@@ -42,11 +42,13 @@ PlanChoice = Literal["mode", "greedy", "sample", "checked"]
 # car or leave the lanes within 3 s (motionlm.eval.plan_check): a planner on the model's
 # proposals.
 PLAN_CHOICES: tuple[str, ...] = ("mode", "greedy", "sample", "checked")
-# Where a Verlet plan starts (the tokenizer start delta of each modeled agent): "past" = the
-# position one token step before now, as in training; "velocity" = now minus the current
-# velocity times token_dt (motionlm.features.with_velocity_start).
-PlanStart = Literal["past", "velocity"]
-PLAN_STARTS: tuple[str, ...] = ("past", "velocity")
+# Where a plan's tokens start (the tokenizer start delta of each modeled agent, which only the
+# decoding of tokens to waypoints reads): "trained" = as the checkpoint's windows say
+# (features.start_delta: the position one token step before now, MotionLM's Verlet start, or
+# the current velocity); "velocity" = now minus the current velocity times token_dt for any
+# checkpoint (motionlm.features.with_velocity_start).
+PlanStart = Literal["trained", "velocity"]
+PLAN_STARTS: tuple[str, ...] = ("trained", "velocity")
 BUILTIN_POLICIES: dict[str, str] = {
     "expert": "expert",
     "constant-velocity": "constant-velocity",
@@ -303,7 +305,7 @@ class ModelPolicy(PlanFollower):
         features: Any = None,
         device: str = "cpu",
         plan_tokens: int | None = None,
-        plan_start: PlanStart = "past",
+        plan_start: PlanStart = "trained",
     ) -> None:
         if plan_choice not in PLAN_CHOICES:
             raise PolicyError(f"plan_choice={plan_choice!r}: expected one of {PLAN_CHOICES}")

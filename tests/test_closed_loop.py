@@ -94,7 +94,7 @@ def test_model_policy_with_a_plugged_runtime_is_seeded_and_tracks_its_plan():
 
 
 def test_plan_start_velocity_hands_the_runtime_the_current_velocity_as_start_delta():
-    seen: dict[str, list] = {"past": [], "velocity": []}
+    seen: dict[str, list] = {"trained": [], "velocity": []}
 
     def recording(kind: str):
         inner = cv_factory(0.0)
@@ -113,15 +113,15 @@ def test_plan_start_velocity_hands_the_runtime_the_current_velocity_as_start_del
     for kind in seen:
         p = ModelPolicy(plan_fn_factory=recording(kind), features=FeatureConfig(), plan_start=kind)
         run_episode(p, "highway", 100002, TINY)
-    assert len(seen["past"]) == len(seen["velocity"]) == 4
+    assert len(seen["trained"]) == len(seen["velocity"]) == 4
     for b in seen["velocity"]:  # every valid agent: prev = start - 0.5 s * velocity at t0
         v = b["agent_feat"][:4, -1, 4:6]
         start = b["agent_feat"][:4, -1, 0:2]
         np.testing.assert_allclose(b["prev_xy"][:4], start - 0.5 * v, atol=1e-4)
     # At the first replan nothing is older than t0: both starts extrapolate the velocity.
-    np.testing.assert_allclose(seen["past"][0]["prev_xy"], seen["velocity"][0]["prev_xy"], 1e-5)
-    # Later the past start is the logged position 0.5 s ago (the ego moved ~0.5 s * speed).
-    ego_back = -seen["past"][2]["prev_xy"][0, 0]
+    np.testing.assert_allclose(seen["trained"][0]["prev_xy"], seen["velocity"][0]["prev_xy"], 1e-5)
+    # Later the trained (past) start is the logged position 0.5 s ago (the ego moved ~0.5 s * speed).
+    ego_back = -seen["trained"][2]["prev_xy"][0, 0]
     assert 0.4 * 20 < ego_back < 0.6 * 35
     with pytest.raises(PolicyError, match="plan_start"):
         ModelPolicy(plan_fn_factory=cv_factory(0.0), features=FeatureConfig(), plan_start="x")

@@ -115,3 +115,31 @@ def test_bad_inputs_name_the_argument():
         track(VehicleState(np.zeros(2), 0.0, 1.0), np.zeros((1, 2)), 0)
     with pytest.raises(ValueError, match="lookahead_s"):
         ControllerConfig(lookahead_s=0.01)
+
+
+def test_one_replan_interval_of_control_reads_only_the_first_three_waypoints():
+    # Between replans (0.5 s = 5 frames) the tracker reads the spline up to frame 6, and the
+    # Catmull-Rom segment holding it is shaped by waypoints 1-3: a plan cut after 3 tokens
+    # drives the ego exactly as the full one (why `--plan-tokens 3` changes no executed
+    # control, only the target speed read over the first 2 s of the plan).
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        v0 = float(rng.uniform(5, 30))
+        s0 = VehicleState(np.zeros(2), float(rng.uniform(-0.1, 0.1)), v0)
+        t = np.arange(1, 17) * 0.5
+        plan = np.stack([v0 * t + rng.normal(0, 1, 16).cumsum(), rng.normal(0, 0.5, 16)], -1)
+        vel = v0 * np.array([math.cos(s0.heading), math.sin(s0.heading)])
+        controls = []
+        for wp in (plan, plan[:3]):
+            dense = interpolate_plan(wp, s0.xy, vel)
+            s, out = s0, []
+            for k in range(5):
+                acc, steer = track(s, dense, k, CFG)
+                out.append((acc, steer))
+                s = bicycle_step(s, acc, steer)
+            controls.append(out)
+        np.testing.assert_allclose(controls[0], controls[1], rtol=0, atol=1e-12)
+    # ... and a 2-token plan does not: the third waypoint shapes the second segment.
+    dense2 = interpolate_plan(plan[:2], s0.xy, vel)
+    dense3 = interpolate_plan(plan[:3], s0.xy, vel)
+    assert not np.allclose(dense2[6], dense3[6])
