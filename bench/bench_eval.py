@@ -16,9 +16,9 @@
    follows 0.5 s of a plan and sets its target speed from the first 2 s, and the spline
    through the first 2 s of a plan does not depend on tokens after the fifth, so greedy
    driving is unchanged by it), the 5-token onnxruntime run once more with int8 weights
-   (`motionlm export --quantize int8`), int8 with 3-token plans (the controls between two
-   replans read only the first 3 waypoints; the mode and the target speed are then chosen
-   over 1.5 s), and on CUDA if present.
+   (`motionlm export --quantize int8`), and on CUDA if present. (Not 3-token plans: a
+   replan interval's controls read only waypoints 1-3, but the mode is then chosen over
+   1.5 s, and BC v5 crashes in 0.86 of 50 episodes with them against 0.64 with 5 tokens.)
    The machine's 1-minute load average is recorded: on a shared machine both numbers move.
 2. Worker scaling: expert episodes/s with 2 worker processes vs 1 (goal >= 1.7x). Both sides
    use a warm pool of spawned processes (start-up, one highway-env import per process, is
@@ -195,10 +195,6 @@ def run(quick: bool) -> list[dict]:
     rows += bench_policy_share(quick, plan_tokens=5, backend="onnxruntime")
     # int8 weights (`motionlm export --quantize int8`): the fastest runtime configuration.
     rows += bench_policy_share(quick, plan_tokens=5, backend="onnxruntime", quantize="int8")
-    # 3-token plans: the controls of a replan interval read only waypoints 1-3 (see
-    # tests/test_controller.py), so the ego drives the same plan; the target speed is read
-    # over 1.5 s instead of 2 s and the mode is chosen over 1.5 s.
-    rows += bench_policy_share(quick, plan_tokens=3, backend="onnxruntime", quantize="int8")
     if torch.cuda.is_available():
         rows += bench_policy_share(quick, device="cuda")
     return rows + bench_workers(quick)

@@ -120,8 +120,8 @@ def test_bad_inputs_name_the_argument():
 def test_one_replan_interval_of_control_reads_only_the_first_three_waypoints():
     # Between replans (0.5 s = 5 frames) the tracker reads the spline up to frame 6, and the
     # Catmull-Rom segment holding it is shaped by waypoints 1-3: a plan cut after 3 tokens
-    # drives the ego exactly as the full one (why `--plan-tokens 3` changes no executed
-    # control, only the target speed read over the first 2 s of the plan).
+    # drives the ego exactly as the full one: `--plan-tokens 3` changes the driving only
+    # through the mode being chosen over 1.5 s and the target speed read over 1.5 s.
     rng = np.random.default_rng(0)
     for _ in range(20):
         v0 = float(rng.uniform(5, 30))
