@@ -154,6 +154,8 @@ if [ "${SESSION7:-0}" = 1 ]; then
   [ -d runs/ft_v5/checkpoints ] || { log ft_v5; $M finetune --init runs/pre_v5 --data $D --out runs/ft_v5 max_steps=800 $V4 > logs/ft_v5.log 2>&1; }
   evx finetuned-v5 runs/ft_v5
   evx finetuned-v5-vstart runs/ft_v5 --plan-start velocity
+  evx finetuned-v5-5tok runs/ft_v5 --plan-tokens 5
+  evx finetuned-v5-3tok runs/ft_v5 --plan-tokens 3
   [ -f runs/dg_v8/rounds/002/DONE ] || { log dg_v8; $M dagger --init runs/ft_v5 --data $D --out runs/dg_v8 --rounds 3 --episodes 40 --beta0 0.5 train_steps=600 eval_episodes=10 eval_workers=1 eval_init=false "$TO" > logs/dg_v8.log 2>&1; }
   for r in 0 1 2; do evx dagger-v8-r$r "$(ckpt runs/dg_v8/rounds/00$r)"; done
   [ -d runs/pre_v5L/checkpoints ] || { log pre_v5L; $M pretrain --data $D --out runs/pre_v5L max_steps=4000 eval_every=1000 save_every=1000 oversample_interactions=3 > logs/pre_v5L.log 2>&1; }

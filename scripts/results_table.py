@@ -78,6 +78,7 @@ ROWS = [
     ("BC v5L (4000 + 2400 steps)", "finetuned-v5L", "runs/ft_v5L"),
     ("BC v5 (retrained), plans start at the current velocity", "finetuned-v5-vstart", "runs/ft_v5"),
     ("BC v5 (retrained), 5-token plans", "finetuned-v5-5tok", "runs/ft_v5"),
+    ("BC v5 (retrained), 3-token plans", "finetuned-v5-3tok", "runs/ft_v5"),
     ("DAgger v9 round 0 (from BC v5L)", "dagger-v9-r0", "runs/dg_v9/rounds/000"),
     ("DAgger v9 round 1", "dagger-v9-r1", "runs/dg_v9/rounds/001"),
     ("DAgger v9 round 2", "dagger-v9-r2", "runs/dg_v9/rounds/002"),
