@@ -104,6 +104,10 @@ class DaggerConfig:
     # Learner plan choice in rollouts and round evaluation (motionlm.eval.policy.PLAN_CHOICES):
     # "greedy" (argmax tokens, 1 rollout) visits the states the greedy policy drives into.
     plan_choice: Literal["mode", "greedy", "sample"] = "mode"
+    # Learner decoding as `motionlm eval --plan-tokens / --plan-start` (None: all 16 tokens;
+    # "trained": tokens start as the checkpoint's features.start_delta says).
+    plan_tokens: int | None = None
+    plan_start: Literal["trained", "velocity"] = "trained"
     train_steps: int = 300  # fine-tuning steps per round
     # Where each round's fine-tuning starts: "previous" = the last round's checkpoint (the
     # policy that just drove), "init" = the --init checkpoint, retrained on the whole
@@ -136,6 +140,12 @@ class DaggerConfig:
             raise DaggerError(
                 f"DaggerConfig: plan_choice must be mode, greedy or sample, got "
                 f"{self.plan_choice!r}"
+            )
+        if self.plan_tokens is not None and self.plan_tokens < 1:
+            raise DaggerError(f"DaggerConfig: plan_tokens must be >= 1, got {self.plan_tokens}")
+        if self.plan_start not in ("trained", "velocity"):
+            raise DaggerError(
+                f"DaggerConfig: plan_start must be 'trained' or 'velocity', got {self.plan_start!r}"
             )
         if self.train_from not in ("previous", "init"):
             raise DaggerError(
@@ -667,7 +677,14 @@ def evaluate_checkpoint(ckpt: str, out: Path, cfg: DaggerConfig) -> dict[str, An
 
 
 def _learner_kwargs(cfg: DaggerConfig) -> dict[str, Any]:
-    return {"num_rollouts": cfg.num_rollouts, "plan_choice": cfg.plan_choice}
+    kw: dict[str, Any] = {
+        "num_rollouts": cfg.num_rollouts,
+        "plan_choice": cfg.plan_choice,
+        "plan_start": cfg.plan_start,
+    }
+    if cfg.plan_tokens is not None:
+        kw["plan_tokens"] = cfg.plan_tokens
+    return kw
 
 
 def _mix_spec(mix: dict[str, float] | None) -> str:
@@ -688,7 +705,12 @@ def _finished_rounds(run: Path) -> list[int]:
     return done
 
 
-_LEGACY_CONFIG: dict[str, Any] = {"train_from": "previous", "plan_choice": "mode"}
+_LEGACY_CONFIG: dict[str, Any] = {
+    "train_from": "previous",
+    "plan_choice": "mode",
+    "plan_tokens": None,
+    "plan_start": "trained",
+}
 
 
 def _check_config(run: Path, cfg: DaggerConfig, init: str) -> None:

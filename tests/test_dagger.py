@@ -603,14 +603,29 @@ def test_plan_choice_reaches_the_learner_and_legacy_runs_resume_as_mode(tmp_path
     assert _learner_kwargs(_cfg(plan_choice="greedy")) == {
         "num_rollouts": 8,
         "plan_choice": "greedy",
+        "plan_start": "trained",
+    }
+    assert _learner_kwargs(_cfg(plan_tokens=5, plan_start="velocity")) == {
+        "num_rollouts": 8,
+        "plan_choice": "mode",
+        "plan_start": "velocity",
+        "plan_tokens": 5,
     }
     with pytest.raises(DaggerError, match="plan_choice must be"):
         _cfg(plan_choice="best")
+    with pytest.raises(DaggerError, match="plan_start must be"):
+        _cfg(plan_start="past")
+    with pytest.raises(DaggerError, match="plan_tokens must be >= 1"):
+        _cfg(plan_tokens=0)
     b = tmp_path / "b"
     run_dagger(_cfg(rounds=1), "init-ckpt", b, hooks=Fakes().hooks())
     cfg_file = b / "config.json"
-    old = {k: v for k, v in json.loads(cfg_file.read_text()).items() if k != "plan_choice"}
-    cfg_file.write_text(json.dumps(old))  # a run from before the key: it rolled out "mode"
+    old = {
+        k: v
+        for k, v in json.loads(cfg_file.read_text()).items()
+        if k not in ("plan_choice", "plan_tokens", "plan_start")
+    }
+    cfg_file.write_text(json.dumps(old))  # a run from before the keys: it rolled out "mode"
     run_dagger(_cfg(rounds=2), "init-ckpt", b, hooks=Fakes().hooks())
     with pytest.raises(ValueError, match="different 'plan_choice'"):
         run_dagger(_cfg(rounds=3, plan_choice="greedy"), "init-ckpt", b, hooks=Fakes().hooks())
