@@ -168,5 +168,10 @@ if [ "${SESSION7:-0}" = 1 ]; then
   [ -d runs/pre_v7/checkpoints ] || { log pre_v7; $M pretrain --data $D --out runs/pre_v7 max_steps=1500 eval_every=500 save_every=500 oversample_interactions=3 features.start_delta=velocity > logs/pre_v7.log 2>&1; }
   [ -d runs/ft_v7/checkpoints ] || { log ft_v7; $M finetune --init runs/pre_v7 --data $D --out runs/ft_v7 max_steps=800 $V4 > logs/ft_v7.log 2>&1; }
   evx finetuned-v7 runs/ft_v7
+  [ -d runs/ft_v7s1/checkpoints ] || { log ft_v7s1; $M finetune --init runs/pre_v7 --data $D --out runs/ft_v7s1 max_steps=800 $V4 seed=1 > logs/ft_v7s1.log 2>&1; }
+  evx finetuned-v7s1 runs/ft_v7s1
+  # DAgger from BC v7 (the README's run was stopped after round 0 for time).
+  [ -f runs/dg_v10/rounds/002/DONE ] || { log dg_v10; $M dagger --init runs/ft_v7 --data $D --out runs/dg_v10 --rounds 3 --episodes 40 --beta0 0.5 train_steps=600 eval_episodes=10 eval_workers=1 eval_init=false "$TO" > logs/dg_v10.log 2>&1; }
+  for r in 0 1 2; do if [ -f runs/dg_v10/rounds/00$r/DONE ]; then evx dagger-v10-r$r "$(ckpt runs/dg_v10/rounds/00$r)"; fi; done
 fi
 log done

@@ -83,6 +83,10 @@ ROWS = [
     ("DAgger v9 round 1", "dagger-v9-r1", "runs/dg_v9/rounds/001"),
     ("DAgger v9 round 2", "dagger-v9-r2", "runs/dg_v9/rounds/002"),
     ("BC v7 (tokens from the current velocity)", "finetuned-v7", "runs/ft_v7"),
+    ("BC v7, training seed 1", "finetuned-v7s1", "runs/ft_v7s1"),
+    ("DAgger v10 round 0 (from BC v7)", "dagger-v10-r0", "runs/dg_v10/rounds/000"),
+    ("DAgger v10 round 1", "dagger-v10-r1", "runs/dg_v10/rounds/001"),
+    ("DAgger v10 round 2", "dagger-v10-r2", "runs/dg_v10/rounds/002"),
 ]
 
 
