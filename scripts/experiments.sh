@@ -161,7 +161,8 @@ if [ "${SESSION7:-0}" = 1 ]; then
   [ -d runs/pre_v5L/checkpoints ] || { log pre_v5L; $M pretrain --data $D --out runs/pre_v5L max_steps=4000 eval_every=1000 save_every=1000 oversample_interactions=3 > logs/pre_v5L.log 2>&1; }
   [ -d runs/ft_v5L/checkpoints ] || { log ft_v5L; $M finetune --init runs/pre_v5L --data $D --out runs/ft_v5L max_steps=2400 eval_every=800 save_every=800 $V4 > logs/ft_v5L.log 2>&1; }
   evx finetuned-v5L runs/ft_v5L
-  # DAgger from the longer-trained BC (the v8 command with --init runs/ft_v5L).
+  # DAgger from the longer-trained BC (the v8 command with --init runs/ft_v5L; the README's
+  # run was stopped after round 0 for time).
   [ -f runs/dg_v9/rounds/002/DONE ] || { log dg_v9; $M dagger --init runs/ft_v5L --data $D --out runs/dg_v9 --rounds 3 --episodes 40 --beta0 0.5 train_steps=600 eval_episodes=10 eval_workers=1 eval_init=false "$TO" > logs/dg_v9.log 2>&1; }
   for r in 0 1 2; do if [ -f runs/dg_v9/rounds/00$r/DONE ]; then evx dagger-v9-r$r "$(ckpt runs/dg_v9/rounds/00$r)"; fi; done
   # Tokens relative to the current velocity from pre-training on (features.start_delta).
@@ -170,7 +171,11 @@ if [ "${SESSION7:-0}" = 1 ]; then
   evx finetuned-v7 runs/ft_v7
   [ -d runs/ft_v7s1/checkpoints ] || { log ft_v7s1; $M finetune --init runs/pre_v7 --data $D --out runs/ft_v7s1 max_steps=800 $V4 seed=1 > logs/ft_v7s1.log 2>&1; }
   evx finetuned-v7s1 runs/ft_v7s1
-  # DAgger from BC v7 (the README's run was stopped after round 0 for time).
+  [ -f runs/ft_v7_int8/export.json ] || $M export --model runs/ft_v7 --format onnx --quantize int8 --out runs/ft_v7_int8
+  evx finetuned-v7-5tok runs/ft_v7 --plan-tokens 5
+  evx finetuned-v7-int8-5tok runs/ft_v7_int8 --plan-tokens 5
+  # DAgger from BC v7 (the README's run was stopped after round 0 for time; a fresh run of
+  # this block trains all three rounds).
   [ -f runs/dg_v10/rounds/002/DONE ] || { log dg_v10; $M dagger --init runs/ft_v7 --data $D --out runs/dg_v10 --rounds 3 --episodes 40 --beta0 0.5 train_steps=600 eval_episodes=10 eval_workers=1 eval_init=false "$TO" > logs/dg_v10.log 2>&1; }
   for r in 0 1 2; do if [ -f runs/dg_v10/rounds/00$r/DONE ]; then evx dagger-v10-r$r "$(ckpt runs/dg_v10/rounds/00$r)"; fi; done
 fi

@@ -84,6 +84,8 @@ ROWS = [
     ("DAgger v9 round 2", "dagger-v9-r2", "runs/dg_v9/rounds/002"),
     ("BC v7 (tokens from the current velocity)", "finetuned-v7", "runs/ft_v7"),
     ("BC v7, training seed 1", "finetuned-v7s1", "runs/ft_v7s1"),
+    ("BC v7, 5-token plans", "finetuned-v7-5tok", "runs/ft_v7"),
+    ("BC v7, int8 export, 5-token plans", "finetuned-v7-int8-5tok", "runs/ft_v7"),
     ("DAgger v10 round 0 (from BC v7)", "dagger-v10-r0", "runs/dg_v10/rounds/000"),
     ("DAgger v10 round 1", "dagger-v10-r1", "runs/dg_v10/rounds/001"),
     ("DAgger v10 round 2", "dagger-v10-r2", "runs/dg_v10/rounds/002"),
