@@ -62,6 +62,7 @@ from motionlm.eval.gates import (
     parse_gate_kinds,
     plan_discrepancy,
 )
+from motionlm.eval.policy import PLAN_STARTS
 from motionlm.eval.scenarios import make_scenario, reset_policy, write_scenario
 from motionlm.scene import AgentTracks, Scene
 
@@ -143,9 +144,9 @@ class DaggerConfig:
             )
         if self.plan_tokens is not None and self.plan_tokens < 1:
             raise DaggerError(f"DaggerConfig: plan_tokens must be >= 1, got {self.plan_tokens}")
-        if self.plan_start not in ("trained", "velocity"):
+        if self.plan_start not in PLAN_STARTS:
             raise DaggerError(
-                f"DaggerConfig: plan_start must be 'trained' or 'velocity', got {self.plan_start!r}"
+                f"DaggerConfig: plan_start must be one of {PLAN_STARTS}, got {self.plan_start!r}"
             )
         if self.train_from not in ("previous", "init"):
             raise DaggerError(
