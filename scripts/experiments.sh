@@ -174,7 +174,7 @@ if [ "${SESSION7:-0}" = 1 ]; then
   [ -f runs/ft_v7_int8/export.json ] || $M export --model runs/ft_v7 --format onnx --quantize int8 --out runs/ft_v7_int8
   evx finetuned-v7-5tok runs/ft_v7 --plan-tokens 5
   evx finetuned-v7-int8-5tok runs/ft_v7_int8 --plan-tokens 5
-  # DAgger from BC v7 (the README's run was stopped after round 0 for time; a fresh run of
+  # DAgger from BC v7 (the README's run was stopped after round 1 for time; a fresh run of
   # this block trains all three rounds).
   [ -f runs/dg_v10/rounds/002/DONE ] || { log dg_v10; $M dagger --init runs/ft_v7 --data $D --out runs/dg_v10 --rounds 3 --episodes 40 --beta0 0.5 train_steps=600 eval_episodes=10 eval_workers=1 eval_init=false "$TO" > logs/dg_v10.log 2>&1; }
   for r in 0 1 2; do if [ -f runs/dg_v10/rounds/00$r/DONE ]; then evx dagger-v10-r$r "$(ckpt runs/dg_v10/rounds/00$r)"; fi; done
