@@ -514,6 +514,15 @@ class LabelledWindows:
     def __len__(self) -> int:
         return int(self.labels["scene"].shape[0])
 
+    @property
+    def fingerprint(self) -> str:
+        """sha256 over the round's scenes (motionlm.dataset.fingerprint) and its labels file."""
+        import hashlib
+
+        h = hashlib.sha256(self.scenes.fingerprint.encode())
+        h.update((self.root / LABELS_FILE).read_bytes())
+        return h.hexdigest()
+
     def _scene(self, i: int) -> Scene:
         sc = self._cache.get(i)
         if sc is None:

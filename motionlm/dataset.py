@@ -172,6 +172,19 @@ def _sha256(path: Path) -> str:
     return h.hexdigest()
 
 
+def fingerprint(info: dict[str, Any]) -> str:
+    """sha256 over the index's and every shard's sha256, in shard order (hex, 64 chars).
+
+    Derived from meta/info.json alone (no file is read), so every dataset has one, also those
+    written before the key existed: two directories with the same fingerprint hold the same
+    bytes, which tells a data difference from an arithmetic one when a run is not reproduced.
+    """
+    h = hashlib.sha256(str(info["index"]["sha256"]).encode())
+    for sh in info["shards"]:
+        h.update(str(sh["sha256"]).encode())
+    return h.hexdigest()
+
+
 def _atomic_save(tensors: dict[str, np.ndarray], metadata: dict[str, Any], path: Path) -> None:
     """Save with all metadata in ONE key: safetensors orders several metadata keys by a hash
     map, which differs between processes and would make identical data differ in bytes."""
@@ -483,6 +496,11 @@ class Dataset:
             raise DatasetError(f"index file {path} does not hold {S} scenes")
         return SceneIndex(scene_id=ids, env=envs, **arrays)
 
+    @property
+    def fingerprint(self) -> str:
+        """See `fingerprint`: equal for directories holding the same bytes."""
+        return fingerprint(self.info)
+
     def __len__(self) -> int:
         return len(self.index)
 
@@ -591,6 +609,7 @@ def summary(ds: Dataset) -> dict[str, Any]:
         "dt": dt,
         "shards": len(info["shards"]),
         "size_bytes": dir_size(ds.root),
+        "fingerprint": fingerprint(info),
     }
 
 
@@ -619,4 +638,5 @@ def run_cli(args: argparse.Namespace) -> int:
     cr, off = s["crashes"], s["offroad"]
     print(f"crashes      {cr['agents']} agents ({cr['ego']} ego)")
     print(f"off-road     {off['agents']} agents ({off['ego']} ego)")
+    print(f"fingerprint  {s['fingerprint']}")
     return 0

@@ -337,6 +337,11 @@ def test_expert_label_equals_tokenised_continuation_both_ways(tmp_path):
         assert batch["token_valid"][row, 0, :8].all() and not batch["token_valid"][row, 0, 8:].any()
         assert not batch["token_valid"][row, 1:].any()  # loss on the ego slot only
         torch.testing.assert_close(batch["tokens"][row, 0, :8], direct[step])
+    # The round's fingerprint covers its labels: relabelling the same scenes changes it.
+    fp = lw.fingerprint
+    assert fp == LabelledWindows(rdir, feat.history_steps).fingerprint
+    save_labels(rdir / "labels.safetensors", [ep], 1, 40)
+    assert LabelledWindows(rdir, feat.history_steps).fingerprint != fp
 
 
 def test_rounds_append_only_and_resume_equals_uninterrupted(tmp_path):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 from pathlib import Path
 
@@ -116,6 +117,21 @@ def test_output_is_deterministic(tmp_path: Path, scenes: list[Scene]) -> None:
         assert (a / f).read_bytes() == (b / f).read_bytes(), f
 
 
+def test_fingerprint_tells_same_bytes_from_different(tmp_path: Path, scenes: list[Scene]) -> None:
+    a = Dataset(write_dataset(tmp_path / "a", scenes, shard_size=2))
+    b = Dataset(write_dataset(tmp_path / "b", scenes, shard_size=2))
+    fewer = Dataset(write_dataset(tmp_path / "c", scenes[:-1], shard_size=2))
+    resharded = Dataset(write_dataset(tmp_path / "d", scenes, shard_size=3))
+    assert len(a.fingerprint) == 64 and a.fingerprint == b.fingerprint
+    assert fewer.fingerprint != a.fingerprint and resharded.fingerprint != a.fingerprint
+    # one scene changed by 1 cm changes the fingerprint
+    moved = list(scenes)
+    xy = scenes[3].tracks.xy.copy()
+    xy[0, 5, 0] += 0.01
+    moved[3] = dataclasses.replace(scenes[3], tracks=dataclasses.replace(scenes[3].tracks, xy=xy))
+    assert Dataset(write_dataset(tmp_path / "e", moved, shard_size=2)).fingerprint != a.fingerprint
+
+
 def test_truncated_shard_names_file_and_others_stay_readable(
     tmp_path: Path, scenes: list[Scene]
 ) -> None:
@@ -191,6 +207,7 @@ def test_cli_info(tmp_path: Path, scenes: list[Scene], capsys: pytest.CaptureFix
     steps = sum(sc.tracks.num_steps - 1 for sc in scenes)
     assert s["ego_hours"] == pytest.approx(steps * 0.1 / 3600)
     assert s["crashes"]["agents"] == 1 and s["size_bytes"] > 0
+    assert s["fingerprint"] == Dataset(root).fingerprint
     assert run_cli(parser.parse_args(["info", str(root)])) == 0
     out = capsys.readouterr().out
     assert "scenes       7" in out and "crashes      1 agents (0 ego)" in out

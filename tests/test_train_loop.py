@@ -188,6 +188,7 @@ def test_finetune_uses_only_good_centre_agents(data_dir, tmp_path):
         [Source(ds, centre="good")], load_pretrained(tmp_path / "pre").features
     )
     assert info["train_windows"] + info["val_windows"] == len(good)
+    assert info["data"] == [{"source": str(data_dir), "fingerprint": ds.fingerprint}]
 
 
 def test_bad_inputs_give_clear_errors(data_dir, tmp_path, capsys):

@@ -758,6 +758,12 @@ def _train(
                 "val_windows": len(val_ix),
                 "mode": mode,
                 "world_size": dist_info.world_size,
+                # which bytes this run trained on (motionlm.dataset.fingerprint)
+                "data": [
+                    {"source": src.label, "fingerprint": src.dataset.fingerprint}
+                    for src in all_sources
+                    if hasattr(src.dataset, "fingerprint")
+                ],
             }
         )
 
