@@ -50,8 +50,7 @@ import numpy as np
 
 from motionlm.config import save_json
 from motionlm.eval.viz import box_corners
-from motionlm.features import FeatureConfig, Window, make_window, stack_windows
-from motionlm.scene import GOOD_DRIVERS
+from motionlm.features import FeatureConfig, Window, closing_windows, make_window, stack_windows
 
 log = logging.getLogger(__name__)
 
@@ -320,48 +319,6 @@ def lead_response(
     out["speed_by_gap_m"] = speed
     out["slowdown_m_s"] = speed[f"{max(gaps_m):g}"] - speed[f"{min(gaps_m):g}"]
     out["closing"] = {f"{c:g}": {f"{g:g}": mean_speed(c, g) for g in gaps_m} for c in closing_m_s}
-    return out
-
-
-def closing_windows(
-    ds: Any,
-    cfg: FeatureConfig,
-    max_windows: int = 48,
-    gap_m: tuple[float, float] = (8.0, 35.0),
-    min_closing_m_s: float = 4.0,
-    horizon_s: float = 2.0,
-    stride_steps: int = 5,
-    good_labels: tuple[str, ...] = GOOD_DRIVERS,
-    max_scenes: int = 200,
-) -> list[Window]:
-    """Logged windows where a good driver closes on the car ahead in its lane: bumper gap in
-    `gap_m`, own speed - its speed > `min_closing_m_s`, the next `horizon_s` logged and no
-    crash. These are the states where the data shows braking (good drivers 8-35 m behind a car
-    they close on at > 4 m/s slow by ~4 m/s within 2 s in data/dense300). At most
-    `max_scenes` scenes are read (a dataset without such states is not read whole)."""
-    from motionlm.scene import DRIVER_LABELS
-
-    good = np.array([DRIVER_LABELS.index(g) for g in good_labels])
-    fut = round(horizon_s / cfg.dt)
-    out: list[Window] = []
-    for i in range(min(len(ds), max_scenes)):
-        sc = ds[i]
-        tr = sc.tracks
-        for t in range(cfg.history_steps, tr.num_steps - fut, stride_steps):
-            x, y, v = tr.xy[:, t, 0], tr.xy[:, t, 1], tr.speed[:, t]
-            cand = tr.valid[:, t] & tr.valid[:, t + fut] & ~tr.crashed[:, t + fut]
-            cand &= np.isin(tr.driver, good)
-            for a in np.flatnonzero(cand):
-                ahead = tr.valid[:, t] & (x > x[a]) & (np.abs(y - y[a]) < 2.0)
-                ahead[a] = False
-                if not ahead.any():
-                    continue
-                b = int(np.where(ahead, x, np.inf).argmin())
-                gap = x[b] - x[a] - 0.5 * (tr.length[a] + tr.length[b])
-                if gap_m[0] < gap < gap_m[1] and v[a] - v[b] > min_closing_m_s:
-                    out.append(make_window(sc, t, int(a), cfg))
-                    if len(out) >= max_windows:
-                        return out
     return out
 
 

@@ -71,7 +71,7 @@ from torch import Tensor, nn
 
 from motionlm import __version__
 from motionlm.config import to_dict
-from motionlm.features import FeatureConfig
+from motionlm.features import FeatureConfig, stack_windows
 from motionlm.inference import (
     EXPORT_FORMAT,
     FORMAT_VERSION,
@@ -547,9 +547,17 @@ def decoder_parity(model: nn.Module, run: Callable, ex: dict[str, Tensor]) -> fl
 
 # A quantised export is checked by what the sampler sees: the next-token distributions of
 # a few greedy steps, exported encoder + decoder vs eager, must be this close on average
-# (total variation). Measured for int8 on 40 logged windows of a trained model: 0.056, with
-# 94 % of the argmax tokens equal.
-QUANTIZED_MAX_MEAN_TV = 0.1
+# (total variation), on the random check inputs and, with `check_data`, on logged closing
+# windows (`motionlm.features.closing_windows`, where the data brakes). Measured on BC v7
+# (runs/ft_v7, 48 closing windows of data/highway500, `python scripts/quant_probe.py`):
+# int8 encoder + decoder 0.056 (max 0.45, 88 % equal argmax) while the random inputs gave
+# 0.011: real inputs are 5x more sensitive, and nearly all of it is the encoder's (decoder
+# alone int8 0.0058, max 0.021, 99.3 % argmax). So only QUANTIZED_GRAPHS are quantised.
+QUANTIZED_MAX_MEAN_TV = 0.03
+# The decoder step runs once per token and rollout (16 x 16 rows per replan), the encoder
+# once per replan: int8 there buys the speed (7.6 vs 9.0 ms a 5-token replan, encoder float
+# 7.7 ms) and costs the encoder's precision on raw features for nothing.
+QUANTIZED_GRAPHS: tuple[str, ...] = ("decoder_step",)
 
 
 def quantize_graph(path: Path, kind: str) -> None:
@@ -663,6 +671,7 @@ def export_model(
     check: bool = True,
     traced: TracedGraphs | None = None,
     quantize: str | None = None,
+    check_data: str | Path | None = None,
 ) -> Path:
     """Export a `motionlm.checkpoint.Pretrained` to `out_dir` (written atomically).
 
@@ -671,7 +680,11 @@ def export_model(
     eager model (max abs diff <= tolerance) and the numpy token decode with the tokenizer's.
     `traced` (from `trace_graphs`) reuses torch.export programs across formats.
     `quantize="int8"` (ONNX only) stores int8-weight graphs; their check is distributional
-    (`rollout_parity`: mean TV <= QUANTIZED_MAX_MEAN_TV), the max abs diffs are reported.
+    (`rollout_parity`: mean TV <= QUANTIZED_MAX_MEAN_TV), the max abs diffs are reported;
+    only QUANTIZED_GRAPHS (the decoder step) are quantised, the encoder stays float32.
+    `check_data` (a dataset directory): also run `rollout_parity` on up to 48 logged closing
+    windows of it (keys data_*; bound: the TV limit for int8, `tolerance` on the max TV for
+    float graphs). Random check inputs miss what real features do to quantised graphs.
     """
     if fmt not in FORMATS:
         raise ExportError(f"--format {fmt!r} is not one of {list(FORMATS)}")
@@ -709,7 +722,7 @@ def export_model(
                 )
             else:
                 torch.export.save(ep, str(path))
-            if quantize is not None:
+            if quantize is not None and name in QUANTIZED_GRAPHS:
                 quantize_graph(path, quantize)
         log.info("exported %s graphs in %.1f s", fmt, time.perf_counter() - t0)
 
@@ -746,11 +759,28 @@ def export_model(
             if quantize is not None:
                 e2e = rollout_parity(model, fns, example_batch(features, cfg, 4, 5, 3))
                 checks.update(e2e)
+            if check_data is not None:
+                wins = _check_windows(check_data, features)
+                checks.update(
+                    {
+                        f"data_{k}": v
+                        for k, v in rollout_parity(model, fns, stack_windows(wins)).items()
+                    }
+                )
+                checks["data_windows"] = float(len(wins))
             log.info("parity: %s", checks)
             # Quantised weights: graph max abs diffs are informative only; the TV bound rules.
-            limits = {k: tolerance for k in checks if quantize is None or k.startswith("token")}
+            limits = {
+                k: tolerance
+                for k in checks
+                if (quantize is None or k.startswith("token")) and not k.startswith("data_")
+            }
             if quantize is not None:
                 limits["rollout_mean_tv"] = QUANTIZED_MAX_MEAN_TV
+                if check_data is not None:
+                    limits["data_rollout_mean_tv"] = QUANTIZED_MAX_MEAN_TV
+            elif check_data is not None:
+                limits["data_rollout_max_tv"] = tolerance
             bad = {k: checks[k] for k, lim in limits.items() if not checks[k] <= lim}
             if bad:
                 raise ExportError(
@@ -766,6 +796,7 @@ def export_model(
             "motionlm_version": __version__,
             "backend": fmt,
             "quantization": quantize,
+            "quantized_graphs": list(QUANTIZED_GRAPHS) if quantize else [],
             "created_with": {
                 "torch": torch.__version__,
                 **(
@@ -813,6 +844,24 @@ def export_model(
     return out
 
 
+def _check_windows(data_dir: str | Path, features: FeatureConfig, n: int = 48) -> list:
+    """Up to n logged closing windows of a dataset (any windows if it has none)."""
+    from motionlm.dataset import Dataset
+    from motionlm.features import closing_windows, make_window
+
+    ds = Dataset(data_dir)
+    wins = closing_windows(ds, features, max_windows=n)
+    for i in range(min(len(ds), n)):  # a dataset without closing states: one window a scene
+        if len(wins) >= n:
+            break
+        sc = ds[i]
+        if sc.tracks.num_steps > features.history_steps:
+            wins.append(make_window(sc, features.history_steps, int(sc.ego), features))
+    if not wins:
+        raise ExportError(f"--check-data {data_dir}: no scene is long enough for a window")
+    return wins
+
+
 def _onnx_opset(path: Path) -> int:
     import onnx
 
@@ -836,7 +885,12 @@ def add_cli(parser: argparse.ArgumentParser) -> None:
         "--quantize",
         choices=QUANTIZATIONS,
         default=None,
-        help="int8: onnxruntime dynamic int8 weights (ONNX only; ~1.4-2x faster graphs on CPU)",
+        help="int8: onnxruntime dynamic int8 weights of the decoder step (ONNX only)",
+    )
+    parser.add_argument(
+        "--check-data",
+        default=None,
+        help="dataset dir: also check parity on its logged closing windows (data_* keys)",
     )
 
 
@@ -845,7 +899,13 @@ def run_cli(args: argparse.Namespace) -> int:
 
     pre = load_pretrained(args.model)
     out = export_model(
-        pre, args.out, args.fmt, args.tolerance, check=not args.no_check, quantize=args.quantize
+        pre,
+        args.out,
+        args.fmt,
+        args.tolerance,
+        check=not args.no_check,
+        quantize=args.quantize,
+        check_data=args.check_data,
     )
     spec = json.loads((out / SPEC_FILE).read_text())
     total = sum(f["bytes"] for f in spec["files"].values())

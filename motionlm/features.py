@@ -18,10 +18,11 @@ T = future_tokens.
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
+from typing import Any
 
 import numpy as np
 
-from motionlm.scene import MAP_KINDS, Scene, wrap_angle
+from motionlm.scene import DRIVER_LABELS, GOOD_DRIVERS, MAP_KINDS, Scene, wrap_angle
 
 AGENT_FEATURES = 8  # x, y, cos h, sin h, vx, vy, length, width
 MAP_KIND_ENCODINGS: tuple[str, ...] = ("one_hot", "v1")
@@ -293,4 +294,44 @@ def stack_windows(windows: list[Window]) -> dict[str, np.ndarray]:
                 for a in arrs
             ]
         out[name] = np.stack(arrs)
+    return out
+
+
+def closing_windows(
+    ds: Any,  # motionlm.dataset.Dataset or anything with len() and ds[i] -> Scene
+    cfg: FeatureConfig,
+    max_windows: int = 48,
+    gap_m: tuple[float, float] = (8.0, 35.0),
+    min_closing_m_s: float = 4.0,
+    horizon_s: float = 2.0,
+    stride_steps: int = 5,
+    good_labels: tuple[str, ...] = GOOD_DRIVERS,
+    max_scenes: int = 200,
+) -> list[Window]:
+    """Logged windows where a good driver closes on the car ahead in its lane: bumper gap in
+    `gap_m`, own speed - its speed > `min_closing_m_s`, the next `horizon_s` logged and no
+    crash. These are the states where the data shows braking (good drivers 8-35 m behind a car
+    they close on at > 4 m/s slow by ~4 m/s within 2 s in data/dense300). At most
+    `max_scenes` scenes are read (a dataset without such states is not read whole)."""
+    good = np.array([DRIVER_LABELS.index(g) for g in good_labels])
+    fut = round(horizon_s / cfg.dt)
+    out: list[Window] = []
+    for i in range(min(len(ds), max_scenes)):
+        sc = ds[i]
+        tr = sc.tracks
+        for t in range(cfg.history_steps, tr.num_steps - fut, stride_steps):
+            x, y, v = tr.xy[:, t, 0], tr.xy[:, t, 1], tr.speed[:, t]
+            cand = tr.valid[:, t] & tr.valid[:, t + fut] & ~tr.crashed[:, t + fut]
+            cand &= np.isin(tr.driver, good)
+            for a in np.flatnonzero(cand):
+                ahead = tr.valid[:, t] & (x > x[a]) & (np.abs(y - y[a]) < 2.0)
+                ahead[a] = False
+                if not ahead.any():
+                    continue
+                b = int(np.where(ahead, x, np.inf).argmin())
+                gap = x[b] - x[a] - 0.5 * (tr.length[a] + tr.length[b])
+                if gap_m[0] < gap < gap_m[1] and v[a] - v[b] > min_closing_m_s:
+                    out.append(make_window(sc, t, int(a), cfg))
+                    if len(out) >= max_windows:
+                        return out
     return out

@@ -639,14 +639,30 @@ def test_int8_export_is_checked_by_distribution_and_runs(exported, tmp_path):
     from motionlm.export import example_batch, export_model
     from motionlm.inference import load_exported
 
+    from motionlm.dataset import DatasetError, write_dataset
+    from motionlm.train.data import toy_scenes
+
     pre, onnx_dir, _ = exported
-    q = export_model(pre, tmp_path / "int8", "onnx", quantize="int8")
+    data = write_dataset(tmp_path / "data", toy_scenes(3, num_steps=120, seed=1))
+    q = export_model(pre, tmp_path / "int8", "onnx", quantize="int8", check_data=data)
     spec = read_spec(q)
     assert spec.quantization == "int8" and read_spec(onnx_dir).quantization is None
     ops = {n.op_type for n in onnx.load(str(q / "decoder_step.onnx")).graph.node}
     assert ops & {"MatMulInteger", "DynamicQuantizeMatMul"}, ops  # integer kernels
+    # Only the decoder step is quantised: int8 encoders lose too much on raw features.
+    enc_ops = {n.op_type for n in onnx.load(str(q / "encoder.onnx")).graph.node}
+    assert not enc_ops & {"MatMulInteger", "DynamicQuantizeMatMul", "DynamicQuantizeLinear"}
+    assert spec.raw["quantized_graphs"] == ["decoder_step"]
     par = json.loads((q / "export.json").read_text())["parity"]
-    assert par["rollout_mean_tv"] <= 0.1 and par["rollout_argmax_agreement"] >= 0.8, par
+    assert par["rollout_mean_tv"] <= 0.03 and par["rollout_argmax_agreement"] >= 0.8, par
+    # Parity on logged windows of a dataset too (--check-data).
+    assert par["data_windows"] >= 3 and par["data_rollout_mean_tv"] <= 0.03, par
+    f32 = export_model(pre, tmp_path / "f32", "onnx", check_data=data)
+    par32 = json.loads((f32 / "export.json").read_text())["parity"]
+    assert par32["data_rollout_max_tv"] <= 1e-4 and par32["data_rollout_argmax_agreement"] == 1.0
+    with pytest.raises(DatasetError, match="nope"):
+        export_model(pre, tmp_path / "f32b", "onnx", check_data=tmp_path / "nope")
+    assert not (tmp_path / "f32b").exists()
     assert par["token_decode_max_abs_diff"] <= 1e-4
     m = load_exported(q)
     assert "quantization='int8'" in repr(m)
