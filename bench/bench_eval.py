@@ -116,6 +116,7 @@ def bench_policy_share(
                 "quantization": quantize,
                 "parameters": n_params,
                 "rollouts": 16,
+                "top_p": policy.top_p,
                 "plan_tokens": plan_tokens or "all (16 = 8 s)",
                 "replan_every_s": 0.5,
                 "env": "highway-v0 (30 vehicles, stock IDM NPCs)",

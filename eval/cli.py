@@ -21,7 +21,8 @@ import json
 from typing import Any
 
 from motionlm.eval.closed_loop import DEFAULT_MIX, EVAL_SEED
-from motionlm.eval.policy import PLAN_CHOICES, PLAN_STARTS
+from motionlm.eval.open_loop import OPEN_LOOP_TOP_P
+from motionlm.eval.policy import DEFAULT_TOP_P, PLAN_CHOICES, PLAN_STARTS
 
 
 def parse_env_config(items: list[str] | None) -> dict[str, Any]:
@@ -93,7 +94,14 @@ def add_cli(parser: argparse.ArgumentParser) -> None:
         "0.5 s token rate)",
     )
     parser.add_argument("--temperature", type=float, default=1.0, help="sampling temperature")
-    parser.add_argument("--top-p", type=float, default=0.95, help="nucleus sampling mass")
+    parser.add_argument(
+        "--top-p",
+        type=float,
+        default=None,
+        help=f"nucleus sampling mass (default: {DEFAULT_TOP_P} in closed loop, where the token "
+        f"distribution's tail drives cars off the road; {OPEN_LOOP_TOP_P} open loop, where "
+        "minADE over 6 modes wants diverse rollouts)",
+    )
     parser.add_argument("--open-loop", action="store_true", help="open-loop metrics on --data")
     parser.add_argument("--data", default=None, help="dataset dir for --open-loop")
     parser.add_argument("--max-windows", type=int, default=500, help="open-loop windows")
@@ -114,7 +122,7 @@ def run_cli(args: argparse.Namespace) -> int:
             max_windows=args.max_windows,
             num_rollouts=max(args.rollouts, 6),
             seed=args.seed,
-            top_p=args.top_p,
+            top_p=OPEN_LOOP_TOP_P if args.top_p is None else args.top_p,
             temperature=args.temperature,
         )
         print(json.dumps({k: v for k, v in res.items() if k != "config"}, indent=2))
@@ -123,7 +131,7 @@ def run_cli(args: argparse.Namespace) -> int:
         "num_rollouts": args.rollouts,
         "plan_choice": args.plan_choice,
         "temperature": args.temperature,
-        "top_p": args.top_p,
+        "top_p": DEFAULT_TOP_P if args.top_p is None else args.top_p,
         "replan_every_s": args.replan_every,
         "plan_start": args.plan_start,
     }

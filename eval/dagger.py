@@ -109,6 +109,10 @@ class DaggerConfig:
     # "trained": tokens start as the checkpoint's features.start_delta says).
     plan_tokens: int | None = None
     plan_start: Literal["trained", "velocity"] = "trained"
+    # Nucleus mass of the learner's rollouts and round evaluations. Every DAgger run so far
+    # used 0.95 (exploration); `motionlm eval` now defaults to policy.DEFAULT_TOP_P (0.5), so
+    # round evaluations read higher collision rates than `motionlm eval` of the same model.
+    top_p: float = 0.95
     train_steps: int = 300  # fine-tuning steps per round
     # Where each round's fine-tuning starts: "previous" = the last round's checkpoint (the
     # policy that just drove), "init" = the --init checkpoint, retrained on the whole
@@ -148,6 +152,8 @@ class DaggerConfig:
             raise DaggerError(
                 f"DaggerConfig: plan_start must be one of {PLAN_STARTS}, got {self.plan_start!r}"
             )
+        if not 0.0 < self.top_p <= 1.0:
+            raise DaggerError(f"DaggerConfig: top_p must be in (0, 1], got {self.top_p}")
         if self.train_from not in ("previous", "init"):
             raise DaggerError(
                 f"DaggerConfig: train_from must be 'previous' or 'init', got {self.train_from!r}"
@@ -691,6 +697,7 @@ def _learner_kwargs(cfg: DaggerConfig) -> dict[str, Any]:
         "num_rollouts": cfg.num_rollouts,
         "plan_choice": cfg.plan_choice,
         "plan_start": cfg.plan_start,
+        "top_p": cfg.top_p,
     }
     if cfg.plan_tokens is not None:
         kw["plan_tokens"] = cfg.plan_tokens
@@ -720,6 +727,7 @@ _LEGACY_CONFIG: dict[str, Any] = {
     "plan_choice": "mode",
     "plan_tokens": None,
     "plan_start": "trained",
+    "top_p": 0.95,
 }
 
 

@@ -228,6 +228,11 @@ def _exported_predictors(
     return {"joint": fn}, model.feature_config, model, note
 
 
+# Open-loop metrics (minADE / minFDE over K = 6 modes of 16 rollouts) reward diverse
+# rollouts: the default nucleus here stays the sessions-1-7 value; closed loop uses
+# motionlm.eval.policy.DEFAULT_TOP_P.
+OPEN_LOOP_TOP_P = 0.95
+
 LEAD_CLOSING_M_S: tuple[float, ...] = (0.0, 5.0)  # m/s: lead speed = own - closing
 LEAD_GAPS_M: tuple[float, ...] = (40.0, 20.0, 10.0, 5.0)
 
@@ -374,7 +379,7 @@ def evaluate_open_loop(
     num_modes: int = 6,
     seed: int = 0,
     temperature: float = 1.0,
-    top_p: float = 0.95,
+    top_p: float = OPEN_LOOP_TOP_P,
     batch_size: int = 8,
     stride_s: float = 2.0,
 ) -> dict[str, Any]:

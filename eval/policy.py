@@ -48,6 +48,15 @@ PLAN_CHOICES: tuple[str, ...] = ("mode", "greedy", "sample", "checked")
 # the current velocity); "velocity" = now minus the current velocity times token_dt for any
 # checkpoint (motionlm.features.with_velocity_start).
 PlanStart = Literal["trained", "velocity"]
+# Nucleus mass of the rollouts sampled in closed loop (`motionlm eval --top-p`). Session 8,
+# seeds 100000-100049, mode of 16, failure rate (crash or off-road) at top-p 0.95 -> 0.5:
+# BC v7 0.88 -> 0.36 (collision 0.54 -> 0.36, off-road 0.34 -> 0.00), DAgger v10 round 1
+# 0.42 -> 0.30, DAgger v10 seed 1 0.60 -> 0.44; session 4's HG-DAgger v4 round 0 0.44 / 0.32
+# collision / off-road -> 0.28 / 0.12. The tail of the token distribution, sampled at every
+# replan, is what drives cars off the road. Smaller is not safer for every model: at 0.3 BC
+# v7 improves again (0.24) but DAgger v10 round 1 (0.44) and BC v5 (0.92) get worse, near
+# greedy decoding. Sessions 1-7 reported top-p 0.95.
+DEFAULT_TOP_P = 0.5
 PLAN_STARTS: tuple[str, ...] = ("trained", "velocity")
 BUILTIN_POLICIES: dict[str, str] = {
     "expert": "expert",
@@ -297,7 +306,7 @@ class ModelPolicy(PlanFollower):
         replan_every_s: float = 0.5,
         plan_choice: PlanChoice = "mode",
         temperature: float = 1.0,
-        top_p: float = 0.95,
+        top_p: float = DEFAULT_TOP_P,
         seed: int = 0,
         num_modes: int = 6,
         name: str | None = None,
@@ -317,6 +326,8 @@ class ModelPolicy(PlanFollower):
         self.plan_choice = plan_choice
         self.num_rollouts = 1 if plan_choice == "greedy" else int(num_rollouts)
         self.temperature = 0.0 if plan_choice == "greedy" else float(temperature)
+        if not 0.0 < float(top_p) <= 1.0:
+            raise PolicyError(f"top_p={top_p}: must be in (0, 1]")
         self.top_p = float(top_p)
         self.base_seed = int(seed)
         self.num_modes = int(num_modes)
@@ -461,7 +472,7 @@ class ExportedPolicy(ModelPolicy):
                 num_rollouts=R,
                 seed=seed,
                 temperature=kw.get("temperature", 1.0),
-                top_p=kw.get("top_p", 0.95),
+                top_p=kw.get("top_p", DEFAULT_TOP_P),
                 greedy=choice == "greedy",
                 num_steps=plan_tokens,
             )

@@ -16,7 +16,10 @@ R=runs/v3
 E=$R/eval$EP
 mkdir -p logs $R
 log() { echo "[$(date +%T)] $*"; }
-ev() { [ -f "$E/$1/metrics.json" ] || { log "eval $1"; $M eval --model "$2" --episodes "$EP" --seed 100000 --out "$E/$1" --workers 2 >/dev/null; }; }
+ev() { [ -f "$E/$1/metrics.json" ] || { log "eval $1"; $M eval --model "$2" --episodes "$EP" --seed 100000 --out "$E/$1" --workers 2 $TP >/dev/null; }; }
+# Every row of sessions 1-8 was evaluated with top-p 0.95 (the eval default until session 8;
+# now 0.5): the helpers pass it, a row's own --top-p comes later and wins.
+TP="--top-p 0.95"
 ckpt() { python3 -c "import json,sys; print(json.load(open(sys.argv[1]))['checkpoint'])" "$1/DONE"; }
 # Interaction windows (the centre agent brakes >= 3 m/s or moves >= 1.5 m sideways within 3 s)
 # are 14-20% of the data; closed-loop safety depends on them, so they are repeated.
@@ -65,7 +68,7 @@ if [ "${SESSION4:-0}" = 1 ]; then
   V4="oversample_interactions=4 window_start_step=0 encoder_lr_scale=1.0"
   TO='train_overrides=["oversample_interactions=4","window_start_step=0","encoder_lr_scale=1.0"]'
   HG="--rounds 2 --episodes 12 --gate ttc,discrepancy train_steps=400 eval_episodes=10 eval_workers=1 eval_init=false"
-  evx() { local n=$1 m=$2; shift 2; [ -f "$E/$n/metrics.json" ] || { log "eval $n"; $M eval --model "$m" --episodes "$EP" --seed 100000 --out "$E/$n" --workers 2 "$@" >/dev/null; }; }
+  evx() { local n=$1 m=$2; shift 2; [ -f "$E/$n/metrics.json" ] || { log "eval $n"; $M eval --model "$m" --episodes "$EP" --seed 100000 --out "$E/$n" --workers 2 $TP "$@" >/dev/null; }; }
   [ -d runs/ft_sw1/checkpoints ] || { log ft_sw1; $M finetune --init $R/pre --data $D --out runs/ft_sw1 max_steps=800 $V4 step_weight_halflife_s=1.0 > logs/ft_sw1.log 2>&1; }
   [ -f runs/hg_g1/rounds/001/DONE ] || { log hg_g1; $M dagger --init runs/ft_v4 --data $D --out runs/hg_g1 $HG plan_choice=greedy "$TO" > logs/hg_g1.log 2>&1; }
   H0="$(ckpt runs/hg_v4/rounds/000)"
@@ -98,7 +101,7 @@ if [ "${SESSION5:-0}" = 1 ]; then
   [ -d data/dense300/shards ] || { log collect dense; $M collect --env highway --scenes 300 --out data/dense300 --workers 2 --seed 400000 --duration 40 --env-config vehicles_density=2; }
   [ -d runs/pre_v5/checkpoints ] || { log pre_v5; $M pretrain --data $D --out runs/pre_v5 max_steps=1500 eval_every=500 save_every=500 oversample_interactions=3 > logs/pre_v5.log 2>&1; }
   V4="oversample_interactions=4 window_start_step=0 encoder_lr_scale=1.0"
-  evx() { local n=$1 m=$2; shift 2; [ -f "$E/$n/metrics.json" ] || { log "eval $n"; $M eval --model "$m" --episodes "$EP" --seed 100000 --out "$E/$n" --workers 2 "$@" >/dev/null; }; }
+  evx() { local n=$1 m=$2; shift 2; [ -f "$E/$n/metrics.json" ] || { log "eval $n"; $M eval --model "$m" --episodes "$EP" --seed 100000 --out "$E/$n" --workers 2 $TP "$@" >/dev/null; }; }
   for s in 1 2; do
     [ -d runs/ft_v5s$s/checkpoints ] || { log ft_v5s$s; $M finetune --init runs/pre_v5 --data $D --out runs/ft_v5s$s max_steps=800 $V4 seed=$s > logs/ft_v5s$s.log 2>&1; }
     evx finetuned-v5s$s runs/ft_v5s$s
@@ -117,7 +120,7 @@ if [ "${SESSION6:-0}" = 1 ]; then
   [ -d runs/pre_v5/checkpoints ] || { log pre_v5; $M pretrain --data $D --out runs/pre_v5 max_steps=1500 eval_every=500 save_every=500 oversample_interactions=3 > logs/pre_v5.log 2>&1; }
   V4="oversample_interactions=4 window_start_step=0 encoder_lr_scale=1.0"
   [ -d runs/ft_v5/checkpoints ] || { log ft_v5; $M finetune --init runs/pre_v5 --data $D --out runs/ft_v5 max_steps=800 $V4 > logs/ft_v5.log 2>&1; }
-  evx() { local n=$1 m=$2; shift 2; [ -f "$E/$n/metrics.json" ] || { log "eval $n"; $M eval --model "$m" --episodes "$EP" --seed 100000 --out "$E/$n" --workers 2 "$@" >/dev/null; }; }
+  evx() { local n=$1 m=$2; shift 2; [ -f "$E/$n/metrics.json" ] || { log "eval $n"; $M eval --model "$m" --episodes "$EP" --seed 100000 --out "$E/$n" --workers 2 $TP "$@" >/dev/null; }; }
   evx expert-plan expert-plan
   evx expert-tokens expert-tokens
   [ -f runs/ft_v5_onnx/export.json ] || $M export --model runs/ft_v5 --format onnx --out runs/ft_v5_onnx
@@ -149,7 +152,7 @@ fi
 if [ "${SESSION7:-0}" = 1 ]; then
   V4="oversample_interactions=4 window_start_step=0 encoder_lr_scale=1.0"
   TO='train_overrides=["oversample_interactions=4","window_start_step=0","encoder_lr_scale=1.0"]'
-  evx() { local n=$1 m=$2; shift 2; [ -f "$E/$n/metrics.json" ] || { log "eval $n"; $M eval --model "$m" --episodes "$EP" --seed 100000 --out "$E/$n" --workers 2 "$@" >/dev/null; }; }
+  evx() { local n=$1 m=$2; shift 2; [ -f "$E/$n/metrics.json" ] || { log "eval $n"; $M eval --model "$m" --episodes "$EP" --seed 100000 --out "$E/$n" --workers 2 $TP "$@" >/dev/null; }; }
   [ -d runs/pre_v5/checkpoints ] || { log pre_v5; $M pretrain --data $D --out runs/pre_v5 max_steps=1500 eval_every=500 save_every=500 oversample_interactions=3 > logs/pre_v5.log 2>&1; }
   [ -d runs/ft_v5/checkpoints ] || { log ft_v5; $M finetune --init runs/pre_v5 --data $D --out runs/ft_v5 max_steps=800 $V4 > logs/ft_v5.log 2>&1; }
   evx finetuned-v5 runs/ft_v5
@@ -178,5 +181,35 @@ if [ "${SESSION7:-0}" = 1 ]; then
   # this block trains all three rounds).
   [ -f runs/dg_v10/rounds/002/DONE ] || { log dg_v10; $M dagger --init runs/ft_v7 --data $D --out runs/dg_v10 --rounds 3 --episodes 40 --beta0 0.5 train_steps=600 eval_episodes=10 eval_workers=1 eval_init=false "$TO" > logs/dg_v10.log 2>&1; }
   for r in 0 1 2; do if [ -f runs/dg_v10/rounds/00$r/DONE ]; then evx dagger-v10-r$r "$(ckpt runs/dg_v10/rounds/00$r)"; fi; done
+fi
+# Session 8 rows (SESSION8=1, after SESSION7's runs exist): decoder-only int8 (the export
+# code since session 8; the session-7 int8 row above was encoder + decoder int8), DAgger v10
+# round 2, decoding with top-p 0.5, the checked planner, a weight average of rounds 1 + 2,
+# and DAgger from BC v7 with training seed 1 (a 2-round run: its round 1 has beta 0.25, not
+# 0.33, so its rollouts differ from dg_v10's too). A fresh run of this block reruns the
+# session-7 int8 row with today's decoder-only export.
+if [ "${SESSION8:-0}" = 1 ]; then
+  TO1='train_overrides=["oversample_interactions=4","window_start_step=0","encoder_lr_scale=1.0","seed=1"]'
+  evx() { local n=$1 m=$2; shift 2; [ -f "$E/$n/metrics.json" ] || { log "eval $n"; $M eval --model "$m" --episodes "$EP" --seed 100000 --out "$E/$n" --workers 2 $TP "$@" >/dev/null; }; }
+  [ -f runs/ft_v7_int8dec/export.json ] || $M export --model runs/ft_v7 --format onnx --quantize int8 --check-data $D --out runs/ft_v7_int8dec
+  evx finetuned-v7-int8dec-5tok runs/ft_v7_int8dec --plan-tokens 5
+  # the nucleus sweep (eval default since session 8: 0.5)
+  for tp in 07 05 03 015; do evx finetuned-v7-topp$tp runs/ft_v7 --top-p "${tp:0:1}.${tp:1}"; done
+  evx finetuned-v7-greedy runs/ft_v7 --plan-choice greedy
+  for tp in 05 03; do evx finetuned-v7s1-topp$tp runs/ft_v7s1 --top-p "0.${tp:1}"; evx finetuned-v5-topp$tp runs/ft_v5 --top-p "0.${tp:1}"; done
+  evx pretrained-v7 runs/pre_v7
+  evx pretrained-v7-topp05 runs/pre_v7 --top-p 0.5
+  R1="$(ckpt runs/dg_v10/rounds/001)" R2="$(ckpt runs/dg_v10/rounds/002)"
+  evx dagger-v10-r1-checked "$R1" --plan-choice checked
+  evx dagger-v10-r1-topp05 "$R1" --top-p 0.5
+  evx dagger-v10-r1-topp03 "$R1" --top-p 0.3
+  evx dagger-v10-r2-topp05 "$R2" --top-p 0.5
+  [ -f runs/soup_v10_r12/model.safetensors ] || .venv/bin/python scripts/average_weights.py runs/soup_v10_r12 "$R1" "$R2"
+  evx dagger-v10-soup-r12 runs/soup_v10_r12
+  # round 0 is dg_v10's (copied: trained with seed 0), round 1 is trained with seed 1
+  [ -d runs/dg_v10s1/rounds/000 ] || { mkdir -p runs/dg_v10s1/rounds && cp -r runs/dg_v10/rounds/000 runs/dg_v10s1/rounds/; }
+  [ -f runs/dg_v10s1/rounds/001/DONE ] || { log dg_v10s1; $M dagger --init runs/ft_v7 --data $D --out runs/dg_v10s1 --rounds 2 --episodes 40 --beta0 0.5 train_steps=600 eval_episodes=10 eval_workers=1 eval_init=false "$TO1" > logs/dg_v10s1.log 2>&1; }
+  evx dagger-v10s1-r1 "$(ckpt runs/dg_v10s1/rounds/001)"
+  evx dagger-v10s1-r1-topp05 "$(ckpt runs/dg_v10s1/rounds/001)" --top-p 0.5
 fi
 log done

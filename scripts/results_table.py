@@ -89,6 +89,38 @@ ROWS = [
     ("DAgger v10 round 0 (from BC v7)", "dagger-v10-r0", "runs/dg_v10/rounds/000"),
     ("DAgger v10 round 1", "dagger-v10-r1", "runs/dg_v10/rounds/001"),
     ("DAgger v10 round 2", "dagger-v10-r2", "runs/dg_v10/rounds/002"),
+    # Session 8
+    ("BC v7, int8 decoder-only export, 5-token plans", "finetuned-v7-int8dec-5tok", "runs/ft_v7"),
+    ("BC v7, top-p 0.7", "finetuned-v7-topp07", "runs/ft_v7"),
+    ("BC v7, top-p 0.5 (the eval default since session 8)", "finetuned-v7-topp05", "runs/ft_v7"),
+    ("BC v7, top-p 0.3", "finetuned-v7-topp03", "runs/ft_v7"),
+    ("BC v7, top-p 0.15", "finetuned-v7-topp015", "runs/ft_v7"),
+    ("BC v7, greedy", "finetuned-v7-greedy", "runs/ft_v7"),
+    ("BC v7 training seed 1, top-p 0.5", "finetuned-v7s1-topp05", "runs/ft_v7s1"),
+    ("BC v7 training seed 1, top-p 0.3", "finetuned-v7s1-topp03", "runs/ft_v7s1"),
+    ("BC v5, top-p 0.5", "finetuned-v5-topp05", "runs/ft_v5"),
+    ("BC v5, top-p 0.3", "finetuned-v5-topp03", "runs/ft_v5"),
+    ("pretrained v7 only", "pretrained-v7", "runs/pre_v7"),
+    ("pretrained v7 only, top-p 0.5", "pretrained-v7-topp05", "runs/pre_v7"),
+    ("DAgger v10 round 1, top-p 0.5", "dagger-v10-r1-topp05", "runs/dg_v10/rounds/001"),
+    ("DAgger v10 round 1, top-p 0.3", "dagger-v10-r1-topp03", "runs/dg_v10/rounds/001"),
+    ("DAgger v10 round 2, top-p 0.5", "dagger-v10-r2-topp05", "runs/dg_v10/rounds/002"),
+    (
+        "DAgger v10 round 1, checked modes (planner)",
+        "dagger-v10-r1-checked",
+        "runs/dg_v10/rounds/001",
+    ),
+    ("DAgger v10 rounds 1 + 2, weights averaged", "dagger-v10-soup-r12", None),
+    (
+        "DAgger v10, training seed 1, round 1 (beta 0.25)",
+        "dagger-v10s1-r1",
+        "runs/dg_v10s1/rounds/001",
+    ),
+    (
+        "DAgger v10, training seed 1, round 1, top-p 0.5",
+        "dagger-v10s1-r1-topp05",
+        "runs/dg_v10s1/rounds/001",
+    ),
 ]
 
 

@@ -609,13 +609,17 @@ def test_plan_choice_reaches_the_learner_and_legacy_runs_resume_as_mode(tmp_path
         "num_rollouts": 8,
         "plan_choice": "greedy",
         "plan_start": "trained",
+        "top_p": 0.95,
     }
-    assert _learner_kwargs(_cfg(plan_tokens=5, plan_start="velocity")) == {
+    assert _learner_kwargs(_cfg(plan_tokens=5, plan_start="velocity", top_p=0.3)) == {
         "num_rollouts": 8,
         "plan_choice": "mode",
         "plan_start": "velocity",
+        "top_p": 0.3,
         "plan_tokens": 5,
     }
+    with pytest.raises(DaggerError, match="top_p must be in"):
+        _cfg(top_p=0.0)
     with pytest.raises(DaggerError, match="plan_choice must be"):
         _cfg(plan_choice="best")
     with pytest.raises(DaggerError, match="plan_start must be"):
@@ -628,7 +632,7 @@ def test_plan_choice_reaches_the_learner_and_legacy_runs_resume_as_mode(tmp_path
     old = {
         k: v
         for k, v in json.loads(cfg_file.read_text()).items()
-        if k not in ("plan_choice", "plan_tokens", "plan_start")
+        if k not in ("plan_choice", "plan_tokens", "plan_start", "top_p")
     }
     cfg_file.write_text(json.dumps(old))  # a run from before the keys: it rolled out "mode"
     run_dagger(_cfg(rounds=2), "init-ckpt", b, hooks=Fakes().hooks())

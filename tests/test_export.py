@@ -636,10 +636,9 @@ def test_export_json_describes_the_files_and_graphs(exported):
 def test_int8_export_is_checked_by_distribution_and_runs(exported, tmp_path):
     import onnx
 
+    from motionlm.dataset import DatasetError, write_dataset
     from motionlm.export import example_batch, export_model
     from motionlm.inference import load_exported
-
-    from motionlm.dataset import DatasetError, write_dataset
     from motionlm.train.data import toy_scenes
 
     pre, onnx_dir, _ = exported
