@@ -189,6 +189,7 @@ fi
 # 0.33, so its rollouts differ from dg_v10's too). A fresh run of this block reruns the
 # session-7 int8 row with today's decoder-only export.
 if [ "${SESSION8:-0}" = 1 ]; then
+  TO0='train_overrides=["oversample_interactions=4","window_start_step=0","encoder_lr_scale=1.0"]'
   TO1='train_overrides=["oversample_interactions=4","window_start_step=0","encoder_lr_scale=1.0","seed=1"]'
   evx() { local n=$1 m=$2; shift 2; [ -f "$E/$n/metrics.json" ] || { log "eval $n"; $M eval --model "$m" --episodes "$EP" --seed 100000 --out "$E/$n" --workers 2 $TP "$@" >/dev/null; }; }
   [ -f runs/ft_v7_int8dec/export.json ] || $M export --model runs/ft_v7 --format onnx --quantize int8 --check-data $D --out runs/ft_v7_int8dec
@@ -203,7 +204,6 @@ if [ "${SESSION8:-0}" = 1 ]; then
   evx dagger-v10-r1-checked "$R1" --plan-choice checked
   evx dagger-v10-r1-topp05 "$R1" --top-p 0.5
   evx dagger-v10-r1-topp03 "$R1" --top-p 0.3
-  evx dagger-v10-r2-topp05 "$R2" --top-p 0.5
   [ -f runs/soup_v10_r12/model.safetensors ] || .venv/bin/python scripts/average_weights.py runs/soup_v10_r12 "$R1" "$R2"
   evx dagger-v10-soup-r12 runs/soup_v10_r12
   # round 0 is dg_v10's (copied: trained with seed 0), round 1 is trained with seed 1
@@ -211,5 +211,16 @@ if [ "${SESSION8:-0}" = 1 ]; then
   [ -f runs/dg_v10s1/rounds/001/DONE ] || { log dg_v10s1; $M dagger --init runs/ft_v7 --data $D --out runs/dg_v10s1 --rounds 2 --episodes 40 --beta0 0.5 train_steps=600 eval_episodes=10 eval_workers=1 eval_init=false "$TO1" > logs/dg_v10s1.log 2>&1; }
   evx dagger-v10s1-r1 "$(ckpt runs/dg_v10s1/rounds/001)"
   evx dagger-v10s1-r1-topp05 "$(ckpt runs/dg_v10s1/rounds/001)" --top-p 0.5
+  evx dagger-v10-r0-topp05 "$(ckpt runs/dg_v10/rounds/000)" --top-p 0.5
+  # DAgger whose rollouts (and round evaluations) sample at top-p 0.5, as evaluated
+  [ -f runs/dg_v11/rounds/001/DONE ] || { log dg_v11; $M dagger --init runs/ft_v7 --data $D --out runs/dg_v11 --rounds 2 --episodes 40 --beta0 0.5 train_steps=600 eval_episodes=10 eval_workers=1 eval_init=false top_p=0.5 "$TO0" > logs/dg_v11.log 2>&1; }
+  for r in 0 1; do evx dagger-v11-r$r "$(ckpt runs/dg_v11/rounds/00$r)" --top-p 0.5; done
+  # 100 held-out seeds at the default top-p 0.5 (`python scripts/results_table.py
+  # runs/v3/eval100`): seeds 100000-100049 are the rows above, 100050-100099 here, merged.
+  # (with EPISODES=50 only: the first halves are the 50-seed rows)
+  E100=runs/v3/eval100
+  [ "$EP" = 50 ] && for n in expert constant-velocity; do [ -f $E100/$n/metrics.json ] || $M eval --model $n --episodes 100 --seed 100000 --out $E100/$n --workers 2 >/dev/null; done
+  h2() { local n=$1 m=$2; [ -f "$E100/half2/$n/metrics.json" ] || $M eval --model "$m" --episodes 50 --seed 100050 --out "$E100/half2/$n" --workers 2 >/dev/null; [ -f "$E100/$n/metrics.json" ] || .venv/bin/python scripts/merge_evals.py "$E100/$n" "$E/$n" "$E100/half2/$n"; }
+  if [ "$EP" = 50 ]; then h2 finetuned-v7-topp05 runs/ft_v7; h2 dagger-v10-r1-topp05 "$R1"; h2 pretrained-v7-topp05 runs/pre_v7; fi
 fi
 log done
