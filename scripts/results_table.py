@@ -105,7 +105,11 @@ ROWS = [
     ("DAgger v10 round 1, top-p 0.5", "dagger-v10-r1-topp05", "runs/dg_v10/rounds/001"),
     ("DAgger v10 round 1, top-p 0.3", "dagger-v10-r1-topp03", "runs/dg_v10/rounds/001"),
     ("DAgger v10 round 0, top-p 0.5", "dagger-v10-r0-topp05", "runs/dg_v10/rounds/000"),
-    ("DAgger v11 round 0 (rollouts at top-p 0.5), top-p 0.5", "dagger-v11-r0", "runs/dg_v11/rounds/000"),
+    (
+        "DAgger v11 round 0 (rollouts at top-p 0.5), top-p 0.5",
+        "dagger-v11-r0",
+        "runs/dg_v11/rounds/000",
+    ),
     ("DAgger v11 round 1, top-p 0.5", "dagger-v11-r1", "runs/dg_v11/rounds/001"),
     (
         "DAgger v10 round 1, checked modes (planner)",
