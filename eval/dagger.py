@@ -111,7 +111,7 @@ class DaggerConfig:
     plan_start: Literal["trained", "velocity"] = "trained"
     # Nucleus mass of the learner's rollouts and round evaluations. Every DAgger run so far
     # used 0.95 (exploration); `motionlm eval` now defaults to policy.DEFAULT_TOP_P (0.5), so
-    # round evaluations read higher collision rates than `motionlm eval` of the same model.
+    # round evaluations compare with `motionlm eval --top-p 0.95`, not with its default.
     top_p: float = 0.95
     train_steps: int = 300  # fine-tuning steps per round
     # Where each round's fine-tuning starts: "previous" = the last round's checkpoint (the

@@ -760,7 +760,7 @@ def export_model(
                 e2e = rollout_parity(model, fns, example_batch(features, cfg, 4, 5, 3))
                 checks.update(e2e)
             if check_data is not None:
-                wins = _check_windows(check_data, features)
+                wins = _check_windows(pre, check_data)
                 checks.update(
                     {
                         f"data_{k}": v
@@ -844,12 +844,15 @@ def export_model(
     return out
 
 
-def _check_windows(data_dir: str | Path, features: FeatureConfig, n: int = 48) -> list:
+def _check_windows(pre: Any, data_dir: str | Path, n: int = 48) -> list:
     """Up to n logged closing windows of a dataset (any windows if it has none)."""
+    from motionlm.checkpoint import check_dataset_compatible
     from motionlm.dataset import Dataset
     from motionlm.features import closing_windows, make_window
 
+    features = pre.features
     ds = Dataset(data_dir)
+    check_dataset_compatible(pre, float(ds.info["dt"]), f"--check-data {data_dir}")
     wins = closing_windows(ds, features, max_windows=n)
     for i in range(min(len(ds), n)):  # a dataset without closing states: one window a scene
         if len(wins) >= n:
