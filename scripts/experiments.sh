@@ -202,6 +202,7 @@ if [ "${SESSION8:-0}" = 1 ]; then
   evx pretrained-v7-topp05 runs/pre_v7 --top-p 0.5
   R1="$(ckpt runs/dg_v10/rounds/001)" R2="$(ckpt runs/dg_v10/rounds/002)"
   evx dagger-v10-r1-checked "$R1" --plan-choice checked
+  evx dagger-v10-r1-checked-topp05 "$R1" --plan-choice checked --top-p 0.5
   evx dagger-v10-r1-topp05 "$R1" --top-p 0.5
   evx dagger-v10-r1-topp03 "$R1" --top-p 0.3
   [ -f runs/soup_v10_r12/model.safetensors ] || .venv/bin/python scripts/average_weights.py runs/soup_v10_r12 "$R1" "$R2"
@@ -222,5 +223,10 @@ if [ "${SESSION8:-0}" = 1 ]; then
   [ "$EP" = 50 ] && for n in expert constant-velocity; do [ -f $E100/$n/metrics.json ] || $M eval --model $n --episodes 100 --seed 100000 --out $E100/$n --workers 2 >/dev/null; done
   h2() { local n=$1 m=$2; [ -f "$E100/half2/$n/metrics.json" ] || $M eval --model "$m" --episodes 50 --seed 100050 --out "$E100/half2/$n" --workers 2 >/dev/null; [ -f "$E100/$n/metrics.json" ] || .venv/bin/python scripts/merge_evals.py "$E100/$n" "$E/$n" "$E100/half2/$n"; }
   if [ "$EP" = 50 ]; then h2 finetuned-v7-topp05 runs/ft_v7; h2 dagger-v10-r1-topp05 "$R1"; h2 pretrained-v7-topp05 runs/pre_v7; fi
+  # BC v7 at its own best nucleus (0.3), 100 seeds (h2 runs the default; this half needs the flag)
+  if [ "$EP" = 50 ]; then
+    [ -f $E100/half2/finetuned-v7-topp03/metrics.json ] || $M eval --model runs/ft_v7 --episodes 50 --seed 100050 --out $E100/half2/finetuned-v7-topp03 --workers 2 --top-p 0.3 >/dev/null
+    [ -f $E100/finetuned-v7-topp03/metrics.json ] || .venv/bin/python scripts/merge_evals.py $E100/finetuned-v7-topp03 $E/finetuned-v7-topp03 $E100/half2/finetuned-v7-topp03
+  fi
 fi
 log done

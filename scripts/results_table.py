@@ -116,6 +116,11 @@ ROWS = [
         "dagger-v10-r1-checked",
         "runs/dg_v10/rounds/001",
     ),
+    (
+        "DAgger v10 round 1, checked modes (planner), top-p 0.5",
+        "dagger-v10-r1-checked-topp05",
+        "runs/dg_v10/rounds/001",
+    ),
     ("DAgger v10 rounds 1 + 2, weights averaged", "dagger-v10-soup-r12", None),
     (
         "DAgger v10, training seed 1, round 1 (beta 0.25)",
