@@ -126,3 +126,22 @@ def test_cli_collect_writes_dataset(tmp_path: Path, capsys: pytest.CaptureFixtur
     assert len(info["shards"]) == 2
     assert info["drivers"]["expert"] == 2 * 5  # ego + 4 expert NPCs per scene
     assert info["extra"]["collect"]["env_config"] == {"vehicles_count": 4, "lanes_count": 2}
+
+
+def test_mix_none_collects_stock_traffic(tmp_path: Path) -> None:
+    """--mix none: highway-env's own IDM cars (the evaluator's traffic), recorded as idm."""
+    parser = argparse.ArgumentParser()
+    add_cli(parser)
+    out = tmp_path / "stock"
+    argv = ["--out", str(out), "--scenes", "1", "--duration", "1", "--seed", "3"]
+    args = parser.parse_args([*argv, "--mix", "NONE", "--env-config", "vehicles_count=5"])
+    assert run_cli(args) == 0
+    ds = Dataset(out)
+    assert ds.info["extra"]["collect"]["mix"] is None
+    assert ds.info["drivers"]["idm"] == 5 and ds.info["drivers"]["expert"] == 1  # the ego
+    sc = ds[0]
+    stock = collect_scene(
+        CollectConfig(out="-", scenes=1, seed=3, duration=1.0, env_config={"vehicles_count": 5}),
+        0,
+    )  # the labelled default mix: the same seed gives other NPC classes
+    assert not np.array_equal(stock.tracks.driver, sc.tracks.driver)

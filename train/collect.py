@@ -47,13 +47,16 @@ class CollectConfig:
     workers: int = 1  # simulation processes; does not change the output bytes
     duration: float | None = None  # seconds per scene (None: the env's default duration)
     env_config: dict[str, Any] = field(default_factory=dict)  # extra highway-env config keys
-    mix: dict[str, float] = field(default_factory=lambda: DriverMix().to_dict())  # NPC labels
+    # NPC driver mix (labels -> probabilities). None: highway-env's stock IDM cars, which the
+    # closed-loop evaluator drives in by default (`motionlm eval --mix none`); recorded as "idm".
+    mix: dict[str, float] | None = field(default_factory=lambda: DriverMix().to_dict())
     shard_size: int = 64  # scenes per shard file
     ego_target_speed: float = EGO_TARGET_SPEED  # m/s desired speed of the expert ego
 
     def __post_init__(self) -> None:
         canonical_env_name(self.env)  # raises on unknown names
-        parse_mix(self.mix)  # raises on unknown labels
+        if self.mix is not None:
+            parse_mix(self.mix)  # raises on unknown labels
         if self.scenes < 1:
             raise ValueError(f"CollectConfig: scenes must be >= 1, got {self.scenes}")
         if self.workers < 1:
@@ -89,7 +92,7 @@ def _env_for(cfg: CollectConfig) -> Any:
         env = make_env(
             cfg.env,
             cfg.env_overrides(),
-            mix=parse_mix(cfg.mix),
+            mix=None if cfg.mix is None else parse_mix(cfg.mix),
             ego_target_speed=cfg.ego_target_speed,
         )
         _WORKER_ENV[key] = env
@@ -184,9 +187,21 @@ def add_cli(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--env-config", nargs="*", default=[], metavar="KEY=VALUE", help="highway-env config keys"
     )
-    parser.add_argument("--mix", default=None, help="NPC driver mix, e.g. expert=0.5,noisy=0.5")
+    parser.add_argument(
+        "--mix",
+        default=None,
+        help="NPC driver mix, e.g. expert=0.5,noisy=0.5 (default: the labelled collection mix); "
+        "none: highway-env's stock IDM cars, the traffic `motionlm eval` drives in",
+    )
     parser.add_argument("--shard-size", type=int, default=64, help="scenes per shard")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing dataset")
+
+
+def _cli_mix(text: str | None) -> dict[str, float] | None:
+    """--mix text -> CollectConfig.mix: None for "none" (stock traffic), else label -> p."""
+    if text is not None and text.strip().lower() == "none":
+        return None
+    return parse_mix(text).to_dict()
 
 
 def run_cli(args: argparse.Namespace) -> int:
@@ -198,7 +213,7 @@ def run_cli(args: argparse.Namespace) -> int:
         workers=args.workers,
         duration=args.duration,
         env_config=_parse_kv(args.env_config),
-        mix=parse_mix(args.mix).to_dict(),
+        mix=_cli_mix(args.mix),
         shard_size=args.shard_size,
     )
     # Validate env config keys in the parent, before spawning workers.
