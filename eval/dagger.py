@@ -113,6 +113,13 @@ class DaggerConfig:
     # used 0.95 (exploration); `motionlm eval` now defaults to policy.DEFAULT_TOP_P (0.5), so
     # round evaluations compare with `motionlm eval --top-p 0.95`, not with its default.
     top_p: float = 0.95
+    # Who drives the rollouts instead of the learner (the mixture and labels stay as they
+    # are): None = the learner (DAgger). A baseline name ("constant-velocity": a driver that
+    # never brakes) visits the states just before a rear-end crash, which neither the
+    # expert's logs nor a mostly-safe learner visit often: every replan is labelled by the
+    # expert, as DAgger does, so it is a targeted source of braking labels (like DART /
+    # ChauffeurNet's synthesized perturbations). Fine-tuning still starts from --init.
+    rollout_policy: str | None = None
     train_steps: int = 300  # fine-tuning steps per round
     # Where each round's fine-tuning starts: "previous" = the last round's checkpoint (the
     # policy that just drove), "init" = the --init checkpoint, retrained on the whole
@@ -154,6 +161,11 @@ class DaggerConfig:
             )
         if not 0.0 < self.top_p <= 1.0:
             raise DaggerError(f"DaggerConfig: top_p must be in (0, 1], got {self.top_p}")
+        if self.rollout_policy is not None and _is_model(self.rollout_policy):
+            raise DaggerError(
+                "DaggerConfig: rollout_policy must be a built-in policy name "
+                f"(constant-velocity, perturbed-expert, ...) or null, got {self.rollout_policy!r}"
+            )
         if self.train_from not in ("previous", "init"):
             raise DaggerError(
                 f"DaggerConfig: train_from must be 'previous' or 'init', got {self.train_from!r}"
@@ -710,7 +722,9 @@ def _mix_spec(mix: dict[str, float] | None) -> str:
 
 
 def _is_model(spec: str) -> bool:
-    return str(spec).lower() not in ("expert", "constant-velocity", "constant_velocity", "cv")
+    from motionlm.eval.policy import BUILTIN_POLICIES
+
+    return str(spec).strip().lower() not in BUILTIN_POLICIES
 
 
 def _finished_rounds(run: Path) -> list[int]:
@@ -728,6 +742,7 @@ _LEGACY_CONFIG: dict[str, Any] = {
     "plan_tokens": None,
     "plan_start": "trained",
     "top_p": 0.95,
+    "rollout_policy": None,
 }
 
 
@@ -807,7 +822,12 @@ def run_round(
     t_round = time.perf_counter()
     env = (hooks.make_env or _make_env)(cfg)
     expert = _make_expert(hooks, env)
-    learner = hooks.make_learner(ckpt, cfg)
+    if cfg.rollout_policy is not None:
+        from motionlm.eval.policy import load_policy
+
+        learner = load_policy(cfg.rollout_policy)
+    else:
+        learner = hooks.make_learner(ckpt, cfg)
     episodes: list[EpisodeLog] = []
     try:
         for seed in round_seeds(cfg, r):

@@ -32,7 +32,13 @@ from typing import Any, Literal, Protocol, runtime_checkable
 
 import numpy as np
 
-from motionlm.eval.controller import ControllerConfig, VehicleState, interpolate_plan, track
+from motionlm.eval.controller import (
+    ACC_RANGE,
+    ControllerConfig,
+    VehicleState,
+    interpolate_plan,
+    track,
+)
 
 log = logging.getLogger(__name__)
 
@@ -68,6 +74,8 @@ BUILTIN_POLICIES: dict[str, str] = {
     # They bound what any model can reach with this replan rate, tokenizer and controller.
     "expert-plan": "expert-plan",
     "expert-tokens": "expert-tokens",
+    # The expert with correlated acceleration noise (a DAgger rollout policy, DART-style).
+    "perturbed-expert": "perturbed-expert",
 }
 
 
@@ -116,6 +124,47 @@ class ExpertPolicy:
         if self._expert is None:
             raise PolicyError(f"{self.name}: act() before reset()")
         return np.asarray(self._expert.act(env.unwrapped.vehicle), np.float64)
+
+
+class PerturbedExpertPolicy(ExpertPolicy):
+    """The expert with temporally correlated noise on its acceleration (DART, Laskey et al.
+    2017): it drives near the expert's states but now and then closer to the car ahead than
+    the expert would, with an ordinary driving history before those states. As a DAgger
+    `rollout_policy` the clean expert labels every replan. The noise is an Ornstein-Uhlenbeck
+    process (stationary std `sigma` m/s^2, time constant `tau_s`), seeded by the episode seed.
+
+    Made for the finding that a constant-velocity rollout policy's labels teach a shortcut:
+    their history (exactly constant speed) identifies the braking labels, so the model brakes
+    on open roads when its own history looks like that (README, session 9).
+    """
+
+    ego_label = "learner"  # not good driving: never a fine-tuning centre agent
+
+    def __init__(
+        self, name: str = "perturbed-expert", sigma: float = 2.0, tau_s: float = 2.0
+    ) -> None:
+        super().__init__(name)
+        if not sigma >= 0 or not tau_s > 0:
+            raise PolicyError(f"{name}: sigma >= 0 and tau_s > 0 required")
+        self.sigma, self.tau_s = float(sigma), float(tau_s)
+        self._rng = np.random.default_rng(0)
+        self._noise = 0.0
+
+    def reset(self, env: Any, seed: int, recorder: Any = None) -> None:
+        super().reset(env, seed, recorder)
+        self._rng = np.random.default_rng([int(seed), 17])
+        self._noise = float(self._rng.normal(0.0, self.sigma))
+
+    def act(self, env: Any) -> np.ndarray:
+        control = super().act(env)
+        dt = 1.0 / float(env.unwrapped.config.get("policy_frequency", 10))
+        rho = math.exp(-dt / self.tau_s)
+        self._noise = rho * self._noise + self.sigma * math.sqrt(1 - rho * rho) * float(
+            self._rng.normal()
+        )
+        lo, hi = ACC_RANGE
+        control[0] = float(np.clip(control[0] + self._noise, lo, hi))
+        return control
 
 
 # ------------------------------------------------------------------------ plan followers
@@ -518,6 +567,8 @@ def load_policy(spec: str | Path, **kwargs: Any) -> Any:
         return ExpertPolicy()
     if kind == "constant-velocity":
         return ConstantVelocityPolicy()
+    if kind == "perturbed-expert":
+        return PerturbedExpertPolicy()
     if kind in ("expert-plan", "expert-tokens"):
         every = kwargs.get("replan_every_s", 0.5)
         return ExpertPlanPolicy(kind, tokenize=kind == "expert-tokens", replan_every_s=every)

@@ -300,3 +300,36 @@ def test_open_loop_end_to_end_joint_and_marginal(tmp_path):
         assert m["minADE_3s"] <= m["minADE_8s"] and m["minFDE_3s"] > 0
         assert 0.0 <= m["miss_rate"] <= 1.0 and 0.0 <= m["overlap_rate"] <= 1.0
         assert m["logged_overlap_rate"] == 0.0
+
+
+def test_perturbed_expert_adds_seeded_correlated_acceleration_noise():
+    """perturbed-expert = the expert's control + an OU acceleration noise: the same seed gives
+    the same noise, another seed another; the steering is the expert's; the noise has the
+    configured scale and is correlated over its time constant (DART rollouts for DAgger)."""
+    from motionlm.eval.policy import PerturbedExpertPolicy
+    from motionlm.sim.env import make_env
+
+    env = make_env("highway", {"vehicles_count": 4, "duration": 30})
+
+    def noise(seed: int, n: int = 250) -> np.ndarray:
+        env.reset(seed=seed)
+        p, e = load_policy("perturbed-expert"), ExpertPolicy()
+        p.reset(env, seed)
+        e.reset(env, seed)
+        out = []
+        for _ in range(n):
+            a, b = p.act(env), e.act(env)
+            assert a[1] == b[1]  # steering untouched
+            out.append(a[0] - b[0])
+        return np.asarray(out)
+
+    a, b, c = noise(5), noise(5), noise(6)
+    np.testing.assert_array_equal(a, b)
+    assert not np.allclose(a, c)
+    both = np.concatenate([a, c])
+    assert 1.0 < both.std() < 3.0  # sigma 2 m/s^2, 2 x 25 s of a 2-s process
+    lag1 = np.corrcoef(a[:-1], a[1:])[0, 1]
+    assert lag1 > 0.9  # exp(-0.1 / 2) = 0.95 per frame
+    assert load_policy("perturbed-expert").ego_label == "learner"
+    with pytest.raises(PolicyError, match="sigma >= 0"):
+        PerturbedExpertPolicy(tau_s=0)

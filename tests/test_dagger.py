@@ -638,3 +638,31 @@ def test_plan_choice_reaches_the_learner_and_legacy_runs_resume_as_mode(tmp_path
     run_dagger(_cfg(rounds=2), "init-ckpt", b, hooks=Fakes().hooks())
     with pytest.raises(ValueError, match="different 'plan_choice'"):
         run_dagger(_cfg(rounds=3, plan_choice="greedy"), "init-ckpt", b, hooks=Fakes().hooks())
+
+
+def test_rollout_policy_drives_instead_of_the_learner_and_every_replan_is_labelled(tmp_path):
+    """rollout_policy="constant-velocity", beta0=0: the baseline drives (the ego keeps its
+    speed), the learner is never built, each replan is labelled by the expert, and the
+    fine-tuning starts from --init. A model path is refused (it would be the learner)."""
+    import numpy as np
+
+    from motionlm.dataset import Dataset
+    from motionlm.eval.dagger import LABELS_FILE, DaggerError, load_labels, run_dagger
+
+    class NoLearner(Fakes):
+        def make_learner(self, ckpt, cfg):
+            raise AssertionError("the learner must not drive when rollout_policy is set")
+
+    fakes = NoLearner()
+    cfg = _cfg(rounds=1, beta0=0.0, rollout_policy="constant-velocity")
+    run_dagger(cfg, "init-ckpt", tmp_path / "cv", hooks=fakes.hooks())
+    assert fakes.finetuned == [("init-ckpt", ["000"])]
+    rdir = tmp_path / "cv" / "rounds" / "000"
+    sc = Dataset(rdir)[0]
+    ego_speed = sc.tracks.speed[sc.ego][sc.tracks.valid[sc.ego]]
+    assert np.ptp(ego_speed) < 1e-6  # constant velocity: never brakes, never speeds up
+    labels, _ = load_labels(rdir / LABELS_FILE)
+    steps = sc.tracks.valid[sc.ego].sum() - 1
+    assert list(labels["t0"]) == list(range(0, int(steps), cfg.replan_every_steps))
+    with pytest.raises(DaggerError, match="rollout_policy must be a built-in"):
+        _cfg(rollout_policy="runs/ft")
