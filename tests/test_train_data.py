@@ -200,3 +200,28 @@ def test_first_t0_adds_partial_history_windows(ds):
     assert not b["agent_valid"][:, :, :-1].any() and b["agent_valid"][:, 0, -1].all()
     with pytest.raises(WindowError, match="first_t0"):
         WindowIndex.build([Source(ds)], FEAT, first_t0=-1)
+
+
+def test_ego_history_dropout_keeps_only_the_centre_agents_current_state(ds):
+    """ego_history_dropout=p: a fixed hash of (row, seed) picks ~p of the rows; in those the
+    centre agent (slot 0) keeps only its state at t0, everything else is untouched; the same
+    rows give the same batch (exact resume); p outside [0, 1) is refused."""
+    index = WindowIndex.build([Source(ds)], FEAT, window_stride=10, min_future_tokens=8)
+    rows = list(range(len(index)))
+    plain = WindowData(index, FEAT).windows(rows)
+    data = WindowData(index, FEAT, ego_history_dropout=0.5, seed=1)
+    b = data.windows(rows)
+    dropped = ~b["agent_valid"][:, 0, :-1].any(axis=1) & plain["agent_valid"][:, 0, :-1].any(axis=1)
+    assert 0.3 < dropped.mean() < 0.7
+    assert not b["agent_feat"][dropped, 0, :-1].any()
+    np.testing.assert_array_equal(b["agent_feat"][:, 0, -1], plain["agent_feat"][:, 0, -1])
+    np.testing.assert_array_equal(b["agent_feat"][:, 1:], plain["agent_feat"][:, 1:])
+    np.testing.assert_array_equal(b["agent_feat"][~dropped], plain["agent_feat"][~dropped])
+    for key in ("start_xy", "prev_xy", "map_feat"):
+        np.testing.assert_array_equal(b[key], plain[key])
+    again = data.windows(rows[::-1])  # same rows in another order: the same decisions
+    np.testing.assert_array_equal(again["agent_valid"][::-1], b["agent_valid"])
+    other = WindowData(index, FEAT, ego_history_dropout=0.5, seed=2).windows(rows)
+    assert not np.array_equal(other["agent_valid"], b["agent_valid"])
+    with pytest.raises(WindowError, match="ego_history_dropout"):
+        WindowData(index, FEAT, ego_history_dropout=1.0)

@@ -27,6 +27,7 @@ tokenises the futures of the modeled agents in one vectorised call.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import os
 from collections import OrderedDict
@@ -38,7 +39,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from motionlm.features import FeatureConfig, make_window, stack_windows
+from motionlm.features import FeatureConfig, Window, make_window, stack_windows
 from motionlm.scene import DRIVER_LABELS, GOOD_DRIVERS, Scene, good_agents
 
 log = logging.getLogger(__name__)
@@ -326,6 +327,15 @@ def encode_batch(tokenizer: Any, batch: dict[str, torch.Tensor], num_modeled: in
     batch["token_clipped"] = enc.clipped
 
 
+def drop_history(w: Window) -> Window:
+    """The window with the centre agent's (slot 0) past removed: only its state at t0 stays
+    (position, heading, velocity), so its future must come from that state and the scene."""
+    feat, valid = w.agent_feat.copy(), w.agent_valid.copy()
+    feat[0, :-1] = 0.0
+    valid[0, :-1] = False
+    return dataclasses.replace(w, agent_feat=feat, agent_valid=valid)
+
+
 class WindowData(torch.utils.data.Dataset):
     """Map-style dataset whose items are whole batches: `data[[i, j, ...]] -> batch dict`."""
 
@@ -335,11 +345,20 @@ class WindowData(torch.utils.data.Dataset):
         features: FeatureConfig,
         tokenizer: Any | None = None,
         cache_scenes: int = 16,
+        ego_history_dropout: float = 0.0,
+        seed: int = 0,
     ) -> None:
+        if not 0.0 <= ego_history_dropout < 1.0:
+            raise WindowError(f"ego_history_dropout must be in [0, 1), got {ego_history_dropout}")
         self.index = index
         self.features = features
         self.tokenizer = tokenizer  # None: the caller tokenises (encode_batch in the main process)
         self.cache_scenes = cache_scenes
+        # Share of rows whose centre agent keeps only its current state (ChauffeurNet's past
+        # motion dropout): which rows is a fixed hash of (row, seed), so a resumed run drops
+        # the same ones.
+        self.ego_history_dropout = float(ego_history_dropout)
+        self.seed = int(seed)
         self._cache: OrderedDict[tuple[int, int], Scene] = OrderedDict()
 
     def __len__(self) -> int:
@@ -375,6 +394,9 @@ class WindowData(torch.utils.data.Dataset):
             if sc is None:
                 sc = scenes[key] = self.scene(int(ix.source[r]), int(ix.scene[r]))
             out.append(make_window(sc, int(ix.t0[r]), int(ix.centre[r]), self.features))
+        if self.ego_history_dropout > 0:
+            drop = _hash01(rows, self.seed + 7919) < self.ego_history_dropout  # (len(rows),)
+            out = [drop_history(w) if d else w for w, d in zip(out, drop.tolist())]
         return stack_windows(out)
 
     def __getitem__(self, rows: Sequence[int]) -> dict[str, torch.Tensor]:

@@ -153,6 +153,10 @@ class TrainConfig:
     the first 0.5 s of each plan; fine-tuned models plan to brake later than the data does
     (eval.open_loop.closing_response at 0.5 s vs 4 s) and this puts the loss where the
     executed tokens are. The validation loss stays unweighted."""
+    ego_history_dropout: float = 0.0
+    """Share of training windows in which the centre agent's past is removed (only its state at
+    t0 stays; ChauffeurNet's past-motion dropout): the future must then come from the current
+    state and the scene, not from extrapolating the history. Validation windows keep theirs."""
     freeze_encoder: bool = False
     encoder_lr_scale: float = 1.0
     """Multiplier on the encoder's learning rate (fine-tuning)."""
@@ -179,6 +183,10 @@ class TrainConfig:
         if not 0.0 <= self.label_smoothing < 1.0:
             raise ConfigError(
                 f"config key 'label_smoothing' must be in [0, 1), got {self.label_smoothing}"
+            )
+        if not 0.0 <= self.ego_history_dropout < 1.0:
+            raise ConfigError(
+                f"config key 'ego_history_dropout' must be in [0, 1), got {self.ego_history_dropout}"
             )
         if self.encoder_lr_scale < 0:
             raise ConfigError("config key 'encoder_lr_scale' must be >= 0")
@@ -701,7 +709,13 @@ def _train(
         val_ix.num_scenes(),
     )
     tok_in_worker = cfg.tokenize_in == "worker" and batch_transform is None
-    data = WindowData(train_ix, features, tokenizer if tok_in_worker else None)
+    data = WindowData(
+        train_ix,
+        features,
+        tokenizer if tok_in_worker else None,
+        ego_history_dropout=cfg.ego_history_dropout,
+        seed=cfg.seed,
+    )
     sampler = StepBatchSampler(
         len(data),
         cfg.batch_size,
