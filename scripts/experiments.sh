@@ -229,4 +229,52 @@ if [ "${SESSION8:-0}" = 1 ]; then
     [ -f $E100/finetuned-v7-topp03/metrics.json ] || .venv/bin/python scripts/merge_evals.py $E100/finetuned-v7-topp03 $E/finetuned-v7-topp03 $E100/half2/finetuned-v7-topp03
   fi
 fi
+# Session 9 rows (SESSION9=1, after SESSION8's runs exist; evaluated at the default top-p 0.5).
+# BC v7 in the collection's NPC mix (`--mix default`) vs highway-env's stock cars; BC with
+# stock-traffic scenes; DAgger-style labels collected by a driver that never brakes.
+if [ "${SESSION9:-0}" = 1 ]; then
+  TP=""
+  evx() { local n=$1 m=$2; shift 2; [ -f "$E/$n/metrics.json" ] || { log "eval $n"; $M eval --model "$m" --episodes "$EP" --seed 100000 --out "$E/$n" --workers 2 $TP "$@" >/dev/null; }; }
+  V4="oversample_interactions=4 window_start_step=0 encoder_lr_scale=1.0"
+  TO0='train_overrides=["oversample_interactions=4","window_start_step=0","encoder_lr_scale=1.0"]'
+  E9=runs/v3/eval${EP}mix
+  for n in expert finetuned-v7-topp05; do m=expert; [ $n = expert ] || m=runs/ft_v7; [ -f $E9/$n/metrics.json ] || $M eval --model $m --episodes "$EP" --seed 100000 --out $E9/$n --workers 2 --mix default >/dev/null; done
+  [ -d data/stock300/shards ] || { log collect stock300; $M collect --env highway --scenes 300 --out data/stock300 --workers 2 --seed 500000 --duration 40 --mix none; }
+  [ -d runs/ft_v12/checkpoints ] || { log ft_v12; $M finetune --init runs/pre_v7 --data $D --data data/stock300 --out runs/ft_v12 max_steps=800 $V4 > logs/ft_v12.log 2>&1; }
+  [ -d runs/ft_v12s/checkpoints ] || { log ft_v12s; $M finetune --init runs/pre_v7 --data data/stock300 --out runs/ft_v12s max_steps=800 $V4 > logs/ft_v12s.log 2>&1; }
+  evx finetuned-v12-topp05 runs/ft_v12
+  evx finetuned-v12s-topp05 runs/ft_v12s
+  [ -f runs/dg_cv12/rounds/000/DONE ] || { log dg_cv12; $M dagger --init runs/ft_v7 --data $D --out runs/dg_cv12 --rounds 1 --episodes 60 --beta0 0 seed=300000 rollout_policy=constant-velocity train_steps=600 eval_episodes=0 "$TO0" > logs/dg_cv12.log 2>&1; }
+  CV="$(ckpt runs/dg_cv12/rounds/000)"
+  evx cv-labels-v12 "$CV"
+  evx cv-labels-v12-checked "$CV" --plan-choice checked
+  # retrains of BC v7 on label sets (DAgger's fine-tuning, no rollouts; train_from=init)
+  rt() { local out=$1 steps=$2; shift 2; [ -d $out/train/checkpoints ] || { log "$out"; .venv/bin/python scripts/retrain_labels.py --init runs/ft_v7 --data $D --out $out --steps $steps "$@" > logs/$(basename $out).log 2>&1; }; }
+  rt runs/cv12_share05 600 --rounds runs/dg_cv12/rounds/000 --label-share 0.5 --seed 300000
+  evx cv-labels-v12-share05 runs/cv12_share05/train/checkpoints/000600
+  V10="runs/dg_v10/rounds/000 runs/dg_v10/rounds/001"
+  rt runs/agg_cv12_v10 800 --rounds runs/dg_cv12/rounds/000 $V10
+  evx agg-cv12-v10 runs/agg_cv12_v10/train/checkpoints/000800
+  # labels of the constant-velocity-labelled model's own rollouts (top-p 0.5, no training)
+  [ -f runs/dg_cv12_l1/rounds/000/DONE ] || { log dg_cv12_l1; $M dagger --init "$CV" --data $D --out runs/dg_cv12_l1 --rounds 1 --episodes 40 --beta0 0 seed=310000 top_p=0.5 train_steps=0 eval_episodes=0 "$TO0" > logs/dg_cv12_l1.log 2>&1; }
+  rt runs/agg_cv12_l1 800 --rounds runs/dg_cv12/rounds/000 runs/dg_cv12_l1/rounds/000 --seed 310000
+  evx agg-cv12-l1 runs/agg_cv12_l1/train/checkpoints/000800
+  rt runs/agg_cv12_l1_v10 800 --rounds runs/dg_cv12/rounds/000 runs/dg_cv12_l1/rounds/000 $V10 --seed 310000
+  evx agg-cv12-l1-v10 runs/agg_cv12_l1_v10/train/checkpoints/000800
+  # DART-style rollouts: the expert with OU acceleration noise; and a CV / expert mixture
+  [ -f runs/dg_pe12/rounds/000/DONE ] || { log dg_pe12; $M dagger --init runs/ft_v7 --data $D --out runs/dg_pe12 --rounds 1 --episodes 60 --beta0 0 seed=320000 rollout_policy=perturbed-expert train_steps=600 eval_episodes=0 "$TO0" > logs/dg_pe12.log 2>&1; }
+  evx pe-labels-v12 "$(ckpt runs/dg_pe12/rounds/000)"
+  [ -f runs/dg_cvmix12/rounds/000/DONE ] || { log dg_cvmix12; $M dagger --init runs/ft_v7 --data $D --out runs/dg_cvmix12 --rounds 1 --episodes 60 --beta0 0.5 seed=330000 rollout_policy=constant-velocity train_steps=600 eval_episodes=0 "$TO0" > logs/dg_cvmix12.log 2>&1; }
+  evx cvmix-labels-v12 "$(ckpt runs/dg_cvmix12/rounds/000)"
+  # the constant-velocity labels with the ego's past dropped from half the windows / 2000 steps
+  rt runs/cv12_hd05 600 --rounds runs/dg_cv12/rounds/000 --seed 300000 oversample_interactions=4 window_start_step=0 encoder_lr_scale=1.0 ego_history_dropout=0.5
+  evx cv-labels-v12-hd05 runs/cv12_hd05/train/checkpoints/000600
+  rt runs/cv12_long 2000 --rounds runs/dg_cv12/rounds/000 --seed 300000
+  evx cv-labels-v12-long runs/cv12_long/train/checkpoints/002000
+  if [ "$EP" = 50 ]; then
+    E100=runs/v3/eval100
+    [ -f $E100/half2/pe-labels-v12/metrics.json ] || $M eval --model "$(ckpt runs/dg_pe12/rounds/000)" --episodes 50 --seed 100050 --out $E100/half2/pe-labels-v12 --workers 2 >/dev/null
+    [ -f $E100/pe-labels-v12/metrics.json ] || .venv/bin/python scripts/merge_evals.py $E100/pe-labels-v12 $E/pe-labels-v12 $E100/half2/pe-labels-v12
+  fi
+fi
 log done

@@ -132,6 +132,51 @@ ROWS = [
         "dagger-v10s1-r1-topp05",
         "runs/dg_v10s1/rounds/001",
     ),
+    # Session 9 (top-p 0.5, the default)
+    ("BC on data/highway500 + stock-traffic scenes", "finetuned-v12-topp05", None),
+    ("BC on stock-traffic scenes only", "finetuned-v12s-topp05", None),
+    ("BC v7 + constant-velocity labels", "cv-labels-v12", "runs/dg_cv12/rounds/000"),
+    (
+        "BC v7 + constant-velocity labels, share 0.5",
+        "cv-labels-v12-share05",
+        "runs/dg_cv12/rounds/000+",
+    ),
+    (
+        "BC v7 + constant-velocity labels, checked (planner)",
+        "cv-labels-v12-checked",
+        "runs/dg_cv12/rounds/000+",
+    ),
+    (
+        "BC v7 + constant-velocity + DAgger v10 r0-1 labels",
+        "agg-cv12-v10",
+        "runs/dg_cv12/rounds/000+runs/dg_v10/rounds/000+runs/dg_v10/rounds/001",
+    ),
+    (
+        "BC v7 + constant-velocity + its own rollouts' labels",
+        "agg-cv12-l1",
+        "runs/dg_cv12/rounds/000+runs/dg_cv12_l1/rounds/000",
+    ),
+    (
+        "BC v7 + constant-velocity + own + DAgger v10 labels",
+        "agg-cv12-l1-v10",
+        "runs/dg_cv12/rounds/000+runs/dg_cv12_l1/rounds/000+runs/dg_v10/rounds/000+runs/dg_v10/rounds/001",
+    ),
+    ("BC v7 + perturbed-expert labels", "pe-labels-v12", "runs/dg_pe12/rounds/000"),
+    (
+        "BC v7 + labels of a constant-velocity / expert mixture (beta 0.5)",
+        "cvmix-labels-v12",
+        "runs/dg_cvmix12/rounds/000",
+    ),
+    (
+        "BC v7 + constant-velocity labels, ego history dropout 0.5",
+        "cv-labels-v12-hd05",
+        "runs/dg_cv12/rounds/000+",
+    ),
+    (
+        "BC v7 + constant-velocity labels, 2000 steps",
+        "cv-labels-v12-long",
+        "runs/dg_cv12/rounds/000+",
+    ),
 ]
 
 
@@ -146,6 +191,10 @@ def _rounds_upto(round_dir: Path) -> list[dict]:
 
 def labels_used(run: str | None) -> str:
     """Expert labels used by a DAgger checkpoint: all rounds up to and including this one."""
+    if run is not None and "+" in run:  # a retrain on the labels of exactly these rounds
+        # ("A+B", or "A+" for one round retrained; wall time "-")
+        dirs = [Path(r) for r in run.split("+") if r]
+        return str(sum(int(json.loads((d / "DONE").read_text())["labels"]) for d in dirs))
     if run is None or "/rounds/" not in run:
         return "0"
     return str(sum(int(d.get("labels", 0)) for d in _rounds_upto(Path(run))))
@@ -164,7 +213,7 @@ def wall_minutes(run: str | None) -> str:
     """Training / DAgger wall time behind a row's checkpoint (the rounds include rollouts,
     expert labels, fine-tuning and the per-round evaluation; the BC fine-tuning before them
     is not included)."""
-    if run is None:
+    if run is None or "+" in run:
         return "-"
     p = Path(run)
     if "/rounds/" in run:
