@@ -119,6 +119,7 @@ class DaggerConfig:
     # expert's logs nor a mostly-safe learner visit often: every replan is labelled by the
     # expert, as DAgger does, so it is a targeted source of braking labels (like DART /
     # ChauffeurNet's synthesized perturbations). Fine-tuning still starts from --init.
+    # Measured (README, session 9): such labels change how often the model brakes, not when.
     rollout_policy: str | None = None
     train_steps: int = 300  # fine-tuning steps per round
     # Where each round's fine-tuning starts: "previous" = the last round's checkpoint (the

@@ -133,9 +133,10 @@ class PerturbedExpertPolicy(ExpertPolicy):
     `rollout_policy` the clean expert labels every replan. The noise is an Ornstein-Uhlenbeck
     process (stationary std `sigma` m/s^2, time constant `tau_s`), seeded by the episode seed.
 
-    Made for the finding that a constant-velocity rollout policy's labels teach a shortcut:
-    their history (exactly constant speed) identifies the braking labels, so the model brakes
-    on open roads when its own history looks like that (README, session 9).
+    Meant to avoid the constant-velocity driver's tell-tale history (exactly constant speed
+    before its braking labels). Measured in session 9 (README): its labels give the best
+    100-seed row so far but, like every label source tried, do not make the model react to
+    the gap to the car ahead.
     """
 
     ego_label = "learner"  # not good driving: never a fine-tuning centre agent
