@@ -43,7 +43,8 @@ def add_cli(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--model",
         required=True,
-        help="expert | constant-velocity | expert-plan | expert-tokens | run/checkpoint dir | export dir",
+        help="expert | constant-velocity | perturbed-expert | expert-plan | expert-tokens | "
+        "run/checkpoint dir | export dir",
     )
     parser.add_argument("--out", required=True, help="output directory")
     parser.add_argument("--episodes", type=int, default=10, help="closed-loop episodes")

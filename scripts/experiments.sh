@@ -275,6 +275,9 @@ if [ "${SESSION9:-0}" = 1 ]; then
     E100=runs/v3/eval100
     [ -f $E100/half2/pe-labels-v12/metrics.json ] || $M eval --model "$(ckpt runs/dg_pe12/rounds/000)" --episodes 50 --seed 100050 --out $E100/half2/pe-labels-v12 --workers 2 >/dev/null
     [ -f $E100/pe-labels-v12/metrics.json ] || .venv/bin/python scripts/merge_evals.py $E100/pe-labels-v12 $E/pe-labels-v12 $E100/half2/pe-labels-v12
+    evx pe-labels-v12-topp03 "$(ckpt runs/dg_pe12/rounds/000)" --top-p 0.3
+    [ -f $E100/half2/pe-labels-v12-topp03/metrics.json ] || $M eval --model "$(ckpt runs/dg_pe12/rounds/000)" --episodes 50 --seed 100050 --out $E100/half2/pe-labels-v12-topp03 --workers 2 --top-p 0.3 >/dev/null
+    [ -f $E100/pe-labels-v12-topp03/metrics.json ] || .venv/bin/python scripts/merge_evals.py $E100/pe-labels-v12-topp03 $E/pe-labels-v12-topp03 $E100/half2/pe-labels-v12-topp03
   fi
 fi
 log done

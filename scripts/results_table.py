@@ -163,6 +163,11 @@ ROWS = [
     ),
     ("BC v7 + perturbed-expert labels", "pe-labels-v12", "runs/dg_pe12/rounds/000"),
     (
+        "BC v7 + perturbed-expert labels, top-p 0.3",
+        "pe-labels-v12-topp03",
+        "runs/dg_pe12/rounds/000",
+    ),
+    (
         "BC v7 + labels of a constant-velocity / expert mixture (beta 0.5)",
         "cvmix-labels-v12",
         "runs/dg_cvmix12/rounds/000",
