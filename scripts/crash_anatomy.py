@@ -26,14 +26,10 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from brake_probe import dv2  # scripts/ is on sys.path when run as a script
 
 from motionlm.eval import closed_loop as cl
 from motionlm.eval.policy import load_policy
-
-
-def dv2(path: np.ndarray, speed: float) -> float:
-    """(>= 4, 2) waypoints at 0.5 s -> speed over 1.5-2 s minus `speed` (m/s)."""
-    return float(np.linalg.norm(path[3] - path[2]) / 0.5 - speed)
 
 
 def anatomy(ep, dt: float = 0.1) -> dict:
