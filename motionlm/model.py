@@ -70,6 +70,9 @@ _XY_SCALE = 20.0
 _SPEED_SCALE = 20.0
 _SIZE_SCALE = 5.0
 NEIGHBOUR_FEATURES = 8  # relative x, y, vx, vy, heading cos / sin, length, width
+LEAD_FEATURES = 5  # present, bumper gap, closing speed, inverse time to collision, lateral offset
+LEAD_LANE_HALF_WIDTH = 2.0  # metres: |lateral offset| below which an agent ahead is "in lane"
+LEAD_NONE_GAP = 100.0  # metres: the gap fed when no agent is ahead in lane
 
 
 class ModelInputError(ValueError):
@@ -112,6 +115,12 @@ class ModelConfig:
     # moved from 30 m to 4 m. On data/highway500 the v3 model does not react either (README,
     # "lead response"): close following is 0.1 % of those logs, so the path is there but the
     # data does not teach it.
+    lead_features: bool = True  # each modeled agent also gets an MLP of explicit features of
+    # the nearest agent ahead within +-2 m laterally in its frame (gap, closing speed, inverse
+    # TTC): session 10 found that models trained with only the max-pooled neighbour MLP brake
+    # the same for a car 5 m ahead closing at 8 m/s as for an empty road
+    # (scripts/gap_probe.py), even after labels full of such braking. Checkpoints without
+    # the key load with False.
 
     def __post_init__(self) -> None:
         positive = (
@@ -443,6 +452,7 @@ class SceneEncoder(nn.Module):
         self.ln_mem = nn.LayerNorm(d)
         self.pose_mlp = MLP(4, d, d)
         self.nbr_mlp = MLP(NEIGHBOUR_FEATURES, d, d) if cfg.neighbour_mlp else None
+        self.lead_mlp = MLP(LEAD_FEATURES, d, d) if cfg.lead_features else None
         self.fuse = Block(cfg, cross=True)
         self.ln_agent = nn.LayerNorm(d)
         scale = torch.tensor(
@@ -497,8 +507,14 @@ class SceneEncoder(nn.Module):
             dim=-1,
         )  # (B, A, 4)
         q = a[:, :A] + self.pose_mlp(pose)
-        if self.nbr_mlp is not None:
-            q = q + self._neighbours(inputs)
+        if self.nbr_mlp is not None or self.lead_mlp is not None:
+            rel, ok = self._relative(inputs)
+            if self.nbr_mlp is not None:
+                q = q + _masked_max(self.nbr_mlp(rel), ok, dim=2)
+            if self.lead_mlp is not None:
+                q = q + self.lead_mlp(
+                    lead_features(rel, ok, inputs.agent_feat[:, : cfg.num_modeled, -1, 6])
+                )
         q = q * mod_ok.unsqueeze(-1).to(a.dtype)
         if cfg.fuse_tokens:
             src = torch.cat([memory, tokens], dim=1)  # (B, L + N + M, D)
@@ -510,6 +526,18 @@ class SceneEncoder(nn.Module):
 
     def _neighbours(self, inputs: ModelInputs) -> Tensor:
         """(B, A, D): max over the other valid agents n of MLP(state of n relative to a)."""
+        assert self.nbr_mlp is not None
+        rel, ok = self._relative(inputs)
+        return _masked_max(self.nbr_mlp(rel), ok, dim=2)
+
+    def _lead(self, inputs: ModelInputs) -> Tensor:
+        """(B, A, LEAD_FEATURES): `lead_features` of each modeled agent (before the MLP)."""
+        rel, ok = self._relative(inputs)
+        return lead_features(rel, ok, inputs.agent_feat[:, : self.cfg.num_modeled, -1, 6])
+
+    def _relative(self, inputs: ModelInputs) -> tuple[Tensor, Tensor]:
+        """Every agent n's state at t0 relative to each modeled agent a, in a's heading frame:
+        rel (B, A, N, NEIGHBOUR_FEATURES) scaled, ok (B, A, N) bool (n valid and not a)."""
         A = self.cfg.num_modeled
         cur = inputs.agent_feat[:, :, -1]  # (B, N, F) at t0: x, y, cos, sin, vx, vy, len, wid
         me = cur[:, :A, None]  # (B, A, 1, F)
@@ -537,7 +565,34 @@ class SceneEncoder(nn.Module):
             torch.arange(N, device=cur.device)[None, :]
             != torch.arange(A, device=cur.device)[:, None]
         )
-        return _masked_max(self.nbr_mlp(rel), ok, dim=2)  # (B, A, D)
+        return rel, ok
+
+
+def lead_features(rel: Tensor, ok: Tensor, own_length: Tensor) -> Tensor:
+    """(B, A, LEAD_FEATURES) of the nearest agent ahead of each modeled agent a whose centre is
+    within LEAD_LANE_HALF_WIDTH of a's heading line: [present, bumper gap / 20 m (LEAD_NONE_GAP
+    when none), closing speed / 20 m/s (positive: a is faster), inverse time to collision
+    (closing / gap, 1/s, clipped to [0, 3]), lateral offset / 2 m]. `rel`, `ok` as
+    `SceneEncoder._relative`; own_length (B, A) metres."""
+    ahead = rel[..., 0] * _XY_SCALE  # (B, A, N) metres along a's heading
+    lateral = rel[..., 1] * _XY_SCALE
+    gap = ahead - 0.5 * (own_length[..., None] + rel[..., 6] * _SIZE_SCALE)  # bumper to bumper
+    in_lane = ok & (ahead > 0) & (lateral.abs() < LEAD_LANE_HALF_WIDTH)
+    g = torch.where(in_lane, gap, torch.full_like(gap, 1e4))
+    gmin, idx = g.min(dim=2, keepdim=True)  # (B, A, 1)
+    present = in_lane.any(dim=2).to(rel.dtype)  # (B, A)
+    closing = -torch.gather(rel[..., 2], 2, idx).squeeze(2) * _SPEED_SCALE * present
+    lat = torch.gather(lateral, 2, idx).squeeze(2) * present
+    gap_m = torch.where(
+        present > 0,
+        gmin.squeeze(2).clamp(0.0, LEAD_NONE_GAP),
+        torch.full_like(present, LEAD_NONE_GAP),
+    )
+    inv_ttc = (closing.clamp_min(0.0) / gap_m.clamp_min(1.0)).clamp(0.0, 3.0) * present
+    return torch.stack(
+        [present, gap_m / _XY_SCALE, closing / _SPEED_SCALE, inv_ttc, lat / LEAD_LANE_HALF_WIDTH],
+        dim=-1,
+    )
 
 
 # --------------------------------------------------------------------------------------------

@@ -483,6 +483,53 @@ def test_neighbour_features_ignore_absent_agents():
     torch.testing.assert_close(a, b, atol=0, rtol=0)
 
 
+def _lead_scene() -> dict:
+    """One scene, headings 0, speeds along x: agent 0 at the origin at 25 m/s; agent 3 20 m
+    ahead, 0.5 m left, at 20 m/s (its lead); agent 4 10 m ahead in the next lane (4 m left);
+    agent 1 30 m behind agent 0 in its lane (its own lead is agent 0); agent 2 alone in a
+    third lane. Every car is 5 m long, 2 m wide."""
+    batch = make_batch(5, B=1)
+    xy = np.array([[0, 0], [-30, 0], [0, -8], [20, 0.5], [10, 4]], np.float32)
+    vx = np.array([25, 27, 25, 20, 25], np.float32)
+    f = np.zeros_like(batch["agent_feat"])
+    f[0, :, :, 0:2] = xy[:, None]
+    f[0, :, :, 2] = 1.0  # cos h
+    f[0, :, :, 4] = vx[:, None]
+    f[0, :, :, 6], f[0, :, :, 7] = 5.0, 2.0
+    batch["agent_feat"] = f
+    batch["start_xy"] = xy[None]
+    batch["start_heading"] = np.zeros((1, 5), np.float32)
+    return batch
+
+
+def test_lead_features_of_a_hand_built_scene():
+    """present, bumper gap / 20, closing / 20, inverse TTC, lateral / 2 of the nearest agent
+    ahead within 2 m laterally; none ahead -> [0, 100 / 20, 0, 0, 0]."""
+    model = make_model(lead_features=True)
+    with torch.no_grad():
+        lead = model.encoder._lead(ModelInputs.from_batch(_lead_scene()))[0].numpy()
+    np.testing.assert_allclose(lead[0], [1, 15 / 20, 5 / 20, 5 / 15, 0.25], atol=1e-6)
+    np.testing.assert_allclose(lead[1], [1, 25 / 20, 2 / 20, 2 / 25, 0.0], atol=1e-6)
+    np.testing.assert_allclose(lead[2], [0, 5, 0, 0, 0], atol=1e-6)
+
+
+def test_lead_features_follow_the_lead_and_ignore_invalid_agents():
+    batch = _lead_scene()
+    model = make_model(lead_features=True)
+    near = {k: v.copy() for k, v in batch.items()}
+    near["agent_feat"][0, 3, -1, 0] = 8.0  # the lead now 3 m bumper gap
+    gone = {k: v.copy() for k, v in batch.items()}
+    gone["start_valid"][0, 3] = False  # the lead absent: agent 0 has no lead
+    with torch.no_grad():
+        a = model.encoder._lead(ModelInputs.from_batch(near))[0, 0].numpy()
+        b = model.encoder._lead(ModelInputs.from_batch(gone))[0, 0].numpy()
+        emb_far = model.encode(ModelInputs.from_batch(batch))[2][0, 0]
+        emb_near = model.encode(ModelInputs.from_batch(near))[2][0, 0]
+    np.testing.assert_allclose(a[:4], [1, 3 / 20, 5 / 20, 5 / 3], atol=1e-6)
+    np.testing.assert_allclose(b, [0, 5, 0, 0, 0], atol=1e-6)
+    assert (emb_near - emb_far).abs().max() > 1e-3  # the lead reaches the ego's embedding
+
+
 def test_checkpoint_configs_without_new_fields_load_as_v1():
     """A config written before fuse_tokens / neighbour_mlp existed rebuilds the v1 model."""
     from motionlm.config import from_dict, to_dict
@@ -490,6 +537,9 @@ def test_checkpoint_configs_without_new_fields_load_as_v1():
     d = to_dict(tiny_cfg())
     d.pop("fuse_tokens")
     d.pop("neighbour_mlp")
-    v1 = from_dict(ModelConfig, {"fuse_tokens": False, "neighbour_mlp": False, **d})
-    assert not v1.fuse_tokens and not v1.neighbour_mlp
-    assert MotionLM(v1).encoder.nbr_mlp is None
+    d.pop("lead_features")
+    v1 = from_dict(
+        ModelConfig, {"fuse_tokens": False, "neighbour_mlp": False, "lead_features": False, **d}
+    )
+    assert not v1.fuse_tokens and not v1.neighbour_mlp and not v1.lead_features
+    assert MotionLM(v1).encoder.nbr_mlp is None and MotionLM(v1).encoder.lead_mlp is None
