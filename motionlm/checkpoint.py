@@ -332,11 +332,17 @@ def load_pretrained(path: str | os.PathLike, device: str | torch.device = "cpu")
         if not (d / fname).is_file():
             raise CheckpointError(f"{d}: missing file {fname}")
     try:
-        # Checkpoints written before ModelConfig.fuse_tokens / neighbour_mlp / lead_features
-        # existed lack them.
+        # Checkpoints written before ModelConfig.fuse_tokens / neighbour_mlp / lead_features /
+        # lane_features existed lack them.
         model_cfg = from_dict(
             ModelConfig,
-            {"fuse_tokens": False, "neighbour_mlp": False, "lead_features": False, **meta["model"]},
+            {
+                "fuse_tokens": False,
+                "neighbour_mlp": False,
+                "lead_features": False,
+                "lane_features": False,
+                **meta["model"],
+            },
             _prefix="model.",
         )
         # ... and FeatureConfig.map_kinds: they were trained on the legacy map encoding.

@@ -73,6 +73,11 @@ NEIGHBOUR_FEATURES = 8  # relative x, y, vx, vy, heading cos / sin, length, widt
 LEAD_FEATURES = 5  # present, bumper gap, closing speed, inverse time to collision, lateral offset
 LEAD_LANE_HALF_WIDTH = 2.0  # metres: |lateral offset| below which an agent ahead is "in lane"
 LEAD_NONE_GAP = 100.0  # metres: the gap fed when no agent is ahead in lane
+LANE_FEATURES = 8  # lane found, offset, heading error sin / cos, edges left / right (+ found)
+LANE_EDGE_REACH = 10.0  # metres ahead / behind within which road-edge points count
+LANE_EDGE_NONE = 20.0  # metres: the edge distance fed when no edge point is near
+# Map feature columns the lane features read (motionlm.features.map_features, one-hot kinds).
+_MAP_CENTRE_COL, _MAP_SOLID_COL = 4, 5
 
 
 class ModelInputError(ValueError):
@@ -121,6 +126,12 @@ class ModelConfig:
     # the same for a car 5 m ahead closing at 8 m/s as for an empty road
     # (scripts/gap_probe.py), even after labels full of such braking. Checkpoints without
     # the key load with False.
+    lane_features: bool = True  # each modeled agent also gets an MLP of its signed offset and
+    # heading error to the nearest lane centre and its distances to the nearest solid line
+    # (road edge) on each side: the lead-features model left the road on 1 of 100 seeds by
+    # holding a 0.009 rad heading for 28 s, and scripts/lane_probe.py showed it extrapolates a
+    # lateral drift instead of correcting it. Needs the one-hot map kinds
+    # (FeatureConfig.map_kinds="one_hot"). Checkpoints without the key load with False.
 
     def __post_init__(self) -> None:
         positive = (
@@ -453,6 +464,7 @@ class SceneEncoder(nn.Module):
         self.pose_mlp = MLP(4, d, d)
         self.nbr_mlp = MLP(NEIGHBOUR_FEATURES, d, d) if cfg.neighbour_mlp else None
         self.lead_mlp = MLP(LEAD_FEATURES, d, d) if cfg.lead_features else None
+        self.lane_mlp = MLP(LANE_FEATURES, d, d) if cfg.lane_features else None
         self.fuse = Block(cfg, cross=True)
         self.ln_agent = nn.LayerNorm(d)
         scale = torch.tensor(
@@ -515,6 +527,8 @@ class SceneEncoder(nn.Module):
                 q = q + self.lead_mlp(
                     lead_features(rel, ok, inputs.agent_feat[:, : cfg.num_modeled, -1, 6])
                 )
+        if self.lane_mlp is not None:
+            q = q + self.lane_mlp(self._lane(inputs))
         q = q * mod_ok.unsqueeze(-1).to(a.dtype)
         if cfg.fuse_tokens:
             src = torch.cat([memory, tokens], dim=1)  # (B, L + N + M, D)
@@ -534,6 +548,13 @@ class SceneEncoder(nn.Module):
         """(B, A, LEAD_FEATURES): `lead_features` of each modeled agent (before the MLP)."""
         rel, ok = self._relative(inputs)
         return lead_features(rel, ok, inputs.agent_feat[:, : self.cfg.num_modeled, -1, 6])
+
+    def _lane(self, inputs: ModelInputs) -> Tensor:
+        """(B, A, LANE_FEATURES): `lane_features` of each modeled agent (before the MLP)."""
+        A = self.cfg.num_modeled
+        return lane_features(
+            inputs.map_feat, inputs.map_valid, inputs.start_xy[:, :A], inputs.start_heading[:, :A]
+        )
 
     def _relative(self, inputs: ModelInputs) -> tuple[Tensor, Tensor]:
         """Every agent n's state at t0 relative to each modeled agent a, in a's heading frame:
@@ -566,6 +587,48 @@ class SceneEncoder(nn.Module):
             != torch.arange(A, device=cur.device)[:, None]
         )
         return rel, ok
+
+
+def lane_features(
+    map_feat: Tensor,  # (B, M, P, MAP_FEATURES) window frame, one-hot kinds
+    map_valid: Tensor,  # (B, M, P) bool
+    xy: Tensor,  # (B, A, 2) the modeled agents' positions at t0, window frame
+    heading: Tensor,  # (B, A) their headings
+) -> Tensor:
+    """(B, A, LANE_FEATURES) for each agent a: [lane found, signed lateral offset from the
+    nearest lane-centre point / 2 m (+ = left of the lane's direction), sin and cos of a's
+    heading minus the lane's, distance to the nearest solid-line point on a's left / right
+    within +-LANE_EDGE_REACH m along its heading / 5 m (LANE_EDGE_NONE when none), left /
+    right edge found]. Zeros of the found flags' features when nothing is found."""
+    B, M, P, _ = map_feat.shape
+    pts = map_feat[..., 0:2].reshape(B, 1, M * P, 2)  # (B, 1, MP, 2)
+    dirs = map_feat[..., 2:4].reshape(B, 1, M * P, 2)
+    valid = map_valid.reshape(B, 1, M * P)
+    centre = valid & (map_feat[..., _MAP_CENTRE_COL].reshape(B, 1, M * P) > 0.5)
+    solid = valid & (map_feat[..., _MAP_SOLID_COL].reshape(B, 1, M * P) > 0.5)
+    d = xy[:, :, None, :] - pts  # (B, A, MP, 2): agent minus point
+    dist2 = (d * d).sum(-1)
+    big = torch.full_like(dist2, 1e8)
+    _, idx = torch.where(centre, dist2, big).min(dim=2, keepdim=True)  # (B, A, 1)
+    found = centre.expand_as(dist2).any(dim=2).to(map_feat.dtype)  # (B, A)
+    dv = torch.gather(d, 2, idx[..., None].expand(-1, -1, 1, 2)).squeeze(2)  # (B, A, 2)
+    dd = torch.gather(dirs.expand(B, xy.shape[1], M * P, 2), 2, idx[..., None].expand(-1, -1, 1, 2))
+    dd = dd.squeeze(2)
+    offset = (dd[..., 0] * dv[..., 1] - dd[..., 1] * dv[..., 0]) * found  # cross(dir, a - q)
+    err = heading - torch.atan2(dd[..., 1], dd[..., 0])
+    err_sin, err_cos = torch.sin(err) * found, torch.cos(err) * found
+    c, s = torch.cos(heading)[..., None], torch.sin(heading)[..., None]  # (B, A, 1)
+    lon = -(c * d[..., 0] + s * d[..., 1])  # (B, A, MP) point ahead (+) of a
+    lat = -(-s * d[..., 0] + c * d[..., 1])  # point left (+) of a
+    near = solid & (lon.abs() < LANE_EDGE_REACH)
+    none = torch.full_like(lat, LANE_EDGE_NONE)
+    left = torch.where(near & (lat > 0), lat, none).amin(dim=2).clamp(max=LANE_EDGE_NONE)
+    right = torch.where(near & (lat <= 0), -lat, none).amin(dim=2).clamp(max=LANE_EDGE_NONE)
+    has_l = (near & (lat > 0)).any(dim=2).to(map_feat.dtype)
+    has_r = (near & (lat <= 0)).any(dim=2).to(map_feat.dtype)
+    return torch.stack(
+        [found, offset / 2.0, err_sin, err_cos, left / 5.0, right / 5.0, has_l, has_r], dim=-1
+    )
 
 
 def lead_features(rel: Tensor, ok: Tensor, own_length: Tensor) -> Tensor:

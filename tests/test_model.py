@@ -530,6 +530,68 @@ def test_lead_features_follow_the_lead_and_ignore_invalid_agents():
     assert (emb_near - emb_far).abs().max() > 1e-3  # the lead reaches the ego's embedding
 
 
+def _lane_map(B: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """Two lanes along +x (centres y = 0 and 4), a striped divider at y = 2, solid edges at
+    y = -2 and y = 6; points every 5 m from x = -20 to 20 (one-hot kinds, as features.py)."""
+    ys_kinds = [(0.0, 0), (4.0, 0), (2.0, 2), (-2.0, 1), (6.0, 1)]
+    P = 9
+    f = np.zeros((B, 6, P, MAP_FEATURES), np.float32)
+    v = np.zeros((B, 6, P), bool)
+    for m, (y, kind) in enumerate(ys_kinds):
+        f[:, m, :, 0] = np.linspace(-20, 20, P)
+        f[:, m, :, 1] = y
+        f[:, m, :, 2] = 1.0  # direction +x
+        f[:, m, :, 4 + kind] = 1.0
+        v[:, m] = True
+    return f, v
+
+
+def test_lane_features_of_a_hand_built_road():
+    """offset / 2, heading error, edge distances / 5 for agents on a two-lane road."""
+    from motionlm.model import lane_features
+
+    f, v = _lane_map()
+    xy = torch.tensor([[[0.0, 0.5], [3.0, 3.0], [0.0, 5.5]]])  # (1, 3, 2)
+    h = torch.tensor([[0.0, 0.1, 0.0]])
+    out = lane_features(torch.from_numpy(f), torch.from_numpy(v), xy, h)[0].numpy()
+    np.testing.assert_allclose(out[0], [1, 0.25, 0, 1, 5.5 / 5, 2.5 / 5, 1, 1], atol=1e-5)
+    # agent 1: 1 m right of the y = 4 lane centre, heading 0.1 rad left of it
+    assert out[1][0] == 1 and abs(out[1][1] - (-0.5)) < 1e-5
+    np.testing.assert_allclose(out[1][2:4], [np.sin(0.1), np.cos(0.1)], atol=1e-5)
+    # edges are measured in its own heading frame over points within 10 m ahead / behind:
+    # heading 0.1 rad towards the left edge (y = 6), the nearest such point (x = 10) is at
+    # 7.26 m ahead and 2.29 m left; on the right edge (y = -2) the point x = -5, 4.18 m right
+    c, s_ = np.cos(0.1), np.sin(0.1)
+    assert abs(out[1][4] * 5 - (-s_ * 7 + c * 3)) < 1e-4
+    assert abs(out[1][5] * 5 - (s_ * -8 + c * 5)) < 1e-4
+    np.testing.assert_allclose(out[2][[1, 4, 5]], [1.5 / 2, 0.5 / 5, 7.5 / 5], atol=1e-5)
+
+
+def test_lane_features_without_a_map_and_in_the_model():
+    from motionlm.model import LANE_EDGE_NONE, lane_features
+
+    f, v = _lane_map()
+    none = lane_features(
+        torch.from_numpy(f),
+        torch.zeros_like(torch.from_numpy(v)),
+        torch.zeros(1, 1, 2),
+        torch.zeros(1, 1),
+    )[0, 0].numpy()
+    np.testing.assert_allclose(none, [0, 0, 0, 0, LANE_EDGE_NONE / 5, LANE_EDGE_NONE / 5, 0, 0])
+    model = make_model(lane_features=True)
+    batch = _lead_scene()
+    batch["map_feat"], batch["map_valid"] = _lane_map()
+    moved = {k: v.copy() for k, v in batch.items()}
+    moved["map_feat"][0, :, :, 1] -= 0.5  # the road 0.5 m to the ego's right
+    with torch.no_grad():
+        a = model.encoder._lane(ModelInputs.from_batch(batch))[0, 0].numpy()
+        b = model.encoder._lane(ModelInputs.from_batch(moved))[0, 0].numpy()
+        ea = model.encode(ModelInputs.from_batch(batch))[2][0, 0]
+        eb = model.encode(ModelInputs.from_batch(moved))[2][0, 0]
+    assert abs((b[1] - a[1]) * 2 - 0.5) < 1e-5  # the ego is 0.5 m further left of its lane
+    assert (ea - eb).abs().max() > 1e-3
+
+
 def test_checkpoint_configs_without_new_fields_load_as_v1():
     """A config written before fuse_tokens / neighbour_mlp existed rebuilds the v1 model."""
     from motionlm.config import from_dict, to_dict
@@ -538,8 +600,9 @@ def test_checkpoint_configs_without_new_fields_load_as_v1():
     d.pop("fuse_tokens")
     d.pop("neighbour_mlp")
     d.pop("lead_features")
-    v1 = from_dict(
-        ModelConfig, {"fuse_tokens": False, "neighbour_mlp": False, "lead_features": False, **d}
-    )
-    assert not v1.fuse_tokens and not v1.neighbour_mlp and not v1.lead_features
-    assert MotionLM(v1).encoder.nbr_mlp is None and MotionLM(v1).encoder.lead_mlp is None
+    d.pop("lane_features")
+    legacy = {"fuse_tokens": False, "neighbour_mlp": False, "lead_features": False}
+    v1 = from_dict(ModelConfig, {**legacy, "lane_features": False, **d})
+    assert not (v1.fuse_tokens or v1.neighbour_mlp or v1.lead_features or v1.lane_features)
+    enc = MotionLM(v1).encoder
+    assert enc.nbr_mlp is None and enc.lead_mlp is None and enc.lane_mlp is None
