@@ -280,4 +280,26 @@ if [ "${SESSION9:-0}" = 1 ]; then
     [ -f $E100/pe-labels-v12-topp03/metrics.json ] || .venv/bin/python scripts/merge_evals.py $E100/pe-labels-v12-topp03 $E/pe-labels-v12-topp03 $E100/half2/pe-labels-v12-topp03
   fi
 fi
+# Session 10 rows (SESSION10=1; 100 seeds at the default top-p 0.5): explicit lead features
+# (v13: model.lane_features=false, the code of that commit) and lead + lane features (v14),
+# each pretrained from scratch with the v7 recipe and fine-tuned with v4's; probes first.
+if [ "${SESSION10:-0}" = 1 ]; then
+  E100=runs/v3/eval100
+  ev100() { local n=$1 m=$2; shift 2; [ -f "$E100/$n/metrics.json" ] || { log "eval $n"; $M eval --model "$m" --episodes 100 --seed 100000 --out "$E100/$n" --workers 2 "$@" >/dev/null; }; }
+  V4="oversample_interactions=4 window_start_step=0 encoder_lr_scale=1.0"
+  TO0='train_overrides=["oversample_interactions=4","window_start_step=0","encoder_lr_scale=1.0"]'
+  PRE="max_steps=1500 eval_every=500 save_every=500 oversample_interactions=3 features.start_delta=velocity"
+  [ -d runs/pre_v13/checkpoints ] || { log pre_v13; $M pretrain --data $D --out runs/pre_v13 $PRE model.lane_features=false > logs/pre_v13.log 2>&1; }
+  [ -d runs/ft_v13/checkpoints ] || { log ft_v13; $M finetune --init runs/pre_v13 --data $D --out runs/ft_v13 max_steps=800 $V4 > logs/ft_v13.log 2>&1; }
+  [ -d runs/ft_v13s1/checkpoints ] || { log ft_v13s1; $M finetune --init runs/pre_v13 --data $D --out runs/ft_v13s1 max_steps=800 $V4 seed=1 > logs/ft_v13s1.log 2>&1; }
+  [ -d runs/pre_v14/checkpoints ] || { log pre_v14; $M pretrain --data $D --out runs/pre_v14 $PRE > logs/pre_v14.log 2>&1; }
+  [ -d runs/ft_v14/checkpoints ] || { log ft_v14; $M finetune --init runs/pre_v14 --data $D --out runs/ft_v14 max_steps=800 $V4 > logs/ft_v14.log 2>&1; }
+  .venv/bin/python scripts/gap_probe.py runs/ft_v7 runs/pre_v13 runs/ft_v13 runs/ft_v14 > logs/gap_probe_s10.txt
+  .venv/bin/python scripts/lane_probe.py runs/ft_v13 runs/ft_v14 > logs/lane_probe_s10.txt
+  ev100 pretrained-v13-topp05 runs/pre_v13
+  ev100 finetuned-v13-topp05 runs/ft_v13
+  ev100 pretrained-v14-topp05 runs/pre_v14
+  ev100 finetuned-v14-topp05 runs/ft_v14
+  [ -f "$E/finetuned-v13s1-topp05/metrics.json" ] || $M eval --model runs/ft_v13s1 --episodes "$EP" --seed 100000 --out "$E/finetuned-v13s1-topp05" --workers 2 >/dev/null
+fi
 log done

@@ -5,8 +5,8 @@
 The open-road ego windows of scripts/gap_probe.py (the expert near its lane centre). The ego
 is moved sideways by d metres relative to everything else (the map and the other agents are
 shifted by -d in the ego frame) and given a lateral drift of u m/s over its history (heading
-and velocity rotated to match). Printed: the mean lateral offset of the ego's rollouts from
-its lane centre after 2 / 4 / 8 s for each (d, u). A lane-keeping driver returns to 0; a model
+and velocity rotated to match). Printed: the lateral offset of the ego's median rollout from
+its lane centre (mean over windows) after 2 / 4 / 8 s for each (d, u). A lane-keeping driver returns to 0; a model
 that holds a small heading error drifts by u * t (session 10: runs/ft_v13 left the road on one
 of 100 seeds by a 0.009 rad heading held for 28 s).
 """
@@ -18,8 +18,8 @@ import dataclasses
 
 import numpy as np
 import torch
-
 from gap_probe import open_road_windows
+
 from motionlm.checkpoint import load_pretrained
 from motionlm.features import stack_windows
 from motionlm.rollout import predict
@@ -74,7 +74,7 @@ def main() -> None:
                     ww = shifted(w, d, u, f.dt)
                     g = torch.Generator().manual_seed(0)
                     pred = predict(pre.model, pre.tokenizer, stack_windows([ww]), args.rollouts, g)
-                    y = np.asarray(pred.xy[0][:, 0, :, 1]).mean(0)  # (T,) window frame
+                    y = np.median(np.asarray(pred.xy[0][:, 0, :, 1]), axis=0)  # (T,) frame
                     res.append([y[3] + d, y[7] + d, y[15] + d])  # back to the lane-centre frame
                 r = np.mean(res, axis=0)
                 print(f"  d {d:+.1f} u {u:+.1f}   {r[0]:+.2f} / {r[1]:+.2f} / {r[2]:+.2f}")

@@ -182,6 +182,13 @@ ROWS = [
         "cv-labels-v12-long",
         "runs/dg_cv12/rounds/000+",
     ),
+    # session 10: explicit lead features (v13), + lane features (v14), from scratch
+    ("pretrained v13 (lead features)", "pretrained-v13-topp05", None),
+    ("BC v13 (lead features)", "finetuned-v13-topp05", None),
+    ("BC v13, fine-tuning seed 1", "finetuned-v13s1-topp05", None),
+    ("pretrained v14 (lead + lane features)", "pretrained-v14-topp05", None),
+    ("BC v14 (lead + lane features)", "finetuned-v14-topp05", None),
+    ("DAgger v14 round 0 (beta 0)", "dagger-v14-r0-topp05", "runs/dg_v14/rounds/000"),
 ]
 
 
