@@ -225,3 +225,56 @@ def test_ego_history_dropout_keeps_only_the_centre_agents_current_state(ds):
     assert not np.array_equal(other["agent_valid"], b["agent_valid"])
     with pytest.raises(WindowError, match="ego_history_dropout"):
         WindowData(index, FEAT, ego_history_dropout=1.0)
+
+
+def test_perturb_centre_moves_the_world_and_blends_the_target_back(ds):
+    """perturb_centre(w, lateral, yaw): the centre agent's history and start are untouched,
+    every other position moves rigidly (distances kept), and its target future starts as its
+    own logged motion and ends, from blend_s on, exactly on its logged path seen from the
+    perturbed pose, whose offset at t0 is the perturbation itself."""
+    from motionlm.features import make_window
+    from motionlm.train.data import _rigid, perturb_centre
+
+    sc = ds[0]
+    w = make_window(sc, 30, 0, FEAT)
+    p = perturb_centre(w, 0.8, 0.02, 2.0, FEAT.token_dt)
+    np.testing.assert_array_equal(p.agent_feat[0], w.agent_feat[0])
+    assert p.start_xy[0].tolist() == w.start_xy[0].tolist() and p.start_heading[0] == 0.0
+    ok = w.agent_valid[:, -1] & (np.arange(len(w.agent_valid)) > 0)  # the other agents
+    d0 = np.linalg.norm(w.agent_feat[ok, -1, None, :2] - w.agent_feat[None, ok, -1, :2], axis=-1)
+    d1 = np.linalg.norm(p.agent_feat[ok, -1, None, :2] - p.agent_feat[None, ok, -1, :2], axis=-1)
+    np.testing.assert_allclose(d1, d0, atol=1e-4)  # a rigid motion of the world
+    np.testing.assert_allclose(
+        p.agent_feat[ok, -1, :2], _rigid(w.agent_feat[ok, -1, :2], 0.8, 0.02), atol=1e-5
+    )
+    speeds = np.linalg.norm(p.agent_feat[ok, -1, 4:6], axis=-1)
+    np.testing.assert_allclose(speeds, np.linalg.norm(w.agent_feat[ok, -1, 4:6], axis=-1), 1e-5)
+    # the old origin, seen from 0.8 m left turned 0.02 rad left: 0.8 m right, a bit behind
+    np.testing.assert_allclose(_rigid(np.zeros(2), 0.8, 0.02), [-0.016, -0.8], atol=2e-3)
+    k = int(2.0 / FEAT.token_dt)  # token index of blend_s
+    logged = _rigid(w.future_xy[0], 0.8, 0.02)
+    np.testing.assert_allclose(p.future_xy[0, k - 1 :], logged[k - 1 :], atol=1e-5)
+    first = p.future_xy[0, 0] - w.future_xy[0, 0]  # 0.5 s in: mostly still its own motion
+    assert np.linalg.norm(first) < 0.2 * np.linalg.norm(logged[0] - w.future_xy[0, 0])
+    np.testing.assert_allclose(p.future_xy[1:], _rigid(w.future_xy[1:], 0.8, 0.02), atol=1e-5)
+    assert perturb_centre(w, 0.0, 0.0, 2.0, 0.5) is w
+
+
+def test_ego_perturb_share_is_a_fixed_hash_and_validated(ds):
+    from motionlm.train.data import PerturbConfig
+
+    index = WindowIndex.build([Source(ds)], FEAT, window_stride=10, min_future_tokens=8)
+    rows = list(range(len(index)))
+    plain = WindowData(index, FEAT).windows(rows)
+    data = WindowData(index, FEAT, seed=1, perturb=PerturbConfig(share=0.5))
+    b = data.windows(rows)
+    moved = ~np.all(np.isclose(b["map_feat"], plain["map_feat"]), axis=(1, 2, 3))
+    assert 0.25 < moved.mean() < 0.75
+    np.testing.assert_array_equal(b["agent_feat"][:, 0], plain["agent_feat"][:, 0])
+    np.testing.assert_array_equal(b["map_feat"][~moved], plain["map_feat"][~moved])
+    again = data.windows(rows[::-1])
+    np.testing.assert_array_equal(again["future_xy"][::-1], b["future_xy"])
+    with pytest.raises(WindowError, match="share"):
+        PerturbConfig(share=1.5)
+    with pytest.raises(WindowError, match="blend_s"):
+        PerturbConfig(share=0.5, blend_s=0.0)

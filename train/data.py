@@ -40,7 +40,7 @@ import numpy as np
 import torch
 
 from motionlm.features import FeatureConfig, Window, make_window, stack_windows
-from motionlm.scene import DRIVER_LABELS, GOOD_DRIVERS, Scene, good_agents
+from motionlm.scene import DRIVER_LABELS, GOOD_DRIVERS, Scene, good_agents, wrap_angle
 
 log = logging.getLogger(__name__)
 
@@ -336,6 +336,93 @@ def drop_history(w: Window) -> Window:
     return dataclasses.replace(w, agent_feat=feat, agent_valid=valid)
 
 
+@dataclass(frozen=True)
+class PerturbConfig:
+    """Trajectory perturbation of training windows (see `perturb_centre`): a fixed hash of
+    (row, seed) picks `share` of the rows and draws the lateral offset and yaw uniformly in
+    [-lateral_m, lateral_m] and [-yaw_rad, yaw_rad]."""
+
+    share: float = 0.0
+    lateral_m: float = 1.0
+    yaw_rad: float = 0.03
+    blend_s: float = 2.0
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.share <= 1.0:
+            raise WindowError(f"perturb share must be in [0, 1], got {self.share}")
+        if self.lateral_m < 0 or self.yaw_rad < 0 or not self.blend_s > 0:
+            raise WindowError(
+                "perturb lateral_m and yaw_rad must be >= 0 and blend_s > 0, got "
+                f"{self.lateral_m}, {self.yaw_rad}, {self.blend_s}"
+            )
+
+
+def _rigid(xy: np.ndarray, lateral: float, yaw: float) -> np.ndarray:
+    """(..., 2) points of the window frame -> the frame of the pose (0, lateral, yaw)."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    x, y = xy[..., 0], xy[..., 1] - lateral
+    return np.stack([c * x + s * y, -s * x + c * y], axis=-1).astype(xy.dtype)
+
+
+def _rotate(v: np.ndarray, yaw: float) -> np.ndarray:
+    """(..., 2) directions / velocities of the window frame -> the frame rotated by yaw."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.stack([c * v[..., 0] + s * v[..., 1], -s * v[..., 0] + c * v[..., 1]], -1).astype(
+        v.dtype
+    )
+
+
+def perturb_centre(
+    w: Window, lateral: float, yaw: float, blend_s: float, token_dt: float
+) -> Window:
+    """The window as if the centre agent stood `lateral` m to the left of its logged pose,
+    turned by `yaw` rad, with a target future that steers back onto its logged path within
+    `blend_s` s (ChauffeurNet's trajectory perturbation, for recovering from drift).
+
+    The window frame stays the centre agent's (perturbed) pose, as in closed loop: its own
+    history, current state and start delta are unchanged, and everything else (the other
+    agents' histories and futures, the map) is moved by the inverse of the perturbation. Its
+    future target is its logged future in that frame plus an offset that is the whole
+    perturbation at t0 and fades out with a smoothstep by `blend_s`."""
+    if lateral == 0.0 and yaw == 0.0:
+        return w
+    af = w.agent_feat.copy()
+    others = np.arange(af.shape[0]) > 0
+    af[others, :, 0:2] = _rigid(af[others, :, 0:2], lateral, yaw)
+    af[others, :, 2:4] = _rotate(af[others, :, 2:4], yaw)
+    af[others, :, 4:6] = _rotate(af[others, :, 4:6], yaw)
+    af[~w.agent_valid] = 0.0
+    mf = w.map_feat.copy()
+    mf[..., 0:2] = _rigid(mf[..., 0:2], lateral, yaw)
+    mf[..., 2:4] = _rotate(mf[..., 2:4], yaw)
+    mf[~w.map_valid] = 0.0
+    sxy, sh, pxy = w.start_xy.copy(), w.start_heading.copy(), w.prev_xy.copy()
+    sxy[1:] = _rigid(sxy[1:], lateral, yaw)
+    pxy[1:] = _rigid(pxy[1:], lateral, yaw)
+    sh[1:] = wrap_angle(sh[1:] - yaw)
+    fut = _rigid(w.future_xy, lateral, yaw)  # every modeled agent's logged future, new frame
+    fh = wrap_angle(w.future_heading - yaw).astype(w.future_heading.dtype)
+    # Centre agent: in the new frame its logged path is fut[0]; the perturbed agent's own
+    # frame maps that path back to where the unperturbed agent would have been relative to it:
+    # w.future_xy[0] (the offset is the full perturbation at t0), blended onto fut[0].
+    T = fut.shape[1]
+    u = np.clip(token_dt * np.arange(1, T + 1) / max(blend_s, 1e-6), 0.0, 1.0)
+    keep = (3 * u**2 - 2 * u**3)[:, None]  # (T, 1) smoothstep: 0 at t0, 1 from blend_s on
+    fut[0] = (keep * fut[0] + (1 - keep) * w.future_xy[0]).astype(fut.dtype)
+    fh[0] = wrap_angle(keep[:, 0] * fh[0] + (1 - keep[:, 0]) * w.future_heading[0])
+    fut[~w.future_valid] = 0.0
+    return dataclasses.replace(
+        w,
+        agent_feat=af,
+        map_feat=mf,
+        start_xy=sxy.astype(w.start_xy.dtype),
+        start_heading=sh.astype(w.start_heading.dtype),
+        prev_xy=pxy.astype(w.prev_xy.dtype),
+        future_xy=fut,
+        future_heading=fh,
+    )
+
+
 class WindowData(torch.utils.data.Dataset):
     """Map-style dataset whose items are whole batches: `data[[i, j, ...]] -> batch dict`."""
 
@@ -347,9 +434,11 @@ class WindowData(torch.utils.data.Dataset):
         cache_scenes: int = 16,
         ego_history_dropout: float = 0.0,
         seed: int = 0,
+        perturb: PerturbConfig | None = None,
     ) -> None:
         if not 0.0 <= ego_history_dropout < 1.0:
             raise WindowError(f"ego_history_dropout must be in [0, 1), got {ego_history_dropout}")
+        self.perturb = perturb if perturb is not None and perturb.share > 0 else None
         self.index = index
         self.features = features
         self.tokenizer = tokenizer  # None: the caller tokenises (encode_batch in the main process)
@@ -394,6 +483,15 @@ class WindowData(torch.utils.data.Dataset):
             if sc is None:
                 sc = scenes[key] = self.scene(int(ix.source[r]), int(ix.scene[r]))
             out.append(make_window(sc, int(ix.t0[r]), int(ix.centre[r]), self.features))
+        if self.perturb is not None:
+            p, dt = self.perturb, self.features.token_dt
+            pick = _hash01(rows, self.seed + 4243) < p.share  # (len(rows),)
+            lat = p.lateral_m * (2 * _hash01(rows, self.seed + 4253) - 1)
+            yaw = p.yaw_rad * (2 * _hash01(rows, self.seed + 4259) - 1)
+            out = [
+                perturb_centre(w, float(a), float(b), p.blend_s, dt) if k else w
+                for w, k, a, b in zip(out, pick.tolist(), lat, yaw)
+            ]
         if self.ego_history_dropout > 0:
             drop = _hash01(rows, self.seed + 7919) < self.ego_history_dropout  # (len(rows),)
             out = [drop_history(w) if d else w for w, d in zip(out, drop.tolist())]

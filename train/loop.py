@@ -59,6 +59,7 @@ from motionlm.features import WINDOW_FIELDS, FeatureConfig
 from motionlm.model import ModelConfig, ModelInputs, MotionLM
 from motionlm.scene import GOOD_DRIVERS
 from motionlm.train.data import (
+    PerturbConfig,
     Source,
     StepBatchSampler,
     WindowData,
@@ -157,6 +158,16 @@ class TrainConfig:
     """Share of training windows in which the centre agent's past is removed (only its state at
     t0 stays; ChauffeurNet's past-motion dropout): the future must then come from the current
     state and the scene, not from extrapolating the history. Validation windows keep theirs."""
+    ego_perturb: float = 0.0
+    """Share of training windows whose centre agent is moved sideways (up to
+    `ego_perturb_lateral_m`) and turned (up to `ego_perturb_yaw_rad`) with a target that
+    steers back onto its logged path within `ego_perturb_blend_s` (ChauffeurNet's trajectory
+    perturbation): logged drivers never drift, so without it the model has no example of
+    recovering from the small heading errors closed-loop tracking leaves. Validation windows
+    are not perturbed."""
+    ego_perturb_lateral_m: float = 1.0
+    ego_perturb_yaw_rad: float = 0.03
+    ego_perturb_blend_s: float = 2.0
     freeze_encoder: bool = False
     encoder_lr_scale: float = 1.0
     """Multiplier on the encoder's learning rate (fine-tuning)."""
@@ -170,6 +181,15 @@ class TrainConfig:
     (OpenMP threads spin while waiting for a core that is taken)."""
     progress: bool = True
     """tqdm progress bar on rank 0."""
+
+    @property
+    def perturb(self) -> PerturbConfig:
+        return PerturbConfig(
+            share=self.ego_perturb,
+            lateral_m=self.ego_perturb_lateral_m,
+            yaw_rad=self.ego_perturb_yaw_rad,
+            blend_s=self.ego_perturb_blend_s,
+        )
 
     def __post_init__(self) -> None:
         for name in ("max_steps", "batch_size", "log_every", "oversample_interactions"):
@@ -188,6 +208,10 @@ class TrainConfig:
             raise ConfigError(
                 f"config key 'ego_history_dropout' must be in [0, 1), got {self.ego_history_dropout}"
             )
+        try:
+            _ = self.perturb
+        except WindowError as e:
+            raise ConfigError(f"config keys 'ego_perturb*': {e}") from None
         if self.encoder_lr_scale < 0:
             raise ConfigError("config key 'encoder_lr_scale' must be >= 0")
         if self.step_weight_halflife_s is not None and not self.step_weight_halflife_s > 0:
@@ -715,6 +739,7 @@ def _train(
         tokenizer if tok_in_worker else None,
         ego_history_dropout=cfg.ego_history_dropout,
         seed=cfg.seed,
+        perturb=cfg.perturb,
     )
     sampler = StepBatchSampler(
         len(data),
