@@ -830,8 +830,10 @@ def run_round(
     else:
         learner = hooks.make_learner(ckpt, cfg)
     episodes: list[EpisodeLog] = []
+    from tqdm import tqdm
+
     try:
-        for seed in round_seeds(cfg, r):
+        for seed in tqdm(round_seeds(cfg, r), desc=f"round {r} rollouts", unit="ep"):
             episodes.append(rollout_episode(env, seed, learner, expert, cfg, beta, r))
     finally:
         env.close()

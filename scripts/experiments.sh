@@ -301,5 +301,13 @@ if [ "${SESSION10:-0}" = 1 ]; then
   ev100 pretrained-v14-topp05 runs/pre_v14
   ev100 finetuned-v14-topp05 runs/ft_v14
   [ -f "$E/finetuned-v13s1-topp05/metrics.json" ] || $M eval --model runs/ft_v13s1 --episodes "$EP" --seed 100000 --out "$E/finetuned-v13s1-topp05" --workers 2 >/dev/null
+  # ChauffeurNet trajectory perturbation on v14; one DAgger round (the learner drives, beta 0)
+  [ -d runs/ft_v15/checkpoints ] || { log ft_v15; $M finetune --init runs/pre_v14 --data $D --out runs/ft_v15 max_steps=800 $V4 ego_perturb=0.3 > logs/ft_v15.log 2>&1; }
+  .venv/bin/python scripts/lane_probe.py runs/ft_v15 >> logs/lane_probe_s10.txt
+  ev100 finetuned-v15-topp05 runs/ft_v15
+  [ -f runs/dg_v14/rounds/000/DONE ] || { log dg_v14; $M dagger --init runs/ft_v14 --data $D --out runs/dg_v14 --rounds 1 --episodes 40 --beta0 0 seed=340000 top_p=0.5 train_steps=600 eval_episodes=0 "$TO0" > logs/dg_v14.log 2>&1; }
+  ev100 dagger-v14-r0-topp05 "$(ckpt runs/dg_v14/rounds/000)"
+  # 100 more seeds for the expert and BC v14
+  for n in expert finetuned-v14-topp05; do m=expert; [ $n = expert ] || m=runs/ft_v14; [ -f runs/v3/eval100b/$n/metrics.json ] || $M eval --model $m --episodes 100 --seed 100100 --out runs/v3/eval100b/$n --workers 2 >/dev/null; done
 fi
 log done

@@ -188,6 +188,7 @@ ROWS = [
     ("BC v13, fine-tuning seed 1", "finetuned-v13s1-topp05", None),
     ("pretrained v14 (lead + lane features)", "pretrained-v14-topp05", None),
     ("BC v14 (lead + lane features)", "finetuned-v14-topp05", None),
+    ("BC v14 + trajectory perturbation (ego_perturb=0.3)", "finetuned-v15-topp05", None),
     ("DAgger v14 round 0 (beta 0)", "dagger-v14-r0-topp05", "runs/dg_v14/rounds/000"),
 ]
 
