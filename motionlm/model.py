@@ -130,8 +130,10 @@ class ModelConfig:
     # heading error to the nearest lane centre and its distances to the nearest solid line
     # (road edge) on each side: the lead-features model left the road on 1 of 100 seeds by
     # holding a 0.009 rad heading for 28 s, and scripts/lane_probe.py showed it extrapolates a
-    # lateral drift instead of correcting it. Needs the one-hot map kinds
-    # (FeatureConfig.map_kinds="one_hot"). Checkpoints without the key load with False.
+    # lateral drift instead of correcting it. They alone do not teach the correction (the
+    # lane probe is unchanged; README, session 10), but v14 with them drove 200 seeds with no
+    # off-road. Needs the one-hot map kinds (FeatureConfig.map_kinds="one_hot").
+    # Checkpoints without the key load with False.
 
     def __post_init__(self) -> None:
         positive = (
@@ -599,7 +601,7 @@ def lane_features(
     nearest lane-centre point / 2 m (+ = left of the lane's direction), sin and cos of a's
     heading minus the lane's, distance to the nearest solid-line point on a's left / right
     within +-LANE_EDGE_REACH m along its heading / 5 m (LANE_EDGE_NONE when none), left /
-    right edge found]. Zeros of the found flags' features when nothing is found."""
+    right edge found]. When no lane centre is found its three features are 0."""
     B, M, P, _ = map_feat.shape
     pts = map_feat[..., 0:2].reshape(B, 1, M * P, 2)  # (B, 1, MP, 2)
     dirs = map_feat[..., 2:4].reshape(B, 1, M * P, 2)
