@@ -15,27 +15,16 @@ import sys
 
 import numpy as np
 import torch
+from gap_probe import open_road_windows
 
 from motionlm.checkpoint import load_pretrained
-from motionlm.dataset import Dataset
-from motionlm.features import make_window, stack_windows
+from motionlm.features import stack_windows
 from motionlm.rollout import predict
 
 torch.set_num_threads(1)
-ds = Dataset("data/highway500")
 pres = {ck: load_pretrained(ck) for ck in sys.argv[1:]}
 f = next(iter(pres.values())).features
-wins = []
-for si in range(440, 500, 3):
-    sc = ds[si]
-    for t0 in (60, 120, 180):
-        if t0 + 40 >= sc.tracks.num_steps:
-            continue
-        w = make_window(sc, t0, sc.ego, f)
-        cur, ok = w.agent_feat[:, -1], w.agent_valid[:, -1]
-        if any(ok[i] and 0 < cur[i, 0] < 60 and abs(cur[i, 1]) < 2 for i in range(1, len(cur))):
-            continue  # a car ahead: skip, we want open road
-        wins.append(w)
+wins = open_road_windows("data/highway500", f)
 print(len(wins), "open-road ego windows")
 
 
