@@ -305,6 +305,9 @@ if [ "${SESSION10:-0}" = 1 ]; then
   [ -d runs/ft_v15/checkpoints ] || { log ft_v15; $M finetune --init runs/pre_v14 --data $D --out runs/ft_v15 max_steps=800 $V4 ego_perturb=0.3 > logs/ft_v15.log 2>&1; }
   .venv/bin/python scripts/lane_probe.py runs/ft_v15 >> logs/lane_probe_s10.txt
   ev100 finetuned-v15-topp05 runs/ft_v15
+  [ -d runs/ft_v16/checkpoints ] || { log ft_v16; $M finetune --init runs/pre_v14 --data $D --out runs/ft_v16 max_steps=800 $V4 ego_perturb=0.6 > logs/ft_v16.log 2>&1; }
+  .venv/bin/python scripts/lane_probe.py runs/ft_v16 >> logs/lane_probe_s10.txt
+  ev100 finetuned-v16-topp05 runs/ft_v16
   [ -f runs/dg_v14/rounds/000/DONE ] || { log dg_v14; $M dagger --init runs/ft_v14 --data $D --out runs/dg_v14 --rounds 1 --episodes 40 --beta0 0 seed=340000 top_p=0.5 train_steps=600 eval_episodes=0 "$TO0" > logs/dg_v14.log 2>&1; }
   ev100 dagger-v14-r0-topp05 "$(ckpt runs/dg_v14/rounds/000)"
   # 100 more seeds for the expert and BC v14

@@ -189,6 +189,7 @@ ROWS = [
     ("pretrained v14 (lead + lane features)", "pretrained-v14-topp05", None),
     ("BC v14 (lead + lane features)", "finetuned-v14-topp05", None),
     ("BC v14 + trajectory perturbation (ego_perturb=0.3)", "finetuned-v15-topp05", None),
+    ("BC v14 + trajectory perturbation (ego_perturb=0.6)", "finetuned-v16-topp05", None),
     ("DAgger v14 round 0 (beta 0)", "dagger-v14-r0-topp05", "runs/dg_v14/rounds/000"),
 ]
 
