@@ -182,7 +182,17 @@ def test_runtime_in_a_fresh_venv_with_only_onnxruntime_and_numpy(export_case, tm
     py = str(venv / "bin" / "python")
     pins = [f"onnxruntime=={onnxruntime.__version__}", f"numpy=={numpy.__version__}"]
     pip = subprocess.run(
-        [py, "-m", "pip", "install", "--no-input", "--quiet", *pins],
+        [
+            py,
+            "-m",
+            "pip",
+            "install",
+            "--no-input",
+            "--quiet",
+            "-c",
+            str(ROOT / "constraints.txt"),
+            *pins,
+        ],
         capture_output=True,
         text=True,
         timeout=600,
