@@ -1,0 +1,1 @@
+"""Scripts that reproduce the README's results (not part of the installed package)."""
