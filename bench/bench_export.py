@@ -12,8 +12,12 @@ A = 4 agents, T = 16 tokens, 16 rollouts, top-p 0.95) is timed for
   * torch.export: the .pt2 programs via `ep.module()` driven by the numpy loop of
     `motionlm.inference` (`motionlm.export.load_pt2`),
   * onnxruntime: `motionlm.inference.load_exported` (sequential, no spinning pool threads),
-  * onnxruntime with int8 weights (`export_model(..., quantize="int8")`, random weights: the
-    speed, not the accuracy, which the export's own distributional check reports).
+  * onnxruntime with int8 weights (`export_model(..., quantize="int8")`: the decoder step's
+    MatMuls with a constant weight except the logits head; random weights: the speed, not
+    the accuracy, which the export's own distributional check reports).
+
+and one decoder step alone (B = 1 scene, 16 rollouts, A = 4, S = 8 * A cached positions, the
+graph call through `ExportedModel.run_graph`), float32 vs int8: the call int8 can speed up.
 
 Each is timed with 1 and with 2 threads (torch.set_num_threads / intra-op threads, the same
 for all backends): on this 2-core shared machine 1 thread is the faster setting for all of
@@ -35,7 +39,14 @@ import numpy as np
 import torch
 
 from motionlm.checkpoint import Pretrained
-from motionlm.export import example_batch, export_model, load_pt2, trace_graphs
+from motionlm.export import (
+    example_batch,
+    example_step,
+    export_model,
+    load_pt2,
+    step_feeds,
+    trace_graphs,
+)
 from motionlm.features import FeatureConfig
 from motionlm.inference import load_exported
 from motionlm.model import ModelConfig, MotionLM
@@ -43,6 +54,7 @@ from motionlm.rollout import predict
 from motionlm.tokenizer import build_tokenizer
 
 ROLLOUTS = 16
+STEP_CACHED_STEPS = 8  # the timed decoder step attends S = 8 * A cached positions
 THREADS = 2
 POINTS = 10  # motionlm.sim.road_map's default points per polyline
 
@@ -98,6 +110,9 @@ def run(quick: bool) -> list[dict]:
         gen = torch.Generator().manual_seed(0)
         rng = np.random.default_rng(0)
         greedy_same = None
+        A = cfg.num_modeled
+        step_ex = example_step(model, 1, A, STEP_CACHED_STEPS * A, seed=0, rollouts=ROLLOUTS)
+        feeds = step_feeds(step_ex, cfg.dec_layers)
         for threads in (1, THREADS):
             # torch (eager and the .pt2 programs) and onnxruntime get the same thread count.
             torch.set_num_threads(threads)
@@ -128,6 +143,35 @@ def run(quick: bool) -> list[dict]:
                             "backend": name,
                             "threads": threads,
                             "min_ms": 1e3 * min(times[name]),
+                        },
+                    }
+                )
+            steps = {
+                "onnxruntime": lambda m=ort: m.run_graph("decoder_step", feeds),
+                "onnxruntime_int8": lambda m=ort8: m.run_graph("decoder_step", feeds),
+            }
+            step_times = _time_round_robin(steps, 10 * reps)
+            step_ms = {k: 1e3 * statistics.median(v) for k, v in step_times.items()}
+            for name in steps:
+                out.append(
+                    {
+                        "name": f"decoder_step_ms_{name}_{threads}thread",
+                        "value": step_ms[name],
+                        "unit": "ms",
+                        "goal": None,
+                        "met": None,
+                        "baseline": step_ms["onnxruntime"],
+                        "ratio": step_ms["onnxruntime"] / step_ms[name],
+                        "config": {
+                            "batch": 1,
+                            "rollouts": ROLLOUTS,
+                            "agents": A,
+                            "cached_positions": STEP_CACHED_STEPS * A,
+                            "params": conf["params"],
+                            "backend": name,
+                            "threads": threads,
+                            "reps": 10 * reps,
+                            "min_ms": 1e3 * min(step_times[name]),
                         },
                     }
                 )

@@ -67,14 +67,35 @@ log = logging.getLogger(__name__)
 
 EXPORT_FORMAT = "motionlm-export"
 # 2: one cross K/V and cache tensor per decoder layer (cross_k_i, k_cache_i, new_k_i, ...)
-# instead of stacked (layers, ...) ones.
+# instead of stacked (layers, ...) ones; 3: the decoder step takes the scene tensors per scene
+# and R rollouts of each. Keys added within a version are optional (quantization_details,
+# created_with's package versions): exports without them load.
 FORMAT_VERSION = 3
 SPEC_FILE = "export.json"
 GRAPH_NAMES: tuple[str, ...] = ("encoder", "decoder_step")
 # Optional weight quantisations of ONNX exports (export.json key "quantization"): "int8" =
-# onnxruntime dynamic quantisation (int8 weights per output channel, activations quantised
-# per call), which onnxruntime's own kernels run; no extra runtime dependency.
+# onnxruntime dynamic quantisation of the decoder step's constant-weight MatMuls except the
+# logits head (int8 weights per output column in [-64, 64], activations uint8 per tensor,
+# quantised per call; embedding tables, attention and the encoder stay float32), which
+# onnxruntime's own kernels run; no extra runtime dependency. What an export quantised is in
+# its "quantization_details" (see motionlm.export.int8_plan).
 QUANTIZATIONS: tuple[str, ...] = ("int8",)
+# Packages whose versions export.json "created_with" records (None: not installed), and the
+# ones a runtime compares with its own when it reads an export, per backend.
+RECORDED_PACKAGES: tuple[str, ...] = ("onnx", "onnxscript", "onnxruntime", "numpy")
+RUNTIME_PACKAGES: dict[str, tuple[str, ...]] = {
+    "onnx": ("onnxruntime", "onnx", "numpy"),
+    "pt2": ("torch", "numpy"),
+}
+# Distributions that provide an importable package (onnxruntime has per-accelerator builds).
+_DISTRIBUTIONS: dict[str, tuple[str, ...]] = {
+    "onnxruntime": (
+        "onnxruntime",
+        "onnxruntime-gpu",
+        "onnxruntime-directml",
+        "onnxruntime-openvino",
+    ),
+}
 
 
 def cross_names(layers: int) -> tuple[str, ...]:
@@ -198,6 +219,10 @@ class ExportSpec:
     files: dict[str, str]  # relative path -> sha256 hex
     raw: dict[str, Any] = field(repr=False, compare=False)
     quantization: str | None = None  # None (float32 graphs) or "int8" (see motionlm.export)
+    # What was quantised (export.json "quantization_details"; None: float, or an int8 export
+    # written before the key existed): op_types, per graph quantized_nodes / float_nodes.
+    quantization_details: dict[str, Any] | None = field(default=None, repr=False)
+    created_with: dict[str, Any] = field(default_factory=dict, repr=False)
 
 
 def parse_spec(data: Mapping[str, Any], where: str = SPEC_FILE) -> ExportSpec:
@@ -243,6 +268,14 @@ def parse_spec(data: Mapping[str, Any], where: str = SPEC_FILE) -> ExportSpec:
         )
     if quant is not None and data["backend"] != "onnx":
         raise ExportError(f"{where}: quantization {quant!r} needs backend 'onnx'")
+    details = data.get("quantization_details")
+    if details is not None and not isinstance(details, Mapping):
+        raise ExportError(f"{where}: key 'quantization_details' must be an object")
+    if details is not None and quant is None:
+        raise ExportError(f"{where}: 'quantization_details' without a 'quantization'")
+    created = data.get("created_with", {})
+    if not isinstance(created, Mapping):
+        raise ExportError(f"{where}: key 'created_with' must be an object")
     return ExportSpec(
         backend=str(data["backend"]),
         motionlm_version=str(data.get("motionlm_version", "?")),
@@ -255,7 +288,54 @@ def parse_spec(data: Mapping[str, Any], where: str = SPEC_FILE) -> ExportSpec:
         files={str(k): str(v["sha256"] if isinstance(v, Mapping) else v) for k, v in files.items()},
         raw=dict(data),
         quantization=quant,
+        quantization_details=None if details is None else dict(details),
+        created_with=dict(created),
     )
+
+
+def package_version(name: str) -> str | None:
+    """The installed version of package `name` (importlib.metadata; None if absent)."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    for dist in _DISTRIBUTIONS.get(name, (name,)):
+        try:
+            return version(dist)
+        except PackageNotFoundError:
+            continue
+    return None
+
+
+def package_versions(names: Sequence[str] = RECORDED_PACKAGES) -> dict[str, str | None]:
+    """{package: installed version or None}: what export.json "created_with" records."""
+    return {n: package_version(n) for n in names}
+
+
+def version_mismatches(spec: ExportSpec) -> dict[str, tuple[str, str]]:
+    """{package: (version the export was made with, installed version)} for the packages
+    of RUNTIME_PACKAGES[spec.backend] that differ. A package the export did not record (made
+    before the key existed) or that is absent on either side is not compared."""
+    out = {}
+    for name in RUNTIME_PACKAGES.get(spec.backend, ()):
+        made, here = spec.created_with.get(name), package_version(name)
+        if made is not None and here is not None and str(made) != here:
+            out[name] = (str(made), here)
+    return out
+
+
+def _log_version_mismatches(spec: ExportSpec, where: str) -> None:
+    unrecorded = [n for n in RUNTIME_PACKAGES.get(spec.backend, ()) if n not in spec.created_with]
+    if unrecorded:
+        log.debug("%s records no %s versions (an older export)", where, ", ".join(unrecorded))
+    diff = version_mismatches(spec)
+    if diff:
+        made = ", ".join(f"{n} {a}" for n, (a, _) in diff.items())
+        here = ", ".join(f"{n} {b}" for n, (_, b) in diff.items())
+        log.warning(
+            "%s was made with %s; installed: %s (its parity checks ran with the former)",
+            where,
+            made,
+            here,
+        )
 
 
 def sha256_file(path: str | Path) -> str:
@@ -267,20 +347,28 @@ def sha256_file(path: str | Path) -> str:
 
 
 def read_spec(export_dir: str | Path, verify: bool = True) -> ExportSpec:
-    """Read and check DIR/export.json (and, with verify, every listed file's sha256)."""
+    """Read and check DIR/export.json (and, with verify, every listed file's sha256). Logs
+    one warning line when the export was made with other versions of the packages that run
+    it (RUNTIME_PACKAGES: onnxruntime, onnx, numpy for ONNX) than the installed ones."""
     d = Path(export_dir)
     if not d.is_dir():
         raise ExportError(f"{d} is not a directory (expected a motionlm export directory)")
     p = d / SPEC_FILE
+    if p.exists() and not p.is_file():
+        raise ExportError(f"{p} is not a regular file (expected the export's JSON spec)")
     if not p.is_file():
         raise ExportError(
             f"{d} is not a motionlm export: no {SPEC_FILE} (create one with `motionlm export "
             "--model CKPT --format onnx --out DIR`)"
         )
     try:
-        data = json.loads(p.read_text())
+        data = json.loads(p.read_bytes().decode("utf-8"))
+    except UnicodeDecodeError:
+        raise ExportError(f"{p} is not valid JSON: not UTF-8 text") from None
     except json.JSONDecodeError as e:
         raise ExportError(f"{p} is not valid JSON: {e}") from None
+    except OSError as e:
+        raise ExportError(f"{p} cannot be read: {e.strerror or e}") from None
     spec = parse_spec(data, str(p))
     needed = {g.file for g in spec.graphs.values()} | set(spec.tokenizer_tensors.values())
     unlisted = sorted(needed - set(spec.files))
@@ -288,13 +376,20 @@ def read_spec(export_dir: str | Path, verify: bool = True) -> ExportSpec:
         raise ExportError(f"{p}: files {unlisted} are used but not listed under 'files'")
     for rel, digest in spec.files.items():
         f = d / rel
+        if f.exists() and not f.is_file():
+            raise ExportError(f"{f} is not a regular file ({p} lists it as a file)")
         if not f.is_file():
             raise ExportError(f"{p}: listed file {rel!r} is missing from {d}")
-        if verify and sha256_file(f) != digest:
+        try:
+            got = sha256_file(f) if verify else digest
+        except OSError as e:
+            raise ExportError(f"{f} cannot be read: {e.strerror or e}") from None
+        if got != digest:
             raise ExportError(
                 f"{f}: sha256 does not match {SPEC_FILE} (the file was changed or truncated "
                 "after export)"
             )
+    _log_version_mismatches(spec, str(d))
     return spec
 
 
@@ -1176,6 +1271,8 @@ __all__ = [
     "EXPORT_FORMAT",
     "FORMAT_VERSION",
     "QUANTIZATIONS",
+    "RECORDED_PACKAGES",
+    "RUNTIME_PACKAGES",
     "DecodingSpec",
     "ExportError",
     "ExportSpec",
@@ -1195,8 +1292,11 @@ __all__ = [
     "load_tokenizer_tensors",
     "make_token_decoder",
     "new_cache_names",
+    "package_version",
+    "package_versions",
     "plan_fn_for",
     "read_spec",
     "sample_tokens",
     "token_decoder_for",
+    "version_mismatches",
 ]

@@ -482,6 +482,14 @@ def test_token_decoder_config_errors():
 TINY_FEATURES = FeatureConfig(
     num_modeled=3, num_context=5, num_polylines=4, future_tokens=5, history_steps=3
 )
+TINY_MODEL = {
+    "d_model": 16,
+    "num_heads": 2,
+    "enc_layers": 0,
+    "dec_layers": 2,
+    "num_latents": 4,
+    "max_agents": 4,
+}
 
 
 def _tiny_checkpoint(root: Path) -> Path:
@@ -493,18 +501,11 @@ def _tiny_checkpoint(root: Path) -> Path:
 
     torch.manual_seed(0)
     tok = build_tokenizer({"kind": "verlet"})
-    cfg = ModelConfig.for_features(
-        TINY_FEATURES,
-        tok.vocab_size,
-        d_model=16,
-        num_heads=2,
-        enc_layers=0,
-        dec_layers=2,
-        num_latents=4,
-        max_agents=4,
-    )
+    cfg = ModelConfig.for_features(TINY_FEATURES, tok.vocab_size, **TINY_MODEL)
     model = MotionLM(cfg)
-    with torch.no_grad():  # scaled-up matrices: greedy tokens vary with step, agent and scene
+    # Scaled-up matrices: greedy tokens vary with step, agent and scene, which the float
+    # parity tests need. The int8 tests use a trained model instead (`trained`).
+    with torch.no_grad():
         for p in model.parameters():
             if p.ndim >= 2:
                 torch.nn.init.normal_(p, std=2.0 / p.shape[-1] ** 0.5)
@@ -633,48 +634,277 @@ def test_export_json_describes_the_files_and_graphs(exported):
         assert isinstance(k.shape[0], str)  # a symbolic batch dim
 
 
-def test_int8_export_is_checked_by_distribution_and_runs(exported, tmp_path):
-    import onnx
+def test_export_json_records_the_package_versions(exported):
+    from importlib.metadata import version
 
-    from motionlm.dataset import DatasetError, write_dataset
-    from motionlm.export import example_batch, export_model
-    from motionlm.inference import load_exported
+    _, onnx_dir, pt2_dir = exported
+    for d in (onnx_dir, pt2_dir):
+        made = json.loads((d / "export.json").read_text())["created_with"]
+        assert {"torch", "onnx", "onnxscript", "onnxruntime", "numpy"} <= set(made), made
+        for name in ("onnx", "onnxscript", "onnxruntime", "numpy"):
+            assert made[name] == version(name), (d.name, name)
+        assert read_spec(d).created_with == made
+    from motionlm.inference import package_version
+
+    assert package_version("no-such-package-motionlm") is None
+
+
+def _copy_with_created_with(src: Path, dst: Path, **versions) -> Path:
+    """A copy of an export whose export.json records other package versions (None: the key
+    removed). export.json is not among the sha256-listed files, so nothing else changes."""
+    import shutil
+
+    shutil.copytree(src, dst)
+    data = json.loads((dst / "export.json").read_text())
+    for name, v in versions.items():
+        if v is None:
+            data["created_with"].pop(name, None)
+        else:
+            data["created_with"][name] = v
+    (dst / "export.json").write_text(json.dumps(data))
+    return dst
+
+
+def _version_warnings(caplog) -> list:
+    return [
+        r for r in caplog.records if r.name == "motionlm.inference" and r.levelname == "WARNING"
+    ]
+
+
+def test_loading_an_export_made_with_other_versions_logs_one_warning(exported, tmp_path, caplog):
+    import logging
+    from importlib.metadata import version
+
+    from motionlm.inference import load_exported, version_mismatches
+
+    _, onnx_dir, _ = exported
+    caplog.set_level(logging.DEBUG, logger="motionlm.inference")
+    load_exported(onnx_dir)  # made here: the same versions
+    assert not _version_warnings(caplog)
+    assert version_mismatches(read_spec(onnx_dir)) == {}
+
+    caplog.clear()
+    other = _copy_with_created_with(onnx_dir, tmp_path / "other", onnxruntime="1.0.0", numpy="1.9")
+    m = load_exported(other)
+    assert m.predict is not None
+    (rec,) = _version_warnings(caplog)
+    msg = rec.getMessage()
+    assert "\n" not in msg
+    assert "onnxruntime 1.0.0" in msg and f"onnxruntime {version('onnxruntime')}" in msg
+    assert "numpy 1.9" in msg and f"numpy {version('numpy')}" in msg
+    assert "onnx " not in msg  # onnx is the same version
+    assert set(version_mismatches(read_spec(other))) == {"onnxruntime", "numpy"}
+
+    caplog.clear()  # an export written before the versions were recorded: no warning
+    old = _copy_with_created_with(
+        onnx_dir, tmp_path / "old", onnx=None, onnxscript=None, onnxruntime=None, numpy=None
+    )
+    assert set(read_spec(old).created_with) == {"torch", "onnx_opset"}
+    load_exported(old)
+    assert not _version_warnings(caplog)
+    assert any(r.levelname == "DEBUG" and "records no" in r.getMessage() for r in caplog.records)
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    """(pretrained, dataset dir, traced graphs): a TINY_FEATURES model with its default
+    initialisation, trained for 150 steps on toy scenes. Its next-token distributions are
+    neither uniform (as at initialisation) nor one-hot, so quantisation error shows in their
+    TV."""
+    from motionlm.checkpoint import load_pretrained
+    from motionlm.config import apply_overrides
+    from motionlm.dataset import write_dataset
+    from motionlm.export import trace_graphs
     from motionlm.train.data import toy_scenes
+    from motionlm.train.loop import TrainConfig, train
 
-    pre, onnx_dir, _ = exported
-    data = write_dataset(tmp_path / "data", toy_scenes(3, num_steps=120, seed=1))
-    q = export_model(pre, tmp_path / "int8", "onnx", quantize="int8", check_data=data)
+    root = tmp_path_factory.mktemp("trained")
+    data = write_dataset(root / "data", toy_scenes(3, num_steps=120, seed=1))
+    f = TINY_FEATURES
+    cfg = apply_overrides(
+        TrainConfig(),
+        [
+            *(f"model.{k}={v}" for k, v in TINY_MODEL.items()),
+            *(f"features.{k}={getattr(f, k)}" for k in ("num_modeled", "num_context")),
+            *(f"features.{k}={getattr(f, k)}" for k in ("num_polylines", "future_tokens")),
+            f"features.history_steps={f.history_steps}",
+            f"min_future_tokens={f.future_tokens}",
+            "max_steps=150",
+            "batch_size=16",
+            "lr=0.01",
+            "warmup_steps=10",
+            "val_fraction=0.0",
+            "eval_every=0",
+            "save_every=0",
+            "log_every=50",
+            "num_workers=0",
+            "num_threads=1",
+            "progress=false",
+        ],
+    )
+    train(cfg, data, root / "run")
+    pre = load_pretrained(root / "run")
+    return pre, data, trace_graphs(pre.model, pre.features)
+
+
+@pytest.fixture(scope="module")
+def trained_exports(trained, tmp_path_factory):
+    """(int8 dir, float32 dir): ONNX exports of `trained`, both checked on its dataset."""
+    from motionlm.export import export_model
+
+    pre, data, traced = trained
+    root = tmp_path_factory.mktemp("trained_exports")
+    q = export_model(pre, root / "int8", "onnx", traced=traced, quantize="int8", check_data=data)
+    f32 = export_model(pre, root / "f32", "onnx", traced=traced, check_data=data)
+    return q, f32
+
+
+def _step0_probs(pre, batch) -> np.ndarray:
+    """(B, A, V) eager next-token distributions at step 0."""
+    import torch
+
+    from motionlm.model import ModelInputs
+
+    inputs = ModelInputs.from_batch(batch)
+    model = pre.model.eval()
+    with torch.no_grad():
+        memory, memory_valid, agent_emb = model.encode(inputs)
+        B, A = agent_emb.shape[:2]
+        k, v = model.decoder.empty_cache(B, torch.device("cpu"), torch.float32)
+        bos = torch.full((B, A), model.bos_id)
+        valid = inputs.start_valid[:, :A]
+        logits, _, _ = model.decode_step(bos, 0, agent_emb, memory, memory_valid, k, v, valid)
+    return torch.softmax(logits.double(), -1).numpy()
+
+
+def test_int8_export_quantises_exactly_what_export_json_says(trained, trained_exports, tmp_path):
+    """The written decoder step runs MatMulInteger for exactly the nodes export.json lists;
+    the logits head, the embedding tables and the attention MatMuls stay float; the weights
+    are int8 in [-64, 64] with one scale per output column; the encoder has no integer op."""
+    import shutil
+
+    import onnx
+    from onnx import numpy_helper
+
+    from motionlm.export import INT8_OP_TYPES, quantized_node_names
+
+    pre = trained[0]
+    q, f32 = trained_exports
     spec = read_spec(q)
-    assert spec.quantization == "int8" and read_spec(onnx_dir).quantization is None
-    ops = {n.op_type for n in onnx.load(str(q / "decoder_step.onnx")).graph.node}
-    assert ops & {"MatMulInteger", "DynamicQuantizeMatMul"}, ops  # integer kernels
-    # Only the decoder step is quantised: int8 encoders lose too much on raw features.
+    assert spec.quantization == "int8" and spec.raw["quantized_graphs"] == ["decoder_step"]
+    det = spec.quantization_details
+    assert det["op_types"] == list(INT8_OP_TYPES) == ["MatMul"]
+    assert set(det["graphs"]) == {"decoder_step"} and set(det["float_graphs"]) == {"encoder"}
+    rec = det["graphs"]["decoder_step"]
+    listed, kept = set(rec["quantized_nodes"]), set(rec["float_nodes"])
+    assert listed and not listed & kept
+    assert all(isinstance(why, str) and why for why in rec["float_nodes"].values())
+
+    # The float graph, independently: its MatMuls with a constant weight, of which the one
+    # with a (D, V) weight is the logits head; its Gathers of a constant table.
+    fg = onnx.load(str(f32 / "decoder_step.onnx")).graph
+    fw = {i.name: i for i in fg.initializer}
+    const_mm = {n.name: n for n in fg.node if n.op_type == "MatMul" and n.input[1] in fw}
+    D, V = pre.model_cfg.d_model, pre.model_cfg.vocab_size
+    (head,) = [k for k, n in const_mm.items() if tuple(fw[n.input[1]].dims) == (D, V)]
+    tables = {n.name for n in fg.node if n.op_type == "Gather" and n.input[0] in fw}
+    attention = {n.name for n in fg.node if n.op_type == "MatMul" and n.name not in const_mm}
+    assert len(tables) == 2 and len(attention) == 4 * pre.model_cfg.dec_layers
+    assert listed == set(const_mm) - {head}
+    assert kept == {head} | tables | attention
+    assert rec["node_modules"][head] == "model.decoder.head"
+    assert {rec["node_modules"][t] for t in tables} == {
+        "model.decoder.tok_emb",
+        "model.decoder.time_emb",
+    }
+
+    # The written int8 graph.
+    qg = onnx.load(str(q / "decoder_step.onnx")).graph
+    qw = {i.name: numpy_helper.to_array(i) for i in qg.initializer}
+    ops = {n.name: n.op_type for n in qg.node}
+    mmi = [n for n in qg.node if n.op_type == "MatMulInteger"]
+    assert (
+        {n.name.removesuffix("_quant") for n in mmi}
+        == listed
+        == quantized_node_names(onnx.load(str(q / "decoder_step.onnx")))
+    )
+    for n in mmi:
+        w = qw[n.input[1]]
+        src = numpy_helper.to_array(fw[const_mm[n.name.removesuffix("_quant")].input[1]])
+        assert w.dtype == np.int8 and w.shape == src.shape, n.name
+        assert -64 <= w.min() and w.max() <= 64 and w.max() > 32, n.name  # 7-bit, used
+        assert qw[n.input[3]].shape == (src.shape[1],) and not qw[n.input[3]].any()  # sym.
+    dq = {n.output[0] for n in qg.node if n.op_type == "DynamicQuantizeLinear"}
+    assert all(
+        n.op_type == "MatMulInteger" for n in qg.node if set(n.input) & dq
+    )  # activations are quantised only for MatMulInteger
+    assert all(ops.get(k) in ("MatMul", "Gather") for k in kept), kept
+    for k in kept & (set(const_mm) | tables):  # their weights stay float32 initializers
+        node = next(n for n in qg.node if n.name == k)
+        weight = node.input[1] if node.op_type == "MatMul" else node.input[0]
+        assert qw[weight].dtype == np.float32, k
+    assert not {"QuantizeLinear", "DequantizeLinear"} & set(ops.values())
+    assert not any(t.startswith("QLinear") for t in ops.values())
     enc_ops = {n.op_type for n in onnx.load(str(q / "encoder.onnx")).graph.node}
     assert not enc_ops & {"MatMulInteger", "DynamicQuantizeMatMul", "DynamicQuantizeLinear"}
-    assert spec.raw["quantized_graphs"] == ["decoder_step"]
+
+    # Exports without the key (written before it existed) still load; it needs a quantisation.
+    q = shutil.copytree(q, tmp_path / "int8")
+    data = json.loads((q / "export.json").read_text())
+    (q / "export.json").write_text(
+        json.dumps({k: v for k, v in data.items() if k != "quantization_details"})
+    )
+    assert read_spec(q).quantization == "int8" and read_spec(q).quantization_details is None
+    (q / "export.json").write_text(json.dumps({**data, "quantization": None}))
+    with pytest.raises(ExportError, match="'quantization_details' without a 'quantization'"):
+        read_spec(q)
+
+
+def test_int8_export_is_checked_by_distribution_and_runs(trained, trained_exports, tmp_path):
+    """On a briefly trained model (not near one-hot, not uniform) the int8 export stays within
+    the mean-TV bound on random inputs and logged windows, and its TV is well above a float
+    export's (something was quantised)."""
+    import shutil
+
+    from motionlm.dataset import DatasetError
+    from motionlm.export import (
+        QUANTIZED_MAX_MEAN_TV,
+        example_batch,
+        export_model,
+    )
+    from motionlm.inference import load_exported
+
+    pre, data, traced = trained
+    p = _step0_probs(pre, example_batch(pre.features, pre.model_cfg, 4, 5, 3))
+    assert 0.1 < p.max(-1).mean() < 0.8, p.max(-1).mean()  # neither uniform nor one-hot
+    q, f32 = trained_exports
     par = json.loads((q / "export.json").read_text())["parity"]
-    assert par["rollout_mean_tv"] <= 0.03 and par["rollout_argmax_agreement"] >= 0.8, par
-    # Parity on logged windows of a dataset too (--check-data).
-    assert par["data_windows"] >= 3 and par["data_rollout_mean_tv"] <= 0.03, par
-    f32 = export_model(pre, tmp_path / "f32", "onnx", check_data=data)
     par32 = json.loads((f32 / "export.json").read_text())["parity"]
     assert par32["data_rollout_max_tv"] <= 1e-4 and par32["data_rollout_argmax_agreement"] == 1.0
-    with pytest.raises(DatasetError, match="nope"):
-        export_model(pre, tmp_path / "f32b", "onnx", check_data=tmp_path / "nope")
-    assert not (tmp_path / "f32b").exists()
+    assert read_spec(f32).quantization is None and read_spec(f32).quantization_details is None
+    # Within the bound, and well above float32 noise: int8 did change the distributions.
+    assert 1e-4 < par["rollout_mean_tv"] <= QUANTIZED_MAX_MEAN_TV, par
+    assert 1e-4 < par["data_rollout_mean_tv"] <= QUANTIZED_MAX_MEAN_TV, par
+    assert par["data_rollout_mean_tv"] > 100 * par32["data_rollout_mean_tv"], (par, par32)
+    assert par["rollout_argmax_agreement"] >= 0.9 and par["data_rollout_argmax_agreement"] >= 0.9
+    assert par["data_windows"] >= 3, par
     assert par["token_decode_max_abs_diff"] <= 1e-4
+    with pytest.raises(DatasetError, match="nope"):
+        export_model(pre, tmp_path / "f32b", "onnx", traced=traced, check_data=tmp_path / "nope")
+    assert not (tmp_path / "f32b").exists()
     m = load_exported(q)
     assert "quantization='int8'" in repr(m)
     # Greedy decoding through the runtime mostly agrees with the float32 export.
     batch = example_batch(pre.features, pre.model_cfg, 3, 4, seed=4)
-    a = load_exported(onnx_dir).predict(batch, num_rollouts=1, greedy=True).tokens
+    a = load_exported(f32).predict(batch, num_rollouts=1, greedy=True).tokens
     b = m.predict(batch, num_rollouts=1, greedy=True).tokens
-    assert a.shape == b.shape and (a == b).mean() >= 0.7
+    assert a.shape == b.shape and (a == b).mean() >= 0.8
     with pytest.raises(ExportError, match="needs --format onnx"):
         export_model(pre, tmp_path / "p", "pt2", quantize="int8")
     with pytest.raises(ExportError, match="'int4' is not one of"):
         export_model(pre, tmp_path / "p", "onnx", quantize="int4")
     assert not (tmp_path / "p").exists()
+    q = shutil.copytree(q, tmp_path / "int8")
     data = json.loads((q / "export.json").read_text())
     (q / "export.json").write_text(json.dumps({**data, "quantization": "int4"}))
     with pytest.raises(ExportError, match=r"key 'quantization' is 'int4'"):
@@ -805,7 +1035,7 @@ def test_closed_loop_metrics_match_eager_with_greedy_decoding(exported):
 
 def test_decoder_step_reads_per_layer_tensors_without_splitting_them(exported):
     """format_version 2: one cache / cross K/V tensor per layer, consumed directly (a stacked
-    (layers, ...) input was split, i.e. copied, every step)."""
+    (layers, ...) input would be split, i.e. copied, every step)."""
     import onnx
 
     from motionlm.inference import cross_names
