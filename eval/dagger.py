@@ -54,7 +54,15 @@ from typing import Any, Literal
 
 import numpy as np
 
-from motionlm.config import ConfigError, apply_overrides, from_dict, save_json, to_dict
+from motionlm.config import (
+    ConfigError,
+    apply_overrides,
+    from_dict,
+    read_json,
+    read_json_object,
+    save_json,
+    to_dict,
+)
 from motionlm.eval.gates import (
     GateConfig,
     InterventionGate,
@@ -750,10 +758,10 @@ _LEGACY_CONFIG: dict[str, Any] = {
 def _check_config(run: Path, cfg: DaggerConfig, init: str) -> None:
     """A rerun must use the same config (only `rounds` may grow)."""
     p = run / "config.json"
-    if not p.is_file():
+    if not p.exists():
         return
     # Runs started before a key existed ran with its legacy value.
-    old = {**_LEGACY_CONFIG, **json.loads(p.read_text())}
+    old = {**_LEGACY_CONFIG, **read_json_object(p, "DAgger run config", DaggerError)}
     new = {"init": str(init), **to_dict(cfg)}
     diff = sorted(k for k in set(old) | set(new) if k != "rounds" and old.get(k) != new.get(k))
     if diff:
@@ -780,19 +788,22 @@ def run_dagger(
     _check_config(run, cfg, str(init))
     save_json({"init": str(init), **to_dict(cfg)}, run / "config.json")
     hooks = hooks or default_hooks(data_dir)
+    # The run's own files first, so a damaged one is named before any evaluation runs.
     rows = _load_rows(run)
     done = _finished_rounds(run)
+    ckpt = str(init)
+    if done:
+        done_file = run / "rounds" / f"{done[-1]:03d}" / DONE_FILE
+        finished = read_json_object(done_file, "DAgger round file", DaggerError)
+        if not isinstance(finished.get("checkpoint"), str):
+            raise DaggerError(f"{done_file}: key 'checkpoint' must name the round's checkpoint")
+        ckpt = finished["checkpoint"]
+        log.info("%s: rounds 0..%d finished, continuing at round %d", run, done[-1], done[-1] + 1)
     if cfg.eval_init and not any(r.get("round") == "init" for r in rows):
         t0 = time.perf_counter()
         m = hooks.evaluate(str(init), run / "eval_init", cfg)
         rows.insert(0, _row("init", None, m, {}, time.perf_counter() - t0))
         _write_report(run, rows)
-    ckpt = str(init)
-    if done:
-        ckpt = json.loads((run / "rounds" / f"{done[-1]:03d}" / DONE_FILE).read_text())[
-            "checkpoint"
-        ]
-        log.info("%s: rounds 0..%d finished, continuing at round %d", run, done[-1], done[-1] + 1)
     finished_now = 0
     for r in range(len(done), cfg.rounds):
         if stop_after is not None and finished_now >= stop_after:
@@ -955,7 +966,9 @@ def _row(
 
 def _load_rows(run: Path) -> list[dict[str, Any]]:
     p = run / "rounds.json"
-    rows = json.loads(p.read_text()) if p.is_file() else []
+    rows = read_json(p, "DAgger rounds file", DaggerError) if p.exists() else []
+    if not isinstance(rows, list) or not all(isinstance(r, dict) for r in rows):
+        raise DaggerError(f"DAgger rounds file {p}: expected a JSON list of row objects")
     done = set(_finished_rounds(run))
     return [r for r in rows if r.get("round") == "init" or r.get("round") in done]
 
@@ -1053,9 +1066,11 @@ def config_from_args(args: argparse.Namespace) -> DaggerConfig:
     cfg = DaggerConfig()
     if args.config:
         p = Path(args.config)
-        if not p.is_file():
-            raise ConfigError(f"config file {p} does not exist")
-        cfg = from_dict(DaggerConfig, {**to_dict(cfg), **json.loads(p.read_text())})
+        data = read_json_object(p, "config file")
+        try:
+            cfg = from_dict(DaggerConfig, {**to_dict(cfg), **data})
+        except ConfigError as e:
+            raise ConfigError(f"config file {p}: {e}") from None
     flags = {
         "rounds": args.rounds,
         "episodes": args.episodes,
@@ -1071,11 +1086,19 @@ def config_from_args(args: argparse.Namespace) -> DaggerConfig:
 
 
 def run_cli(args: argparse.Namespace) -> int:
+    from motionlm.checkpoint import load_pretrained
+    from motionlm.dataset import Dataset
+
     cfg = config_from_args(args)
     data = [Path(d) for d in args.data]
     for d in data:
-        if not (d / "meta" / "info.json").is_file():
+        if not (d / "meta" / "info.json").exists():
             raise DaggerError(f"--data {d} is not a dataset (no meta/info.json)")
+    for d in data:
+        # Every byte now: the data is first read by round 0's fine-tuning, after the
+        # evaluation and rollouts, and a bad shard should not cost those.
+        Dataset(d).check_files(sha256=True)
+    load_pretrained(args.init)  # a bad checkpoint file is named before any episode runs
     rows = run_dagger(cfg, args.init, args.out, data_dir=data[0] if len(data) == 1 else data)
     print(Path(args.out, "rounds.md").read_text())
     return 0 if rows else 1

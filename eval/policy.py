@@ -544,8 +544,12 @@ def policy_kind(spec: str | Path) -> str:
     if key.lower() in BUILTIN_POLICIES:
         return BUILTIN_POLICIES[key.lower()]
     p = Path(key)
-    if (p / "export.json").is_file():
+    if (p / "export.json").exists():  # read_spec names the file if it is not a good one
         return "export"
+    if p.is_dir() and (any(p.glob("*.onnx")) or any(p.glob("*.pt2"))):
+        raise PolicyError(
+            f"not a model: {p / 'export.json'} is missing (an export dir without its spec)"
+        )
     if (
         (p / "checkpoints").is_dir()
         or (p / "pretrained_model").is_dir()

@@ -41,7 +41,7 @@ from typing import Any
 
 import numpy as np
 
-from motionlm.config import atomic_write_text, save_json
+from motionlm.config import atomic_write_text, read_json, save_json
 
 log = logging.getLogger(__name__)
 
@@ -175,12 +175,7 @@ def write_scenario(directory: str | Path, scenario: Scenario) -> Path:
 
 def load_scenario(path: str | Path) -> Scenario:
     p = Path(path)
-    try:
-        d = json.loads(p.read_text())
-    except FileNotFoundError:
-        raise ScenarioError(f"scenario file {p} does not exist") from None
-    except json.JSONDecodeError as e:
-        raise ScenarioError(f"scenario file {p} is not valid JSON: {e}") from None
+    d = read_json(p, "scenario file", ScenarioError)
     if not isinstance(d, dict) or d.get("format") != SCENARIO_FORMAT:
         raise ScenarioError(f"scenario file {p}: field format is not {SCENARIO_FORMAT!r}")
     if d.get("version") != SCENARIO_VERSION:
@@ -205,13 +200,17 @@ def load_scenario(path: str | Path) -> Scenario:
         raise ScenarioError(f"scenario file {p}: missing field {e.args[0]!r}") from None
     except ScenarioError as e:
         raise ScenarioError(f"scenario file {p}: {e}") from None
+    except (TypeError, ValueError) as e:  # a field of the wrong type or shape
+        raise ScenarioError(f"scenario file {p}: malformed field: {e}") from None
 
 
 def load_scenarios(directory: str | Path) -> list[Scenario]:
     """All ``*.json`` scenarios of a directory, sorted by name. Empty or missing -> error."""
     d = Path(directory)
-    if not d.is_dir():
+    if not d.exists():
         raise ScenarioError(f"scenario directory {d} does not exist")
+    if not d.is_dir():
+        raise ScenarioError(f"scenario directory {d} is not a directory")
     files = sorted(d.glob("*.json"))
     if not files:
         raise ScenarioError(f"scenario directory {d} has no *.json scenario files")

@@ -41,10 +41,18 @@ from typing import Any
 
 import numpy as np
 import torch
+from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file, save_model
 
 from motionlm import __version__
-from motionlm.config import ConfigError, atomic_write_text, from_dict, to_dict
+from motionlm.config import (
+    ConfigError,
+    atomic_write_text,
+    from_dict,
+    os_error_text,
+    read_json,
+    to_dict,
+)
 from motionlm.features import FeatureConfig
 
 log = logging.getLogger(__name__)
@@ -270,9 +278,19 @@ def resolve_checkpoint(path: str | os.PathLike) -> Path:
         raise CheckpointError(f"checkpoint path {p} does not exist")
     if (p / CHECKPOINTS).is_dir():
         last = p / CHECKPOINTS / LAST
-        if not last.is_file():
+        if not last.exists():
             raise CheckpointError(f"{p}: missing file {last} (no completed checkpoint in this run)")
-        step = p / CHECKPOINTS / last.read_text().strip()
+        try:
+            name = last.read_bytes().decode("utf-8").strip()
+        except OSError as e:
+            raise CheckpointError(f"{last} {os_error_text(e)}") from None
+        except UnicodeDecodeError:
+            raise CheckpointError(
+                f"{last} is not a text file naming a step dir (e.g. 000300)"
+            ) from None
+        if not name:
+            raise CheckpointError(f"{last} is empty (it names the newest step dir, e.g. 000300)")
+        step = p / CHECKPOINTS / name
         if not (step / PRETRAINED).is_dir():
             raise CheckpointError(f"{last} names {step.name!r}, which is not a checkpoint dir")
         return step
@@ -302,13 +320,12 @@ def read_pretrained_config(path: str | os.PathLike) -> dict[str, Any]:
     """The validated config.json of a pretrained_model dir (format and version checked)."""
     d = pretrained_dir(path)
     f = d / "config.json"
-    if not f.is_file():
+    if not f.exists():
         raise CheckpointError(f"{d}: missing file {f.name}")
-    try:
-        meta = json.loads(f.read_text())
-    except ValueError as e:
-        raise CheckpointError(f"{f} is not valid JSON: {e}") from None
-    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
+    meta = read_json(f, "checkpoint config", CheckpointError)
+    if not isinstance(meta, dict):
+        raise CheckpointError(f"{f}: expected a JSON object, got {type(meta).__name__}")
+    if meta.get("format") != FORMAT:
         raise CheckpointError(f"{f}: key 'format' must be {FORMAT!r}, got {meta.get('format')!r}")
     if meta.get("format_version") != FORMAT_VERSION:
         raise CheckpointError(
@@ -329,8 +346,10 @@ def load_pretrained(path: str | os.PathLike, device: str | torch.device = "cpu")
     d = pretrained_dir(path)
     meta = read_pretrained_config(d)
     for fname in ("model.safetensors", "tokenizer.safetensors"):
-        if not (d / fname).is_file():
+        if not (d / fname).exists():
             raise CheckpointError(f"{d}: missing file {fname}")
+        if not (d / fname).is_file():
+            raise CheckpointError(f"{d / fname} is not a regular file")
     try:
         # Checkpoints written before ModelConfig.fuse_tokens / neighbour_mlp / lead_features /
         # lane_features existed lack them.
@@ -351,7 +370,12 @@ def load_pretrained(path: str | os.PathLike, device: str | torch.device = "cpu")
         )
     except (ConfigError, TypeError) as e:
         raise CheckpointError(f"{d / 'config.json'}: {e}") from None
-    tok_tensors = load_file(str(d / "tokenizer.safetensors"))
+    tok_file = d / "tokenizer.safetensors"
+    try:
+        _check_readable(tok_file)
+        tok_tensors = load_file(str(tok_file))
+    except (SafetensorError, OSError) as e:
+        raise CheckpointError(_unreadable_safetensors(tok_file, e)) from None
     try:
         tokenizer = build_tokenizer(meta["tokenizer"], tok_tensors or None)
     except ValueError as e:
@@ -380,24 +404,77 @@ def load_weights(model: torch.nn.Module, file: str | os.PathLike) -> None:
     from safetensors.torch import load_model
 
     try:
+        _check_readable(file)
         missing, unexpected = load_model(_unwrap(model), str(file), strict=True)
+    except (SafetensorError, OSError) as e:  # not a safetensors file (at all, or any more)
+        raise CheckpointError(_unreadable_safetensors(file, e)) from None
     except RuntimeError as e:
-        raise CheckpointError(f"{file}: weights do not match the model config: {e}") from None
+        raise CheckpointError(
+            f"{file}: weights do not match the model config: {_one_line(e)}"
+        ) from None
     if missing or unexpected:  # defensive: strict=True already raises on these
         raise CheckpointError(f"{file}: missing keys {missing}, unexpected keys {unexpected}")
 
 
+def _one_line(e: BaseException) -> str:
+    """An exception's message on one line (torch's and safetensors' can span several)."""
+    return " ".join(str(e).split()) or type(e).__name__
+
+
+def _check_readable(file: str | os.PathLike) -> None:
+    """Raise the OSError of opening `file` (safetensors reports EACCES as a missing file)."""
+    open(file, "rb").close()
+
+
+def _unreadable_safetensors(file: str | os.PathLike, e: BaseException) -> str:
+    if isinstance(e, OSError) and Path(file).is_dir():
+        return f"{file} is a directory, not a safetensors file"
+    if isinstance(e, OSError):
+        return f"{file} {os_error_text(e)}"
+    # SafetensorError: "Error while deserializing header: header too small", ...
+    why = _one_line(e).removeprefix("Error while deserializing header: ")
+    return f"{file} is not a readable safetensors file ({why}): truncated or replaced?"
+
+
 def load_training_state(path: str | os.PathLike) -> dict[str, Any]:
     """training_state/state.pt of a RUN or step dir, loaded with weights_only=True."""
+    import pickle
+
     step_dir = resolve_checkpoint(path)
     f = step_dir / TRAINING_STATE / "state.pt"
-    if not f.is_file():
+    if not f.exists():
         raise CheckpointError(f"{step_dir}: missing file {TRAINING_STATE}/state.pt")
-    state = torch.load(f, map_location="cpu", weights_only=True)
+    if not f.is_file():
+        raise CheckpointError(f"{f} is not a regular file")
+    try:
+        _check_readable(f)
+    except OSError as e:
+        raise CheckpointError(f"{f} {os_error_text(e)}") from None
+    try:
+        state = torch.load(f, map_location="cpu", weights_only=True)
+    except EOFError:
+        raise CheckpointError(f"{f} is empty or cut short (not a torch.save file)") from None
+    except RuntimeError as e:  # torch's zip reader: "failed finding central directory", ...
+        raise CheckpointError(
+            f"{f} is not a complete torch.save archive ({_one_line(e)[:80]}): truncated or "
+            "replaced?"
+        ) from None
+    except (pickle.UnpicklingError, OSError):  # OSError: torch's seek in a non-archive
+        raise CheckpointError(
+            f"{f} is not a torch.save file of tensors and primitives (weights_only load "
+            "failed): truncated or replaced?"
+        ) from None
+    if not isinstance(state, dict):
+        raise CheckpointError(f"{f}: expected a dict, got {type(state).__name__}")
     if state.get("format_version") != FORMAT_VERSION:
         raise CheckpointError(
             f"{f}: key 'format_version' is {state.get('format_version')!r}, expected {FORMAT_VERSION}"
         )
+    if isinstance(state.get("step"), bool) or not isinstance(state.get("step"), int):
+        raise CheckpointError(f"{f}: key 'step' must be an integer, got {state.get('step')!r}")
+    for key in ("optimizer", "scheduler", "rng"):
+        if not isinstance(state.get(key), dict):
+            raise CheckpointError(f"{f}: key {key!r} must be a dict")
     return state
 
 

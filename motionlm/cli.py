@@ -2,6 +2,7 @@
 
     motionlm collect --env highway --scenes 200 --out data/highway --workers 2 --seed 0
     motionlm data info data/highway
+    motionlm data verify data/highway
     motionlm tokenizer stats --data data/highway
     motionlm pretrain --data data/highway --out runs/pre
     motionlm finetune --init runs/pre --data data/highway --out runs/ft
@@ -23,7 +24,7 @@ import sys
 
 COMMANDS: dict[str, tuple[str, str]] = {
     "collect": ("motionlm.train.collect", "simulate highway-env scenes and log every actor"),
-    "data": ("motionlm.dataset", "inspect a dataset (data info DIR)"),
+    "data": ("motionlm.dataset", "inspect or check a dataset (data info DIR, data verify DIR)"),
     "tokenizer": ("motionlm.tokenizer.cli", "fit a k-disks vocabulary, tokenizer stats"),
     "pretrain": ("motionlm.train.pretrain", "pre-train encoder + decoder on all actors"),
     "finetune": ("motionlm.train.finetune", "fine-tune on good driving (optionally CAT-K)"),
@@ -70,8 +71,19 @@ def main(argv: list[str] | None = None) -> int:
     except (CliError, ValueError, FileNotFoundError, KeyError) as e:
         if logging.getLogger().isEnabledFor(logging.DEBUG):
             raise
-        print(f"motionlm {name}: error: {e}", file=sys.stderr)
+        _error(name, str(e))
         return 2
+    except (PermissionError, IsADirectoryError, NotADirectoryError) as e:
+        # A file the loaders open without a check of their own: the OS names it.
+        if logging.getLogger().isEnabledFor(logging.DEBUG):
+            raise
+        _error(name, f"{e.filename}: {e.strerror}" if e.filename else str(e))
+        return 2
+
+
+def _error(command: str, message: str) -> None:
+    """The one stderr line of a user-facing error (a message's line breaks become spaces)."""
+    print(f"motionlm {command}: error: {' '.join(message.splitlines())}", file=sys.stderr)
 
 
 if __name__ == "__main__":

@@ -174,6 +174,49 @@ def apply_overrides(cfg: T, overrides: list[str] | tuple[str, ...]) -> T:
     return from_dict(type(cfg), data)
 
 
+def os_error_text(e: OSError) -> str:
+    """'permission denied' / 'is a directory' / ...: an OSError without its file name, for
+    messages that name the file themselves."""
+    if isinstance(e, FileNotFoundError):
+        return "does not exist"
+    if isinstance(e, IsADirectoryError):
+        return "is a directory, not a file"
+    if isinstance(e, PermissionError):
+        return "cannot be read (permission denied)"
+    return f"cannot be read ({e.strerror or type(e).__name__})"
+
+
+def read_json(
+    path: str | os.PathLike, what: str = "file", error: type[Exception] = ConfigError
+) -> Any:
+    """The parsed JSON file at `path`. Every way the file can be unusable (missing, a
+    directory, unreadable, empty, not UTF-8, not JSON) raises `error` with one line that
+    names the file (`what` says which file it is, e.g. "config file")."""
+    p = Path(path)
+    try:
+        raw = p.read_bytes()
+    except OSError as e:
+        raise error(f"{what} {p} {os_error_text(e)}") from None
+    if not raw.strip():
+        raise error(f"{what} {p} is empty (expected JSON)")
+    try:
+        return json.loads(raw.decode("utf-8"))
+    except UnicodeDecodeError:
+        raise error(f"{what} {p} is not valid JSON: not UTF-8 text") from None
+    except json.JSONDecodeError as e:
+        raise error(f"{what} {p} is not valid JSON: {e}") from None
+
+
+def read_json_object(
+    path: str | os.PathLike, what: str = "file", error: type[Exception] = ConfigError
+) -> dict[str, Any]:
+    """`read_json` of a file that must hold a JSON object."""
+    data = read_json(path, what, error)
+    if not isinstance(data, dict):
+        raise error(f"{what} {path}: expected a JSON object, got {type(data).__name__}")
+    return data
+
+
 def load_config(
     cls: type[T], path: str | os.PathLike | None, overrides: list[str] | None = None
 ) -> T:
@@ -181,15 +224,13 @@ def load_config(
     cfg = cls()
     if path is not None:
         p = Path(path)
-        try:
-            data = json.loads(p.read_text())
-        except FileNotFoundError:
-            raise ConfigError(f"config file {p} does not exist") from None
-        except json.JSONDecodeError as e:
-            raise ConfigError(f"config file {p} is not valid JSON: {e}") from None
+        data = read_json_object(p, "config file")
         merged = to_dict(cfg)
         _deep_update(merged, data, str(p))
-        cfg = from_dict(cls, merged)
+        try:
+            cfg = from_dict(cls, merged)
+        except ConfigError as e:
+            raise ConfigError(f"config file {p}: {e}") from None
     if overrides:
         cfg = apply_overrides(cfg, overrides)
     return cfg

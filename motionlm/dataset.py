@@ -7,7 +7,8 @@
     ds.index.num_steps                 # (S,) per-scene arrays, no scene loaded
     ds.scene_good_agents(3)            # (A,) bool, motionlm.scene.good_agents
 
-    motionlm data info data/highway [--json]
+    motionlm data info data/highway [--json]     # also checks every file's recorded size
+    motionlm data verify data/highway [--json]   # every file's size and sha256; exit 1 if bad
 
 Layout (self-contained per directory, so DAgger rounds `DIR/rounds/NNN/` open the same way):
 
@@ -38,6 +39,7 @@ import hashlib
 import json
 import logging
 import os
+import stat
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -45,7 +47,7 @@ from typing import Any
 
 import numpy as np
 
-from motionlm.config import atomic_write_text
+from motionlm.config import atomic_write_text, os_error_text, read_json
 from motionlm.scene import (
     DRIVER_LABELS,
     GOOD_DRIVERS,
@@ -394,7 +396,8 @@ def write_dataset(
 
 def _check_keys(d: Any, keys: tuple[str, ...], where: str, path: Path) -> None:
     if not isinstance(d, dict):
-        raise DatasetError(f"{path}: {where} must be an object, got {type(d).__name__}")
+        what = f"key {where.rstrip('.')!r}" if where else "the top level"
+        raise DatasetError(f"{path}: {what} must be a JSON object, got {type(d).__name__}")
     missing = [k for k in keys if k not in d]
     if missing:
         raise DatasetError(f"{path}: missing key {where}{missing[0]!r}")
@@ -406,12 +409,9 @@ def _check_keys(d: Any, keys: tuple[str, ...], where: str, path: Path) -> None:
 def load_info(root: str | os.PathLike) -> dict[str, Any]:
     """Read and validate DIR/meta/info.json; DatasetError names the file and key."""
     path = Path(root) / "meta" / "info.json"
-    if not path.is_file():
+    if not path.exists():
         raise DatasetError(f"{path} not found: {Path(root)} is not a motionlm dataset")
-    try:
-        info = json.loads(path.read_text())
-    except json.JSONDecodeError as e:
-        raise DatasetError(f"{path}: not valid JSON ({e})") from None
+    info = read_json(path, "dataset info", DatasetError)
     _check_keys(info, INFO_KEYS, "", path)
     if info["format"] != FORMAT_NAME:
         raise DatasetError(f"{path}: key 'format' is {info['format']!r}, expected {FORMAT_NAME!r}")
@@ -426,6 +426,16 @@ def load_info(root: str | os.PathLike) -> dict[str, Any]:
     for i, sh in enumerate(info["shards"]):
         _check_keys(sh, SHARD_KEYS, f"shards[{i}].", path)
     _check_keys(info["index"], ("file", "sha256"), "index.", path)
+    for where, entry in (
+        ("index", info["index"]),
+        *((f"shards[{i}]", sh) for i, sh in enumerate(info["shards"])),
+    ):
+        for key in ("file", "sha256"):
+            if not isinstance(entry[key], str) or not entry[key]:
+                raise DatasetError(f"{path}: key {where}.{key!r} must be a non-empty string")
+        for key in ("scenes", "bytes"):
+            if key in entry and (isinstance(entry[key], bool) or not isinstance(entry[key], int)):
+                raise DatasetError(f"{path}: key {where}.{key!r} must be an integer")
     total = sum(int(sh["scenes"]) for sh in info["shards"])
     if total != info["counts"]["scenes"]:
         raise DatasetError(
@@ -440,32 +450,46 @@ _HANDLES: dict[tuple[Any, ...], Any] = {}  # (pid, path, mtime, size) -> safe_op
 _VERIFIED: dict[tuple[Any, ...], bool] = {}
 
 
-def _open(path: Path, sha256: str | None) -> Any:
+def _open(path: Path, sha256: str | None, what: str = "shard file") -> Any:
+    """A cached safe_open handle of a shard / the index, its sha256 checked on first open."""
     from safetensors import safe_open
 
     try:
         st = path.stat()
     except FileNotFoundError:
-        raise DatasetError(f"shard file {path} is missing") from None
+        raise DatasetError(f"{what} {path} is missing") from None
+    if not stat.S_ISREG(st.st_mode):
+        raise DatasetError(f"{what} {path} is not a regular file")
     # keyed by file identity too, so a dataset rewritten in place is not served stale
     key = (os.getpid(), str(path), st.st_mtime_ns, st.st_size)
     h = _HANDLES.get(key)
     if h is not None:
         return h
     if sha256 is not None and not _VERIFIED.get(key):
-        got = _sha256(path)
+        try:
+            got = _sha256(path)
+        except OSError as e:
+            raise DatasetError(f"{what} {path} {os_error_text(e)}") from None
         if got != sha256:
             raise DatasetError(
-                f"shard file {path} is corrupted or truncated (sha256 {got[:12]}... != "
+                f"{what} {path} is corrupted or truncated (sha256 {got[:12]}... != "
                 f"{sha256[:12]}... in meta/info.json)"
             )
         _VERIFIED[key] = True
     try:
+        open(path, "rb").close()  # safetensors reports EACCES as a missing file
         h = safe_open(str(path), framework="numpy")
+    except OSError as e:
+        raise DatasetError(f"{what} {path} {os_error_text(e)}") from None
     except Exception as e:  # safetensors raises its own error types
-        raise DatasetError(f"shard file {path} cannot be read: {e}") from None
+        raise DatasetError(f"{what} {path} cannot be read: {_one_line(e)}") from None
     _HANDLES[key] = h
     return h
+
+
+def _one_line(e: BaseException) -> str:
+    """An exception's message on one line (library messages can span several)."""
+    return " ".join(str(e).split()) or type(e).__name__
 
 
 class Dataset:
@@ -483,18 +507,28 @@ class Dataset:
     def _load_index(self) -> SceneIndex:
         rel = self.info["index"]["file"]
         path = self.root / rel
-        h = _open(path, self.info["index"]["sha256"] if self.verify else None)
+        h = _open(path, self.info["index"]["sha256"] if self.verify else None, "index file")
         try:
             meta = json.loads((h.metadata() or {})[META_KEY])
             arrays = {k: h.get_tensor(k) for k in _INDEX_FIELDS}
             ids = np.asarray(meta["scene_ids"], dtype=object)
             envs = np.asarray(meta["envs"], dtype=object)
         except Exception as e:
-            raise DatasetError(f"index file {path} is incomplete: {e}") from None
+            raise DatasetError(f"index file {path} is incomplete: {_one_line(e)}") from None
         S = int(self.info["counts"]["scenes"])
         if len(ids) != S or any(v.shape != (S,) for v in arrays.values()):
             raise DatasetError(f"index file {path} does not hold {S} scenes")
         return SceneIndex(scene_id=ids, env=envs, **arrays)
+
+    def check_files(self, sha256: bool = False) -> None:
+        """Raise DatasetError naming the first file (index, then shards in order) that is
+        missing, not a regular file or not of its recorded size; with `sha256`, also one whose
+        checksum differs (every file is read). Scenes are read lazily, so without this a bad
+        shard only shows when a scene in it is first read."""
+        for c in check_files(self.root, self.info, sha256):
+            if not c.ok:
+                what = "index file" if c.file == self.info["index"]["file"] else "shard file"
+                raise DatasetError(f"{what} {self.root / c.file} {c.problem}")
 
     @property
     def fingerprint(self) -> str:
@@ -527,7 +561,9 @@ class Dataset:
             key = (row, *tuple(slice(0, n) for n in trim))
             return np.asarray(sl[key])
         except Exception as e:
-            raise DatasetError(f"shard file {path}: cannot read tensor {name!r}: {e}") from None
+            raise DatasetError(
+                f"shard file {path}: cannot read tensor {name!r}: {_one_line(e)}"
+            ) from None
 
     def __getitem__(self, i: int) -> Scene:
         i = self._check(int(i))
@@ -583,6 +619,82 @@ class Dataset:
         return np.array([self.scene_good_agents(i, good_labels).any() for i in range(len(self))])
 
 
+# --------------------------------------------------------------------------- verify
+
+
+@dataclass(frozen=True)
+class FileCheck:
+    """One data file of a dataset checked against meta/info.json."""
+
+    file: str  # path relative to the dataset directory, as in info.json
+    ok: bool
+    problem: str | None = None  # what is wrong, read after the path: "is missing", ...
+    bytes: int | None = None  # its size on disk (None: missing or not a regular file)
+
+    def to_json(self) -> dict[str, Any]:
+        return {"file": self.file, "ok": self.ok, "problem": self.problem, "bytes": self.bytes}
+
+
+def _data_files(info: dict[str, Any]) -> list[dict[str, Any]]:
+    """The index's and every shard's entry of info.json, in that order."""
+    return [info["index"], *info["shards"]]
+
+
+def check_file(root: Path, entry: dict[str, Any], sha256: bool = True) -> FileCheck:
+    """Check one info.json entry {file, sha256[, bytes]}: present, a regular file, of the
+    recorded size and (with `sha256`) checksum. The file is hashed in 1 MiB blocks."""
+    rel = str(entry["file"])
+    path = root / rel
+    try:
+        st = path.stat()
+    except FileNotFoundError:
+        return FileCheck(rel, False, "is missing")
+    except OSError as e:
+        return FileCheck(rel, False, os_error_text(e))
+    if not stat.S_ISREG(st.st_mode):
+        return FileCheck(rel, False, "is not a regular file")
+    want = entry.get("bytes")
+    if want is not None and st.st_size != want:
+        return FileCheck(
+            rel,
+            False,
+            f"has {st.st_size} bytes, meta/info.json records {want} (truncated or replaced)",
+            st.st_size,
+        )
+    if not sha256:
+        try:  # readable at all (permissions): opening costs no read
+            open(path, "rb").close()
+        except OSError as e:
+            return FileCheck(rel, False, os_error_text(e), st.st_size)
+    else:
+        try:
+            got = _sha256(path)
+        except OSError as e:
+            return FileCheck(rel, False, os_error_text(e), st.st_size)
+        if got != entry["sha256"]:
+            return FileCheck(
+                rel,
+                False,
+                f"has a sha256 mismatch ({got[:12]}... on disk, {str(entry['sha256'])[:12]}... "
+                "in meta/info.json)",
+                st.st_size,
+            )
+    return FileCheck(rel, True, None, st.st_size)
+
+
+def check_files(
+    root: str | os.PathLike, info: dict[str, Any], sha256: bool = True
+) -> list[FileCheck]:
+    """`check_file` for the index and every shard of a loaded info.json."""
+    return [check_file(Path(root), e, sha256) for e in _data_files(info)]
+
+
+def verify(root: str | os.PathLike) -> list[FileCheck]:
+    """Every data file of DIR checked against meta/info.json (sizes and sha256). A missing
+    or malformed info.json raises DatasetError; a bad data file is a failed FileCheck."""
+    return check_files(root, load_info(root), sha256=True)
+
+
 # --------------------------------------------------------------------------- CLI
 
 
@@ -618,12 +730,43 @@ def add_cli(parser: argparse.ArgumentParser) -> None:
     p = sub.add_parser("info", help="summary of a dataset directory")
     p.add_argument("dir", help="dataset directory (holds meta/info.json)")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    v = sub.add_parser(
+        "verify",
+        help="check every shard's and the index's size and sha256 against meta/info.json "
+        "(exit 1 if a file is bad)",
+    )
+    v.add_argument("dir", help="dataset directory (holds meta/info.json)")
+    v.add_argument("--json", action="store_true", help="print the report as JSON")
+
+
+def run_verify(args: argparse.Namespace) -> int:
+    """`motionlm data verify DIR`: one line per bad file, then "N of M files intact"."""
+    root = Path(args.dir)
+    checks = verify(root)
+    intact = sum(c.ok for c in checks)
+    if args.json:
+        report = {
+            "dir": str(root),
+            "intact": intact,
+            "total": len(checks),
+            "files": [c.to_json() for c in checks],
+        }
+        print(json.dumps(report, indent=1))
+    else:
+        for c in checks:
+            if not c.ok:
+                print(f"{root / c.file} {c.problem}")
+        print(f"{intact} of {len(checks)} files intact in {root}")
+    return 0 if intact == len(checks) else 1
 
 
 def run_cli(args: argparse.Namespace) -> int:
+    if args.action == "verify":
+        return run_verify(args)
     if args.action != "info":
         raise DatasetError(f"unknown data action {args.action!r}")
     ds = Dataset(args.dir)
+    ds.check_files(sha256=False)  # sizes only: cheap; `data verify` reads every byte
     s = summary(ds)
     if args.json:
         print(json.dumps(s, indent=1))

@@ -209,3 +209,40 @@ def test_checkpoints_without_map_kinds_keep_the_legacy_map_encoding(tmp_path, se
     meta["features"].pop("map_kinds")
     (d / "config.json").write_text(json.dumps(meta))
     assert ck.load_pretrained(d).features.map_kinds == "v1"  # trained on the legacy encoding
+
+
+def test_damaged_files_raise_checkpoint_errors_naming_them(tmp_path, setup):
+    """Truncated / replaced weights, tokenizer and training state: CheckpointError with the
+    file's path, never a safetensors / pickle / zip error."""
+    tok, model, opt, sched, *_ = setup
+    step = ck.save_checkpoint(tmp_path, 1, model, tok, FEAT, opt, sched, ck.capture_rng_state())
+    pre_dir = step / "pretrained_model"
+    for name in ("model.safetensors", "tokenizer.safetensors"):
+        f = pre_dir / name
+        good = f.read_bytes()
+        for bad in (good[: len(good) // 2], b"", b'{"not": "safetensors"}'):
+            f.write_bytes(bad)
+            with pytest.raises(ck.CheckpointError, match=rf"{name} is not a readable safetensors"):
+                ck.load_pretrained(tmp_path)
+        f.write_bytes(good)
+    state = step / "training_state" / "state.pt"
+    good = state.read_bytes()
+    for bad, msg in (
+        # where the cut falls decides whether torch's zip reader or unpickler notices
+        (good[: len(good) // 2], r"not a (complete torch\.save archive|torch\.save file)"),
+        (b"", "empty or cut short"),
+        (b"\xff" * 64, "not a torch.save file of tensors"),
+    ):
+        state.write_bytes(bad)
+        with pytest.raises(ck.CheckpointError, match=rf"state\.pt is {msg}"):
+            ck.load_training_state(tmp_path)
+    torch.save({"format_version": 1, "step": "x"}, state)
+    with pytest.raises(ck.CheckpointError, match=r"state\.pt: key 'step' must be an integer"):
+        ck.load_training_state(tmp_path)
+    state.unlink()
+    state.mkdir()
+    with pytest.raises(ck.CheckpointError, match=r"state\.pt is not a regular file"):
+        ck.load_training_state(tmp_path)
+    (tmp_path / "checkpoints" / "last").write_bytes(b"\xff\xfe")
+    with pytest.raises(ck.CheckpointError, match=r"last is not a text file"):
+        ck.load_pretrained(tmp_path)

@@ -16,6 +16,7 @@ from motionlm.dataset import (
     add_cli,
     load_info,
     run_cli,
+    verify,
     write_dataset,
 )
 from motionlm.scene import DRIVER_LABELS, AgentTracks, RoadMap, Scene
@@ -223,3 +224,89 @@ def test_overwrite_removes_stale_shards(tmp_path: Path, scenes: list[Scene]) -> 
     ds = Dataset(root)
     assert len(ds) == 3
     _eq(ds[2], scenes[2])
+
+
+def _verify(root: Path, *flags: str) -> int:
+    parser = argparse.ArgumentParser()
+    add_cli(parser)
+    return run_cli(parser.parse_args(["verify", str(root), *flags]))
+
+
+def test_verify_names_the_truncated_shard_and_counts_the_rest(
+    tmp_path: Path, scenes: list[Scene], capsys: pytest.CaptureFixture
+) -> None:
+    root = write_dataset(tmp_path / "ds", scenes, shard_size=3)  # index + 3 shards
+    assert _verify(root) == 0
+    assert capsys.readouterr().out.strip() == f"4 of 4 files intact in {root}"
+    shard = root / "shards" / "000001.safetensors"
+    data = shard.read_bytes()
+    shard.write_bytes(data[: len(data) // 2])
+    assert _verify(root) == 1
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert lines == [
+        f"{shard} has {len(data) // 2} bytes, meta/info.json records {len(data)} "
+        "(truncated or replaced)",
+        f"3 of 4 files intact in {root}",
+    ]
+    assert _verify(root, "--json") == 1
+    report = json.loads(capsys.readouterr().out)
+    assert (report["intact"], report["total"]) == (3, 4)
+    assert [f["file"] for f in report["files"] if not f["ok"]] == ["shards/000001.safetensors"]
+
+
+def test_verify_finds_same_size_changes_and_missing_files(
+    tmp_path: Path, scenes: list[Scene], capsys: pytest.CaptureFixture
+) -> None:
+    root = write_dataset(tmp_path / "ds", scenes, shard_size=4)  # index + 2 shards
+    shard = root / "shards" / "000000.safetensors"
+    data = bytearray(shard.read_bytes())
+    data[-1] ^= 0xFF  # one byte flipped: same size, only the checksum tells
+    shard.write_bytes(bytes(data))
+    (root / "meta" / "index.safetensors").unlink()
+    assert _verify(root) == 1
+    out = capsys.readouterr().out.strip().splitlines()
+    assert out[0] == f"{root / 'meta' / 'index.safetensors'} is missing"
+    assert out[1].startswith(f"{shard} has a sha256 mismatch (")
+    assert out[2] == f"1 of 3 files intact in {root}"
+    # `data info` checks sizes only; a missing file is named there too
+    with pytest.raises(DatasetError, match=r"index\.safetensors is missing"):
+        Dataset(root)
+
+
+def test_verify_reads_in_blocks(tmp_path: Path, scenes: list[Scene], monkeypatch) -> None:
+    """The checksum streams each file: no read asks for more than 1 MiB (or for all of it)."""
+    import builtins
+
+    import motionlm.dataset as dsmod
+
+    root = write_dataset(tmp_path / "ds", scenes, shard_size=4)
+    sizes: list[int] = []
+
+    class Recording:
+        def __init__(self, f) -> None:
+            self.f = f
+
+        def read(self, n: int = -1) -> bytes:
+            sizes.append(n)
+            return self.f.read(n)
+
+        def __enter__(self) -> Recording:
+            return self
+
+        def __exit__(self, *exc) -> None:
+            self.f.close()
+
+    monkeypatch.setattr(
+        dsmod, "open", lambda p, mode="r": Recording(builtins.open(p, mode)), raising=False
+    )
+    assert all(c.ok for c in verify(root))
+    assert sizes and all(0 < n <= 1 << 20 for n in sizes)
+
+
+def test_verify_needs_a_good_info_json(tmp_path: Path, scenes: list[Scene]) -> None:
+    root = write_dataset(tmp_path / "ds", scenes[:2])
+    (root / "meta" / "info.json").write_bytes(b"\xff\xfe")
+    with pytest.raises(DatasetError, match=r"info\.json is not valid JSON: not UTF-8"):
+        _verify(root)
+    with pytest.raises(DatasetError, match="not a motionlm dataset"):
+        _verify(tmp_path / "nothing")

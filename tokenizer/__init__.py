@@ -67,20 +67,36 @@ def save_tokenizer(tok: MotionTokenizer, path: str | os.PathLike) -> None:
 
 def load_tokenizer(path: str | os.PathLike) -> MotionTokenizer:
     """Rebuild a tokenizer written by `save_tokenizer`."""
-    from safetensors import safe_open
+    from safetensors import SafetensorError, safe_open
 
     if not os.path.exists(path):
         raise TokenizerError(f"tokenizer file {path} does not exist")
-    with safe_open(str(path), framework="pt") as f:
-        meta = f.metadata() or {}
-        tensors = {k: f.get_tensor(k) for k in f.keys()}
+    if not os.path.isfile(path):
+        raise TokenizerError(f"tokenizer file {path} is not a regular file")
+    try:
+        open(path, "rb").close()  # safetensors reports EACCES as a missing file
+        with safe_open(str(path), framework="pt") as f:
+            meta = f.metadata() or {}
+            tensors = {k: f.get_tensor(k) for k in f.keys()}
+    except PermissionError:
+        raise TokenizerError(f"tokenizer file {path} cannot be read (permission denied)") from None
+    except (SafetensorError, OSError) as e:
+        why = " ".join(str(e).split()).removeprefix("Error while deserializing header: ")
+        raise TokenizerError(
+            f"tokenizer file {path} is not a readable safetensors file ({why})"
+        ) from None
     if "config" not in meta:
         raise TokenizerError(f"tokenizer file {path}: no 'config' metadata (not a tokenizer file)")
     try:
         cfg = json.loads(meta["config"])
     except json.JSONDecodeError as e:
         raise TokenizerError(f"tokenizer file {path}: 'config' metadata is not JSON: {e}") from None
-    return build_tokenizer(cfg, tensors)
+    if not isinstance(cfg, dict):
+        raise TokenizerError(f"tokenizer file {path}: 'config' metadata is not a JSON object")
+    try:
+        return build_tokenizer(cfg, tensors)
+    except TokenizerError as e:
+        raise type(e)(f"tokenizer file {path}: {e}") from None
 
 
 __all__ = [

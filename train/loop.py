@@ -44,6 +44,8 @@ import torch.nn.functional as F
 from motionlm.checkpoint import (
     CHECKPOINTS,
     LAST,
+    TRAINING_STATE,
+    CheckpointError,
     capture_rng_state,
     load_pretrained,
     load_training_state,
@@ -655,13 +657,14 @@ def _train(
     _barrier(dist_info)
 
     # Model, tokenizer, features: from the run (resume), a checkpoint (init) or the config.
-    start_step, state = 0, None
+    start_step, state, state_file = 0, None, None
     if resume:
         if not (run / CHECKPOINTS / LAST).is_file():
             raise WindowError(f"--resume: {run} has no checkpoint ({CHECKPOINTS}/{LAST} missing)")
         ckpt = resolve_checkpoint(run)
         pre = load_pretrained(ckpt)
         state = load_training_state(ckpt)
+        state_file = ckpt / TRAINING_STATE / "state.pt"
         start_step = int(state["step"])
         tokenizer, features, model_cfg = pre.tokenizer, pre.features, pre.model_cfg
         weights = pretrained_dir(ckpt) / "model.safetensors"
@@ -775,8 +778,13 @@ def _train(
     opt = torch.optim.AdamW(groups, lr=cfg.lr, betas=(0.9, 0.95))
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_lambda(cfg))
     if state is not None:
-        opt.load_state_dict(state["optimizer"])
-        sched.load_state_dict(state["scheduler"])
+        try:
+            opt.load_state_dict(state["optimizer"])
+            sched.load_state_dict(state["scheduler"])
+        except (ValueError, KeyError, TypeError) as e:
+            raise CheckpointError(
+                f"{state_file}: optimizer / scheduler state does not fit this model: {e}"
+            ) from None
     net: torch.nn.Module = model
     if dist_info.enabled:
         net = torch.nn.parallel.DistributedDataParallel(model)

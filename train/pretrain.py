@@ -15,13 +15,12 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import logging
 import sys
 from pathlib import Path
 from typing import Any
 
-from motionlm.config import ConfigError, apply_overrides, from_dict, to_dict
+from motionlm.config import ConfigError, apply_overrides, from_dict, read_json_object, to_dict
 
 log = logging.getLogger(__name__)
 
@@ -78,20 +77,30 @@ def resolve_config(
 ):
     """base defaults <- RUN/config.json (resume) <- --config FILE <- overrides."""
     data = to_dict(base)
-    if resume and (run / "config.json").is_file():
-        saved = json.loads((run / "config.json").read_text())
+    sources = []  # the files merged in, named by an error about one of their keys
+    if resume and (run / "checkpoints").is_dir() and not (run / "config.json").exists():
+        # Defaults in place of the run's settings would continue a different schedule.
+        raise ConfigError(
+            f"--resume: run config {run / 'config.json'} is missing (the run's lr, max_steps "
+            "and other settings are unknown)"
+        )
+    if resume and (run / "config.json").exists():
+        p = run / "config.json"
+        saved = read_json_object(p, "run config")
         saved.pop("mode", None)
         saved.pop("init", None)
         _deep_update(data, saved)
+        sources.append(f"run config {p}")
     if config_file:
         p = Path(config_file)
-        try:
-            _deep_update(data, json.loads(p.read_text()))
-        except FileNotFoundError:
-            raise ConfigError(f"config file {p} does not exist") from None
-        except json.JSONDecodeError as e:
-            raise ConfigError(f"config file {p} is not valid JSON: {e}") from None
-    cfg = from_dict(type(base), data)
+        _deep_update(data, read_json_object(p, "config file"))
+        sources.append(f"config file {p}")
+    try:
+        cfg = from_dict(type(base), data)
+    except ConfigError as e:
+        if not sources:
+            raise
+        raise ConfigError(f"{' / '.join(sources)}: {e}") from None
     return apply_overrides(cfg, overrides) if overrides else cfg
 
 
