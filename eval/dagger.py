@@ -55,9 +55,8 @@ from typing import Any, Literal
 import numpy as np
 
 from motionlm.config import (
-    ConfigError,
     apply_overrides,
-    from_dict,
+    load_config,
     read_json,
     read_json_object,
     save_json,
@@ -1063,14 +1062,6 @@ def add_cli(parser: argparse.ArgumentParser) -> None:
 
 
 def config_from_args(args: argparse.Namespace) -> DaggerConfig:
-    cfg = DaggerConfig()
-    if args.config:
-        p = Path(args.config)
-        data = read_json_object(p, "config file")
-        try:
-            cfg = from_dict(DaggerConfig, {**to_dict(cfg), **data})
-        except ConfigError as e:
-            raise ConfigError(f"config file {p}: {e}") from None
     flags = {
         "rounds": args.rounds,
         "episodes": args.episodes,
@@ -1082,7 +1073,9 @@ def config_from_args(args: argparse.Namespace) -> DaggerConfig:
     ov = [f"{k}={json.dumps(v)}" for k, v in flags.items() if v is not None]
     if args.gate is not None:
         ov.append(f"gate.kinds={json.dumps(list(parse_gate_kinds(args.gate)))}")
-    return apply_overrides(cfg, ov + [o.removeprefix("--") for o in args.overrides])
+    return load_config(
+        DaggerConfig, args.config, ov + [o.removeprefix("--") for o in args.overrides]
+    )
 
 
 def run_cli(args: argparse.Namespace) -> int:

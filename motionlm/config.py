@@ -16,6 +16,7 @@ import os
 import tempfile
 import types
 import typing
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -217,23 +218,33 @@ def read_json_object(
     return data
 
 
-def load_config(
-    cls: type[T], path: str | os.PathLike | None, overrides: list[str] | None = None
+def merge_config(
+    base: T, layers: Sequence[tuple[str, dict[str, Any]]] = (), overrides: Sequence[str] = ()
 ) -> T:
-    """Defaults <- JSON file (optional) <- overrides."""
-    cfg = cls()
+    """The one way a run's config is resolved: `base` <- each (name, JSON object) layer in
+    order, deep-merged (a nested object updates only the keys it names) <- `key=value`
+    overrides. An unknown key or a wrong type is a ConfigError naming the layers merged in."""
+    data = to_dict(base)
+    for name, layer in layers:
+        _deep_update(data, layer, name)
+    try:
+        cfg = from_dict(type(base), data)
+    except ConfigError as e:
+        if not layers:
+            raise
+        raise ConfigError(f"{' / '.join(name for name, _ in layers)}: {e}") from None
+    return apply_overrides(cfg, list(overrides)) if overrides else cfg
+
+
+def load_config(
+    cls: type[T], path: str | os.PathLike | None, overrides: Sequence[str] | None = None
+) -> T:
+    """Defaults <- JSON file (optional) <- overrides (`merge_config` with one file)."""
+    layers = []
     if path is not None:
         p = Path(path)
-        data = read_json_object(p, "config file")
-        merged = to_dict(cfg)
-        _deep_update(merged, data, str(p))
-        try:
-            cfg = from_dict(cls, merged)
-        except ConfigError as e:
-            raise ConfigError(f"config file {p}: {e}") from None
-    if overrides:
-        cfg = apply_overrides(cfg, overrides)
-    return cfg
+        layers.append((f"config file {p}", read_json_object(p, "config file")))
+    return merge_config(cls(), layers, overrides or ())
 
 
 def _deep_update(base: dict, new: dict, where: str, prefix: str = "") -> None:

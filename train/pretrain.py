@@ -20,7 +20,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from motionlm.config import ConfigError, apply_overrides, from_dict, read_json_object, to_dict
+from motionlm.config import ConfigError, merge_config, read_json_object
 
 log = logging.getLogger(__name__)
 
@@ -64,20 +64,12 @@ def add_cli(parser: argparse.ArgumentParser) -> None:
     add_common_cli(parser)
 
 
-def _deep_update(base: dict, new: dict) -> None:
-    for k, v in new.items():
-        if isinstance(v, dict) and isinstance(base.get(k), dict):
-            _deep_update(base[k], v)
-        else:
-            base[k] = v
-
 
 def resolve_config(
     base: Any, config_file: str | None, overrides: list[str], run: Path, resume: bool
 ):
     """base defaults <- RUN/config.json (resume) <- --config FILE <- overrides."""
-    data = to_dict(base)
-    sources = []  # the files merged in, named by an error about one of their keys
+    layers = []
     if resume and (run / "checkpoints").is_dir() and not (run / "config.json").exists():
         # Defaults in place of the run's settings would continue a different schedule.
         raise ConfigError(
@@ -89,19 +81,11 @@ def resolve_config(
         saved = read_json_object(p, "run config")
         saved.pop("mode", None)
         saved.pop("init", None)
-        _deep_update(data, saved)
-        sources.append(f"run config {p}")
+        layers.append((f"run config {p}", saved))
     if config_file:
         p = Path(config_file)
-        _deep_update(data, read_json_object(p, "config file"))
-        sources.append(f"config file {p}")
-    try:
-        cfg = from_dict(type(base), data)
-    except ConfigError as e:
-        if not sources:
-            raise
-        raise ConfigError(f"{' / '.join(sources)}: {e}") from None
-    return apply_overrides(cfg, overrides) if overrides else cfg
+        layers.append((f"config file {p}", read_json_object(p, "config file")))
+    return merge_config(base, layers, overrides)
 
 
 def print_result(result: Any) -> None:
