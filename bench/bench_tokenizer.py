@@ -15,7 +15,6 @@ Entries (both kinds, Verlet default and k-disks V=2048 fitted on synthetic data)
 
 from __future__ import annotations
 
-import math
 import statistics
 import sys
 import time
@@ -25,8 +24,8 @@ from typing import Any
 import torch
 
 from motionlm.tokenizer import KDisksTokenizer, MotionTokenizer, VerletTokenizer, fit_kdisks
-from motionlm.tokenizer.stats import FutureBatch, local_actions, reconstruction_stats
-from motionlm.tokenizer.synthetic import synthetic_futures, synthetic_scene
+from motionlm.tokenizer.stats import local_actions, reconstruction_stats
+from tests.fixtures import future_actions, synthetic_futures, synthetic_scene
 
 
 def _time(fn: Callable[[], Any], reps: int) -> float:
@@ -37,16 +36,6 @@ def _time(fn: Callable[[], Any], reps: int) -> float:
         fn()
         out.append(time.perf_counter() - t)
     return statistics.median(out)
-
-
-def _actions(b: FutureBatch) -> torch.Tensor:
-    xy = torch.cat([b.start.xy[:, None], b.future_xy], 1).double()
-    h = torch.cat([b.start.heading[:, None], b.future_heading], 1).double()
-    d = xy[:, 1:] - xy[:, :-1]
-    c, s = torch.cos(h[:, :-1]), torch.sin(h[:, :-1])
-    dh = torch.remainder(h[:, 1:] - h[:, :-1] + math.pi, 2 * math.pi) - math.pi
-    a = torch.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1], dh], -1)
-    return a.reshape(-1, 3).float()
 
 
 def _entry(name, value, unit, goal=None, met=None, baseline=None, ratio=None, **config) -> dict:
@@ -113,7 +102,7 @@ def run(quick: bool) -> list[dict]:
     reps = 2 if quick else 5
     results: list[dict] = []
     train = synthetic_futures(2048 if quick else 8192, seed=0)
-    vocab, radius = fit_kdisks(_actions(train), 2048, seed=0)
+    vocab, radius = fit_kdisks(future_actions(train), 2048, seed=0)
     toks: dict[str, MotionTokenizer] = {
         "verlet": VerletTokenizer(),
         "kdisks": KDisksTokenizer(vocab),

@@ -181,41 +181,15 @@ def test_freeze_for_catk_trains_attention_and_head_only():
 
 
 def _scene(A: int = 5, T: int = 60, dt: float = 0.1):
-    from motionlm.scene import AgentTracks, RoadMap, Scene
+    from tests.fixtures import hand_scene, lane_lines
 
     t = np.arange(T) * dt
     xy = np.zeros((A, T, 2), np.float32)
     speed = 18.0 + 2.0 * np.arange(A)
     xy[..., 0] = 12.0 * np.arange(A)[:, None] + speed[:, None] * t
     xy[..., 1] = 4.0 * (np.arange(A) % 3)[:, None] + 0.3 * np.sin(t)[None]
-    pts = np.stack([np.linspace(-50, 300, 12), np.zeros(12)], -1)[None].repeat(3, 0)
-    pts[:, :, 1] = np.array([0.0, 4.0, 8.0])[:, None]
-    return Scene(
-        scene_id="catk-0",
-        env="hand",
-        seed=0,
-        dt=dt,
-        ego=0,
-        tracks=AgentTracks(
-            xy=xy,
-            heading=np.zeros((A, T), np.float32),
-            speed=np.repeat(speed[:, None], T, 1).astype(np.float32),
-            valid=np.ones((A, T), bool),
-            crashed=np.zeros((A, T), bool),
-            on_road=np.ones((A, T), bool),
-            length=np.full(A, 5.0, np.float32),
-            width=np.full(A, 2.0, np.float32),
-            agent_type=np.zeros(A, np.int8),
-            driver=np.zeros(A, np.int8),
-            track_id=np.arange(A, dtype=np.int32),
-        ),
-        road=RoadMap(
-            points=pts.astype(np.float32),
-            valid=np.ones((3, 12), bool),
-            kind=np.zeros(3, np.int8),
-            speed_limit=np.full(3, 30.0, np.float32),
-        ),
-    )
+    road = lane_lines((0.0, 4.0, 8.0), -50, 300, 12)
+    return hand_scene(xy, road, speed=speed[:, None], scene_id="catk-0", dt=dt)
 
 
 def _real_setup():

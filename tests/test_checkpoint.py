@@ -12,7 +12,8 @@ import motionlm.checkpoint as ck
 from motionlm.features import FeatureConfig, make_window, stack_windows
 from motionlm.model import ModelConfig, ModelInputs, MotionLM
 from motionlm.tokenizer import build_tokenizer
-from motionlm.train.data import encode_batch, toy_scenes
+from motionlm.train.data import encode_batch
+from tests.fixtures import toy_scenes
 
 FEAT = FeatureConfig(num_context=6, num_polylines=4)
 

@@ -577,8 +577,9 @@ def test_label_share_sets_the_repeat_of_the_labelled_windows(tmp_path):
     from motionlm.dataset import Dataset, write_dataset
     from motionlm.eval.dagger import DaggerConfig, DaggerError, _label_repeat
     from motionlm.features import FeatureConfig
-    from motionlm.train.data import Source, WindowIndex, open_sources, toy_scenes
+    from motionlm.train.data import Source, WindowIndex, open_sources
     from motionlm.train.loop import TrainConfig
+    from tests.fixtures import toy_scenes
 
     feat = FeatureConfig(num_context=6, num_polylines=4)
     write_dataset(tmp_path / "good", toy_scenes(6, num_agents=5, num_steps=120, seed=1))

@@ -19,6 +19,7 @@ from motionlm.dataset import (
     write_dataset,
 )
 from motionlm.scene import DRIVER_LABELS, AgentTracks, RoadMap, Scene
+from tests.fixtures import hand_scene
 
 
 def make_scene(
@@ -31,28 +32,26 @@ def make_scene(
     if crash_agent is not None:
         crashed[crash_agent, T // 2 :] = True
     driver = np.array([DRIVER_LABELS.index("expert")] + [i % 6] * (A - 1), np.int8)
-    tracks = AgentTracks(
-        xy=(rng.normal(size=(A, T, 2)) * valid[..., None]).astype(np.float32),
-        heading=rng.uniform(-3, 3, size=(A, T)).astype(np.float32),
-        speed=rng.uniform(0, 30, size=(A, T)).astype(np.float32),
-        valid=valid,
-        crashed=crashed,
-        on_road=np.ones((A, T), bool),
-        length=np.full(A, 5.0, np.float32),
-        width=np.full(A, 2.0, np.float32),
-        agent_type=np.zeros(A, np.int8),
-        driver=driver,
-        track_id=np.arange(A, dtype=np.int32) + 100,
-    )
+    xy = rng.normal(size=(A, T, 2)) * valid[..., None]
+    heading = rng.uniform(-3, 3, size=(A, T))
+    speed = rng.uniform(0, 30, size=(A, T))
     pv = np.ones((M, P), bool)
     pv[0, P - 1 :] = False
-    road = RoadMap(
-        points=rng.normal(size=(M, P, 2)).astype(np.float32),
-        valid=pv,
-        kind=(np.arange(M) % 3).astype(np.int8),
-        speed_limit=np.full(M, 30.0, np.float32),
+    return hand_scene(
+        xy,
+        rng.normal(size=(M, P, 2)),
+        heading=heading,
+        speed=speed,
+        valid=valid,
+        crashed=crashed,
+        driver=driver,
+        track_id=np.arange(A, dtype=np.int32) + 100,
+        road_valid=pv,
+        road_kind=np.arange(M) % 3,
+        scene_id=f"scene-{i:03d}",
+        env="highway-v0",
+        seed=1000 + i,
     )
-    return Scene(f"scene-{i:03d}", "highway-v0", 1000 + i, 0.1, 0, tracks, road).validate()
 
 
 @pytest.fixture()

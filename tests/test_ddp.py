@@ -10,7 +10,7 @@ import sys
 import pytest
 
 from motionlm.dataset import write_dataset
-from motionlm.train.data import toy_scenes
+from tests.fixtures import toy_scenes
 
 ARGS = [
     "model.d_model=32",

@@ -639,7 +639,7 @@ def test_int8_export_is_checked_by_distribution_and_runs(exported, tmp_path):
     from motionlm.dataset import DatasetError, write_dataset
     from motionlm.export import example_batch, export_model
     from motionlm.inference import load_exported
-    from motionlm.train.data import toy_scenes
+    from tests.fixtures import toy_scenes
 
     pre, onnx_dir, _ = exported
     data = write_dataset(tmp_path / "data", toy_scenes(3, num_steps=120, seed=1))
@@ -687,8 +687,9 @@ def test_int8_export_is_checked_by_distribution_and_runs(exported, tmp_path):
 def test_joint_futures_and_plan_fn_in_the_world_frame(exported, runtimes):
     from motionlm.features import from_frame, make_window, stack_windows
     from motionlm.inference import plan_fn_for
+    from tests.fixtures import straight_scene
 
-    scene = _scene_for(TINY_FEATURES)
+    scene = straight_scene(A=4, T=60)
     rt = runtimes["onnx"]
     modes = rt.joint_futures(scene, t0=20, centre=1, num_rollouts=1, greedy=True)
     w = make_window(scene, 20, 1, TINY_FEATURES)
@@ -703,17 +704,6 @@ def test_joint_futures_and_plan_fn_in_the_world_frame(exported, runtimes):
     assert xy.shape == (5, 3, 5, 2) and tokens.shape == (5, 3, 5)
     xy2, _ = plan_fn_for(rt, num_rollouts=5, seed=3)(stack_windows([w]))
     np.testing.assert_array_equal(xy, xy2)
-
-
-def _scene_for(features: FeatureConfig):
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location(
-        "scene_builder", Path(__file__).with_name("test_scene_features.py")
-    )
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod.straight_scene(A=4, T=60)
 
 
 def test_bad_inputs_and_dirs_on_a_real_export(exported, runtimes, tmp_path):

@@ -19,6 +19,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from tests.fixtures import straight_scene
+
 pytestmark = pytest.mark.filterwarnings("ignore::FutureWarning")
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -109,12 +111,11 @@ def export_case(tmp_path_factory):
     from motionlm.rollout import predict
 
     tx = _load_test_module("test_export")
-    scenes = _load_test_module("test_scene_features")
     root = tmp_path_factory.mktemp("env")
     pre = load_pretrained(tx._tiny_checkpoint(root))
     out = export_model(pre, root / "onnx", "onnx")
     batch = example_batch(pre.features, pre.model_cfg, 2, 4, seed=11)
-    scene = scenes.straight_scene(A=4, T=60)
+    scene = straight_scene(A=4, T=60)
     arrays = {f"batch.{k}": v for k, v in batch.items()}
     arrays |= {f"tracks.{k}": v for k, v in scene.tracks.__dict__.items()}
     arrays |= {f"road.{k}": v for k, v in scene.road.__dict__.items()}

@@ -22,23 +22,12 @@ from motionlm.tokenizer import (
     save_tokenizer,
 )
 from motionlm.tokenizer.stats import reconstruction_stats
-from motionlm.tokenizer.synthetic import synthetic_futures, synthetic_scene
-
-
-def actions(b) -> torch.Tensor:
-    """(S, 3) ground-truth local actions of a synthetic FutureBatch."""
-    xy = torch.cat([b.start.xy[:, None], b.future_xy], 1).double()
-    h = torch.cat([b.start.heading[:, None], b.future_heading], 1).double()
-    d = xy[:, 1:] - xy[:, :-1]
-    c, s = torch.cos(h[:, :-1]), torch.sin(h[:, :-1])
-    dh = torch.remainder(h[:, 1:] - h[:, :-1] + math.pi, 2 * math.pi) - math.pi
-    a = torch.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1], dh], -1)
-    return a.reshape(-1, 3).float()
+from tests.fixtures import future_actions, synthetic_futures, synthetic_scene
 
 
 @pytest.fixture(scope="module")
 def fitted() -> KDisksTokenizer:
-    vocab, _ = fit_kdisks(actions(synthetic_futures(1024, seed=0)), 512, seed=0)
+    vocab, _ = fit_kdisks(future_actions(synthetic_futures(1024, seed=0)), 512, seed=0)
     return KDisksTokenizer(vocab)
 
 
@@ -57,7 +46,7 @@ def test_fit_covers_every_sample_within_r(seed, size, hw):
 
 
 def test_fit_is_seeded_and_radius_shrinks_with_size():
-    samples = actions(synthetic_futures(256, seed=2))
+    samples = future_actions(synthetic_futures(256, seed=2))
     v1, r1 = fit_kdisks(samples, 64, seed=3)
     v2, r2 = fit_kdisks(samples, 64, seed=3)
     assert torch.equal(v1, v2) and r1 == r2

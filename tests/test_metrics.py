@@ -17,7 +17,7 @@ from motionlm.eval.metrics import (
     metric_series,
     register_metric,
 )
-from motionlm.scene import AgentTracks, RoadMap, Scene
+from tests.fixtures import hand_scene, lane_lines
 
 DT = 0.1
 REQUIRED_KEYS = {
@@ -69,34 +69,10 @@ def make_log(
     if offroad_at is not None:
         on_road[0, offroad_at] = False
     if road_points is None:
-        road_points = np.stack([np.linspace(-50, 2000, 50), np.zeros(50)], -1)[None]
-    M, P = road_points.shape[:2]
-    scene = Scene(
-        scene_id="m",
-        env="hand",
-        seed=0,
-        dt=DT,
-        ego=0,
-        tracks=AgentTracks(
-            xy=xy,
-            heading=hd,
-            speed=sp,
-            valid=np.ones((A, T), bool),
-            crashed=crashed,
-            on_road=on_road,
-            length=np.full(A, 5.0, np.float32),
-            width=np.full(A, 2.0, np.float32),
-            agent_type=np.zeros(A, np.int8),
-            driver=np.zeros(A, np.int8),
-            track_id=np.arange(A, dtype=np.int32),
-        ),
-        road=RoadMap(
-            points=road_points.astype(np.float32),
-            valid=np.ones((M, P), bool),
-            kind=np.zeros(M, np.int8),
-            speed_limit=np.full(M, 30.0, np.float32),
-        ),
-    ).validate()
+        road_points = lane_lines((0.0,), -50, 2000, 50)
+    scene = hand_scene(
+        xy, road_points, heading=hd, speed=sp, crashed=crashed, on_road=on_road, scene_id="m", dt=DT
+    )
     return EpisodeLog(
         scene=scene,
         controls=np.zeros((T, 2)),
@@ -268,33 +244,9 @@ def test_series_shapes():
 
 def straight_scene(xy, speed, driver=None, scene_id="ol"):
     """A scene on a straight 300 m road: xy (A, T, 2), speed (A, T); heading 0, 5 x 2 m cars."""
-    A, T = xy.shape[:2]
-    return Scene(
-        scene_id=scene_id,
-        env="hand",
-        seed=0,
-        dt=DT,
-        ego=0,
-        tracks=AgentTracks(
-            xy=np.asarray(xy, np.float32),
-            heading=np.zeros((A, T), np.float32),
-            speed=np.asarray(speed, np.float32),
-            valid=np.ones((A, T), bool),
-            crashed=np.zeros((A, T), bool),
-            on_road=np.ones((A, T), bool),
-            length=np.full(A, 5.0, np.float32),
-            width=np.full(A, 2.0, np.float32),
-            agent_type=np.zeros(A, np.int8),
-            driver=np.zeros(A, np.int8) if driver is None else np.asarray(driver, np.int8),
-            track_id=np.arange(A, dtype=np.int32),
-        ),
-        road=RoadMap(
-            points=np.stack([np.linspace(0, 300, 10), np.zeros(10)], -1)[None].astype(np.float32),
-            valid=np.ones((1, 10), bool),
-            kind=np.zeros(1, np.int8),
-            speed_limit=np.full(1, 30.0, np.float32),
-        ),
-    ).validate()
+    return hand_scene(
+        xy, lane_lines((0.0,), 0, 300, 10), speed=speed, driver=driver, scene_id=scene_id, dt=DT
+    )
 
 
 def lanes_window(lanes=(0, 1, 2, 3)):

@@ -11,7 +11,7 @@ import pytest
 from motionlm.checkpoint import load_pretrained
 from motionlm.eval import probes
 from motionlm.features import make_window
-from motionlm.train.data import toy_scenes
+from tests.fixtures import toy_scenes
 
 CKPT = Path(__file__).parent / "data" / "checkpoint_v1"
 

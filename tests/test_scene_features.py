@@ -6,45 +6,8 @@ import numpy as np
 import pytest
 
 from motionlm.features import FeatureConfig, from_frame, make_window, stack_windows, to_frame
-from motionlm.scene import AgentTracks, RoadMap, Scene, SceneError, wrap_angle
-
-
-def straight_scene(A: int = 3, T: int = 120, speed: float = 20.0, dt: float = 0.1) -> Scene:
-    t = np.arange(T) * dt
-    xy = np.zeros((A, T, 2), np.float32)
-    for a in range(A):
-        xy[a, :, 0] = 10.0 * a + speed * t
-        xy[a, :, 1] = 4.0 * (a % 2)
-    pts = (
-        np.stack([np.linspace(0, 300, 10), np.zeros(10)], -1)[None].repeat(2, 0).astype(np.float32)
-    )
-    pts[1, :, 1] = 4.0
-    return Scene(
-        scene_id="hand-0",
-        env="hand",
-        seed=0,
-        dt=dt,
-        ego=0,
-        tracks=AgentTracks(
-            xy=xy,
-            heading=np.zeros((A, T), np.float32),
-            speed=np.full((A, T), speed, np.float32),
-            valid=np.ones((A, T), bool),
-            crashed=np.zeros((A, T), bool),
-            on_road=np.ones((A, T), bool),
-            length=np.full(A, 5.0, np.float32),
-            width=np.full(A, 2.0, np.float32),
-            agent_type=np.zeros(A, np.int8),
-            driver=np.zeros(A, np.int8),
-            track_id=np.arange(A, dtype=np.int32),
-        ),
-        road=RoadMap(
-            points=pts,
-            valid=np.ones((2, 10), bool),
-            kind=np.zeros(2, np.int8),
-            speed_limit=np.full(2, 30.0, np.float32),
-        ),
-    )
+from motionlm.scene import RoadMap, SceneError, wrap_angle
+from tests.fixtures import straight_scene
 
 
 def test_valid_scene_passes():

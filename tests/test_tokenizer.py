@@ -25,7 +25,7 @@ from motionlm.tokenizer import (
 )
 from motionlm.tokenizer.base import rotate_back
 from motionlm.tokenizer.stats import local_actions, reconstruction_stats, windows_to_batch
-from motionlm.tokenizer.synthetic import synthetic_futures, synthetic_scene
+from tests.fixtures import synthetic_futures, synthetic_scene
 
 TOK = VerletTokenizer()
 W = TOK.cfg.bin_width  # 0.2 m

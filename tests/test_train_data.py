@@ -20,8 +20,8 @@ from motionlm.train.data import (
     interaction_mask,
     make_loader,
     oversample,
-    toy_scenes,
 )
+from tests.fixtures import toy_scenes
 
 FEAT = FeatureConfig(num_context=6, num_polylines=4)
 

@@ -13,7 +13,7 @@ from motionlm.cli import main as cli_main
 from motionlm.config import ConfigError, apply_overrides
 from motionlm.dataset import Dataset, write_dataset
 from motionlm.tokenizer import build_tokenizer
-from motionlm.train.data import Source, WindowData, WindowError, WindowIndex, toy_scenes
+from motionlm.train.data import Source, WindowData, WindowError, WindowIndex
 from motionlm.train.loop import (
     TrainConfig,
     lr_lambda,
@@ -23,6 +23,7 @@ from motionlm.train.loop import (
     token_loss,
     train,
 )
+from tests.fixtures import toy_scenes
 
 VOCAB = build_tokenizer({"kind": "verlet"}).vocab_size
 TINY = [

@@ -8,7 +8,7 @@ import numpy as np
 
 from motionlm.eval.metrics import EpisodeLog
 from motionlm.eval.viz import box_corners, flip_y, new_recording, prob_colors, record_episode
-from motionlm.scene import AgentTracks, RoadMap, Scene
+from tests.fixtures import hand_scene, lane_lines
 
 
 def episode(T: int = 12, A: int = 3) -> EpisodeLog:
@@ -22,34 +22,18 @@ def episode(T: int = 12, A: int = 3) -> EpisodeLog:
     crashed[0, 9:] = True
     on_road = np.ones((A, T), bool)
     on_road[0, 5] = False
-    pts = np.stack([np.linspace(0, 100, 6), np.zeros(6)], -1)[None].repeat(3, 0)
-    pts[1, :, 1], pts[2, :, 1] = 2.0, -2.0
-    scene = Scene(
+    scene = hand_scene(
+        xy,
+        lane_lines((0.0, 2.0, -2.0), 0, 100, 6),
+        speed=20.0,
+        valid=valid,
+        crashed=crashed,
+        on_road=on_road,
+        driver=np.array([6, 1, 5], np.int8),
+        track_id=np.arange(A, dtype=np.int32) + 7,
+        road_kind=np.array([0, 1, 2], np.int8),
         scene_id="v",
-        env="hand",
-        seed=0,
-        dt=0.1,
-        ego=0,
-        tracks=AgentTracks(
-            xy=xy,
-            heading=np.zeros((A, T), np.float32),
-            speed=np.full((A, T), 20.0, np.float32),
-            valid=valid,
-            crashed=crashed,
-            on_road=on_road,
-            length=np.full(A, 5.0, np.float32),
-            width=np.full(A, 2.0, np.float32),
-            agent_type=np.zeros(A, np.int8),
-            driver=np.array([6, 1, 5], np.int8),
-            track_id=np.arange(A, dtype=np.int32) + 7,
-        ),
-        road=RoadMap(
-            points=pts.astype(np.float32),
-            valid=np.ones((3, 6), bool),
-            kind=np.array([0, 1, 2], np.int8),
-            speed_limit=np.full(3, 30.0, np.float32),
-        ),
-    ).validate()
+    )
     rng = np.random.default_rng(0)
     plans = tuple(
         {
