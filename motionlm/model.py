@@ -59,6 +59,7 @@ import torch.nn.functional as F
 from einops import rearrange
 from torch import Tensor, nn
 
+from motionlm import geometry
 from motionlm.config import from_dict
 from motionlm.device import autocast
 from motionlm.features import AGENT_FEATURES, MAP_FEATURES
@@ -71,7 +72,7 @@ _SPEED_SCALE = 20.0
 _SIZE_SCALE = 5.0
 NEIGHBOUR_FEATURES = 8  # relative x, y, vx, vy, heading cos / sin, length, width
 LEAD_FEATURES = 5  # present, bumper gap, closing speed, inverse time to collision, lateral offset
-LEAD_LANE_HALF_WIDTH = 2.0  # metres: |lateral offset| below which an agent ahead is "in lane"
+LEAD_LANE_HALF_WIDTH = geometry.LANE_HALF_WIDTH  # m: "in lane" (also the lateral feature's scale)
 LEAD_NONE_GAP = 100.0  # metres: the gap fed when no agent is ahead in lane
 LANE_FEATURES = 8  # lane found, offset, heading error sin / cos, edges left / right (+ found)
 LANE_EDGE_REACH = 10.0  # metres ahead / behind within which road-edge points count
@@ -633,27 +634,37 @@ def lane_features(
     )
 
 
-def lead_features(rel: Tensor, ok: Tensor, own_length: Tensor) -> Tensor:
-    """(B, A, LEAD_FEATURES) of the nearest agent ahead of each modeled agent a whose centre is
-    within LEAD_LANE_HALF_WIDTH of a's heading line: [present, bumper gap / 20 m (LEAD_NONE_GAP
-    when none), closing speed / 20 m/s (positive: a is faster), inverse time to collision
-    (closing / gap, 1/s, clipped to [0, 3]), lateral offset / 2 m]. `rel`, `ok` as
-    `SceneEncoder._relative`; own_length (B, A) metres."""
+def lead_in_lane(rel: Tensor, ok: Tensor, own_length: Tensor) -> tuple[Tensor, ...]:
+    """The lead of each modeled agent a as `motionlm.geometry.find_lead` defines it, in torch
+    (it runs inside the exported graph). `rel`, `ok` as `SceneEncoder._relative`; own_length
+    (B, A) metres. -> index (B, A, 1) (any slot where there is no lead), present (B, A) 0 / 1,
+    bumper gap (B, A, 1) (1e4 where none), closing speed (B, A), lateral offset (B, A)."""
     ahead = rel[..., 0] * _XY_SCALE  # (B, A, N) metres along a's heading
     lateral = rel[..., 1] * _XY_SCALE
-    gap = ahead - 0.5 * (own_length[..., None] + rel[..., 6] * _SIZE_SCALE)  # bumper to bumper
-    in_lane = ok & (ahead > 0) & (lateral.abs() < LEAD_LANE_HALF_WIDTH)
-    g = torch.where(in_lane, gap, torch.full_like(gap, 1e4))
+    gap = geometry.bumper_gap(ahead, own_length[..., None], rel[..., 6] * _SIZE_SCALE)
+    cand = geometry.ahead_in_lane(ahead, lateral, ok)  # (B, A, N) candidate leads
+    g = torch.where(cand, gap, torch.full_like(gap, 1e4))
     gmin, idx = g.min(dim=2, keepdim=True)  # (B, A, 1)
-    present = in_lane.any(dim=2).to(rel.dtype)  # (B, A)
+    present = cand.any(dim=2).to(rel.dtype)  # (B, A)
     closing = -torch.gather(rel[..., 2], 2, idx).squeeze(2) * _SPEED_SCALE * present
     lat = torch.gather(lateral, 2, idx).squeeze(2) * present
+    return idx, present, gmin, closing, lat
+
+
+def lead_features(rel: Tensor, ok: Tensor, own_length: Tensor) -> Tensor:
+    """(B, A, LEAD_FEATURES) of the lead of each modeled agent a (`lead_in_lane`):
+    [present, bumper gap / 20 m (LEAD_NONE_GAP when none), closing speed / 20 m/s (positive: a
+    is faster), inverse time to collision (geometry.inverse_ttc: closing / gap, 1/s, clipped to
+    [0, 3]), lateral offset / 2 m]. `rel`, `ok` as `SceneEncoder._relative`; own_length (B, A)
+    metres."""
+    _, present, gmin, closing, lat = lead_in_lane(rel, ok, own_length)
     gap_m = torch.where(
         present > 0,
         gmin.squeeze(2).clamp(0.0, LEAD_NONE_GAP),
         torch.full_like(present, LEAD_NONE_GAP),
     )
-    inv_ttc = (closing.clamp_min(0.0) / gap_m.clamp_min(1.0)).clamp(0.0, 3.0) * present
+    inv_ttc = closing.clamp_min(0.0) / gap_m.clamp_min(geometry.INV_TTC_MIN_GAP)
+    inv_ttc = inv_ttc.clamp(0.0, geometry.INV_TTC_MAX) * present
     return torch.stack(
         [present, gap_m / _XY_SCALE, closing / _SPEED_SCALE, inv_ttc, lat / LEAD_LANE_HALF_WIDTH],
         dim=-1,
