@@ -30,9 +30,10 @@ kinematics are not the policy's):
   derived speed, curvature = heading change / distance travelled (steps shorter than
   0.1 m are skipped: curvature is undefined at a standstill). Rate.
 - ttc_violation: any active step where the time to collision with the lead vehicle is below
-  TTC_THRESHOLD_S = 1.5 s. Lead vehicle = the nearest agent ahead in the ego's heading frame
-  whose lateral offset is below LANE_HALF_WIDTH_M = 2 m (half a 4 m highway-env lane: the
-  scene stores no lane ids); TTC = bumper gap / closing speed along the ego heading. Rate.
+  TTC_THRESHOLD_S = 1.5 s. Lead vehicle and TTC as `motionlm.geometry` defines them: the agent
+  ahead with the smallest bumper gap among those whose lateral offset in the ego's heading
+  frame is below geometry.LANE_HALF_WIDTH = 2 m (half a 4 m highway-env lane: the scene
+  stores no lane ids); TTC = bumper gap / closing speed along the ego heading. Rate.
 - policy_ms_per_replan: mean wall time of one policy call that produced a new plan. Mean.
 """
 
@@ -45,11 +46,11 @@ from typing import Any, Literal
 
 import numpy as np
 
+from motionlm import geometry
 from motionlm.scene import MAP_KINDS, Scene, wrap_angle
 
 HARD_BRAKE_MPS2 = -4.0
 TTC_THRESHOLD_S = 1.5
-LANE_HALF_WIDTH_M = 2.0
 MAX_ACC_MPS2 = 10.4  # Waymax kinematic infeasibility thresholds
 MAX_CURVATURE = 0.3  # 1/m
 MIN_STEP_M = 0.1  # curvature is skipped on shorter steps
@@ -176,28 +177,25 @@ def ego_jerk(log: EpisodeLog) -> tuple[np.ndarray, np.ndarray]:
 
 
 def lead_ttc(log: EpisodeLog) -> np.ndarray:
-    """(T,) time to collision with the lead vehicle in the ego's lane; inf where none closes."""
+    """(T,) time to collision with the lead vehicle in the ego's lane (`motionlm.geometry`);
+    inf where none closes."""
     s = log.scene
     tr, e = s.tracks, s.ego
     g = _ego(log)
-    c, sn = np.cos(g.heading), np.sin(g.heading)  # (T,)
-    d = tr.xy.astype(np.float64) - g.xy[None]  # (A, T, 2)
-    lon = c * d[..., 0] + sn * d[..., 1]  # (A, T)
-    lat = -sn * d[..., 0] + c * d[..., 1]
-    others = tr.valid & g.valid[None]
-    others[e] = False
-    ahead = others & (lon > 0) & (np.abs(lat) < LANE_HALF_WIDTH_M)
-    lon_lead = np.where(ahead, lon, np.inf)
-    lead = np.argmin(lon_lead, axis=0)  # (T,)
-    t = np.arange(tr.num_steps)
-    has = np.isfinite(lon_lead[lead, t])
-    gap = lon_lead[lead, t] - 0.5 * (tr.length[e] + tr.length[lead])
-    v_lead = tr.speed[lead, t] * np.cos(tr.heading[lead, t] - g.heading)
-    closing = g.speed - v_lead
-    ttc = np.full(tr.num_steps, np.inf)
-    close = has & (closing > 1e-6)
-    ttc[close] = np.maximum(gap[close], 0.0) / closing[close]
-    return ttc
+    ok = (tr.valid & g.valid[None]).T  # (T, A): the others present with the ego
+    ok[:, e] = False
+    vel = geometry.velocity(tr.speed.astype(np.float64), tr.heading.astype(np.float64))
+    lead = geometry.find_lead(
+        g.xy,  # (T, 2)
+        g.heading,  # (T,)
+        float(tr.length[e]),
+        tr.xy.astype(np.float64).transpose(1, 0, 2),  # (T, A, 2)
+        tr.length.astype(np.float64),  # (A,)
+        ok,
+        vel=vel[e],  # (T, 2)
+        other_vel=vel.transpose(1, 0, 2),  # (T, A, 2)
+    )
+    return lead.ttc
 
 
 # ---------------------------------------------------------------- registered metrics

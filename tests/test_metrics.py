@@ -169,6 +169,13 @@ def test_known_ttc():
     # A faster lead never closes.
     log3 = make_log(ego, np.full(T, 25.0), others=[(lead, np.full(T, 30.0), z)])
     assert np.all(np.isinf(lead_ttc(log3)))
+    # Bumpers overlapping (a car cutting in just ahead): 0 s while closing, inf while it pulls
+    # away.
+    touching = np.stack([4.0 + 25.0 * t, np.full(T, 1.8)], -1)
+    log4 = make_log(ego, np.full(T, 25.0), others=[(touching, np.full(T, 30.0), z)])
+    assert np.all(np.isinf(lead_ttc(log4)))
+    log5 = make_log(ego, np.full(T, 25.0), others=[(touching, np.full(T, 20.0), z)])
+    assert np.all(lead_ttc(log5) == 0.0)
 
 
 def test_progress_follows_a_curved_lane():
