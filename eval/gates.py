@@ -19,8 +19,8 @@ Usage::
         active, reason = gate.update(step, ttc=lead_ttc(env), discrepancy=None)
         # reason is "ttc" / "discrepancy" on the step the gate fires, else ""
 
-The pure signal functions (`time_to_collision`, `plan_discrepancy`) take arrays so tests can
-build situations by hand; `lead_ttc(env)` reads a live highway-env.
+`plan_discrepancy` takes arrays so tests can build situations by hand; `lead_ttc(env)` reads a
+live highway-env and computes the TTC with `motionlm.geometry.time_to_collision`.
 """
 
 from __future__ import annotations
@@ -30,6 +30,8 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+
+from motionlm import geometry
 
 log = logging.getLogger(__name__)
 
@@ -80,21 +82,6 @@ def parse_gate_kinds(text: str | None) -> tuple[str, ...]:
     return kinds
 
 
-def time_to_collision(
-    gap: np.ndarray | float, ego_speed: np.ndarray | float, lead_speed: np.ndarray | float
-) -> np.ndarray:
-    """TTC (s) from the bumper-to-bumper gap (m) and both speeds (m/s), vectorised.
-
-    ``gap / (ego_speed - lead_speed)`` when closing, ``inf`` when the gap opens or holds;
-    a gap <= 0 (already touching) gives 0.
-    """
-    gap = np.asarray(gap, np.float64)
-    closing = np.asarray(ego_speed, np.float64) - np.asarray(lead_speed, np.float64)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        ttc = np.where(closing > 1e-6, np.maximum(gap, 0.0) / closing, np.inf)
-    return np.where(gap <= 0, 0.0, ttc)
-
-
 def plan_discrepancy(
     plan_xy: np.ndarray, expert_xy: np.ndarray, valid: np.ndarray | None = None
 ) -> float:
@@ -110,16 +97,25 @@ def plan_discrepancy(
 
 
 def lead_ttc(env: Any) -> float:
-    """TTC (s) of the controlled vehicle of a live highway-env to the vehicle ahead in its lane."""
+    """TTC (s) of the controlled vehicle of a live highway-env to the vehicle ahead in its lane.
+
+    The lead is highway-env's own lane neighbour (the road knows its lanes); the bumper gap
+    (along the lane) and the TTC are `motionlm.geometry`'s, with both speeds along the lane.
+    One rule of the gate's own: a lane neighbour whose rear overlaps the ego's front (gap <= 0)
+    counts as touching, 0 s, even while it pulls away, so the expert takes over."""
     u = env.unwrapped
     ego = u.vehicle
     front, _ = u.road.neighbour_vehicles(ego, ego.lane_index)
     if front is None:
         return float("inf")
-    gap = ego.lane_distance_to(front) - 0.5 * (
-        float(getattr(ego, "LENGTH", 5.0)) + float(getattr(front, "LENGTH", 5.0))
+    gap = geometry.bumper_gap(
+        ego.lane_distance_to(front),
+        float(getattr(ego, "LENGTH", 5.0)),
+        float(getattr(front, "LENGTH", 5.0)),
     )
-    return float(time_to_collision(gap, ego.speed, front.speed))
+    if gap <= 0:
+        return 0.0
+    return float(geometry.time_to_collision(gap, float(ego.speed) - float(front.speed)))
 
 
 class InterventionGate:

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 import pytest
 
@@ -13,25 +11,10 @@ from motionlm.eval.gates import (
     InterventionGate,
     parse_gate_kinds,
     plan_discrepancy,
-    time_to_collision,
 )
+from motionlm.geometry import time_to_collision
 
 # ---------------------------------------------------------------- gates (hand-built situations)
-
-
-def test_ttc_of_hand_built_situations():
-    # 30 m gap, ego 30 m/s, lead 20 m/s: closing at 10 m/s -> 3 s.
-    assert time_to_collision(30.0, 30.0, 20.0) == pytest.approx(3.0)
-    # Lead faster or same speed: never collides.
-    assert math.isinf(time_to_collision(30.0, 20.0, 25.0))
-    assert math.isinf(time_to_collision(30.0, 20.0, 20.0))
-    # Already touching.
-    assert time_to_collision(-0.5, 20.0, 25.0) == 0.0
-    # Vectorised.
-    np.testing.assert_allclose(
-        time_to_collision(np.array([10.0, 20.0]), np.array([25.0, 25.0]), np.array([20.0, 15.0])),
-        [2.0, 2.0],
-    )
 
 
 def test_plan_discrepancy_mean_distance():
@@ -47,7 +30,7 @@ def test_plan_discrepancy_mean_distance():
 def _closing_ttc_series(dt=0.1):
     """Ego at 30 m/s closes on a 20 m/s lead from a 40 m gap: TTC 4.0, 3.9, ... s."""
     gap = 40.0 - 10.0 * dt * np.arange(30)
-    return time_to_collision(gap, 30.0, 20.0).tolist()
+    return time_to_collision(gap, 30.0 - 20.0).tolist()
 
 
 def test_ttc_gate_fires_below_threshold_and_releases_with_hysteresis():
@@ -567,6 +550,10 @@ def test_lead_ttc_on_a_hand_built_highway_situation():
     assert lead_ttc(env) == pytest.approx(2.0, abs=1e-6)
     lead.speed = 30.0
     assert lead_ttc(env) == float("inf")
+    # Bumpers overlapping: the gate counts it as touching (0 s) even as the lead pulls away.
+    lead.position = lane.position(s + 4.0, 0.0)
+    assert lead_ttc(env) == 0.0
+    lead.position = lane.position(s + 25.0, 0.0)
     gate = InterventionGate(GateConfig(kinds=("ttc",), ttc_threshold=2.5, warmup_s=0), dt=0.1)
     lead.speed = 15.0
     assert gate.update(ttc=lead_ttc(env)) == (True, "ttc")
