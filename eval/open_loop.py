@@ -48,6 +48,7 @@ from typing import Any
 
 import numpy as np
 
+from motionlm import geometry
 from motionlm.config import save_json
 from motionlm.eval.viz import box_corners
 from motionlm.features import FeatureConfig, Window, closing_windows, make_window, stack_windows
@@ -237,15 +238,20 @@ LEAD_CLOSING_M_S: tuple[float, ...] = (0.0, 5.0)  # m/s: lead speed = own - clos
 LEAD_GAPS_M: tuple[float, ...] = (40.0, 20.0, 10.0, 5.0)
 
 
-def lead_in_lane(w: Window, half_width: float = 2.0) -> int:
-    """Slot of the nearest valid agent ahead of the centre agent within its lane (|y| <
-    half_width in the centre frame), or -1."""
-    x, y = w.start_xy[:, 0], w.start_xy[:, 1]
-    ok = w.start_valid & (x > 0.5) & (np.abs(y) < half_width)
+def lead_in_lane(w: Window) -> int:
+    """Slot of the centre agent's lead at t0 (`motionlm.geometry.find_lead`: the valid agent
+    ahead in its lane with the smallest bumper gap), or -1."""
+    ok = w.start_valid.copy()
     ok[0] = False
-    if not ok.any():
-        return -1
-    return int(np.where(ok, x, np.inf).argmin())
+    lead = geometry.find_lead(
+        w.start_xy[0],
+        w.start_heading[0],
+        w.agent_feat[0, -1, 6],
+        w.start_xy,
+        w.agent_feat[:, -1, 6],
+        ok,
+    )
+    return int(lead.index)
 
 
 def moved_lead(
@@ -263,8 +269,8 @@ def moved_lead(
     (along x, history rewritten consistently backwards from its current position; `dt` is
     the history step, `token_dt` the tokenizer's step for prev_xy), i.e. the centre agent
     approaches it at closing_m_s."""
-    half = 0.5 * (w.agent_feat[0, -1, 6] + w.agent_feat[slot, -1, 6])
-    dx = np.float32(gap_m + half - w.start_xy[slot, 0])
+    x = geometry.centre_distance(gap_m, w.agent_feat[0, -1, 6], w.agent_feat[slot, -1, 6])
+    dx = np.float32(x - w.start_xy[slot, 0])
     feat = w.agent_feat.copy()
     feat[slot, :, 0] += dx * w.agent_valid[slot]
     start, prev = w.start_xy.copy(), w.prev_xy.copy()
