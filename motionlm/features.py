@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from motionlm import geometry
 from motionlm.scene import DRIVER_LABELS, GOOD_DRIVERS, MAP_KINDS, Scene, wrap_angle
 
 AGENT_FEATURES = 8  # x, y, cos h, sin h, vx, vy, length, width
@@ -309,10 +310,15 @@ def closing_windows(
     max_scenes: int = 200,
 ) -> list[Window]:
     """Logged windows where a good driver closes on the car ahead in its lane: bumper gap in
-    `gap_m`, own speed - its speed > `min_closing_m_s`, the next `horizon_s` logged and no
-    crash. These are the states where the data shows braking (good drivers 8-35 m behind a car
-    they close on at > 4 m/s slow by ~4 m/s within 2 s in data/dense300). At most
-    `max_scenes` scenes are read (a dataset without such states is not read whole)."""
+    `gap_m`, closing speed > `min_closing_m_s`, the next `horizon_s` logged and no crash.
+    These are the states where the data shows braking (good drivers 8-35 m behind a car they
+    close on at > 4 m/s slow by ~4 m/s within 2 s). At most `max_scenes` scenes are read (a
+    dataset without such states is not read whole).
+
+    Lead, gap and closing speed are `motionlm.geometry`'s in the lane frame of highway-v0's
+    straight road, as the live DAgger gate measures them: positions along x (not each
+    driver's heading frame, so a driver in the middle of a lane change still follows the car
+    in the lane its centre is in) and each car's speed taken along the lane."""
     good = np.array([DRIVER_LABELS.index(g) for g in good_labels])
     fut = round(horizon_s / cfg.dt)
     out: list[Window] = []
@@ -320,18 +326,28 @@ def closing_windows(
         sc = ds[i]
         tr = sc.tracks
         for t in range(cfg.history_steps, tr.num_steps - fut, stride_steps):
-            x, y, v = tr.xy[:, t, 0], tr.xy[:, t, 1], tr.speed[:, t]
             cand = tr.valid[:, t] & tr.valid[:, t + fut] & ~tr.crashed[:, t + fut]
             cand &= np.isin(tr.driver, good)
-            for a in np.flatnonzero(cand):
-                ahead = tr.valid[:, t] & (x > x[a]) & (np.abs(y - y[a]) < 2.0)
-                ahead[a] = False
-                if not ahead.any():
-                    continue
-                b = int(np.where(ahead, x, np.inf).argmin())
-                gap = x[b] - x[a] - 0.5 * (tr.length[a] + tr.length[b])
-                if gap_m[0] < gap < gap_m[1] and v[a] - v[b] > min_closing_m_s:
-                    out.append(make_window(sc, t, int(a), cfg))
-                    if len(out) >= max_windows:
-                        return out
+            me = np.flatnonzero(cand)  # (C,) the drivers asked about
+            if me.size == 0:
+                continue
+            ok = tr.valid[None, :, t] & (me[:, None] != np.arange(tr.num_agents)[None])  # (C, N)
+            road = np.zeros(me.size, np.float32)  # (C,) the lane direction: +x
+            vel = geometry.velocity(tr.speed[:, t], np.float32(0.0))  # (N, 2) along the lane
+            lead = geometry.find_lead(
+                tr.xy[me, t],
+                road,
+                tr.length[me],
+                tr.xy[:, t],
+                tr.length,
+                ok,
+                vel=vel[me],
+                other_vel=vel,
+            )
+            hit = lead.present & (gap_m[0] < lead.gap) & (lead.gap < gap_m[1])
+            hit &= lead.closing > min_closing_m_s
+            for a in me[hit]:
+                out.append(make_window(sc, t, int(a), cfg))
+                if len(out) >= max_windows:
+                    return out
     return out

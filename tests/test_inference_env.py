@@ -2,8 +2,8 @@
 
 Fast: a subprocess whose import system refuses torch, highway-env, gymnasium, onnx, safetensors
 and the torch-side motionlm modules runs a prediction and joint futures on a tiny export.
-Slow: a brand-new venv with only `pip install onnxruntime numpy` and a copy of the five
-numpy-only motionlm files does the same.
+Slow: a brand-new venv with only `pip install onnxruntime numpy` and a copy of the
+numpy-only motionlm files (RUNTIME_FILES) does the same.
 """
 
 from __future__ import annotations
@@ -24,7 +24,14 @@ from tests.fixtures import straight_scene
 pytestmark = pytest.mark.filterwarnings("ignore::FutureWarning")
 
 ROOT = Path(__file__).resolve().parents[1]
-RUNTIME_FILES = ("__init__.py", "scene.py", "features.py", "aggregate.py", "inference.py")
+RUNTIME_FILES = (
+    "__init__.py",
+    "scene.py",
+    "geometry.py",
+    "features.py",
+    "aggregate.py",
+    "inference.py",
+)
 BLOCKED = (
     "torch",
     "highway_env",
