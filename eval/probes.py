@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from motionlm import geometry
 from motionlm.dataset import Dataset
 from motionlm.features import FeatureConfig, Window, make_window, stack_windows
 from motionlm.rollout import predict
@@ -35,8 +36,7 @@ GAPS = (5.0, 10.0, 15.0, 25.0, 40.0)  # bumper gaps (m)
 CLOSING = (0.0, 4.0, 8.0)  # closing speeds (m/s)
 OFFSETS = (-1.0, -0.5, 0.0, 0.5, 1.0)  # lateral offsets from the lane centre (m, + = left)
 DRIFTS = (0.0, 0.2, -0.2)  # lateral drift speeds (m/s)
-OPEN_ROAD_M = 60.0  # no other agent this far ahead within LANE_HALF_WIDTH_M: an open road
-LANE_HALF_WIDTH_M = 2.0
+OPEN_ROAD_M = 60.0  # m: no other agent's centre this far ahead in the ego's lane: an open road
 WINDOW_T0 = (60, 120, 180)  # window start steps of each probed scene (6 / 12 / 18 s at 10 Hz)
 
 
@@ -61,9 +61,10 @@ def open_road_windows(
             if t0 + 40 >= sc.tracks.num_steps:
                 continue
             w = make_window(sc, t0, sc.ego, features)
-            cur, ok = w.agent_feat[:, -1], w.agent_valid[:, -1]
-            ahead = ok[1:] & (cur[1:, 0] > 0) & (cur[1:, 0] < OPEN_ROAD_M)
-            if (ahead & (np.abs(cur[1:, 1]) < LANE_HALF_WIDTH_M)).any():
+            cur, ok = w.agent_feat[:, -1], w.agent_valid[:, -1].copy()
+            ok[0] = False
+            lon, lat = geometry.relative_position(cur[0, 0:2], w.start_heading[0], cur[:, 0:2])
+            if (geometry.ahead_in_lane(lon, lat, ok) & (lon < OPEN_ROAD_M)).any():
                 continue
             wins.append(w)
     return wins
@@ -80,7 +81,7 @@ def with_lead(w: Window, gap: float, closing: float, dt: float, slot: int = 1) -
     H = af.shape[1]
     v = max(0.0, _speed(w) - closing)
     length, width = 5.0, 2.0
-    x0 = gap + 0.5 * (af[0, -1, 6] + length)  # centre to centre
+    x0 = geometry.centre_distance(gap, af[0, -1, 6], length)  # centre to centre
     for k in range(H):
         af[slot, k] = [x0 - v * (H - 1 - k) * dt, 0.0, 1.0, 0.0, v, 0.0, length, width]
     av[slot] = True
