@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -71,6 +72,27 @@ class VehicleState:
     xy: np.ndarray  # (2,) float64, metres
     heading: float  # radians
     speed: float  # m/s
+
+    @classmethod
+    def of(cls, vehicle: Any) -> VehicleState:
+        """A copy of a highway-env vehicle's state (anything with position, heading, speed)."""
+        return cls(
+            np.array(vehicle.position, np.float64), float(vehicle.heading), float(vehicle.speed)
+        )
+
+    def to_dict(self) -> dict[str, float]:
+        """{"x", "y", "heading", "speed"} as floats, for JSON records."""
+        return {
+            "x": float(self.xy[0]),
+            "y": float(self.xy[1]),
+            "heading": float(self.heading),
+            "speed": float(self.speed),
+        }
+
+
+def ego_state(env: Any) -> VehicleState:
+    """The state of a live highway-env's controlled vehicle (`env.unwrapped.vehicle`)."""
+    return VehicleState.of(env.unwrapped.vehicle)
 
 
 def bicycle_step(

@@ -55,6 +55,7 @@ from typing import Any, Literal
 import numpy as np
 
 from motionlm.config import ConfigError, apply_overrides, from_dict, save_json, to_dict
+from motionlm.eval.controller import ego_state
 from motionlm.eval.gates import (
     GateConfig,
     InterventionGate,
@@ -230,16 +231,6 @@ class EpisodeLog:
     wall_s: float
 
 
-def _ego_state(env: Any) -> dict[str, float]:
-    v = env.unwrapped.vehicle
-    return {
-        "x": float(v.position[0]),
-        "y": float(v.position[1]),
-        "heading": float(v.heading),
-        "speed": float(v.speed),
-    }
-
-
 def chosen_plan(policy: Any) -> np.ndarray | None:
     """The learner's chosen plan (T, 2) world frame at the token rate, from `last_plan`."""
     plan = getattr(policy, "last_plan", None)
@@ -320,7 +311,7 @@ def rollout_episode(
                     "reason": reason,
                     "ttc": _finite(gate._ttc),
                     "discrepancy": _finite(gate._disc),
-                    "ego": _ego_state(env),
+                    "ego": ego_state(env).to_dict(),
                 }
                 interventions.append(current)
             elif was_active and not expert_drives and current is not None:

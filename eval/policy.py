@@ -36,6 +36,7 @@ from motionlm.eval.controller import (
     ACC_RANGE,
     ControllerConfig,
     VehicleState,
+    ego_state,
     interpolate_plan,
     track,
 )
@@ -93,11 +94,6 @@ class Policy(Protocol):
     def reset(self, env: Any, seed: int) -> None: ...
 
     def act(self, env: Any) -> np.ndarray: ...
-
-
-def _ego_state(env: Any) -> VehicleState:
-    v = env.unwrapped.vehicle
-    return VehicleState(np.array(v.position, np.float64), float(v.heading), float(v.speed))
 
 
 # ------------------------------------------------------------------------------- expert
@@ -228,7 +224,7 @@ class PlanFollower:
         raise NotImplementedError
 
     def act(self, env: Any) -> np.ndarray:
-        state = _ego_state(env)
+        state = ego_state(env)
         if self._own_recorder and self.recorder.num_steps <= env.unwrapped.step_count:
             self.recorder.record()  # our own recorder: log the frame the env stepped to
         self.replanned = self._dense is None or self._since >= self.replan_steps
