@@ -120,7 +120,7 @@ class DaggerConfig:
     # expert's logs nor a mostly-safe learner visit often: every replan is labelled by the
     # expert, as DAgger does, so it is a targeted source of braking labels (like DART /
     # ChauffeurNet's synthesized perturbations). Fine-tuning still starts from --init.
-    # Measured (README, session 9): such labels change how often the model brakes, not when.
+    # Such labels changed how often a fine-tuned model brakes, not when.
     rollout_policy: str | None = None
     train_steps: int = 300  # fine-tuning steps per round
     # Where each round's fine-tuning starts: "previous" = the last round's checkpoint (the
@@ -132,8 +132,8 @@ class DaggerConfig:
     # ~10^2-10^3 labelled states against ~10^4-10^5 good-data windows, so 1 lets them drown.
     label_repeat: int = 1
     # If set, label_repeat is chosen per round so that the labelled windows of all rounds are
-    # about this share of the fine-tuning stream (the rest: good data). Measured on
-    # data/highway500: 640 labels at repeat 1 were 0.8% of the stream and DAgger barely moved.
+    # about this share of the fine-tuning stream (the rest: good data). At repeat 1 a few
+    # hundred labels were under 1 % of the stream and DAgger barely moved.
     label_share: float | None = 0.3
     scenario_lead_s: float = 1.0  # a scenario starts the model this long before the event
     scenario_crash_lead_s: float = 3.0  # ... before a learner crash

@@ -230,8 +230,8 @@ def _exported_predictors(
 
 
 # Open-loop metrics (minADE / minFDE over K = 6 modes of 16 rollouts) reward diverse
-# rollouts: the default nucleus here stays the sessions-1-7 value; closed loop uses
-# motionlm.eval.policy.DEFAULT_TOP_P.
+# rollouts: the default nucleus here stays 0.95, the value open-loop results are reported
+# with; closed loop uses motionlm.eval.policy.DEFAULT_TOP_P.
 OPEN_LOOP_TOP_P = 0.95
 
 LEAD_CLOSING_M_S: tuple[float, ...] = (0.0, 5.0)  # m/s: lead speed = own - closing
@@ -346,7 +346,7 @@ def closing_response(
 
     `by_horizon` repeats it for each of `horizons_s` (from the same rollouts): the ego executes
     only the first 0.5 s of a plan, so a model whose ratio grows with the horizon plans to
-    brake later than the data does (measured: BC greedy 0.35 at 0.5 s, 0.90 at 4 s)."""
+    brake later than the data does."""
     out: dict[str, Any] = {
         "windows": len(windows),
         "horizon_s": max(1, round(horizon_s / token_dt)) * token_dt,

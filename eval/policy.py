@@ -55,14 +55,12 @@ PLAN_CHOICES: tuple[str, ...] = ("mode", "greedy", "sample", "checked")
 # the current velocity); "velocity" = now minus the current velocity times token_dt for any
 # checkpoint (motionlm.features.with_velocity_start).
 PlanStart = Literal["trained", "velocity"]
-# Nucleus mass of the rollouts sampled in closed loop (`motionlm eval --top-p`). Session 8,
-# seeds 100000-100049, mode of 16, failure rate (crash or off-road) at top-p 0.95 -> 0.5:
-# BC v7 0.88 -> 0.36 (collision 0.54 -> 0.36, off-road 0.34 -> 0.00), DAgger v10 round 1
-# 0.42 -> 0.30, DAgger v10 seed 1 0.60 -> 0.44; session 4's HG-DAgger v4 round 0 0.44 / 0.32
-# collision / off-road -> 0.28 / 0.12. The tail of the token distribution, sampled at every
-# replan, is what drives cars off the road. Smaller is not safer for every model: at 0.3 BC
-# v7 improves again (0.24) but DAgger v10 round 1 (0.44) and BC v5 (0.92) get worse, near
-# greedy decoding. Sessions 1-7 reported top-p 0.95.
+# Nucleus mass of the rollouts sampled in closed loop (`motionlm eval --top-p`). Going from
+# 0.95 to 0.5 lowered the closed-loop failure rate (crash or off-road, mode of 16) of every
+# behaviour-cloned and DAgger model compared, off-road most: the tail of the token
+# distribution, sampled at every replan, is what drives cars off the road. Smaller is not
+# safer for every model: near greedy decoding (0.3) some improve again and others get worse.
+# Open-loop results use 0.95 (motionlm.eval.open_loop.OPEN_LOOP_TOP_P).
 DEFAULT_TOP_P = 0.5
 PLAN_STARTS: tuple[str, ...] = ("trained", "velocity")
 BUILTIN_POLICIES: dict[str, str] = {
@@ -130,9 +128,9 @@ class PerturbedExpertPolicy(ExpertPolicy):
     process (stationary std `sigma` m/s^2, time constant `tau_s`), seeded by the episode seed.
 
     Meant to avoid the constant-velocity driver's tell-tale history (exactly constant speed
-    before its braking labels). Measured in session 9 (README): its labels give the best
-    100-seed row so far but, like every label source tried, do not make the model react to
-    the gap to the car ahead.
+    before its braking labels). Fine-tuning on its labels drove best in closed loop of the
+    label sources compared but, like all of them, did not make the model react to the gap to
+    the car ahead.
     """
 
     ego_label = "learner"  # not good driving: never a fine-tuning centre agent
@@ -466,8 +464,8 @@ class ModelPolicy(PlanFollower):
         K = min(self.num_modes, int(keep.sum()))
         # The ego's plan is the most likely mode of the ego's own futures (its marginal), not
         # of the joint futures: with 16 rollouts of 4 agents almost no two rollouts agree on
-        # *every* agent, so the top joint mode is close to a random rollout (measured: 6/6
-        # crashes on seeds 100000-100005 choosing the joint mode, 4/6 the ego's own mode).
+        # *every* agent, so the top joint mode is close to a random rollout (choosing it
+        # crashed more often in closed loop than choosing the ego's own mode).
         kept = xy[keep]
         ego_modes = aggregate_modes(kept[:, :1].astype(np.float32), w.start_valid[:1], num_modes=K)
         ego_world = from_frame(xy[:, 0], w.origin)  # (R, T, 2)

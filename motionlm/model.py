@@ -117,24 +117,23 @@ class ModelConfig:
     neighbour_mlp: bool = True  # each modeled agent max-pools an MLP of every other agent's
     # state relative to its own (position and velocity in its heading frame): the gap and
     # closing speed to the car ahead in one layer.
-    # Both were added because a trained v1 model's ego plan did not change when the car ahead
-    # moved from 30 m to 4 m. On data/highway500 the v3 model does not react either (README,
-    # "lead response"): close following is 0.1 % of those logs, so the path is there but the
-    # data does not teach it.
+    # Both exist because a model without them did not change the ego's plan when the car
+    # ahead moved from 30 m to 4 m. With them the path is there, but logs in which close
+    # following is rare (about 0.1 % of the states) still do not teach the reaction.
     lead_features: bool = True  # each modeled agent also gets an MLP of explicit features of
-    # the nearest agent ahead within +-2 m laterally in its frame (gap, closing speed, inverse
-    # TTC): session 10 found that models trained with only the max-pooled neighbour MLP brake
-    # the same for a car 5 m ahead closing at 8 m/s as for an empty road
-    # (scripts/gap_probe.py), even after labels full of such braking. Checkpoints without
-    # the key load with False.
+    # its lead (`motionlm.geometry`: the nearest agent ahead within +-2 m laterally in its
+    # frame; gap, closing speed, inverse TTC): models with only the max-pooled neighbour MLP
+    # braked the same for a car 5 m ahead closing at 8 m/s as for an empty road (the gap
+    # probe, motionlm.eval.probes), even after fine-tuning on labels full of such braking.
+    # Checkpoints without the key load with False.
     lane_features: bool = True  # each modeled agent also gets an MLP of its signed offset and
     # heading error to the nearest lane centre and its distances to the nearest solid line
-    # (road edge) on each side: the lead-features model left the road on 1 of 100 seeds by
-    # holding a 0.009 rad heading for 28 s, and scripts/lane_probe.py showed it extrapolates a
-    # lateral drift instead of correcting it. They alone do not teach the correction (the
-    # lane probe is unchanged; README, session 10), but v14 with them drove 200 seeds with no
-    # off-road. Needs the one-hot map kinds (FeatureConfig.map_kinds="one_hot").
-    # Checkpoints without the key load with False.
+    # (road edge) on each side: a model with lead features but without these left the road
+    # by holding a 0.009 rad heading for 28 s, and the lane probe (motionlm.eval.probes)
+    # showed it extrapolates a lateral drift instead of correcting it. They alone do not
+    # teach the correction (the lane probe is unchanged), but with them closed-loop driving
+    # no longer left the road. Needs the one-hot map kinds (FeatureConfig.map_kinds=
+    # "one_hot"). Checkpoints without the key load with False.
 
     def __post_init__(self) -> None:
         positive = (

@@ -297,7 +297,7 @@ def test_expert_label_equals_tokenised_continuation_both_ways(tmp_path):
     # Exactly one window per label, at the labelled state.
     assert len(index) == len(lw) == len(ep.labels)
     assert (index.t0 == feat.history_steps).all()
-    # Windows from the first step (`window_start_step=0`, the v4+ fine-tuning recipe) would
+    # Windows from the first step (`window_start_step=0`, a fine-tuning option) would
     # add one 1 s before each label, whose first tokens are the learner's own driving: the
     # label source pins its window to the labelled state.
     early = WindowIndex.build(
