@@ -59,6 +59,7 @@ import torch.nn.functional as F
 from einops import rearrange
 from torch import Tensor, nn
 
+from motionlm import geometry
 from motionlm.config import from_dict
 from motionlm.device import autocast
 from motionlm.features import AGENT_FEATURES, MAP_FEATURES
@@ -71,7 +72,7 @@ _SPEED_SCALE = 20.0
 _SIZE_SCALE = 5.0
 NEIGHBOUR_FEATURES = 8  # relative x, y, vx, vy, heading cos / sin, length, width
 LEAD_FEATURES = 5  # present, bumper gap, closing speed, inverse time to collision, lateral offset
-LEAD_LANE_HALF_WIDTH = 2.0  # metres: |lateral offset| below which an agent ahead is "in lane"
+LEAD_LANE_HALF_WIDTH = geometry.LANE_HALF_WIDTH  # m: "in lane" (also the lateral feature's scale)
 LEAD_NONE_GAP = 100.0  # metres: the gap fed when no agent is ahead in lane
 LANE_FEATURES = 8  # lane found, offset, heading error sin / cos, edges left / right (+ found)
 LANE_EDGE_REACH = 10.0  # metres ahead / behind within which road-edge points count
@@ -116,24 +117,23 @@ class ModelConfig:
     neighbour_mlp: bool = True  # each modeled agent max-pools an MLP of every other agent's
     # state relative to its own (position and velocity in its heading frame): the gap and
     # closing speed to the car ahead in one layer.
-    # Both were added because a trained v1 model's ego plan did not change when the car ahead
-    # moved from 30 m to 4 m. On data/highway500 the v3 model does not react either (README,
-    # "lead response"): close following is 0.1 % of those logs, so the path is there but the
-    # data does not teach it.
+    # Both exist because a model without them did not change the ego's plan when the car
+    # ahead moved from 30 m to 4 m. With them the path is there, but logs in which close
+    # following is rare (about 0.1 % of the states) still do not teach the reaction.
     lead_features: bool = True  # each modeled agent also gets an MLP of explicit features of
-    # the nearest agent ahead within +-2 m laterally in its frame (gap, closing speed, inverse
-    # TTC): session 10 found that models trained with only the max-pooled neighbour MLP brake
-    # the same for a car 5 m ahead closing at 8 m/s as for an empty road
-    # (scripts/gap_probe.py), even after labels full of such braking. Checkpoints without
-    # the key load with False.
+    # its lead (`motionlm.geometry`: the nearest agent ahead within +-2 m laterally in its
+    # frame; gap, closing speed, inverse TTC): models with only the max-pooled neighbour MLP
+    # braked the same for a car 5 m ahead closing at 8 m/s as for an empty road (the gap
+    # probe, motionlm.eval.probes), even after fine-tuning on labels full of such braking.
+    # Checkpoints without the key load with False.
     lane_features: bool = True  # each modeled agent also gets an MLP of its signed offset and
     # heading error to the nearest lane centre and its distances to the nearest solid line
-    # (road edge) on each side: the lead-features model left the road on 1 of 100 seeds by
-    # holding a 0.009 rad heading for 28 s, and scripts/lane_probe.py showed it extrapolates a
-    # lateral drift instead of correcting it. They alone do not teach the correction (the
-    # lane probe is unchanged; README, session 10), but v14 with them drove 200 seeds with no
-    # off-road. Needs the one-hot map kinds (FeatureConfig.map_kinds="one_hot").
-    # Checkpoints without the key load with False.
+    # (road edge) on each side: a model with lead features but without these left the road
+    # by holding a 0.009 rad heading for 28 s, and the lane probe (motionlm.eval.probes)
+    # showed it extrapolates a lateral drift instead of correcting it. They alone do not
+    # teach the correction (the lane probe is unchanged), but with them closed-loop driving
+    # no longer left the road. Needs the one-hot map kinds (FeatureConfig.map_kinds=
+    # "one_hot"). Checkpoints without the key load with False.
 
     def __post_init__(self) -> None:
         positive = (
@@ -633,27 +633,37 @@ def lane_features(
     )
 
 
-def lead_features(rel: Tensor, ok: Tensor, own_length: Tensor) -> Tensor:
-    """(B, A, LEAD_FEATURES) of the nearest agent ahead of each modeled agent a whose centre is
-    within LEAD_LANE_HALF_WIDTH of a's heading line: [present, bumper gap / 20 m (LEAD_NONE_GAP
-    when none), closing speed / 20 m/s (positive: a is faster), inverse time to collision
-    (closing / gap, 1/s, clipped to [0, 3]), lateral offset / 2 m]. `rel`, `ok` as
-    `SceneEncoder._relative`; own_length (B, A) metres."""
+def lead_in_lane(rel: Tensor, ok: Tensor, own_length: Tensor) -> tuple[Tensor, ...]:
+    """The lead of each modeled agent a as `motionlm.geometry.find_lead` defines it, in torch
+    (it runs inside the exported graph). `rel`, `ok` as `SceneEncoder._relative`; own_length
+    (B, A) metres. -> index (B, A, 1) (any slot where there is no lead), present (B, A) 0 / 1,
+    bumper gap (B, A, 1) (1e4 where none), closing speed (B, A), lateral offset (B, A)."""
     ahead = rel[..., 0] * _XY_SCALE  # (B, A, N) metres along a's heading
     lateral = rel[..., 1] * _XY_SCALE
-    gap = ahead - 0.5 * (own_length[..., None] + rel[..., 6] * _SIZE_SCALE)  # bumper to bumper
-    in_lane = ok & (ahead > 0) & (lateral.abs() < LEAD_LANE_HALF_WIDTH)
-    g = torch.where(in_lane, gap, torch.full_like(gap, 1e4))
+    gap = geometry.bumper_gap(ahead, own_length[..., None], rel[..., 6] * _SIZE_SCALE)
+    cand = geometry.ahead_in_lane(ahead, lateral, ok)  # (B, A, N) candidate leads
+    g = torch.where(cand, gap, torch.full_like(gap, 1e4))
     gmin, idx = g.min(dim=2, keepdim=True)  # (B, A, 1)
-    present = in_lane.any(dim=2).to(rel.dtype)  # (B, A)
+    present = cand.any(dim=2).to(rel.dtype)  # (B, A)
     closing = -torch.gather(rel[..., 2], 2, idx).squeeze(2) * _SPEED_SCALE * present
     lat = torch.gather(lateral, 2, idx).squeeze(2) * present
+    return idx, present, gmin, closing, lat
+
+
+def lead_features(rel: Tensor, ok: Tensor, own_length: Tensor) -> Tensor:
+    """(B, A, LEAD_FEATURES) of the lead of each modeled agent a (`lead_in_lane`):
+    [present, bumper gap / 20 m (LEAD_NONE_GAP when none), closing speed / 20 m/s (positive: a
+    is faster), inverse time to collision (geometry.inverse_ttc: closing / gap, 1/s, clipped to
+    [0, 3]), lateral offset / 2 m]. `rel`, `ok` as `SceneEncoder._relative`; own_length (B, A)
+    metres."""
+    _, present, gmin, closing, lat = lead_in_lane(rel, ok, own_length)
     gap_m = torch.where(
         present > 0,
         gmin.squeeze(2).clamp(0.0, LEAD_NONE_GAP),
         torch.full_like(present, LEAD_NONE_GAP),
     )
-    inv_ttc = (closing.clamp_min(0.0) / gap_m.clamp_min(1.0)).clamp(0.0, 3.0) * present
+    inv_ttc = closing.clamp_min(0.0) / gap_m.clamp_min(geometry.INV_TTC_MIN_GAP)
+    inv_ttc = inv_ttc.clamp(0.0, geometry.INV_TTC_MAX) * present
     return torch.stack(
         [present, gap_m / _XY_SCALE, closing / _SPEED_SCALE, inv_ttc, lat / LEAD_LANE_HALF_WIDTH],
         dim=-1,

@@ -242,7 +242,7 @@ def good(tmp_path_factory) -> Path:
     from motionlm.dataset import write_dataset
     from motionlm.eval.dagger import DaggerConfig
     from motionlm.tokenizer import VerletTokenizer, save_tokenizer
-    from motionlm.train.data import toy_scenes
+    from tests.fixtures import toy_scenes
 
     root = tmp_path_factory.mktemp("good")
     write_dataset(root / "ds", toy_scenes(4, num_agents=5, num_steps=120, seed=11), shard_size=2)

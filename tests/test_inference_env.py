@@ -2,8 +2,8 @@
 
 Fast: a subprocess whose import system refuses torch, highway-env, gymnasium, onnx, safetensors
 and the torch-side motionlm modules runs a prediction and joint futures on a tiny export.
-Slow: a brand-new venv with only `pip install onnxruntime numpy` and a copy of the five
-numpy-only motionlm files does the same.
+Slow: a brand-new venv with only `pip install onnxruntime numpy` and a copy of the
+numpy-only motionlm files (RUNTIME_FILES) does the same.
 """
 
 from __future__ import annotations
@@ -19,10 +19,19 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from tests.fixtures import straight_scene
+
 pytestmark = pytest.mark.filterwarnings("ignore::FutureWarning")
 
 ROOT = Path(__file__).resolve().parents[1]
-RUNTIME_FILES = ("__init__.py", "scene.py", "features.py", "aggregate.py", "inference.py")
+RUNTIME_FILES = (
+    "__init__.py",
+    "scene.py",
+    "geometry.py",
+    "features.py",
+    "aggregate.py",
+    "inference.py",
+)
 BLOCKED = (
     "torch",
     "highway_env",
@@ -109,12 +118,11 @@ def export_case(tmp_path_factory):
     from motionlm.rollout import predict
 
     tx = _load_test_module("test_export")
-    scenes = _load_test_module("test_scene_features")
     root = tmp_path_factory.mktemp("env")
     pre = load_pretrained(tx._tiny_checkpoint(root))
     out = export_model(pre, root / "onnx", "onnx")
     batch = example_batch(pre.features, pre.model_cfg, 2, 4, seed=11)
-    scene = scenes.straight_scene(A=4, T=60)
+    scene = straight_scene(A=4, T=60)
     arrays = {f"batch.{k}": v for k, v in batch.items()}
     arrays |= {f"tracks.{k}": v for k, v in scene.tracks.__dict__.items()}
     arrays |= {f"road.{k}": v for k, v in scene.road.__dict__.items()}
