@@ -10,8 +10,8 @@ A = 4 agents, T = 16 tokens, 16 rollouts, top-p 0.95) is timed for
 
   * eager torch: `motionlm.rollout.predict` (the model's own KV-cached sampler + tokenizer),
   * torch.export: the .pt2 programs via `ep.module()` driven by the numpy loop of
-    `motionlm.inference` (`motionlm.export.load_pt2`),
-  * onnxruntime: `motionlm.inference.load_exported` (sequential, no spinning pool threads),
+    `motionlm.runtime` (`motionlm.export.load_pt2`),
+  * onnxruntime: `motionlm.runtime.load_exported` (sequential, no spinning pool threads),
   * onnxruntime with int8 weights (`export_model(..., quantize="int8")`: the decoder step's
     MatMuls with a constant weight except the logits head; random weights: the speed, not
     the accuracy, which the export's own distributional check reports).
@@ -48,9 +48,9 @@ from motionlm.export import (
     trace_graphs,
 )
 from motionlm.features import FeatureConfig
-from motionlm.inference import load_exported
 from motionlm.model import ModelConfig, MotionLM
 from motionlm.rollout import predict
+from motionlm.runtime import load_exported
 from motionlm.tokenizer import build_tokenizer
 
 ROLLOUTS = 16

@@ -274,7 +274,7 @@ def run_demo(out: Path, cfg: DemoConfig, start: str = "collect") -> dict:
         "",
         f"- report: {ev / _slug('finetuned (BC)') / 'report.md'}",
         f"- rerun recording: {rrd} (open with `rerun {rrd}`)",
-        f"- export: {export} (run with `motionlm.inference.load_exported`)",
+        f"- export: {export} (run with `motionlm.runtime.load_exported`)",
         f"- DAgger rounds: {dag / 'rounds.md'}",
         f"- stage wall times (s): {json.dumps(times)}",
     ]

@@ -216,7 +216,7 @@ def _eager_predictors(
 def _exported_predictors(
     spec: str | Path, num_rollouts: int, seed: int, temperature: float, top_p: float
 ) -> tuple[dict[str, Predictor], FeatureConfig, Any, str | None]:
-    from motionlm.inference import as_generator, load_exported
+    from motionlm.runtime import as_generator, load_exported
 
     model = load_exported(spec)
     rng = as_generator(seed)

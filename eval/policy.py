@@ -506,10 +506,10 @@ def _short_plan(pre: Any, batch: Mapping[str, np.ndarray], R: int, gen: Any, pol
 
 
 class ExportedPolicy(ModelPolicy):
-    """ModelPolicy running an export directory through `motionlm.inference` (onnxruntime)."""
+    """ModelPolicy running an export directory through `motionlm.runtime` (onnxruntime)."""
 
     def __init__(self, export_dir: str | Path, threads: int = 1, **kw: Any) -> None:
-        from motionlm.inference import load_exported, plan_fn_for
+        from motionlm.runtime import load_exported, plan_fn_for
 
         model = load_exported(export_dir, threads=threads)
         choice = kw.get("plan_choice", "mode")

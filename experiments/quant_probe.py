@@ -40,7 +40,7 @@ def main() -> None:
         rollout_parity,
     )
     from motionlm.features import stack_windows
-    from motionlm.inference import SPEC_FILE, onnx_graph_fn
+    from motionlm.runtime import SPEC_FILE, onnx_graph_fn
 
     args = [a for a in sys.argv[1:] if not a.startswith("--")]
     per_node = "--per-node" in sys.argv

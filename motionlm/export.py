@@ -5,7 +5,7 @@
 
     from motionlm.export import export_model, load_pt2
     export_model(load_pretrained("runs/ft"), "runs/export", fmt="onnx")
-    model = motionlm.inference.load_exported("runs/export")             # numpy + onnxruntime
+    model = motionlm.runtime.load_exported("runs/export")             # numpy + onnxruntime
     model = load_pt2("runs/export-pt2")                                 # same API, torch programs
 
 An export directory::
@@ -80,7 +80,7 @@ from torch import Tensor, nn
 from motionlm import __version__
 from motionlm.config import to_dict
 from motionlm.features import FeatureConfig, stack_windows
-from motionlm.inference import (
+from motionlm.runtime import (
     EXPORT_FORMAT,
     FORMAT_VERSION,
     QUANTIZATIONS,
@@ -494,7 +494,7 @@ def load_pt2(export_dir: str | Path, verify: bool = True) -> ExportedModel:
     if spec.backend != "pt2":
         raise ExportError(
             f"{d / SPEC_FILE}: backend is {spec.backend!r}; load_pt2 runs 'pt2' exports "
-            "(use motionlm.inference.load_exported for 'onnx')"
+            "(use motionlm.runtime.load_exported for 'onnx')"
         )
     graphs = {n: pt2_graph_fn(d / g.file, g) for n, g in spec.graphs.items()}
     return ExportedModel(spec, graphs, token_decoder_for(spec, d), d)
@@ -503,7 +503,7 @@ def load_pt2(export_dir: str | Path, verify: bool = True) -> ExportedModel:
 def _graph_fns(d: Path, backend: str, specs: dict[str, GraphSpec]) -> dict[str, Callable]:
     if backend == "pt2":
         return {n: pt2_graph_fn(d / g.file, g) for n, g in specs.items()}
-    from motionlm.inference import onnx_graph_fn
+    from motionlm.runtime import onnx_graph_fn
 
     return {n: onnx_graph_fn(d / g.file, g) for n, g in specs.items()}
 

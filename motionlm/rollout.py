@@ -8,7 +8,7 @@
 
 The start state of every modeled agent is its window pose (start_xy, start_heading, prev_xy of
 the first A agents), so the tokenizer decodes each rollout from where the agent is now.
-`Prediction` unpacks as (tokens, xy, heading), like `motionlm.inference.Prediction`.
+`Prediction` unpacks as (tokens, xy, heading), like `motionlm.runtime.Prediction`.
 """
 
 from __future__ import annotations

@@ -379,7 +379,7 @@ def test_the_good_fixtures_are_accepted(good, capsys) -> None:
     table's commands answer."""
     from motionlm.checkpoint import load_pretrained, load_training_state
     from motionlm.eval.scenarios import load_scenarios
-    from motionlm.inference import load_exported
+    from motionlm.runtime import load_exported
     from motionlm.tokenizer import load_tokenizer
 
     assert main(["data", "verify", str(good / "ds")]) == 0

@@ -269,7 +269,7 @@ def test_errors_are_clear(tmp_path):
         ModelPolicy(plan_fn_factory=cv_factory(0.0), features=FeatureConfig(), top_p=0.0)
     (tmp_path / "exp").mkdir()
     (tmp_path / "exp" / "export.json").write_text("{}")
-    with pytest.raises(ValueError, match="export"):  # routed to motionlm.inference
+    with pytest.raises(ValueError, match="export"):  # routed to motionlm.runtime
         load_policy(str(tmp_path / "exp"))
 
 

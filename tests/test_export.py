@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from motionlm.features import FeatureConfig
-from motionlm.inference import (
+from motionlm.runtime import (
     EXPORT_FORMAT,
     FORMAT_VERSION,
     ExportedModel,
@@ -60,7 +60,7 @@ def test_blocked_search_equals_a_full_cumsum_search():
     """_first_above (block sums, then one block's cumsum) returns the first index whose
     inclusive cumulative weight exceeds the target, for V below, at and above a block
     multiple, targets at block edges and beyond the total (clamped)."""
-    from motionlm.inference import _first_above
+    from motionlm.runtime.sampling import _first_above
 
     rng = np.random.default_rng(4)
     for V in (5, 32, 64, 589):
@@ -93,9 +93,9 @@ def test_rejection_sampled_nucleus_matches_the_sorted_filter(monkeypatch, rounds
     """top_p >= 0.8 samples the nucleus by rejection (no sort): the tokens stay inside the
     sorted filter's nucleus, tied weights at the cut included, and their frequencies match
     its probabilities. rounds = 0 forces every row through the sort fallback."""
-    import motionlm.inference as inf
+    import motionlm.runtime.sampling as sampling
 
-    monkeypatch.setattr(inf, "_REJECTION_ROUNDS", rounds)
+    monkeypatch.setattr(sampling, "_REJECTION_ROUNDS", rounds)
     rng = np.random.default_rng(11)
     logits = rng.normal(size=(3, 40)).astype(np.float32) * 1.5
     logits[1, :10] = logits[1, 10]  # ties, some of them at the cut
@@ -529,7 +529,7 @@ def exported(tmp_path_factory):
 @pytest.fixture(scope="module")
 def runtimes(exported):
     from motionlm.export import load_pt2
-    from motionlm.inference import load_exported
+    from motionlm.runtime import load_exported
 
     _, onnx_dir, pt2_dir = exported
     return {"onnx": load_exported(onnx_dir), "pt2": load_pt2(pt2_dir)}
@@ -644,7 +644,7 @@ def test_export_json_records_the_package_versions(exported):
         for name in ("onnx", "onnxscript", "onnxruntime", "numpy"):
             assert made[name] == version(name), (d.name, name)
         assert read_spec(d).created_with == made
-    from motionlm.inference import package_version
+    from motionlm.runtime import package_version
 
     assert package_version("no-such-package-motionlm") is None
 
@@ -667,7 +667,9 @@ def _copy_with_created_with(src: Path, dst: Path, **versions) -> Path:
 
 def _version_warnings(caplog) -> list:
     return [
-        r for r in caplog.records if r.name == "motionlm.inference" and r.levelname == "WARNING"
+        r
+        for r in caplog.records
+        if r.name == "motionlm.runtime.versions" and r.levelname == "WARNING"
     ]
 
 
@@ -675,10 +677,10 @@ def test_loading_an_export_made_with_other_versions_logs_one_warning(exported, t
     import logging
     from importlib.metadata import version
 
-    from motionlm.inference import load_exported, version_mismatches
+    from motionlm.runtime import load_exported, version_mismatches
 
     _, onnx_dir, _ = exported
-    caplog.set_level(logging.DEBUG, logger="motionlm.inference")
+    caplog.set_level(logging.DEBUG, logger="motionlm.runtime.versions")
     load_exported(onnx_dir)  # made here: the same versions
     assert not _version_warnings(caplog)
     assert version_mismatches(read_spec(onnx_dir)) == {}
@@ -872,7 +874,7 @@ def test_int8_export_is_checked_by_distribution_and_runs(trained, trained_export
         example_batch,
         export_model,
     )
-    from motionlm.inference import load_exported
+    from motionlm.runtime import load_exported
 
     pre, data, traced = trained
     p = _step0_probs(pre, example_batch(pre.features, pre.model_cfg, 4, 5, 3))
@@ -916,7 +918,7 @@ def test_int8_export_is_checked_by_distribution_and_runs(trained, trained_export
 
 def test_joint_futures_and_plan_fn_in_the_world_frame(exported, runtimes):
     from motionlm.features import from_frame, make_window, stack_windows
-    from motionlm.inference import plan_fn_for
+    from motionlm.runtime import plan_fn_for
 
     scene = _scene_for(TINY_FEATURES)
     rt = runtimes["onnx"]
@@ -950,7 +952,7 @@ def test_bad_inputs_and_dirs_on_a_real_export(exported, runtimes, tmp_path):
     import shutil
 
     from motionlm.export import example_batch, export_model, load_pt2
-    from motionlm.inference import load_exported
+    from motionlm.runtime import load_exported
 
     pre, onnx_dir, pt2_dir = exported
     rt = runtimes["onnx"]
@@ -1000,8 +1002,8 @@ def test_cli_export_then_runtime_matches_eager(exported, tmp_path, capsys):
 
     from motionlm.cli import main
     from motionlm.export import example_batch
-    from motionlm.inference import load_exported
     from motionlm.rollout import predict
+    from motionlm.runtime import load_exported
 
     pre = exported[0]
     out = tmp_path / "cli-onnx"
@@ -1038,7 +1040,7 @@ def test_decoder_step_reads_per_layer_tensors_without_splitting_them(exported):
     (layers, ...) input would be split, i.e. copied, every step)."""
     import onnx
 
-    from motionlm.inference import cross_names
+    from motionlm.runtime import cross_names
 
     _, onnx_dir, _ = exported
     n = read_spec(onnx_dir).decoding.num_layers

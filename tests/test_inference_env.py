@@ -2,8 +2,9 @@
 
 Fast: a subprocess whose import system refuses torch, highway-env, gymnasium, onnx, safetensors
 and the torch-side motionlm modules runs a prediction and joint futures on a tiny export.
-Slow: a brand-new venv with only `pip install onnxruntime numpy` and a copy of the five
-numpy-only motionlm files does the same.
+Slow: a brand-new venv with only `pip install onnxruntime numpy` and a copy of the numpy-only
+motionlm files (RUNTIME_FILES: the core modules the runtime uses and the whole
+motionlm/runtime package) does the same.
 """
 
 from __future__ import annotations
@@ -22,7 +23,17 @@ import pytest
 pytestmark = pytest.mark.filterwarnings("ignore::FutureWarning")
 
 ROOT = Path(__file__).resolve().parents[1]
-RUNTIME_FILES = ("__init__.py", "scene.py", "features.py", "aggregate.py", "inference.py")
+# Paths under motionlm/: every file of the runtime package, whatever its modules are.
+RUNTIME_FILES = (
+    "__init__.py",
+    "scene.py",
+    "features.py",
+    "aggregate.py",
+    *sorted(
+        p.relative_to(ROOT / "motionlm").as_posix()
+        for p in (ROOT / "motionlm" / "runtime").glob("*.py")
+    ),
+)
 BLOCKED = (
     "torch",
     "highway_env",
@@ -58,7 +69,7 @@ sys.meta_path.insert(0, Refuse())
 
 import numpy as np
 
-from motionlm.inference import load_exported
+from motionlm.runtime import load_exported
 from motionlm.scene import AgentTracks, RoadMap, Scene
 
 data = dict(np.load(sys.argv[2]))
@@ -85,6 +96,7 @@ json.dump(
         "modes_prob": modes.prob.tolist(),
         "torch_importable": torch_importable,
         "loaded": sorted(m for m in sys.modules if m.split(".")[0] in ("torch", "highway_env")),
+        "motionlm_modules": sorted(m for m in sys.modules if m.split(".")[0] == "motionlm"),
     },
     open(sys.argv[3], "w"),
 )
@@ -105,8 +117,8 @@ def export_case(tmp_path_factory):
 
     from motionlm.checkpoint import load_pretrained
     from motionlm.export import example_batch, export_model
-    from motionlm.inference import load_exported
     from motionlm.rollout import predict
+    from motionlm.runtime import load_exported
 
     tx = _load_test_module("test_export")
     scenes = _load_test_module("test_scene_features")
@@ -170,6 +182,12 @@ def test_runtime_works_with_torch_and_friends_blocked(export_case, tmp_path):
     res = _run(sys.executable, tmp_path, export_case, tmp_path, BLOCKED)
     _check(res, export_case)
     assert res["torch_importable"] is False
+    # Every motionlm module it imported is one of the files the fresh-venv test copies.
+    for name in res["motionlm_modules"]:
+        parts = name.split(".")[1:]
+        is_pkg = (ROOT.joinpath("motionlm", *parts) / "__init__.py").is_file()
+        rel = "/".join([*parts, "__init__.py"] if is_pkg else parts) + ("" if is_pkg else ".py")
+        assert rel in RUNTIME_FILES, name
 
 
 @pytest.mark.slow
@@ -199,8 +217,8 @@ def test_runtime_in_a_fresh_venv_with_only_onnxruntime_and_numpy(export_case, tm
     )
     assert pip.returncode == 0, pip.stderr[-3000:]
     pkg = tmp_path / "app"
-    (pkg / "motionlm").mkdir(parents=True)
     for name in RUNTIME_FILES:
+        (pkg / "motionlm" / name).parent.mkdir(parents=True, exist_ok=True)
         shutil.copy(ROOT / "motionlm" / name, pkg / "motionlm" / name)
     res = _run(py, pkg, export_case, tmp_path, ())  # nothing blocked: torch is simply absent
     _check(res, export_case)
