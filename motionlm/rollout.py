@@ -8,35 +8,23 @@
 
 The start state of every modeled agent is its window pose (start_xy, start_heading, prev_xy of
 the first A agents), so the tokenizer decodes each rollout from where the agent is now.
-`Prediction` unpacks as (tokens, xy, heading), like `motionlm.runtime.Prediction`.
+The result is `motionlm.runtime.Prediction`, the class the exported runtime returns too (it
+lives there because the runtime cannot import torch); it unpacks as (tokens, xy, heading).
 """
 
 from __future__ import annotations
 
 import logging
-from collections.abc import Iterator, Mapping
-from dataclasses import dataclass
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
 import torch
 
 from motionlm.model import ModelInputError, ModelInputs, MotionLM
+from motionlm.runtime import Prediction
 
 log = logging.getLogger(__name__)
-
-
-@dataclass(frozen=True)
-class Prediction:
-    """R joint rollouts of the A modeled agents per scene, in the window frame (numpy)."""
-
-    tokens: np.ndarray  # (B, R, A, T) int64
-    xy: np.ndarray  # (B, R, A, T, 2) float32
-    heading: np.ndarray  # (B, R, A, T) float32
-    agent_valid: np.ndarray  # (B, A) bool: modeled agent present at t0 (slot padding False)
-
-    def __iter__(self) -> Iterator[np.ndarray]:
-        return iter((self.tokens, self.xy, self.heading))
 
 
 def start_state(batch: Mapping[str, Any], num_modeled: int, num_rollouts: int):

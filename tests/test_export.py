@@ -267,6 +267,7 @@ def fake_batch(B: int = 2, seed: int = 0) -> dict[str, np.ndarray]:
         "start_xy": rng.normal(size=(B, 4, 2)).astype(np.float32),
         "start_heading": rng.normal(size=(B, 4)).astype(np.float32),
         "prev_xy": rng.normal(size=(B, 4, 2)).astype(np.float32),
+        "start_valid": rng.random((B, 4)) < 0.8,
     }
 
 
@@ -294,6 +295,7 @@ def test_loop_grows_the_cache_by_a_per_step_and_repeats_scenes_per_rollout():
     }
     xy, _ = m.token_decoder.decode(pred.tokens, st["start_xy"], st["start_heading"], st["prev_xy"])
     np.testing.assert_array_equal(pred.xy, xy)
+    np.testing.assert_array_equal(pred.agent_valid, batch["start_valid"][:, :A])
 
 
 def test_shorter_plans_are_the_prefix_of_full_ones():
@@ -333,6 +335,10 @@ def test_wrong_input_shape_and_dtype_name_the_input():
         m.predict(bad)
     with pytest.raises(InputSpecError, match=r"input 'agent_feat' is missing"):
         m.predict({"start_xy": np.zeros((1, 4, 2))})
+    bad = fake_batch()
+    del bad["start_valid"]
+    with pytest.raises(InputSpecError, match=r"predict: batch has no 'start_valid'"):
+        m.predict(bad)
     g = m.spec.graphs["decoder_step"]
     with pytest.raises(InputSpecError, match=r"input 'step_tokens' has dtype float32"):
         check_feeds(g, {"step_tokens": np.zeros((2, A), np.float32)})
@@ -605,6 +611,10 @@ def test_greedy_decoding_gives_the_eager_tokens(exported, runtimes, backend):
     assert np.array_equal(got.tokens, np.asarray(want.tokens)), backend
     assert len(np.unique(got.tokens)) > 3  # not a degenerate constant sequence
     assert np.abs(got.xy - np.asarray(want.xy)).max() <= 1e-3
+    # One Prediction class for both: the same modeled-agent mask too.
+    assert type(got) is type(want)
+    assert got.agent_valid.dtype == np.bool_
+    assert np.array_equal(got.agent_valid, want.agent_valid)
     # Sampling: same seed -> same tokens on both backends; another seed -> other tokens.
     a = runtimes["onnx"].predict(batch, 4, seed=1, top_p=0.9).tokens
     b = runtimes["pt2"].predict(batch, 4, seed=1, top_p=0.9).tokens

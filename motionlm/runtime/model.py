@@ -51,11 +51,14 @@ class StepOutput:
 
 @dataclass(frozen=True)
 class Prediction:
-    """Sampled futures in the window frame; unpacks as (tokens, xy, heading)."""
+    """R joint rollouts of the A modeled agents per scene, in the window frame (numpy);
+    unpacks as (tokens, xy, heading). Both samplers return it: `ExportedModel.predict` and
+    the eager `motionlm.rollout.predict`."""
 
     tokens: np.ndarray  # (B, R, A, T) int64
     xy: np.ndarray  # (B, R, A, T, 2) float32
     heading: np.ndarray  # (B, R, A, T) float32
+    agent_valid: np.ndarray  # (B, A) bool: modeled agent present at t0 (slot padding False)
 
     def __iter__(self) -> Iterator[np.ndarray]:
         return iter((self.tokens, self.xy, self.heading))
@@ -311,7 +314,8 @@ class ExportedModel:
         greedy: bool = False,
         num_steps: int | None = None,
     ) -> Prediction:
-        """Sample and decode: tokens (B, R, A, T), xy (B, R, A, T, 2), heading (window frame)."""
+        """Sample and decode: tokens (B, R, A, T), xy (B, R, A, T, 2), heading (window frame),
+        agent_valid (B, A) = batch start_valid of the modeled agents."""
         tokens = self.sample(
             batch, num_rollouts, seed, temperature, top_k, top_p, greedy, num_steps
         )
@@ -327,7 +331,12 @@ class ExportedModel:
         xy, heading = self.decode_tokens(
             tokens, start("start_xy"), start("start_heading"), start("prev_xy")
         )
-        return Prediction(tokens=tokens, xy=xy.astype(np.float32), heading=heading)
+        if "start_valid" not in batch:
+            raise InputSpecError("predict: batch has no 'start_valid' (a stack_windows dict)")
+        agent_valid = np.asarray(batch["start_valid"], np.bool_)[:, :A]
+        return Prediction(
+            tokens=tokens, xy=xy.astype(np.float32), heading=heading, agent_valid=agent_valid
+        )
 
     def joint_futures(
         self,
