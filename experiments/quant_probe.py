@@ -31,7 +31,7 @@ def main() -> None:
 
     from motionlm.checkpoint import load_pretrained
     from motionlm.export import (
-        _check_windows,
+        check_windows,
         example_batch,
         export_model,
         graph_specs,
@@ -60,7 +60,7 @@ def main() -> None:
     encoder = onnx_graph_fn(f32 / specs["encoder"].file, specs["encoder"])
     inputs = {
         "random": example_batch(pre.features, pre.model_cfg, 4, 5, 3),
-        "windows": stack_windows(_check_windows(pre, data)),
+        "windows": stack_windows(check_windows(pre, data)),
     }
     s8 = {"weight_type": QuantType.QInt8}
     mm = {"op_types_to_quantize": ["MatMul"]}

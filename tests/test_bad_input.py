@@ -212,6 +212,7 @@ def _export(pre, out: Path) -> None:
     from onnx import TensorProto, helper
 
     import motionlm.export as ex
+    import motionlm.export.exporter as exporter
 
     def placeholder(ep, ins, outs, path):
         nodes = [
@@ -227,7 +228,7 @@ def _export(pre, out: Path) -> None:
         onnx.save(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)]), path)
 
     mp = pytest.MonkeyPatch()
-    mp.setattr(ex, "_onnx_from_program", placeholder)
+    mp.setattr(exporter, "_onnx_from_program", placeholder)
     try:
         ex.export_model(pre, out, "onnx", check=False, traced=ex.TracedGraphs(None, None))
     finally:

@@ -31,7 +31,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "dagger": ("motionlm.eval.dagger", "DAgger / HG-DAgger rounds in closed loop"),
     "eval": ("motionlm.eval.cli", "closed-loop / open-loop evaluation, scenario replay"),
     "viz": ("motionlm.eval.viz", "record a dataset scene to a rerun file"),
-    "export": ("motionlm.export", "export a checkpoint to ONNX or torch.export"),
+    "export": ("motionlm.cli.export", "export a checkpoint to ONNX or torch.export"),
     "demo": ("motionlm.eval.demo", "the whole pipeline end to end"),
 }
 
