@@ -212,6 +212,7 @@ def _export(pre, out: Path) -> None:
     from onnx import TensorProto, helper
 
     import motionlm.export as ex
+    import motionlm.export.exporter as exporter
 
     def placeholder(ep, ins, outs, path):
         nodes = [
@@ -227,7 +228,7 @@ def _export(pre, out: Path) -> None:
         onnx.save(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)]), path)
 
     mp = pytest.MonkeyPatch()
-    mp.setattr(ex, "_onnx_from_program", placeholder)
+    mp.setattr(exporter, "_onnx_from_program", placeholder)
     try:
         ex.export_model(pre, out, "onnx", check=False, traced=ex.TracedGraphs(None, None))
     finally:
@@ -379,7 +380,7 @@ def test_the_good_fixtures_are_accepted(good, capsys) -> None:
     table's commands answer."""
     from motionlm.checkpoint import load_pretrained, load_training_state
     from motionlm.eval.scenarios import load_scenarios
-    from motionlm.inference import load_exported
+    from motionlm.runtime import load_exported
     from motionlm.tokenizer import load_tokenizer
 
     assert main(["data", "verify", str(good / "ds")]) == 0

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from motionlm.features import FeatureConfig
-from motionlm.inference import (
+from motionlm.runtime import (
     EXPORT_FORMAT,
     FORMAT_VERSION,
     ExportedModel,
@@ -60,7 +60,7 @@ def test_blocked_search_equals_a_full_cumsum_search():
     """_first_above (block sums, then one block's cumsum) returns the first index whose
     inclusive cumulative weight exceeds the target, for V below, at and above a block
     multiple, targets at block edges and beyond the total (clamped)."""
-    from motionlm.inference import _first_above
+    from motionlm.runtime.sampling import _first_above
 
     rng = np.random.default_rng(4)
     for V in (5, 32, 64, 589):
@@ -93,9 +93,9 @@ def test_rejection_sampled_nucleus_matches_the_sorted_filter(monkeypatch, rounds
     """top_p >= 0.8 samples the nucleus by rejection (no sort): the tokens stay inside the
     sorted filter's nucleus, tied weights at the cut included, and their frequencies match
     its probabilities. rounds = 0 forces every row through the sort fallback."""
-    import motionlm.inference as inf
+    import motionlm.runtime.sampling as sampling
 
-    monkeypatch.setattr(inf, "_REJECTION_ROUNDS", rounds)
+    monkeypatch.setattr(sampling, "_REJECTION_ROUNDS", rounds)
     rng = np.random.default_rng(11)
     logits = rng.normal(size=(3, 40)).astype(np.float32) * 1.5
     logits[1, :10] = logits[1, 10]  # ties, some of them at the cut
@@ -267,6 +267,7 @@ def fake_batch(B: int = 2, seed: int = 0) -> dict[str, np.ndarray]:
         "start_xy": rng.normal(size=(B, 4, 2)).astype(np.float32),
         "start_heading": rng.normal(size=(B, 4)).astype(np.float32),
         "prev_xy": rng.normal(size=(B, 4, 2)).astype(np.float32),
+        "start_valid": rng.random((B, 4)) < 0.8,
     }
 
 
@@ -294,6 +295,7 @@ def test_loop_grows_the_cache_by_a_per_step_and_repeats_scenes_per_rollout():
     }
     xy, _ = m.token_decoder.decode(pred.tokens, st["start_xy"], st["start_heading"], st["prev_xy"])
     np.testing.assert_array_equal(pred.xy, xy)
+    np.testing.assert_array_equal(pred.agent_valid, batch["start_valid"][:, :A])
 
 
 def test_shorter_plans_are_the_prefix_of_full_ones():
@@ -333,6 +335,10 @@ def test_wrong_input_shape_and_dtype_name_the_input():
         m.predict(bad)
     with pytest.raises(InputSpecError, match=r"input 'agent_feat' is missing"):
         m.predict({"start_xy": np.zeros((1, 4, 2))})
+    bad = fake_batch()
+    del bad["start_valid"]
+    with pytest.raises(InputSpecError, match=r"predict: batch has no 'start_valid'"):
+        m.predict(bad)
     g = m.spec.graphs["decoder_step"]
     with pytest.raises(InputSpecError, match=r"input 'step_tokens' has dtype float32"):
         check_feeds(g, {"step_tokens": np.zeros((2, A), np.float32)})
@@ -529,7 +535,7 @@ def exported(tmp_path_factory):
 @pytest.fixture(scope="module")
 def runtimes(exported):
     from motionlm.export import load_pt2
-    from motionlm.inference import load_exported
+    from motionlm.runtime import load_exported
 
     _, onnx_dir, pt2_dir = exported
     return {"onnx": load_exported(onnx_dir), "pt2": load_pt2(pt2_dir)}
@@ -605,6 +611,10 @@ def test_greedy_decoding_gives_the_eager_tokens(exported, runtimes, backend):
     assert np.array_equal(got.tokens, np.asarray(want.tokens)), backend
     assert len(np.unique(got.tokens)) > 3  # not a degenerate constant sequence
     assert np.abs(got.xy - np.asarray(want.xy)).max() <= 1e-3
+    # One Prediction class for both: the same modeled-agent mask too.
+    assert type(got) is type(want)
+    assert got.agent_valid.dtype == np.bool_
+    assert np.array_equal(got.agent_valid, want.agent_valid)
     # Sampling: same seed -> same tokens on both backends; another seed -> other tokens.
     a = runtimes["onnx"].predict(batch, 4, seed=1, top_p=0.9).tokens
     b = runtimes["pt2"].predict(batch, 4, seed=1, top_p=0.9).tokens
@@ -644,7 +654,7 @@ def test_export_json_records_the_package_versions(exported):
         for name in ("onnx", "onnxscript", "onnxruntime", "numpy"):
             assert made[name] == version(name), (d.name, name)
         assert read_spec(d).created_with == made
-    from motionlm.inference import package_version
+    from motionlm.runtime import package_version
 
     assert package_version("no-such-package-motionlm") is None
 
@@ -667,7 +677,9 @@ def _copy_with_created_with(src: Path, dst: Path, **versions) -> Path:
 
 def _version_warnings(caplog) -> list:
     return [
-        r for r in caplog.records if r.name == "motionlm.inference" and r.levelname == "WARNING"
+        r
+        for r in caplog.records
+        if r.name == "motionlm.runtime.versions" and r.levelname == "WARNING"
     ]
 
 
@@ -675,10 +687,10 @@ def test_loading_an_export_made_with_other_versions_logs_one_warning(exported, t
     import logging
     from importlib.metadata import version
 
-    from motionlm.inference import load_exported, version_mismatches
+    from motionlm.runtime import load_exported, version_mismatches
 
     _, onnx_dir, _ = exported
-    caplog.set_level(logging.DEBUG, logger="motionlm.inference")
+    caplog.set_level(logging.DEBUG, logger="motionlm.runtime.versions")
     load_exported(onnx_dir)  # made here: the same versions
     assert not _version_warnings(caplog)
     assert version_mismatches(read_spec(onnx_dir)) == {}
@@ -872,7 +884,7 @@ def test_int8_export_is_checked_by_distribution_and_runs(trained, trained_export
         example_batch,
         export_model,
     )
-    from motionlm.inference import load_exported
+    from motionlm.runtime import load_exported
 
     pre, data, traced = trained
     p = _step0_probs(pre, example_batch(pre.features, pre.model_cfg, 4, 5, 3))
@@ -916,7 +928,7 @@ def test_int8_export_is_checked_by_distribution_and_runs(trained, trained_export
 
 def test_joint_futures_and_plan_fn_in_the_world_frame(exported, runtimes):
     from motionlm.features import from_frame, make_window, stack_windows
-    from motionlm.inference import plan_fn_for
+    from motionlm.runtime import plan_fn_for
     from tests.fixtures import straight_scene
 
     scene = straight_scene(A=4, T=60)
@@ -940,7 +952,7 @@ def test_bad_inputs_and_dirs_on_a_real_export(exported, runtimes, tmp_path):
     import shutil
 
     from motionlm.export import example_batch, export_model, load_pt2
-    from motionlm.inference import load_exported
+    from motionlm.runtime import load_exported
 
     pre, onnx_dir, pt2_dir = exported
     rt = runtimes["onnx"]
@@ -990,8 +1002,8 @@ def test_cli_export_then_runtime_matches_eager(exported, tmp_path, capsys):
 
     from motionlm.cli import main
     from motionlm.export import example_batch
-    from motionlm.inference import load_exported
     from motionlm.rollout import predict
+    from motionlm.runtime import load_exported
 
     pre = exported[0]
     out = tmp_path / "cli-onnx"
@@ -1028,7 +1040,7 @@ def test_decoder_step_reads_per_layer_tensors_without_splitting_them(exported):
     (layers, ...) input would be split, i.e. copied, every step)."""
     import onnx
 
-    from motionlm.inference import cross_names
+    from motionlm.runtime import cross_names
 
     _, onnx_dir, _ = exported
     n = read_spec(onnx_dir).decoding.num_layers
