@@ -44,8 +44,8 @@ def _random_checkpoint(directory: Path) -> Path:
 
 
 def run(quick: bool) -> list[dict]:
+    from motionlm.agent.policy import load_policy
     from motionlm.eval.dagger import DaggerConfig, rollout_episode
-    from motionlm.eval.policy import load_policy
     from motionlm.sim import Expert, make_env
 
     vehicles = 20 if quick else 30

@@ -39,8 +39,8 @@ from pathlib import Path
 
 import torch
 
+from motionlm.agent.policy import load_policy
 from motionlm.eval import closed_loop as cl
-from motionlm.eval.policy import load_policy
 
 
 def _random_checkpoint(directory: Path) -> Path:

@@ -1,14 +1,15 @@
 """Evaluation: closed-loop driving in highway-env, metrics, open-loop metrics, reports, rerun.
 
-    from motionlm.eval import evaluate, load_policy, run_episode
+    from motionlm.agent import load_policy
+    from motionlm.eval import evaluate, run_episode
     summary = evaluate("runs/ft", episodes=20, seed=100000, out_dir="runs/eval", workers=2)
     row, log = run_episode(load_policy("expert"), "highway-v0", seed=100000)
 
-Modules: `policy` (Policy protocol, expert / constant-velocity / model / exported policies,
-`load_policy`), `controller` (inverse kinematic bicycle), `metrics` (registry),
-`closed_loop` (episodes, workers, outputs), `open_loop` (minADE / minFDE / miss / overlap),
-`report` (markdown + PNGs), `viz` (rerun), `cli` (`motionlm eval`). Names below are imported
-lazily so `import motionlm.eval.metrics` does not pull in highway-env or torch.
+The policies that drive (and their controller) live in `motionlm.agent`. Modules: `metrics`
+(registry), `closed_loop` (episodes, workers, outputs), `open_loop` (minADE / minFDE / miss /
+overlap), `scenarios` (intervention scenario replay), `probes`, `report` (markdown + PNGs),
+`viz` (rerun), `cli` (`motionlm eval`). Names below are imported lazily so
+`import motionlm.eval.metrics` does not pull in highway-env or torch.
 """
 
 from __future__ import annotations
@@ -22,12 +23,6 @@ _LAZY: dict[str, str] = {
     "run_episode": "closed_loop",
     "run_episodes": "closed_loop",
     "EVAL_SEED": "closed_loop",
-    "load_policy": "policy",
-    "Policy": "policy",
-    "ExpertPolicy": "policy",
-    "ConstantVelocityPolicy": "policy",
-    "ModelPolicy": "policy",
-    "ExportedPolicy": "policy",
     "EpisodeLog": "metrics",
     "register_metric": "metrics",
     "compute_metrics": "metrics",

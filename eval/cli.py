@@ -20,9 +20,9 @@ import argparse
 import json
 from typing import Any
 
+from motionlm.agent.policy import DEFAULT_TOP_P, PLAN_CHOICES, PLAN_STARTS
 from motionlm.eval.closed_loop import DEFAULT_MIX, EVAL_SEED
 from motionlm.eval.open_loop import OPEN_LOOP_TOP_P
-from motionlm.eval.policy import DEFAULT_TOP_P, PLAN_CHOICES, PLAN_STARTS
 
 
 def parse_env_config(items: list[str] | None) -> dict[str, Any]:
@@ -73,7 +73,7 @@ def add_cli(parser: argparse.ArgumentParser) -> None:
         choices=PLAN_CHOICES,
         help="ego plan: most likely mode of the ego's futures, greedy tokens, one sample, or "
         "checked (the most likely mode of the futures that do not run into another car "
-        "within 3 s: a planner on the model's proposals, see motionlm.eval.plan_check)",
+        "within 3 s: a planner on the model's proposals, see motionlm.agent.plan_check)",
     )
     parser.add_argument(
         "--plan-tokens", type=int, default=None, help="tokens sampled per replan (default: all)"
@@ -138,7 +138,7 @@ def run_cli(args: argparse.Namespace) -> int:
     }
     if args.plan_tokens is not None:
         model_kw["plan_tokens"] = args.plan_tokens
-    from motionlm.eval.policy import BUILTIN_POLICIES
+    from motionlm.agent.policy import BUILTIN_POLICIES
 
     builtin = BUILTIN_POLICIES.get(args.model.strip().lower())
     if builtin in ("expert-plan", "expert-tokens"):

@@ -28,9 +28,9 @@ from typing import Any
 
 import numpy as np
 
+from motionlm.agent.policy import load_policy, policy_kind
 from motionlm.config import atomic_write_text, save_json
 from motionlm.eval.metrics import EpisodeLog, aggregate_metrics, compute_metrics
-from motionlm.eval.policy import load_policy, policy_kind
 
 log = logging.getLogger(__name__)
 

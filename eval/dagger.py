@@ -54,6 +54,7 @@ from typing import Any, Literal
 
 import numpy as np
 
+from motionlm.agent.policy import PLAN_STARTS
 from motionlm.config import (
     apply_overrides,
     load_config,
@@ -69,7 +70,6 @@ from motionlm.eval.gates import (
     parse_gate_kinds,
     plan_discrepancy,
 )
-from motionlm.eval.policy import PLAN_STARTS
 from motionlm.eval.scenarios import make_scenario, reset_policy, write_scenario
 from motionlm.scene import AgentTracks, Scene
 
@@ -109,7 +109,7 @@ class DaggerConfig:
     eval_workers: int = 1
     eval_init: bool = True  # also evaluate the --init checkpoint (row "init")
     num_rollouts: int = 8  # learner policy: sampled futures per replan
-    # Learner plan choice in rollouts and round evaluation (motionlm.eval.policy.PLAN_CHOICES):
+    # Learner plan choice in rollouts and round evaluation (motionlm.agent.policy.PLAN_CHOICES):
     # "greedy" (argmax tokens, 1 rollout) visits the states the greedy policy drives into.
     plan_choice: Literal["mode", "greedy", "sample"] = "mode"
     # Learner decoding as `motionlm eval --plan-tokens / --plan-start` (None: all 16 tokens;
@@ -607,7 +607,7 @@ def default_hooks(data_dir: str | Path | Sequence[str | Path] | None) -> RoundHo
     """The real learner (`load_policy`), fine-tuning (`train`) and evaluation (`evaluate`)."""
 
     def make_learner(ckpt: str, cfg: DaggerConfig) -> Any:
-        from motionlm.eval.policy import load_policy
+        from motionlm.agent.policy import load_policy
 
         return load_policy(str(ckpt), **_learner_kwargs(cfg))
 
@@ -730,7 +730,7 @@ def _mix_spec(mix: dict[str, float] | None) -> str:
 
 
 def _is_model(spec: str) -> bool:
-    from motionlm.eval.policy import BUILTIN_POLICIES
+    from motionlm.agent.policy import BUILTIN_POLICIES
 
     return str(spec).strip().lower() not in BUILTIN_POLICIES
 
@@ -834,7 +834,7 @@ def run_round(
     env = (hooks.make_env or _make_env)(cfg)
     expert = _make_expert(hooks, env)
     if cfg.rollout_policy is not None:
-        from motionlm.eval.policy import load_policy
+        from motionlm.agent.policy import load_policy
 
         learner = load_policy(cfg.rollout_policy)
     else:

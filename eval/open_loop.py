@@ -230,7 +230,7 @@ def _exported_predictors(
 
 # Open-loop metrics (minADE / minFDE over K = 6 modes of 16 rollouts) reward diverse
 # rollouts: the default nucleus here stays the sessions-1-7 value; closed loop uses
-# motionlm.eval.policy.DEFAULT_TOP_P.
+# motionlm.agent.policy.DEFAULT_TOP_P.
 OPEN_LOOP_TOP_P = 0.95
 
 LEAD_CLOSING_M_S: tuple[float, ...] = (0.0, 5.0)  # m/s: lead speed = own - closing

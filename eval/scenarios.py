@@ -310,7 +310,7 @@ def evaluate_scenarios(
     """
     scenarios = load_scenarios(scenarios_dir)
     if isinstance(policy_spec, str | Path):
-        from motionlm.eval.policy import load_policy
+        from motionlm.agent.policy import load_policy
 
         policy = load_policy(str(policy_spec), **(policy_kwargs or {}))
         spec_name = str(policy_spec)

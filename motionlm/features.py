@@ -265,7 +265,7 @@ def with_velocity_start(w: Window, token_dt: float) -> Window:
     waypoints reads prev_xy (the model does not), so this changes what a Verlet plan's
     zero-change token means: "keep the current velocity" instead of "keep the last 0.5 s's
     mean velocity", which lags an agent that just braked or accelerated (see
-    motionlm.eval.policy's `plan_start`).
+    motionlm.agent.policy's `plan_start`).
     """
     vel = w.agent_feat[:, -1, 4:6].astype(np.float32)  # (N, 2) m/s, window frame
     prev = (w.start_xy - np.float32(token_dt) * vel) * w.start_valid[:, None]

@@ -7,14 +7,14 @@ import json
 import numpy as np
 import pytest
 
-from motionlm.eval.closed_loop import EvalError, evaluate, run_episode
-from motionlm.eval.policy import (
+from motionlm.agent.policy import (
     ConstantVelocityPolicy,
     ExpertPolicy,
     ModelPolicy,
     PolicyError,
     load_policy,
 )
+from motionlm.eval.closed_loop import EvalError, evaluate, run_episode
 from motionlm.features import FeatureConfig
 
 TINY = {"vehicles_count": 6, "duration": 2}  # 20 steps
@@ -261,7 +261,7 @@ def test_errors_are_clear(tmp_path):
     with pytest.raises(PolicyError, match="plan_choice"):
         ModelPolicy(plan_fn_factory=cv_factory(0.0), features=FeatureConfig(), plan_choice="x")
     # The closed-loop nucleus default (session 8's sweep).
-    from motionlm.eval.policy import DEFAULT_TOP_P
+    from motionlm.agent.policy import DEFAULT_TOP_P
 
     assert ModelPolicy(plan_fn_factory=cv_factory(0.0), features=FeatureConfig()).top_p == 0.5
     assert DEFAULT_TOP_P == 0.5
@@ -306,7 +306,7 @@ def test_perturbed_expert_adds_seeded_correlated_acceleration_noise():
     """perturbed-expert = the expert's control + an OU acceleration noise: the same seed gives
     the same noise, another seed another; the steering is the expert's; the noise has the
     configured scale and is correlated over its time constant (DART rollouts for DAgger)."""
-    from motionlm.eval.policy import PerturbedExpertPolicy
+    from motionlm.agent.policy import PerturbedExpertPolicy
     from motionlm.sim.env import make_env
 
     env = make_env("highway", {"vehicles_count": 4, "duration": 30})

@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from motionlm.eval.controller import (
+from motionlm.agent.controller import (
     ACC_RANGE,
     STEER_RANGE,
     ControllerConfig,

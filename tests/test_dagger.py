@@ -182,7 +182,7 @@ class Fakes:
         self.finetuned: list[tuple[str, list[str]]] = []
 
     def make_learner(self, ckpt, cfg):
-        from motionlm.eval.policy import ConstantVelocityPolicy
+        from motionlm.agent.policy import ConstantVelocityPolicy
 
         return ConstantVelocityPolicy()
 
@@ -290,7 +290,7 @@ def test_expert_label_equals_tokenised_continuation_both_ways(tmp_path):
         def __getattr__(self, name):
             return getattr(self.rec, name)
 
-    from motionlm.eval.policy import ConstantVelocityPolicy
+    from motionlm.agent.policy import ConstantVelocityPolicy
 
     env = make_env("highway", ENV_OVERRIDES)
     ep = rollout_episode(
@@ -409,8 +409,8 @@ def test_train_from_init_retrains_the_init_checkpoint_on_the_aggregate(tmp_path)
 def test_hg_dagger_logs_interventions_labels_only_them_and_scenarios_replay(tmp_path):
     import json
 
+    from motionlm.agent.policy import ConstantVelocityPolicy, ExpertPolicy
     from motionlm.eval.dagger import load_labels, run_dagger
-    from motionlm.eval.policy import ConstantVelocityPolicy, ExpertPolicy
     from motionlm.eval.scenarios import evaluate_scenarios, load_scenarios, replay_scenario
 
     # Dense traffic and a learner that never brakes: the TTC gate must take over.

@@ -1015,8 +1015,8 @@ def test_cli_export_then_runtime_matches_eager(exported, tmp_path, capsys):
 
 @pytest.mark.slow
 def test_closed_loop_metrics_match_eager_with_greedy_decoding(exported):
+    from motionlm.agent.policy import load_policy
     from motionlm.eval.closed_loop import run_episode
-    from motionlm.eval.policy import load_policy
 
     pre, onnx_dir, _ = exported
     runs = {}

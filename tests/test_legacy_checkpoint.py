@@ -13,9 +13,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from motionlm.agent.policy import load_policy
 from motionlm.checkpoint import load_pretrained
 from motionlm.eval.closed_loop import run_episode
-from motionlm.eval.policy import load_policy
 
 CKPT = Path(__file__).parent / "data" / "checkpoint_v1"
 TINY = {"vehicles_count": 6, "duration": 2}

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from motionlm.eval.plan_check import CheckConfig, first_overlap_step, safe_rollouts
-from motionlm.eval.policy import ModelPolicy
+from motionlm.agent.plan_check import CheckConfig, first_overlap_step, safe_rollouts
+from motionlm.agent.policy import ModelPolicy
 from motionlm.features import FeatureConfig
 
 DT, T, A, N, H = 0.5, 16, 4, 16, 11
@@ -122,7 +122,7 @@ def _lane_road(centres_y=(0.0, 4.0)):
 
 
 def test_leaving_the_lanes_is_flagged_from_the_lane_centres():
-    from motionlm.eval.plan_check import lane_centre_segments, leaves_road
+    from motionlm.agent.plan_check import lane_centre_segments, leaves_road
 
     a, b = lane_centre_segments(_lane_road(), np.zeros(3))
     assert len(a) == 2 * 9  # the two centres' segments, not the edge
@@ -152,7 +152,7 @@ def test_leaving_the_lanes_is_flagged_from_the_lane_centres():
 
 
 def test_a_straight_plan_on_a_real_highway_stays_on_the_road():
-    from motionlm.eval.plan_check import lane_centre_segments, leaves_road
+    from motionlm.agent.plan_check import lane_centre_segments, leaves_road
     from motionlm.features import make_window
     from motionlm.sim.env import make_env
     from motionlm.sim.recorder import SceneRecorder

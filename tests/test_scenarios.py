@@ -95,7 +95,7 @@ def _recorded_prefix(steps: int, seed: int) -> tuple[np.ndarray, dict]:
 
 
 def test_replay_is_deterministic_and_reproduces_the_prefix(tmp_path):
-    from motionlm.eval.policy import ConstantVelocityPolicy, ExpertPolicy
+    from motionlm.agent.policy import ConstantVelocityPolicy, ExpertPolicy
 
     acts, pose = _recorded_prefix(15, 200123)
     sc = _scenario(acts, lead_s=0.0, ego_at_start=pose)
@@ -121,7 +121,7 @@ def test_replay_is_deterministic_and_reproduces_the_prefix(tmp_path):
 def test_replay_restores_the_ego_target_speed_the_learner_set():
     """Model policies change the ego's target_speed (NPC followers read it); the replay sets
     the recorded value before each prefix step, so the state at the hand-over is the logged one."""
-    from motionlm.eval.policy import ExpertPolicy
+    from motionlm.agent.policy import ExpertPolicy
     from motionlm.sim import Expert, env_action, make_env
 
     env = make_env("highway", ENV)

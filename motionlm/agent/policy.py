@@ -15,7 +15,7 @@ model samples R joint rollouts (`plan_fn(batch) -> (xy (R, A, T, 2), tokens)` in
 frame), `aggregate_modes` clusters them, the ego's plan (slot 0) is chosen — the most likely
 mode ("mode"), the first sampled rollout ("sample"), or one greedy rollout ("greedy") —
 moved to the world frame and tracked by the inverse-bicycle controller
-(`motionlm.eval.controller`) at every 0.1 s step until the next replan.
+(`motionlm.agent.controller`) at every 0.1 s step until the next replan.
 
 The recorder: only one `SceneRecorder` may log an env (they tag vehicles with track ids).
 `reset(env, seed, recorder=rec)` shares the caller's recorder (the caller records after each
@@ -32,7 +32,7 @@ from typing import Any, Literal, Protocol, runtime_checkable
 
 import numpy as np
 
-from motionlm.eval.controller import (
+from motionlm.agent.controller import (
     ACC_RANGE,
     ControllerConfig,
     VehicleState,
@@ -45,7 +45,7 @@ log = logging.getLogger(__name__)
 PlanFn = Callable[[Mapping[str, np.ndarray]], tuple[np.ndarray, np.ndarray]]
 PlanChoice = Literal["mode", "greedy", "sample", "checked"]
 # checked: the most likely mode of the rollouts whose ego future does not run into another
-# car or leave the lanes within 3 s (motionlm.eval.plan_check): a planner on the model's
+# car or leave the lanes within 3 s (motionlm.agent.plan_check): a planner on the model's
 # proposals.
 PLAN_CHOICES: tuple[str, ...] = ("mode", "greedy", "sample", "checked")
 # Where a plan's tokens start (the tokenizer start delta of each modeled agent, which only the
@@ -453,7 +453,7 @@ class ModelPolicy(PlanFollower):
         xy = np.asarray(xy, np.float64)
         keep = np.ones(len(xy), bool)
         if self.plan_choice == "checked":
-            from motionlm.eval.plan_check import (
+            from motionlm.agent.plan_check import (
                 CheckConfig,
                 checked_steps,
                 first_overlap_step,

@@ -1,4 +1,4 @@
-"""Collision check of sampled ego plans (the `checked` plan choice of motionlm.eval.policy).
+"""Collision check of sampled ego plans (the `checked` plan choice of motionlm.agent.policy).
 
 A motion model proposes R joint futures per replan; the policy usually follows the most likely
 mode of the ego's futures. With `plan_choice="checked"` it first drops the rollouts whose ego
