@@ -20,9 +20,8 @@ import argparse
 import json
 from typing import Any
 
-from motionlm.agent.policy import DEFAULT_TOP_P, PLAN_CHOICES, PLAN_STARTS
+from motionlm.agent.policy import CLOSED_LOOP_TOP_P, OPEN_LOOP_TOP_P, PLAN_CHOICES, PLAN_STARTS
 from motionlm.eval.closed_loop import DEFAULT_MIX, EVAL_SEED
-from motionlm.eval.open_loop import OPEN_LOOP_TOP_P
 
 
 def parse_env_config(items: list[str] | None) -> dict[str, Any]:
@@ -99,7 +98,7 @@ def add_cli(parser: argparse.ArgumentParser) -> None:
         "--top-p",
         type=float,
         default=None,
-        help=f"nucleus sampling mass (default: {DEFAULT_TOP_P} in closed loop, where the token "
+        help=f"nucleus sampling mass (default: {CLOSED_LOOP_TOP_P} in closed loop, where the token "
         f"distribution's tail drives cars off the road; {OPEN_LOOP_TOP_P} open loop, where "
         "minADE over 6 modes wants diverse rollouts)",
     )
@@ -132,7 +131,7 @@ def run_cli(args: argparse.Namespace) -> int:
         "num_rollouts": args.rollouts,
         "plan_choice": args.plan_choice,
         "temperature": args.temperature,
-        "top_p": DEFAULT_TOP_P if args.top_p is None else args.top_p,
+        "top_p": CLOSED_LOOP_TOP_P if args.top_p is None else args.top_p,
         "replan_every_s": args.replan_every,
         "plan_start": args.plan_start,
     }

@@ -54,7 +54,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from motionlm.agent.policy import PLAN_STARTS
+from motionlm.agent.policy import DAGGER_ROLLOUT_TOP_P, PLAN_STARTS
 from motionlm.config import (
     apply_overrides,
     load_config,
@@ -116,10 +116,10 @@ class DaggerConfig:
     # "trained": tokens start as the checkpoint's features.start_delta says).
     plan_tokens: int | None = None
     plan_start: Literal["trained", "velocity"] = "trained"
-    # Nucleus mass of the learner's rollouts and round evaluations. Every DAgger run so far
-    # used 0.95 (exploration); `motionlm eval` now defaults to policy.DEFAULT_TOP_P (0.5), so
-    # round evaluations compare with `motionlm eval --top-p 0.95`, not with its default.
-    top_p: float = 0.95
+    # Nucleus mass of the learner's rollouts and round evaluations (see DAGGER_ROLLOUT_TOP_P).
+    # It is not `motionlm eval`'s default (CLOSED_LOOP_TOP_P): round evaluations compare with
+    # `motionlm eval --top-p <this>`.
+    top_p: float = DAGGER_ROLLOUT_TOP_P
     # Who drives the rollouts instead of the learner (the mixture and labels stay as they
     # are): None = the learner (DAgger). A baseline name ("constant-velocity": a driver that
     # never brakes) visits the states just before a rear-end crash, which neither the
@@ -744,6 +744,8 @@ def _finished_rounds(run: Path) -> list[int]:
     return done
 
 
+# What a run used for a key its config.json predates (fixed values: they describe old runs,
+# not today's defaults).
 _LEGACY_CONFIG: dict[str, Any] = {
     "train_from": "previous",
     "plan_choice": "mode",

@@ -48,6 +48,7 @@ from typing import Any
 
 import numpy as np
 
+from motionlm.agent.policy import OPEN_LOOP_TOP_P
 from motionlm.config import save_json
 from motionlm.eval.viz import box_corners
 from motionlm.features import FeatureConfig, Window, closing_windows, make_window, stack_windows
@@ -227,11 +228,6 @@ def _exported_predictors(
     note = "exported models have no cross-agent attention switch: joint decoding only"
     return {"joint": fn}, model.feature_config, model, note
 
-
-# Open-loop metrics (minADE / minFDE over K = 6 modes of 16 rollouts) reward diverse
-# rollouts: the default nucleus here stays the sessions-1-7 value; closed loop uses
-# motionlm.agent.policy.DEFAULT_TOP_P.
-OPEN_LOOP_TOP_P = 0.95
 
 LEAD_CLOSING_M_S: tuple[float, ...] = (0.0, 5.0)  # m/s: lead speed = own - closing
 LEAD_GAPS_M: tuple[float, ...] = (40.0, 20.0, 10.0, 5.0)

@@ -260,11 +260,11 @@ def test_errors_are_clear(tmp_path):
         evaluate(str(tmp_path / "nothing here"), 2, workers=2, out_dir=tmp_path)
     with pytest.raises(PolicyError, match="plan_choice"):
         ModelPolicy(plan_fn_factory=cv_factory(0.0), features=FeatureConfig(), plan_choice="x")
-    # The closed-loop nucleus default (session 8's sweep).
-    from motionlm.agent.policy import DEFAULT_TOP_P
+    # The closed-loop nucleus default.
+    from motionlm.agent.policy import CLOSED_LOOP_TOP_P
 
     assert ModelPolicy(plan_fn_factory=cv_factory(0.0), features=FeatureConfig()).top_p == 0.5
-    assert DEFAULT_TOP_P == 0.5
+    assert CLOSED_LOOP_TOP_P == 0.5
     with pytest.raises(PolicyError, match=r"top_p=0\.0: must be in"):
         ModelPolicy(plan_fn_factory=cv_factory(0.0), features=FeatureConfig(), top_p=0.0)
     (tmp_path / "exp").mkdir()

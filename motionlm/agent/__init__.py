@@ -6,7 +6,7 @@
     acc, steer = policy.act(env)
 
 Modules: `policy` (the Policy protocol; expert, perturbed-expert, constant-velocity,
-expert-plan, model and exported-model policies; `load_policy`),
+expert-plan, model and exported-model policies; `load_policy`; the nucleus masses of each use),
 `controller` (tracking a plan with the inverse of highway-env's kinematic bicycle; numpy only),
 `plan_check` (the collision / road check of the `checked` plan choice). Nothing here imports
 `motionlm.train` or `motionlm.eval`; torch and highway-env are imported only when a policy
@@ -19,6 +19,9 @@ from motionlm.agent.controller import ControllerConfig, VehicleState, interpolat
 from motionlm.agent.plan_check import CheckConfig
 from motionlm.agent.policy import (
     BUILTIN_POLICIES,
+    CLOSED_LOOP_TOP_P,
+    DAGGER_ROLLOUT_TOP_P,
+    OPEN_LOOP_TOP_P,
     PLAN_CHOICES,
     PLAN_STARTS,
     ConstantVelocityPolicy,
@@ -35,6 +38,9 @@ from motionlm.agent.policy import (
 
 __all__ = [
     "BUILTIN_POLICIES",
+    "CLOSED_LOOP_TOP_P",
+    "DAGGER_ROLLOUT_TOP_P",
+    "OPEN_LOOP_TOP_P",
     "PLAN_CHOICES",
     "PLAN_STARTS",
     "CheckConfig",

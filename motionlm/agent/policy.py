@@ -54,15 +54,17 @@ PLAN_CHOICES: tuple[str, ...] = ("mode", "greedy", "sample", "checked")
 # the current velocity); "velocity" = now minus the current velocity times token_dt for any
 # checkpoint (motionlm.features.with_velocity_start).
 PlanStart = Literal["trained", "velocity"]
-# Nucleus mass of the rollouts sampled in closed loop (`motionlm eval --top-p`). Session 8,
-# seeds 100000-100049, mode of 16, failure rate (crash or off-road) at top-p 0.95 -> 0.5:
-# BC v7 0.88 -> 0.36 (collision 0.54 -> 0.36, off-road 0.34 -> 0.00), DAgger v10 round 1
-# 0.42 -> 0.30, DAgger v10 seed 1 0.60 -> 0.44; session 4's HG-DAgger v4 round 0 0.44 / 0.32
-# collision / off-road -> 0.28 / 0.12. The tail of the token distribution, sampled at every
-# replan, is what drives cars off the road. Smaller is not safer for every model: at 0.3 BC
-# v7 improves again (0.24) but DAgger v10 round 1 (0.44) and BC v5 (0.92) get worse, near
-# greedy decoding. Sessions 1-7 reported top-p 0.95.
-DEFAULT_TOP_P = 0.5
+# Nucleus masses (top-p) of the sampled rollouts, one per use:
+# closed loop (`motionlm eval`): the tail of the token distribution, sampled at every replan,
+# is what drives cars off the road. On 50 held-out seeds (mode of 16 rollouts) 0.95 -> 0.5
+# cut the crash-or-off-road rate of a fine-tuned model from 0.88 to 0.36 and of two DAgger
+# models from 0.42 / 0.60 to 0.30 / 0.44; at 0.3, near greedy decoding, some models get worse.
+CLOSED_LOOP_TOP_P = 0.5
+# Open loop (`motionlm eval --open-loop`): minADE / minFDE over 6 modes reward diverse rollouts.
+OPEN_LOOP_TOP_P = 0.95
+# DAgger's learner rollouts and round evaluations: a wider nucleus explores more states for
+# the expert to label, and DaggerConfig.top_p must keep its value for runs to resume.
+DAGGER_ROLLOUT_TOP_P = 0.95
 PLAN_STARTS: tuple[str, ...] = ("trained", "velocity")
 BUILTIN_POLICIES: dict[str, str] = {
     "expert": "expert",
@@ -356,7 +358,7 @@ class ModelPolicy(PlanFollower):
         replan_every_s: float = 0.5,
         plan_choice: PlanChoice = "mode",
         temperature: float = 1.0,
-        top_p: float = DEFAULT_TOP_P,
+        top_p: float = CLOSED_LOOP_TOP_P,
         seed: int = 0,
         num_modes: int = 6,
         name: str | None = None,
@@ -522,7 +524,7 @@ class ExportedPolicy(ModelPolicy):
                 num_rollouts=R,
                 seed=seed,
                 temperature=kw.get("temperature", 1.0),
-                top_p=kw.get("top_p", DEFAULT_TOP_P),
+                top_p=kw.get("top_p", CLOSED_LOOP_TOP_P),
                 greedy=choice == "greedy",
                 num_steps=plan_tokens,
             )
