@@ -23,7 +23,7 @@ Each round r (0-based) of R:
    driver label "learner"), labels.safetensors (per labelled state: scene index, t0 step,
    expert future xy / heading / speed at 10 Hz in the world frame over the horizon, valid;
    provenance round / seed / step), interventions.jsonl, and new regression scenarios in
-   RUN/scenarios/ (`motionlm.eval.scenarios`).
+   RUN/scenarios/ (`motionlm.scenario`).
 4. Fine-tune (`motionlm.train.loop.train`) from the previous round's checkpoint
    (``train_from=init``: from the --init checkpoint, i.e. retrain on the aggregate) on the good
    data plus every round's labelled windows so far (`LabelledWindows`: the window of a
@@ -54,7 +54,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from motionlm.agent.policy import DAGGER_ROLLOUT_TOP_P, PLAN_STARTS
+from motionlm.agent.policy import DAGGER_ROLLOUT_TOP_P, PLAN_STARTS, reset_policy
 from motionlm.config import (
     apply_overrides,
     load_config,
@@ -70,7 +70,7 @@ from motionlm.eval.gates import (
     parse_gate_kinds,
     plan_discrepancy,
 )
-from motionlm.eval.scenarios import make_scenario, reset_policy, write_scenario
+from motionlm.scenario import make_scenario, write_scenario
 from motionlm.scene import AgentTracks, Scene
 
 log = logging.getLogger(__name__)

@@ -187,7 +187,7 @@ CASES = [
 
 
 def _scenario_file(d: Path) -> None:
-    from motionlm.eval.scenarios import make_scenario, write_scenario
+    from motionlm.scenario import make_scenario, write_scenario
 
     sc = make_scenario(
         round_index=0,
@@ -378,8 +378,8 @@ def test_the_good_fixtures_are_accepted(good, capsys) -> None:
     """Each file the table spoils is read without error as built, so the damage is what the
     table's commands answer."""
     from motionlm.checkpoint import load_pretrained, load_training_state
-    from motionlm.eval.scenarios import load_scenarios
     from motionlm.inference import load_exported
+    from motionlm.scenario import load_scenarios
     from motionlm.tokenizer import load_tokenizer
 
     assert main(["data", "verify", str(good / "ds")]) == 0

@@ -411,7 +411,8 @@ def test_hg_dagger_logs_interventions_labels_only_them_and_scenarios_replay(tmp_
 
     from motionlm.agent.policy import ConstantVelocityPolicy, ExpertPolicy
     from motionlm.eval.dagger import load_labels, run_dagger
-    from motionlm.eval.scenarios import evaluate_scenarios, load_scenarios, replay_scenario
+    from motionlm.eval.scenarios import evaluate_scenarios, replay_scenario
+    from motionlm.scenario import load_scenarios
 
     # Dense traffic and a learner that never brakes: the TTC gate must take over.
     cfg = _cfg(

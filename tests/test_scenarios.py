@@ -7,14 +7,13 @@ import json
 import numpy as np
 import pytest
 
-from motionlm.eval.scenarios import (
+from motionlm.eval.scenarios import evaluate_scenarios, replay_scenario
+from motionlm.scenario import (
     Scenario,
     ScenarioError,
-    evaluate_scenarios,
     load_scenario,
     load_scenarios,
     make_scenario,
-    replay_scenario,
     scenario_name,
     write_scenario,
 )

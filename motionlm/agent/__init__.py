@@ -1,12 +1,12 @@
 """What drives a car in highway-env: policies, the tracking controller and the plan check.
 
-    from motionlm.agent import load_policy
+    from motionlm.agent import load_policy, reset_policy
     policy = load_policy("runs/ft", num_rollouts=16, plan_choice="mode")  # or "expert", ...
-    policy.reset(env, seed, recorder=rec)       # share the caller's SceneRecorder
+    reset_policy(policy, env, seed, recorder)   # share the caller's SceneRecorder
     acc, steer = policy.act(env)
 
 Modules: `policy` (the Policy protocol; expert, perturbed-expert, constant-velocity,
-expert-plan, model and exported-model policies; `load_policy`; the nucleus masses of each use),
+expert-plan, model and exported-model policies; `load_policy`; the nucleus-mass defaults),
 `controller` (tracking a plan with the inverse of highway-env's kinematic bicycle; numpy only),
 `plan_check` (the collision / road check of the `checked` plan choice). Nothing here imports
 `motionlm.train` or `motionlm.eval`; torch and highway-env are imported only when a policy
@@ -34,6 +34,7 @@ from motionlm.agent.policy import (
     PolicyError,
     load_policy,
     policy_kind,
+    reset_policy,
 )
 
 __all__ = [
@@ -57,5 +58,6 @@ __all__ = [
     "interpolate_plan",
     "load_policy",
     "policy_kind",
+    "reset_policy",
     "track",
 ]

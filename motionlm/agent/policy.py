@@ -565,6 +565,14 @@ def policy_kind(spec: str | Path) -> str:
     )
 
 
+def reset_policy(policy: Any, env: Any, seed: int, recorder: Any) -> None:
+    """`policy.reset` sharing the caller's SceneRecorder (one recorder per env)."""
+    try:
+        policy.reset(env, int(seed), recorder=recorder)
+    except TypeError:  # a policy without the recorder keyword
+        policy.reset(env, int(seed))
+
+
 def load_policy(spec: str | Path, **kwargs: Any) -> Any:
     """Resolve a policy spec: "expert", "constant-velocity", a run / checkpoint /
     pretrained_model dir (ModelPolicy) or an export dir with export.json (ExportedPolicy).
