@@ -45,8 +45,8 @@ def _random_checkpoint(directory: Path) -> Path:
 
 def run(quick: bool) -> list[dict]:
     from motionlm.agent.policy import load_policy
-    from motionlm.eval.dagger import DaggerConfig, rollout_episode
     from motionlm.sim import Expert, make_env
+    from motionlm.train.dagger import DaggerConfig, rollout_episode
 
     vehicles = 20 if quick else 30
     duration = 6 if quick else 20

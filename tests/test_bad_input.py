@@ -240,8 +240,8 @@ def good(tmp_path_factory) -> Path:
     from motionlm.checkpoint import load_pretrained
     from motionlm.config import save_json, to_dict
     from motionlm.dataset import write_dataset
-    from motionlm.eval.dagger import DaggerConfig
     from motionlm.tokenizer import VerletTokenizer, save_tokenizer
+    from motionlm.train.dagger import DaggerConfig
     from motionlm.train.data import toy_scenes
 
     root = tmp_path_factory.mktemp("good")

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from motionlm.eval.gates import (
+from motionlm.train.dagger.gates import (
     GateConfig,
     GateError,
     InterventionGate,
@@ -124,7 +124,7 @@ def test_gate_parsing_errors():
 
 
 def test_beta_schedules():
-    from motionlm.eval.dagger import beta_schedule
+    from motionlm.train.dagger import beta_schedule
 
     assert [beta_schedule("linear", 1.0, r, 4) for r in range(4)] == [1.0, 0.75, 0.5, 0.25]
     assert [beta_schedule("exp", 0.8, r, 4, 0.5) for r in range(3)] == pytest.approx(
@@ -137,7 +137,8 @@ def test_beta_schedules():
 def test_config_rejects_seed_overlap_and_cli_overrides():
     import argparse
 
-    from motionlm.eval.dagger import DaggerConfig, DaggerError, add_cli, config_from_args
+    from motionlm.cli.dagger import add_cli, config_from_args
+    from motionlm.train.dagger import DaggerConfig, DaggerError
 
     with pytest.raises(DaggerError, match="overlap the evaluation seeds"):
         DaggerConfig(seed=100000)
@@ -157,7 +158,8 @@ def test_config_rejects_seed_overlap_and_cli_overrides():
 def test_cli_takes_several_good_datasets_and_names_one_that_is_not(tmp_path):
     import argparse
 
-    from motionlm.eval.dagger import DaggerError, add_cli, run_cli
+    from motionlm.cli.dagger import add_cli, run_cli
+    from motionlm.train.dagger import DaggerError
 
     good = tmp_path / "good"
     (good / "meta").mkdir(parents=True)
@@ -187,7 +189,7 @@ class Fakes:
         return ConstantVelocityPolicy()
 
     def finetune(self, rdir, init, round_dirs, cfg):
-        from motionlm.eval.dagger import LabelledWindows
+        from motionlm.train.dagger import LabelledWindows
 
         # The real fine-tuning reads these sources: check they open.
         n = [len(LabelledWindows(d, history_steps=10)) for d in round_dirs]
@@ -201,13 +203,13 @@ class Fakes:
         return {"collision_rate": 0.0, "progress_m": float(len(str(ckpt))), "hard_brake_rate": 0.0}
 
     def hooks(self):
-        from motionlm.eval.dagger import RoundHooks
+        from motionlm.train.dagger import RoundHooks
 
         return RoundHooks(self.make_learner, self.finetune, self.evaluate)
 
 
 def _cfg(**kw):
-    from motionlm.eval.dagger import DaggerConfig
+    from motionlm.train.dagger import DaggerConfig
 
     base = dict(
         rounds=2,
@@ -237,10 +239,10 @@ def test_expert_label_equals_tokenised_continuation_both_ways(tmp_path):
     import torch
 
     from motionlm.dataset import write_dataset
-    from motionlm.eval.dagger import LabelledWindows, rollout_episode, save_labels
     from motionlm.features import FeatureConfig, to_frame
     from motionlm.sim import Expert, make_env
     from motionlm.tokenizer import StartState, build_tokenizer
+    from motionlm.train.dagger import LabelledWindows, rollout_episode, save_labels
     from motionlm.train.data import Source, WindowData, WindowIndex, encode_batch
 
     cfg = _cfg(label_horizon_s=4.0)
@@ -314,9 +316,9 @@ def test_expert_label_equals_tokenised_continuation_both_ways(tmp_path):
     # Exactly one window per label, at the labelled state.
     assert len(index) == len(lw) == len(ep.labels)
     assert (index.t0 == feat.history_steps).all()
-    # Windows from the first step (`window_start_step=0`, the v4+ fine-tuning recipe) would
-    # add one 1 s before each label, whose first tokens are the learner's own driving: the
-    # label source pins its window to the labelled state.
+    # Windows from the first step (`window_start_step=0`, as the first-second fine-tuning
+    # recipe sets) would add one 1 s before each label, whose first tokens are the learner's
+    # own driving: the label source pins its window to the labelled state.
     early = WindowIndex.build(
         [Source(lw, centre="ego")], feat, window_stride=10, min_future_tokens=8, first_t0=0
     )
@@ -345,7 +347,7 @@ def test_expert_label_equals_tokenised_continuation_both_ways(tmp_path):
 
 
 def test_rounds_append_only_and_resume_equals_uninterrupted(tmp_path):
-    from motionlm.eval.dagger import run_dagger
+    from motionlm.train.dagger import run_dagger
 
     cfg = _cfg()
     # Uninterrupted reference run.
@@ -387,7 +389,7 @@ def test_train_from_init_retrains_the_init_checkpoint_on_the_aggregate(tmp_path)
     "previous"."""
     import json
 
-    from motionlm.eval.dagger import DaggerError, run_dagger
+    from motionlm.train.dagger import DaggerError, run_dagger
 
     fakes = Fakes()
     run_dagger(_cfg(train_from="init"), "init-ckpt", tmp_path / "a", hooks=fakes.hooks())
@@ -410,9 +412,9 @@ def test_hg_dagger_logs_interventions_labels_only_them_and_scenarios_replay(tmp_
     import json
 
     from motionlm.agent.policy import ConstantVelocityPolicy, ExpertPolicy
-    from motionlm.eval.dagger import load_labels, run_dagger
     from motionlm.eval.scenarios import evaluate_scenarios, replay_scenario
     from motionlm.scenario import load_scenarios
+    from motionlm.train.dagger import load_labels, run_dagger
 
     # Dense traffic and a learner that never brakes: the TTC gate must take over.
     cfg = _cfg(
@@ -422,7 +424,7 @@ def test_hg_dagger_logs_interventions_labels_only_them_and_scenarios_replay(tmp_
         gate={"kinds": ["ttc"], "ttc_threshold": 2.0},
     )
     from motionlm.config import from_dict, to_dict
-    from motionlm.eval.dagger import DaggerConfig
+    from motionlm.train.dagger import DaggerConfig
 
     cfg = from_dict(
         DaggerConfig, {**to_dict(cfg), "gate": {"kinds": ["ttc"], "ttc_threshold": 2.0}}
@@ -493,7 +495,8 @@ def tiny_world(tmp_path_factory):
 def test_dagger_round_with_real_finetune_and_eval(tiny_world):
     import json
 
-    from motionlm.eval.dagger import run_dagger
+    from motionlm.eval.closed_loop import evaluate
+    from motionlm.train.dagger import closed_loop_evaluation, default_hooks, run_dagger
 
     root, data, ckpt = tiny_world
     cfg = _cfg(
@@ -504,7 +507,8 @@ def test_dagger_round_with_real_finetune_and_eval(tiny_world):
         eval_episodes=1,
         train_overrides=("batch_size=4", "num_workers=0", "val_rollout_windows=0"),
     )
-    rows = run_dagger(cfg, str(ckpt), root / "run", data_dir=data)
+    hooks = default_hooks(data, closed_loop_evaluation(evaluate))
+    rows = run_dagger(cfg, str(ckpt), root / "run", hooks)
     done = json.loads((root / "run" / "rounds" / "000" / "DONE").read_text())
     assert (root / "run" / "rounds" / "000" / "train" / "checkpoints" / "last").is_file()
     assert rows[-1]["labels"] > 0 and rows[-1]["collision_rate"] is not None
@@ -547,8 +551,8 @@ def test_catk_through_the_training_loop_freezes_all_but_attention(tiny_world):
 def test_lead_ttc_on_a_hand_built_highway_situation():
     from highway_env.vehicle.kinematics import Vehicle
 
-    from motionlm.eval.gates import lead_ttc
     from motionlm.sim import make_env
+    from motionlm.train.dagger.gates import lead_ttc
 
     env = make_env("highway", {"vehicles_count": 1, "duration": 2})
     env.reset(seed=0)
@@ -576,8 +580,9 @@ def test_lead_ttc_on_a_hand_built_highway_situation():
 def test_label_share_sets_the_repeat_of_the_labelled_windows(tmp_path):
     """label_share 0.3: labels x repeat ~ 0.3 / 0.7 of the good windows; None: label_repeat."""
     from motionlm.dataset import Dataset, write_dataset
-    from motionlm.eval.dagger import DaggerConfig, DaggerError, _label_repeat
     from motionlm.features import FeatureConfig
+    from motionlm.train.dagger import DaggerConfig, DaggerError
+    from motionlm.train.dagger.rounds import _label_repeat
     from motionlm.train.data import Source, WindowIndex, open_sources, toy_scenes
     from motionlm.train.loop import TrainConfig
 
@@ -604,15 +609,15 @@ def test_label_share_sets_the_repeat_of_the_labelled_windows(tmp_path):
 def test_plan_choice_reaches_the_learner_and_legacy_runs_resume_as_mode(tmp_path):
     import json
 
-    from motionlm.eval.dagger import DaggerError, _learner_kwargs, run_dagger
+    from motionlm.train.dagger import DaggerError, learner_kwargs, run_dagger
 
-    assert _learner_kwargs(_cfg(plan_choice="greedy")) == {
+    assert learner_kwargs(_cfg(plan_choice="greedy")) == {
         "num_rollouts": 8,
         "plan_choice": "greedy",
         "plan_start": "trained",
         "top_p": 0.95,
     }
-    assert _learner_kwargs(_cfg(plan_tokens=5, plan_start="velocity", top_p=0.3)) == {
+    assert learner_kwargs(_cfg(plan_tokens=5, plan_start="velocity", top_p=0.3)) == {
         "num_rollouts": 8,
         "plan_choice": "mode",
         "plan_start": "velocity",
@@ -648,7 +653,7 @@ def test_rollout_policy_drives_instead_of_the_learner_and_every_replan_is_labell
     import numpy as np
 
     from motionlm.dataset import Dataset
-    from motionlm.eval.dagger import LABELS_FILE, DaggerError, load_labels, run_dagger
+    from motionlm.train.dagger import LABELS_FILE, DaggerError, load_labels, run_dagger
 
     class NoLearner(Fakes):
         def make_learner(self, ckpt, cfg):

@@ -28,7 +28,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "tokenizer": ("motionlm.tokenizer.cli", "fit a k-disks vocabulary, tokenizer stats"),
     "pretrain": ("motionlm.train.pretrain", "pre-train encoder + decoder on all actors"),
     "finetune": ("motionlm.train.finetune", "fine-tune on good driving (optionally CAT-K)"),
-    "dagger": ("motionlm.eval.dagger", "DAgger / HG-DAgger rounds in closed loop"),
+    "dagger": ("motionlm.cli.dagger", "DAgger / HG-DAgger rounds in closed loop"),
     "eval": ("motionlm.eval.cli", "closed-loop / open-loop evaluation, scenario replay"),
     "viz": ("motionlm.eval.viz", "record a dataset scene to a rerun file"),
     "export": ("motionlm.export", "export a checkpoint to ONNX or torch.export"),

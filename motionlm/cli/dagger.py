@@ -1,0 +1,82 @@
+"""`motionlm dagger`: DAgger / HG-DAgger rounds in closed loop (motionlm.train.dagger).
+
+    motionlm dagger --init runs/ft --data data/highway --rounds 3 --episodes 8 --out runs/dagger
+    motionlm dagger --init runs/ft --data data/highway --rounds 3 --episodes 8 --out runs/hg \\
+        --gate ttc,discrepancy gate.ttc_threshold=2.0 train_steps=300
+    motionlm dagger ... --out runs/dagger          # rerun: continues after the last finished round
+
+Flags and `key=value` overrides set DaggerConfig fields; the round evaluation is
+motionlm.eval.closed_loop.evaluate, wired in here (motionlm.train never imports motionlm.eval).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from motionlm.config import load_config
+from motionlm.train.dagger.config import DaggerConfig, DaggerError
+from motionlm.train.dagger.gates import parse_gate_kinds
+
+
+def add_cli(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--init", required=True, help="checkpoint (run / step / pretrained_model dir)"
+    )
+    parser.add_argument(
+        "--data",
+        required=True,
+        action="append",
+        help="good-driving dataset the fine-tuning keeps (repeat to concatenate several)",
+    )
+    parser.add_argument("--rounds", type=int, default=None)
+    parser.add_argument("--episodes", type=int, default=None, help="rollout episodes per round")
+    parser.add_argument("--out", required=True, help="run directory (rerun it to resume)")
+    parser.add_argument("--beta", choices=("linear", "exp"), default=None)
+    parser.add_argument("--beta0", type=float, default=None)
+    parser.add_argument("--gate", default=None, help="HG-DAgger gates, e.g. ttc,discrepancy")
+    parser.add_argument("--label-horizon", type=float, default=None, help="seconds (default 4)")
+    parser.add_argument("--seed", type=int, default=None, help="rollout seed base (default 200000)")
+    parser.add_argument("--config", default=None, help="JSON file of DaggerConfig fields")
+    parser.add_argument("overrides", nargs="*", help="key=value DaggerConfig overrides")
+
+
+def config_from_args(args: argparse.Namespace) -> DaggerConfig:
+    flags = {
+        "rounds": args.rounds,
+        "episodes": args.episodes,
+        "beta": args.beta,
+        "beta0": args.beta0,
+        "label_horizon_s": args.label_horizon,
+        "seed": args.seed,
+    }
+    ov = [f"{k}={json.dumps(v)}" for k, v in flags.items() if v is not None]
+    if args.gate is not None:
+        ov.append(f"gate.kinds={json.dumps(list(parse_gate_kinds(args.gate)))}")
+    return load_config(
+        DaggerConfig, args.config, ov + [o.removeprefix("--") for o in args.overrides]
+    )
+
+
+def run_cli(args: argparse.Namespace) -> int:
+    from motionlm.checkpoint import load_pretrained
+    from motionlm.dataset import Dataset
+    from motionlm.eval.closed_loop import evaluate
+    from motionlm.train.dagger import closed_loop_evaluation, default_hooks, run_dagger
+
+    cfg = config_from_args(args)
+    data = [Path(d) for d in args.data]
+    for d in data:
+        if not (d / "meta" / "info.json").exists():
+            raise DaggerError(f"--data {d} is not a dataset (no meta/info.json)")
+    for d in data:
+        # Every byte now: the data is first read by round 0's fine-tuning, after the
+        # evaluation and rollouts, and a bad shard should not cost those.
+        Dataset(d).check_files(sha256=True)
+    load_pretrained(args.init)  # a bad checkpoint file is named before any episode runs
+    # Each round's checkpoint is evaluated in closed loop on the held-out seeds.
+    hooks = default_hooks(data[0] if len(data) == 1 else data, closed_loop_evaluation(evaluate))
+    rows = run_dagger(cfg, args.init, args.out, hooks)
+    print(Path(args.out, "rounds.md").read_text())
+    return 0 if rows else 1

@@ -1,0 +1,191 @@
+"""DAgger run configuration: DaggerConfig (RUN/config.json), the beta schedule, the seeds.
+
+A rerun of a run directory checks its config against RUN/config.json (`check_run_config`):
+keys a run predates count with the value that run used (`_LEGACY_CONFIG`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+from motionlm.agent.policy import BUILTIN_POLICIES, DAGGER_ROLLOUT_TOP_P, PLAN_STARTS
+from motionlm.config import read_json_object, to_dict
+from motionlm.train.dagger.gates import GateConfig
+
+
+class DaggerError(ValueError):
+    """Bad DAgger configuration or run directory (names the field / file)."""
+
+
+@dataclass(frozen=True)
+class DaggerConfig:
+    """One DAgger / HG-DAgger run. Saved as RUN/config.json; `key=value` overrides apply."""
+
+    rounds: int = 3
+    episodes: int = 8  # rollout episodes per round
+    beta: Literal["linear", "exp"] = "linear"
+    beta0: float = 1.0  # round 0's expert share (1.0: round 0 is expert-driven)
+    beta_decay: float = 0.5  # p of the exponential schedule beta0 * p ** r
+    gate: GateConfig = field(default_factory=GateConfig)  # kinds=() is plain DAgger
+    label_horizon_s: float = 4.0  # expert continuation per labelled state (see package doc)
+    replan_every_steps: int = 5  # 0.5 s: mixture switching and label interval
+    seed: int = 200000  # rollout seeds: seed + r * episodes + i
+    env: str = "highway-v0"
+    env_overrides: dict[str, Any] = field(default_factory=dict)
+    # NPC driver mix (motionlm.sim.parse_mix). None = highway-env's own NPCs, which is what
+    # the closed-loop evaluator (motionlm.eval.closed_loop) drives in: rollouts match eval.
+    mix: dict[str, float] | None = None
+    eval_episodes: int = 8
+    eval_seed: int = 100000  # held-out evaluation seeds eval_seed + i
+    eval_workers: int = 1
+    eval_init: bool = True  # also evaluate the --init checkpoint (row "init")
+    num_rollouts: int = 8  # learner policy: sampled futures per replan
+    # Learner plan choice in rollouts and round evaluation (motionlm.agent.policy.PLAN_CHOICES):
+    # "greedy" (argmax tokens, 1 rollout) visits the states the greedy policy drives into.
+    plan_choice: Literal["mode", "greedy", "sample"] = "mode"
+    # Learner decoding as `motionlm eval --plan-tokens / --plan-start` (None: all 16 tokens;
+    # "trained": tokens start as the checkpoint's features.start_delta says).
+    plan_tokens: int | None = None
+    plan_start: Literal["trained", "velocity"] = "trained"
+    # Nucleus mass of the learner's rollouts and round evaluations (see DAGGER_ROLLOUT_TOP_P).
+    # It is not `motionlm eval`'s default (CLOSED_LOOP_TOP_P): round evaluations compare with
+    # `motionlm eval --top-p <this>`.
+    top_p: float = DAGGER_ROLLOUT_TOP_P
+    # Who drives the rollouts instead of the learner (the mixture and labels stay as they
+    # are): None = the learner (DAgger). A baseline name ("constant-velocity": a driver that
+    # never brakes) visits the states just before a rear-end crash, which neither the
+    # expert's logs nor a mostly-safe learner visit often: every replan is labelled by the
+    # expert, as DAgger does, so it is a targeted source of braking labels (like DART /
+    # ChauffeurNet's synthesized perturbations). Fine-tuning still starts from --init.
+    # Measured (docs/experiments.md): such labels change how often the model brakes, not when.
+    rollout_policy: str | None = None
+    train_steps: int = 300  # fine-tuning steps per round
+    # Where each round's fine-tuning starts: "previous" = the last round's checkpoint (the
+    # policy that just drove), "init" = the --init checkpoint, retrained on the whole
+    # aggregate every round (Ross et al.'s DAgger retrains on D; no drift across rounds).
+    train_from: Literal["previous", "init"] = "previous"
+    train_overrides: tuple[str, ...] = ()  # TrainConfig key=value for the fine-tuning
+    # Each round's labelled windows enter the sample stream this many times: a round has
+    # ~10^2-10^3 labelled states against ~10^4-10^5 good-data windows, so 1 lets them drown.
+    label_repeat: int = 1
+    # If set, label_repeat is chosen per round so that the labelled windows of all rounds are
+    # about this share of the fine-tuning stream (the rest: good data). Measured on
+    # data/highway500: 640 labels at repeat 1 were 0.8% of the stream and DAgger barely moved.
+    label_share: float | None = 0.3
+    scenario_lead_s: float = 1.0  # a scenario starts the model this long before the event
+    scenario_crash_lead_s: float = 3.0  # ... before a learner crash
+    scenario_horizon_s: float = 5.0  # expected: no crash within this
+
+    def __post_init__(self) -> None:
+        if self.rounds < 1 or self.episodes < 1:
+            raise DaggerError("DaggerConfig: rounds and episodes must be >= 1")
+        if not 0.0 <= self.beta0 <= 1.0 or not 0.0 <= self.beta_decay <= 1.0:
+            raise DaggerError("DaggerConfig: beta0 and beta_decay must be in [0, 1]")
+        if self.label_horizon_s <= 0 or self.replan_every_steps < 1:
+            raise DaggerError("DaggerConfig: label_horizon_s > 0 and replan_every_steps >= 1")
+        if self.label_repeat < 1:
+            raise DaggerError("DaggerConfig: label_repeat must be >= 1")
+        if self.label_share is not None and not 0.0 < self.label_share < 1.0:
+            raise DaggerError("DaggerConfig: label_share must be in (0, 1) or None")
+        if self.plan_choice not in ("mode", "greedy", "sample"):
+            raise DaggerError(
+                f"DaggerConfig: plan_choice must be mode, greedy or sample, got "
+                f"{self.plan_choice!r}"
+            )
+        if self.plan_tokens is not None and self.plan_tokens < 1:
+            raise DaggerError(f"DaggerConfig: plan_tokens must be >= 1, got {self.plan_tokens}")
+        if self.plan_start not in PLAN_STARTS:
+            raise DaggerError(
+                f"DaggerConfig: plan_start must be one of {PLAN_STARTS}, got {self.plan_start!r}"
+            )
+        if not 0.0 < self.top_p <= 1.0:
+            raise DaggerError(f"DaggerConfig: top_p must be in (0, 1], got {self.top_p}")
+        if self.rollout_policy is not None and is_model(self.rollout_policy):
+            raise DaggerError(
+                "DaggerConfig: rollout_policy must be a built-in policy name "
+                f"(constant-velocity, perturbed-expert, ...) or null, got {self.rollout_policy!r}"
+            )
+        if self.train_from not in ("previous", "init"):
+            raise DaggerError(
+                f"DaggerConfig: train_from must be 'previous' or 'init', got {self.train_from!r}"
+            )
+        if self.eval_episodes < 0 or self.train_steps < 0:
+            raise DaggerError("DaggerConfig: eval_episodes and train_steps must be >= 0")
+        lo, hi = self.seed, self.seed + 10_000 * self.episodes
+        if lo < self.eval_seed + self.eval_episodes and self.eval_seed < hi:
+            raise DaggerError(
+                f"DaggerConfig: rollout seeds {lo}.. overlap the evaluation seeds "
+                f"{self.eval_seed}..{self.eval_seed + self.eval_episodes - 1}"
+            )
+
+
+def beta_schedule(kind: str, beta0: float, r: int, rounds: int, decay: float = 0.5) -> float:
+    """The expert's share in round r: linear ``beta0 * (1 - r / R)`` or ``beta0 * decay ** r``."""
+    if kind == "linear":
+        return float(beta0 * max(0.0, 1.0 - r / rounds))
+    if kind == "exp":
+        return float(beta0 * decay**r)
+    raise DaggerError(f"beta schedule {kind!r}: expected 'linear' or 'exp'")
+
+
+def round_seeds(cfg: DaggerConfig, r: int) -> list[int]:
+    """Round r's rollout seeds: seed + r * episodes + i (disjoint rounds, fixed per round)."""
+    return [cfg.seed + r * cfg.episodes + i for i in range(cfg.episodes)]
+
+
+def label_steps(cfg: DaggerConfig, dt: float = 0.1) -> int:
+    """Simulation steps of one expert label (the label horizon at step dt)."""
+    return round(cfg.label_horizon_s / dt)
+
+
+def learner_kwargs(cfg: DaggerConfig) -> dict[str, Any]:
+    """`load_policy` keywords of the learner: its decoding in rollouts and round evaluations."""
+    kw: dict[str, Any] = {
+        "num_rollouts": cfg.num_rollouts,
+        "plan_choice": cfg.plan_choice,
+        "plan_start": cfg.plan_start,
+        "top_p": cfg.top_p,
+    }
+    if cfg.plan_tokens is not None:
+        kw["plan_tokens"] = cfg.plan_tokens
+    return kw
+
+
+def mix_spec(mix: dict[str, float] | None) -> str:
+    """DaggerConfig.mix -> the evaluator's spec: "none" or "label=p,...": rollouts == eval."""
+    return "none" if not mix else ",".join(f"{k}={v}" for k, v in mix.items())
+
+
+def is_model(spec: str) -> bool:
+    """Whether a policy spec names a model (a checkpoint or export dir), not a built-in."""
+    return str(spec).strip().lower() not in BUILTIN_POLICIES
+
+
+# What a run used for a key its config.json predates (fixed values: they describe old runs,
+# not today's defaults).
+_LEGACY_CONFIG: dict[str, Any] = {
+    "train_from": "previous",
+    "plan_choice": "mode",
+    "plan_tokens": None,
+    "plan_start": "trained",
+    "top_p": 0.95,
+    "rollout_policy": None,
+}
+
+
+def check_run_config(run: Path, cfg: DaggerConfig, init: str) -> None:
+    """A rerun of RUN must use the config in RUN/config.json (only `rounds` may grow)."""
+    p = run / "config.json"
+    if not p.exists():
+        return
+    # Runs started before a key existed ran with its legacy value.
+    old = {**_LEGACY_CONFIG, **read_json_object(p, "DAgger run config", DaggerError)}
+    new = {"init": str(init), **to_dict(cfg)}
+    diff = sorted(k for k in set(old) | set(new) if k != "rounds" and old.get(k) != new.get(k))
+    if diff:
+        raise DaggerError(
+            f"{p}: this run was started with a different {diff[0]!r} "
+            f"({old.get(diff[0])!r} vs {new.get(diff[0])!r}); use a new --out"
+        )

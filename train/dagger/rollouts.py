@@ -1,0 +1,198 @@
+"""DAgger rollouts: drive one episode with the DAgger mixture or the HG-DAgger gate, and
+label the visited replan states with the expert's continuation from each.
+
+    log = rollout_episode(env, seed, learner, Expert(env), cfg, beta=0.5, round_index=0)
+    log.labels          # [Label(step, xy, heading, speed, reason)], world frame, 10 Hz
+    log.interventions   # HG-DAgger: one dict per gate firing (step, reason, ttc, ego, ...)
+    log.actions         # the exact env actions: a scenario's replayable prefix
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from motionlm.agent.policy import reset_policy
+from motionlm.scene import Scene
+from motionlm.train.dagger.config import DaggerConfig, label_steps
+from motionlm.train.dagger.gates import InterventionGate, lead_ttc, plan_discrepancy
+
+
+@dataclass(frozen=True)
+class Label:
+    """The expert continuation from one visited state of an episode."""
+
+    step: int  # t0: the scene step of the labelled state
+    xy: np.ndarray  # (S, 2) float64 world frame, steps t0+1 .. t0+S
+    heading: np.ndarray  # (S,) float64
+    speed: np.ndarray  # (S,) float64
+    reason: str  # "dagger" (every state) or the gate that fired
+
+
+@dataclass(frozen=True)
+class EpisodeLog:
+    """One rollout: the scene, labels, interventions and the exact env actions."""
+
+    seed: int
+    scene: Scene
+    labels: list[Label]
+    interventions: list[dict[str, Any]]
+    actions: np.ndarray  # (steps, 2) float64 env-normalised actions as passed to env.step
+    target_speed: np.ndarray  # (steps,) the ego's target_speed before each env.step
+    expert_steps: int  # frames the expert drove
+    learner_crashed: bool  # the ego crashed while the learner drove
+    crashed: bool
+    progress_m: float
+    label_time_s: float  # wall time spent in Expert.continuation
+    wall_s: float
+
+
+def _ego_state(env: Any) -> dict[str, float]:
+    v = env.unwrapped.vehicle
+    return {
+        "x": float(v.position[0]),
+        "y": float(v.position[1]),
+        "heading": float(v.heading),
+        "speed": float(v.speed),
+    }
+
+
+def chosen_plan(policy: Any) -> np.ndarray | None:
+    """The learner's chosen plan (T, 2) world frame at the token rate, from `last_plan`."""
+    plan = getattr(policy, "last_plan", None)
+    if not isinstance(plan, dict):
+        return None
+    for key in ("chosen", "chosen_xy", "plan", "chosen_plan"):
+        if key in plan and plan[key] is not None:
+            return np.asarray(plan[key], np.float64).reshape(-1, 2)
+    return None
+
+
+def rollout_episode(
+    env: Any,
+    seed: int,
+    learner: Any,
+    expert: Any,
+    cfg: DaggerConfig,
+    beta: float,
+    round_index: int,
+    recorder_factory: Callable[[Any], Any] | None = None,
+) -> EpisodeLog:
+    """Drive one episode with the DAgger mixture or the HG-DAgger gate; label states.
+
+    The learner shares the episode's SceneRecorder and is asked to act every frame, whoever
+    drives (its plan feeds the discrepancy gate, and its replan clock stays aligned with the
+    label interval). The mixture coin is a numpy Generator seeded from (seed, round), separate from
+    the simulator's RNG, so the same round replays identically.
+    """
+    from motionlm.sim import SceneRecorder, env_action
+
+    t_start = time.perf_counter()
+    env.reset(seed=seed)
+    u = env.unwrapped
+    dt = 1.0 / float(u.config["policy_frequency"])
+    S = label_steps(cfg, dt)
+    k = cfg.replan_every_steps
+    rec = (recorder_factory or (lambda e: SceneRecorder(e, ego_label="learner")))(env)
+    reset_policy(learner, env, seed, rec)
+    gate = InterventionGate(cfg.gate, dt)
+    coin = np.random.default_rng([seed, round_index, 7])
+    gated = gate.enabled
+    need_disc = "discrepancy" in cfg.gate.kinds
+    labels: list[Label] = []
+    interventions: list[dict[str, Any]] = []
+    actions: list[np.ndarray] = []
+    target_speeds: list[float] = []
+    expert_drives = False
+    expert_steps = 0
+    learner_crashed = False
+    label_time = 0.0
+    x0 = float(u.vehicle.position[0])
+    step = 0
+    current: dict[str, Any] | None = None
+    while True:
+        replan = step % k == 0
+        cont = None
+        if replan and (not gated or need_disc or gate.active):
+            t0 = time.perf_counter()
+            cont = expert.continuation(env, S)
+            label_time += time.perf_counter() - t0
+        # The learner's control (and plan) for this frame.
+        learner_control = learner.act(env)
+        if gated:
+            disc = None
+            if need_disc and cont is not None:
+                plan = chosen_plan(learner)
+                if plan is not None:
+                    expert_tok = cont[0][k - 1 :: k]  # (S/k, 2) at the token rate
+                    disc = plan_discrepancy(plan, expert_tok)
+            was_active = gate.active
+            expert_drives, reason = gate.update(ttc=lead_ttc(env), discrepancy=disc)
+            if reason:
+                current = {
+                    "round": round_index,
+                    "seed": seed,
+                    "step": step,
+                    "time_s": round(step * dt, 3),
+                    "reason": reason,
+                    "ttc": _finite(gate._ttc),
+                    "discrepancy": _finite(gate._disc),
+                    "ego": _ego_state(env),
+                }
+                interventions.append(current)
+            elif was_active and not expert_drives and current is not None:
+                current["duration_s"] = round(step * dt - current["time_s"], 3)
+                current = None
+            if expert_drives and replan and cont is None:
+                t0 = time.perf_counter()
+                cont = expert.continuation(env, S)
+                label_time += time.perf_counter() - t0
+            if expert_drives and cont is not None:
+                labels.append(Label(step, *cont, reason=(current or {}).get("reason", "gate")))
+        else:
+            if replan:
+                expert_drives = bool(coin.random() < beta)
+                if cont is not None:
+                    labels.append(Label(step, *cont, reason="dagger"))
+        if expert_drives:
+            control = expert.act(u.vehicle)
+            expert_steps += 1
+        else:
+            control = learner_control
+        a = env_action(env, control)
+        actions.append(np.asarray(a, np.float64))
+        target_speeds.append(float(getattr(u.vehicle, "target_speed", 0.0)))
+        _, _, terminated, truncated, _ = env.step(a)
+        rec.record()
+        step += 1
+        if bool(u.vehicle.crashed):
+            learner_crashed = not expert_drives
+            break
+        if terminated or truncated:
+            break
+    if current is not None:
+        current["duration_s"] = round(step * dt - current["time_s"], 3)
+    scene = rec.scene(f"dagger-r{round_index:03d}-s{seed}", seed=seed)
+    return EpisodeLog(
+        seed=seed,
+        scene=scene,
+        labels=labels,
+        interventions=interventions,
+        actions=np.stack(actions) if actions else np.zeros((0, 2)),
+        target_speed=np.asarray(target_speeds, np.float64),
+        expert_steps=expert_steps,
+        learner_crashed=learner_crashed,
+        crashed=bool(u.vehicle.crashed),
+        progress_m=float(u.vehicle.position[0] - x0),
+        label_time_s=label_time,
+        wall_s=time.perf_counter() - t_start,
+    )
+
+
+def _finite(x: float) -> float | None:
+    return float(x) if math.isfinite(x) else None

@@ -1,0 +1,373 @@
+"""DAgger rounds: rollouts + labels -> round dataset -> fine-tune -> evaluate -> DONE.
+
+    hooks = default_hooks(data_dir, closed_loop_evaluation(motionlm.eval.closed_loop.evaluate))
+    rows = run_dagger(cfg, "runs/ft", "runs/dagger", hooks)   # rerun: continues
+
+RUN/rounds/NNN/ is written append-only; DONE (with the round's checkpoint) is written last,
+so a round is finished when DONE exists and a rerun removes a half-written round. The round
+evaluation is a hook: this package never imports motionlm.eval.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import shutil
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from motionlm.agent.policy import load_policy
+from motionlm.config import apply_overrides, read_json, read_json_object, save_json, to_dict
+from motionlm.scenario import make_scenario, write_scenario
+from motionlm.train.dagger.config import (
+    DaggerConfig,
+    DaggerError,
+    beta_schedule,
+    check_run_config,
+    is_model,
+    label_steps,
+    learner_kwargs,
+    mix_spec,
+    round_seeds,
+)
+from motionlm.train.dagger.labels import LABELS_FILE, LabelledWindows, num_labels, save_labels
+from motionlm.train.dagger.report import round_row, write_report
+from motionlm.train.dagger.rollouts import EpisodeLog, rollout_episode
+
+log = logging.getLogger(__name__)
+
+INTERVENTIONS_FILE = "interventions.jsonl"
+DONE_FILE = "DONE"
+
+
+# evaluate(checkpoint, out_dir, cfg) -> metrics dict (collision_rate, progress_m, ...).
+Evaluate = Callable[[str, Path, DaggerConfig], dict[str, Any]]
+
+
+@dataclass
+class RoundHooks:
+    """The pieces a round calls: `default_hooks` builds the real ones, tests inject fakes.
+
+    make_learner(checkpoint, cfg) -> Policy; finetune(round_dir, init, round_dirs, cfg) ->
+    checkpoint path; evaluate(checkpoint, out_dir, cfg) -> metrics dict; make_env(cfg) and
+    make_expert(env) default to motionlm.sim's make_env and Expert.
+    """
+
+    make_learner: Callable[[str, DaggerConfig], Any]
+    finetune: Callable[[Path, str, list[Path], DaggerConfig], str]
+    evaluate: Evaluate
+    make_env: Callable[[DaggerConfig], Any] | None = None
+    make_expert: Callable[[Any], Any] | None = None
+
+
+def _make_env(cfg: DaggerConfig) -> Any:
+    from motionlm.sim import make_env, parse_mix
+
+    return make_env(
+        cfg.env, dict(cfg.env_overrides) or None, mix=parse_mix(cfg.mix) if cfg.mix else None
+    )
+
+
+def default_hooks(
+    data_dir: str | Path | Sequence[str | Path] | None, evaluate: Evaluate
+) -> RoundHooks:
+    """The real learner (`load_policy`) and fine-tuning on `data_dir` + the labels
+    (`finetune_round`), with the caller's round evaluation (the CLI passes
+    `closed_loop_evaluation(motionlm.eval.closed_loop.evaluate)`)."""
+
+    def make_learner(ckpt: str, cfg: DaggerConfig) -> Any:
+        return load_policy(str(ckpt), **learner_kwargs(cfg))
+
+    def finetune(rdir: Path, init: str, round_dirs: list[Path], cfg: DaggerConfig) -> str:
+        return finetune_round(rdir, init, round_dirs, data_dir, cfg)
+
+    return RoundHooks(make_learner, finetune, evaluate)
+
+
+def finetune_round(
+    rdir: Path,
+    init: str,
+    round_dirs: list[Path],
+    data_dir: str | Path | Sequence[str | Path] | None,
+    cfg: DaggerConfig,
+) -> str:
+    """train/loop.train from `init` on the good data + all rounds' labelled windows."""
+    from motionlm.checkpoint import load_pretrained
+    from motionlm.train.data import Source
+    from motionlm.train.loop import TrainConfig, train
+
+    pre = load_pretrained(init)
+    H = pre.features.history_steps
+    k = pre.features.steps_per_token
+    label_tokens = max(1, label_steps(cfg, pre.features.dt) // k)
+    tcfg = TrainConfig.finetune_defaults()
+    tcfg = dataclasses.replace(
+        tcfg,
+        max_steps=max(1, cfg.train_steps),
+        warmup_steps=min(tcfg.warmup_steps, max(1, cfg.train_steps // 10)),
+        eval_every=0,
+        save_every=0,
+        keep_last=1,
+        seed=cfg.seed,
+        progress=False,
+        # A labelled window has exactly label_tokens future tokens: let the index keep it.
+        min_future_tokens=min(tcfg.min_future_tokens, label_tokens),
+    )
+    if cfg.train_overrides:
+        tcfg = apply_overrides(tcfg, list(cfg.train_overrides))
+    sources = [
+        # One window per label, at the labelled state (also with window_start_step=0).
+        Source(LabelledWindows(d, H), centre="ego", name=f"{d.name} labels", window_t0=H)
+        for d in round_dirs
+        if num_labels(d) > 0
+    ]
+    sources = sources * _label_repeat(cfg, sources, data_dir, pre.features, tcfg)
+    result = train(tcfg, data_dir, rdir / "train", init=init, mode="finetune", sources=sources)
+    return str(result.checkpoint)
+
+
+def _label_repeat(
+    cfg: DaggerConfig, sources: list[Any], data_dir: Any, features: Any, tcfg: Any
+) -> int:
+    """cfg.label_repeat, or the repeat that makes the labels ~cfg.label_share of the stream."""
+    if cfg.label_share is None or not sources or data_dir is None:
+        return cfg.label_repeat
+    from motionlm.train.data import WindowIndex, open_sources
+
+    # The same enumeration as the training loop's, so the share is of what it will sample.
+    args = (features, tcfg.window_stride, tcfg.min_future_tokens, tcfg.window_start_step)
+    dirs = list(data_dir) if isinstance(data_dir, (list, tuple)) else [data_dir]
+    good = WindowIndex.build(open_sources(dirs, "good", tcfg.good_labels), *args)
+    labels = WindowIndex.build(sources, *args)
+    want = cfg.label_share / (1.0 - cfg.label_share) * len(good) / max(1, len(labels))
+    repeat = max(1, round(want))
+    log.info(
+        "labels: %d windows x%d against %d good windows (share %.2f)",
+        len(labels),
+        repeat,
+        len(good),
+        repeat * len(labels) / (repeat * len(labels) + len(good)),
+    )
+    return repeat
+
+
+def closed_loop_evaluation(evaluate: Callable[..., dict[str, Any]]) -> Evaluate:
+    """The round evaluation through a closed-loop evaluator with the signature of
+    `motionlm.eval.closed_loop.evaluate` (passed in: train does not import eval): the
+    held-out seeds, env and NPC mix of the config, the learner's decoding for models."""
+
+    def evaluate_checkpoint(ckpt: str, out: Path, cfg: DaggerConfig) -> dict[str, Any]:
+        if cfg.eval_episodes == 0:
+            return {}
+        res = evaluate(
+            str(ckpt),
+            episodes=cfg.eval_episodes,
+            seed=cfg.eval_seed,
+            env=cfg.env,
+            env_overrides=dict(cfg.env_overrides),
+            workers=cfg.eval_workers,
+            out_dir=out,
+            policy_kwargs=learner_kwargs(cfg) if is_model(ckpt) else None,
+            mix=mix_spec(cfg.mix),
+        )
+        return {k: v for k, v in res.items() if not k.startswith("_")}
+
+    return evaluate_checkpoint
+
+
+def _finished_rounds(run: Path) -> list[int]:
+    """0, 1, ... up to the first round without its DONE file."""
+    done = []
+    r = 0
+    while (run / "rounds" / f"{r:03d}" / DONE_FILE).is_file():
+        done.append(r)
+        r += 1
+    return done
+
+
+def _load_rows(run: Path) -> list[dict[str, Any]]:
+    p = run / "rounds.json"
+    rows = read_json(p, "DAgger rounds file", DaggerError) if p.exists() else []
+    if not isinstance(rows, list) or not all(isinstance(r, dict) for r in rows):
+        raise DaggerError(f"DAgger rounds file {p}: expected a JSON list of row objects")
+    done = set(_finished_rounds(run))
+    return [r for r in rows if r.get("round") == "init" or r.get("round") in done]
+
+
+def run_dagger(
+    cfg: DaggerConfig,
+    init: str | Path,
+    out_dir: str | Path,
+    hooks: RoundHooks,
+    stop_after: int | None = None,
+) -> list[dict[str, Any]]:
+    """Run (or continue) the rounds; returns the per-round rows of rounds.json.
+
+    `hooks` (`default_hooks`): the learner, fine-tuning and evaluation of each round.
+    `stop_after`: return after finishing that many rounds in this call (tests, budgets).
+    """
+    run = Path(out_dir)
+    run.mkdir(parents=True, exist_ok=True)
+    check_run_config(run, cfg, str(init))
+    save_json({"init": str(init), **to_dict(cfg)}, run / "config.json")
+    # The run's own files first, so a damaged one is named before any evaluation runs.
+    rows = _load_rows(run)
+    done = _finished_rounds(run)
+    ckpt = str(init)
+    if done:
+        done_file = run / "rounds" / f"{done[-1]:03d}" / DONE_FILE
+        finished = read_json_object(done_file, "DAgger round file", DaggerError)
+        if not isinstance(finished.get("checkpoint"), str):
+            raise DaggerError(f"{done_file}: key 'checkpoint' must name the round's checkpoint")
+        ckpt = finished["checkpoint"]
+        log.info("%s: rounds 0..%d finished, continuing at round %d", run, done[-1], done[-1] + 1)
+    if cfg.eval_init and not any(r.get("round") == "init" for r in rows):
+        t0 = time.perf_counter()
+        m = hooks.evaluate(str(init), run / "eval_init", cfg)
+        rows.insert(0, round_row("init", None, m, {}, time.perf_counter() - t0))
+        write_report(run, rows)
+    finished_now = 0
+    for r in range(len(done), cfg.rounds):
+        if stop_after is not None and finished_now >= stop_after:
+            break
+        rdir = run / "rounds" / f"{r:03d}"
+        if rdir.exists():
+            log.warning("removing unfinished round %s", rdir)
+            shutil.rmtree(rdir)
+        ckpt, row = run_round(cfg, r, ckpt, str(init), run, hooks)
+        rows = [x for x in rows if x.get("round") != r] + [row]
+        write_report(run, rows)
+        finished_now += 1
+    return rows
+
+
+def run_round(
+    cfg: DaggerConfig, r: int, ckpt: str, init: str, run: Path, hooks: RoundHooks
+) -> tuple[str, dict[str, Any]]:
+    """One round: rollouts + labels -> round dataset -> fine-tune -> evaluate -> DONE.
+    `ckpt` drives the rollouts; fine-tuning starts from it, or from `init` when
+    cfg.train_from == "init"."""
+    from motionlm.dataset import write_dataset
+
+    rdir = run / "rounds" / f"{r:03d}"
+    beta = (
+        0.0 if cfg.gate.kinds else beta_schedule(cfg.beta, cfg.beta0, r, cfg.rounds, cfg.beta_decay)
+    )
+    t_round = time.perf_counter()
+    env = (hooks.make_env or _make_env)(cfg)
+    expert = _make_expert(hooks, env)
+    if cfg.rollout_policy is not None:
+        learner = load_policy(cfg.rollout_policy)
+    else:
+        learner = hooks.make_learner(ckpt, cfg)
+    episodes: list[EpisodeLog] = []
+    from tqdm import tqdm
+
+    try:
+        for seed in tqdm(round_seeds(cfg, r), desc=f"round {r} rollouts", unit="ep"):
+            episodes.append(rollout_episode(env, seed, learner, expert, cfg, beta, r))
+    finally:
+        env.close()
+    t_roll = time.perf_counter() - t_round
+    dt = float(episodes[0].scene.dt)
+    horizon = label_steps(cfg, dt)
+    write_dataset(
+        rdir,
+        (ep.scene for ep in episodes),
+        info_extra={
+            "dagger": {
+                "round": r,
+                "beta": beta,
+                "seeds": round_seeds(cfg, r),
+                "gate": list(cfg.gate.kinds),
+            }
+        },
+    )
+    n_labels = save_labels(rdir / LABELS_FILE, episodes, r, horizon)
+    ivs = [iv for ep in episodes for iv in ep.interventions]
+    (rdir / INTERVENTIONS_FILE).write_text("".join(json.dumps(iv) + "\n" for iv in ivs))
+    n_scen = _write_scenarios(run, cfg, r, episodes, dt)
+    # Fine-tune on all rounds so far, then evaluate.
+    t1 = time.perf_counter()
+    round_dirs = [run / "rounds" / f"{i:03d}" for i in range(r + 1)]
+    start = init if cfg.train_from == "init" else ckpt
+    new_ckpt = str(hooks.finetune(rdir, start, round_dirs, cfg)) if cfg.train_steps > 0 else ckpt
+    t_train = time.perf_counter() - t1
+    t2 = time.perf_counter()
+    metrics = hooks.evaluate(new_ckpt, rdir / "eval", cfg)
+    t_eval = time.perf_counter() - t2
+    km = sum(max(ep.progress_m, 0.0) for ep in episodes) / 1000.0
+    stats = {
+        "beta": beta,
+        "episodes": len(episodes),
+        "labels": n_labels,
+        "interventions": len(ivs),
+        "interventions_per_km": len(ivs) / km if km > 0 and cfg.gate.kinds else None,
+        "rollout_km": km,
+        "expert_share": sum(ep.expert_steps for ep in episodes)
+        / max(1, sum(len(ep.actions) for ep in episodes)),
+        "rollout_crashes": sum(ep.crashed for ep in episodes),
+        "learner_crashes": sum(ep.learner_crashed for ep in episodes),
+        "scenarios_added": n_scen,
+        "label_time_s": sum(ep.label_time_s for ep in episodes),
+        "rollout_s": t_roll,
+        "train_s": t_train,
+        "eval_s": t_eval,
+    }
+    row = round_row(r, new_ckpt, metrics, stats, time.perf_counter() - t_round)
+    save_json({"checkpoint": new_ckpt, **row}, rdir / DONE_FILE)  # last: the round is finished
+    log.info("round %d: %s", r, {k: row[k] for k in ("labels", "interventions", "collision_rate")})
+    return new_ckpt, row
+
+
+def _make_expert(hooks: RoundHooks, env: Any) -> Any:
+    if hooks.make_expert is not None:
+        return hooks.make_expert(env)
+    from motionlm.sim import Expert
+
+    return Expert(env)
+
+
+def _write_scenarios(
+    run: Path, cfg: DaggerConfig, r: int, episodes: list[EpisodeLog], dt: float
+) -> int:
+    """One scenario per intervention and per learner crash; returns how many were added."""
+    out = run / "scenarios"
+    added = 0
+    for ep in episodes:
+        events = [
+            (iv["step"], iv["reason"], cfg.scenario_lead_s, iv.get("ego"))
+            for iv in ep.interventions
+        ]
+        if ep.learner_crashed:
+            events.append((len(ep.actions), "crash", cfg.scenario_crash_lead_s, None))
+        ego_xy = ep.scene.tracks.xy[ep.scene.ego].astype(np.float64)  # (T, 2)
+        for step, reason, lead, ego in events:
+            start = max(0, int(step) - round(lead / dt))
+            sc = make_scenario(
+                round_index=r,
+                env=cfg.env,
+                env_overrides=dict(cfg.env_overrides),
+                seed=ep.seed,
+                actions=ep.actions,
+                event_step=int(step),
+                reason=reason,
+                lead_s=lead,
+                dt=dt,
+                horizon_s=cfg.scenario_horizon_s,
+                ego=ego,
+                mix=cfg.mix,
+                ego_at_start={"x": float(ego_xy[start, 0]), "y": float(ego_xy[start, 1])},
+                target_speed=ep.target_speed,
+            )
+            path = out / f"{sc.name}.json"
+            if not path.exists():
+                write_scenario(out, sc)
+                added += 1
+    return added
