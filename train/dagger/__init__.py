@@ -75,7 +75,7 @@ from motionlm.train.dagger.labels import (
     load_labels,
     save_labels,
 )
-from motionlm.train.dagger.rollouts import EpisodeLog, Label, rollout_episode
+from motionlm.train.dagger.rollouts import Label, RolloutLog, rollout_episode
 from motionlm.train.dagger.rounds import (
     DONE_FILE,
     INTERVENTIONS_FILE,
@@ -94,13 +94,13 @@ __all__ = [
     "LABELS_FILE",
     "DaggerConfig",
     "DaggerError",
-    "EpisodeLog",
     "Evaluate",
     "GateConfig",
     "GateError",
     "InterventionGate",
     "Label",
     "LabelledWindows",
+    "RolloutLog",
     "RoundHooks",
     "beta_schedule",
     "closed_loop_evaluation",

@@ -20,14 +20,14 @@ import numpy as np
 
 from motionlm.scene import AgentTracks, Scene
 from motionlm.train.dagger.config import DaggerError
-from motionlm.train.dagger.rollouts import EpisodeLog
+from motionlm.train.dagger.rollouts import RolloutLog
 
 LABELS_FILE = "labels.safetensors"
 LABELS_FORMAT = "motionlm-dagger-labels"
 LABELS_VERSION = 1
 
 
-def save_labels(path: Path, episodes: Sequence[EpisodeLog], round_index: int, horizon: int) -> int:
+def save_labels(path: Path, episodes: Sequence[RolloutLog], round_index: int, horizon: int) -> int:
     """Write labels.safetensors for a round; returns the number of labelled states."""
     from safetensors.numpy import save_file
 

@@ -35,8 +35,12 @@ class Label:
 
 
 @dataclass(frozen=True)
-class EpisodeLog:
-    """One rollout: the scene, labels, interventions and the exact env actions."""
+class RolloutLog:
+    """One DAgger rollout: the scene, labels, interventions and the exact env actions.
+
+    Not motionlm.eval.metrics.EpisodeLog (a closed-loop episode's controls and timings, the
+    input of the metrics): this one carries what a round stores (labels, scenario prefixes).
+    """
 
     seed: int
     scene: Scene
@@ -82,7 +86,7 @@ def rollout_episode(
     beta: float,
     round_index: int,
     recorder_factory: Callable[[Any], Any] | None = None,
-) -> EpisodeLog:
+) -> RolloutLog:
     """Drive one episode with the DAgger mixture or the HG-DAgger gate; label states.
 
     The learner shares the episode's SceneRecorder and is asked to act every frame, whoever
@@ -178,7 +182,7 @@ def rollout_episode(
     if current is not None:
         current["duration_s"] = round(step * dt - current["time_s"], 3)
     scene = rec.scene(f"dagger-r{round_index:03d}-s{seed}", seed=seed)
-    return EpisodeLog(
+    return RolloutLog(
         seed=seed,
         scene=scene,
         labels=labels,

@@ -38,7 +38,7 @@ from motionlm.train.dagger.config import (
 )
 from motionlm.train.dagger.labels import LABELS_FILE, LabelledWindows, num_labels, save_labels
 from motionlm.train.dagger.report import round_row, write_report
-from motionlm.train.dagger.rollouts import EpisodeLog, rollout_episode
+from motionlm.train.dagger.rollouts import RolloutLog, rollout_episode
 
 log = logging.getLogger(__name__)
 
@@ -266,7 +266,7 @@ def run_round(
         learner = load_policy(cfg.rollout_policy)
     else:
         learner = hooks.make_learner(ckpt, cfg)
-    episodes: list[EpisodeLog] = []
+    episodes: list[RolloutLog] = []
     from tqdm import tqdm
 
     try:
@@ -335,7 +335,7 @@ def _make_expert(hooks: RoundHooks, env: Any) -> Any:
 
 
 def _write_scenarios(
-    run: Path, cfg: DaggerConfig, r: int, episodes: list[EpisodeLog], dt: float
+    run: Path, cfg: DaggerConfig, r: int, episodes: list[RolloutLog], dt: float
 ) -> int:
     """One scenario per intervention and per learner crash; returns how many were added."""
     out = run / "scenarios"
