@@ -18,7 +18,7 @@
    driving is unchanged by it), the 5-token onnxruntime run once more with int8 weights
    (`motionlm export --quantize int8`), and on CUDA if present. (Not 3-token plans: a
    replan interval's controls read only waypoints 1-3, but the mode is then chosen over
-   1.5 s, and BC v5 crashes in 0.86 of 50 episodes with them against 0.64 with 5 tokens.)
+   1.5 s, and a fine-tuned model crashed in 0.86 of 50 episodes with them, 0.64 with 5.)
    The machine's 1-minute load average is recorded: on a shared machine both numbers move.
 2. Worker scaling: expert episodes/s with 2 worker processes vs 1 (goal >= 1.7x). Both sides
    use a warm pool of spawned processes (start-up, one highway-env import per process, is

@@ -136,9 +136,9 @@ class PerturbedExpertPolicy(ExpertPolicy):
     process (stationary std `sigma` m/s^2, time constant `tau_s`), seeded by the episode seed.
 
     Meant to avoid the constant-velocity driver's tell-tale history (exactly constant speed
-    before its braking labels). Measured in session 9 (README): its labels give the best
-    100-seed row so far but, like every label source tried, do not make the model react to
-    the gap to the car ahead.
+    before its braking labels). Measured on 100 held-out seeds (docs/experiments.md): its
+    labels gave the best DAgger row of the label sources tried but, like all of them, do not
+    make the model react to the gap to the car ahead.
     """
 
     ego_label = "learner"  # not good driving: never a fine-tuning centre agent
