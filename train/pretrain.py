@@ -64,7 +64,6 @@ def add_cli(parser: argparse.ArgumentParser) -> None:
     add_common_cli(parser)
 
 
-
 def resolve_config(
     base: Any, config_file: str | None, overrides: list[str], run: Path, resume: bool
 ):
