@@ -44,9 +44,9 @@ def _random_checkpoint(directory: Path) -> Path:
 
 
 def run(quick: bool) -> list[dict]:
-    from motionlm.eval.dagger import DaggerConfig, rollout_episode
-    from motionlm.eval.policy import load_policy
+    from motionlm.agent.policy import load_policy
     from motionlm.sim import Expert, make_env
+    from motionlm.train.dagger import DaggerConfig, rollout_episode
 
     vehicles = 20 if quick else 30
     duration = 6 if quick else 20

@@ -20,9 +20,8 @@ import argparse
 import json
 from typing import Any
 
+from motionlm.agent.policy import CLOSED_LOOP_TOP_P, OPEN_LOOP_TOP_P, PLAN_CHOICES, PLAN_STARTS
 from motionlm.eval.closed_loop import DEFAULT_MIX, EVAL_SEED
-from motionlm.eval.open_loop import OPEN_LOOP_TOP_P
-from motionlm.eval.policy import DEFAULT_TOP_P, PLAN_CHOICES, PLAN_STARTS
 
 
 def parse_env_config(items: list[str] | None) -> dict[str, Any]:
@@ -73,7 +72,7 @@ def add_cli(parser: argparse.ArgumentParser) -> None:
         choices=PLAN_CHOICES,
         help="ego plan: most likely mode of the ego's futures, greedy tokens, one sample, or "
         "checked (the most likely mode of the futures that do not run into another car "
-        "within 3 s: a planner on the model's proposals, see motionlm.eval.plan_check)",
+        "within 3 s: a planner on the model's proposals, see motionlm.agent.plan_check)",
     )
     parser.add_argument(
         "--plan-tokens", type=int, default=None, help="tokens sampled per replan (default: all)"
@@ -99,7 +98,7 @@ def add_cli(parser: argparse.ArgumentParser) -> None:
         "--top-p",
         type=float,
         default=None,
-        help=f"nucleus sampling mass (default: {DEFAULT_TOP_P} in closed loop, where the token "
+        help=f"nucleus sampling mass (default: {CLOSED_LOOP_TOP_P} in closed loop, where the token "
         f"distribution's tail drives cars off the road; {OPEN_LOOP_TOP_P} open loop, where "
         "minADE over 6 modes wants diverse rollouts)",
     )
@@ -132,13 +131,13 @@ def run_cli(args: argparse.Namespace) -> int:
         "num_rollouts": args.rollouts,
         "plan_choice": args.plan_choice,
         "temperature": args.temperature,
-        "top_p": DEFAULT_TOP_P if args.top_p is None else args.top_p,
+        "top_p": CLOSED_LOOP_TOP_P if args.top_p is None else args.top_p,
         "replan_every_s": args.replan_every,
         "plan_start": args.plan_start,
     }
     if args.plan_tokens is not None:
         model_kw["plan_tokens"] = args.plan_tokens
-    from motionlm.eval.policy import BUILTIN_POLICIES
+    from motionlm.agent.policy import BUILTIN_POLICIES
 
     builtin = BUILTIN_POLICIES.get(args.model.strip().lower())
     if builtin in ("expert-plan", "expert-tokens"):

@@ -18,7 +18,7 @@ it" is answered here, in the agent's heading frame:
   [0, INV_TTC_MAX]: bounded, and 0 both for no lead and for a gap that opens.
 
 Users: `motionlm.model.lead_features` (the model's lead features), `motionlm.eval.metrics`
-(`lead_ttc` of episode logs, the ttc_violation rate), `motionlm.eval.gates` (the HG-DAgger
+(`lead_ttc` of episode logs, the ttc_violation rate), `motionlm.train.dagger.gates` (the HG-DAgger
 TTC gate on a live highway-env), `motionlm.eval.open_loop` (`lead_in_lane`, `moved_lead`),
 `motionlm.eval.probes` (open-road windows, the synthetic lead) and
 `motionlm.features.closing_windows`.

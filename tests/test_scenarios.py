@@ -7,14 +7,13 @@ import json
 import numpy as np
 import pytest
 
-from motionlm.eval.scenarios import (
+from motionlm.eval.scenarios import evaluate_scenarios, replay_scenario
+from motionlm.scenario import (
     Scenario,
     ScenarioError,
-    evaluate_scenarios,
     load_scenario,
     load_scenarios,
     make_scenario,
-    replay_scenario,
     scenario_name,
     write_scenario,
 )
@@ -95,7 +94,7 @@ def _recorded_prefix(steps: int, seed: int) -> tuple[np.ndarray, dict]:
 
 
 def test_replay_is_deterministic_and_reproduces_the_prefix(tmp_path):
-    from motionlm.eval.policy import ConstantVelocityPolicy, ExpertPolicy
+    from motionlm.agent.policy import ConstantVelocityPolicy, ExpertPolicy
 
     acts, pose = _recorded_prefix(15, 200123)
     sc = _scenario(acts, lead_s=0.0, ego_at_start=pose)
@@ -121,7 +120,7 @@ def test_replay_is_deterministic_and_reproduces_the_prefix(tmp_path):
 def test_replay_restores_the_ego_target_speed_the_learner_set():
     """Model policies change the ego's target_speed (NPC followers read it); the replay sets
     the recorded value before each prefix step, so the state at the hand-over is the logged one."""
-    from motionlm.eval.policy import ExpertPolicy
+    from motionlm.agent.policy import ExpertPolicy
     from motionlm.sim import Expert, env_action, make_env
 
     env = make_env("highway", ENV)

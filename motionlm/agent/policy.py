@@ -15,7 +15,7 @@ model samples R joint rollouts (`plan_fn(batch) -> (xy (R, A, T, 2), tokens)` in
 frame), `aggregate_modes` clusters them, the ego's plan (slot 0) is chosen — the most likely
 mode ("mode"), the first sampled rollout ("sample"), or one greedy rollout ("greedy") —
 moved to the world frame and tracked by the inverse-bicycle controller
-(`motionlm.eval.controller`) at every 0.1 s step until the next replan.
+(`motionlm.agent.controller`) at every 0.1 s step until the next replan.
 
 The recorder: only one `SceneRecorder` may log an env (they tag vehicles with track ids).
 `reset(env, seed, recorder=rec)` shares the caller's recorder (the caller records after each
@@ -32,7 +32,7 @@ from typing import Any, Literal, Protocol, runtime_checkable
 
 import numpy as np
 
-from motionlm.eval.controller import (
+from motionlm.agent.controller import (
     ACC_RANGE,
     ControllerConfig,
     VehicleState,
@@ -46,7 +46,7 @@ log = logging.getLogger(__name__)
 PlanFn = Callable[[Mapping[str, np.ndarray]], tuple[np.ndarray, np.ndarray]]
 PlanChoice = Literal["mode", "greedy", "sample", "checked"]
 # checked: the most likely mode of the rollouts whose ego future does not run into another
-# car or leave the lanes within 3 s (motionlm.eval.plan_check): a planner on the model's
+# car or leave the lanes within 3 s (motionlm.agent.plan_check): a planner on the model's
 # proposals.
 PLAN_CHOICES: tuple[str, ...] = ("mode", "greedy", "sample", "checked")
 # Where a plan's tokens start (the tokenizer start delta of each modeled agent, which only the
@@ -55,13 +55,17 @@ PLAN_CHOICES: tuple[str, ...] = ("mode", "greedy", "sample", "checked")
 # the current velocity); "velocity" = now minus the current velocity times token_dt for any
 # checkpoint (motionlm.features.with_velocity_start).
 PlanStart = Literal["trained", "velocity"]
-# Nucleus mass of the rollouts sampled in closed loop (`motionlm eval --top-p`). Going from
-# 0.95 to 0.5 lowered the closed-loop failure rate (crash or off-road, mode of 16) of every
-# behaviour-cloned and DAgger model compared, off-road most: the tail of the token
-# distribution, sampled at every replan, is what drives cars off the road. Smaller is not
-# safer for every model: near greedy decoding (0.3) some improve again and others get worse.
-# Open-loop results use 0.95 (motionlm.eval.open_loop.OPEN_LOOP_TOP_P).
-DEFAULT_TOP_P = 0.5
+# Nucleus masses (top-p) of the sampled rollouts, one per use:
+# closed loop (`motionlm eval`): the tail of the token distribution, sampled at every replan,
+# is what drives cars off the road. On 50 held-out seeds (mode of 16 rollouts) 0.95 -> 0.5
+# cut the crash-or-off-road rate of a fine-tuned model from 0.88 to 0.36 and of two DAgger
+# models from 0.42 / 0.60 to 0.30 / 0.44; at 0.3, near greedy decoding, some models get worse.
+CLOSED_LOOP_TOP_P = 0.5
+# Open loop (`motionlm eval --open-loop`): minADE / minFDE over 6 modes reward diverse rollouts.
+OPEN_LOOP_TOP_P = 0.95
+# DAgger's learner rollouts and round evaluations: a wider nucleus explores more states for
+# the expert to label, and DaggerConfig.top_p must keep its value for runs to resume.
+DAGGER_ROLLOUT_TOP_P = 0.95
 PLAN_STARTS: tuple[str, ...] = ("trained", "velocity")
 BUILTIN_POLICIES: dict[str, str] = {
     "expert": "expert",
@@ -128,9 +132,9 @@ class PerturbedExpertPolicy(ExpertPolicy):
     process (stationary std `sigma` m/s^2, time constant `tau_s`), seeded by the episode seed.
 
     Meant to avoid the constant-velocity driver's tell-tale history (exactly constant speed
-    before its braking labels). Fine-tuning on its labels drove best in closed loop of the
-    label sources compared but, like all of them, did not make the model react to the gap to
-    the car ahead.
+    before its braking labels). Measured on 100 held-out seeds (docs/experiments.md): its
+    labels gave the best DAgger row of the label sources tried but, like all of them, do not
+    make the model react to the gap to the car ahead.
     """
 
     ego_label = "learner"  # not good driving: never a fine-tuning centre agent
@@ -350,7 +354,7 @@ class ModelPolicy(PlanFollower):
         replan_every_s: float = 0.5,
         plan_choice: PlanChoice = "mode",
         temperature: float = 1.0,
-        top_p: float = DEFAULT_TOP_P,
+        top_p: float = CLOSED_LOOP_TOP_P,
         seed: int = 0,
         num_modes: int = 6,
         name: str | None = None,
@@ -447,7 +451,7 @@ class ModelPolicy(PlanFollower):
         xy = np.asarray(xy, np.float64)
         keep = np.ones(len(xy), bool)
         if self.plan_choice == "checked":
-            from motionlm.eval.plan_check import (
+            from motionlm.agent.plan_check import (
                 CheckConfig,
                 checked_steps,
                 first_overlap_step,
@@ -516,7 +520,7 @@ class ExportedPolicy(ModelPolicy):
                 num_rollouts=R,
                 seed=seed,
                 temperature=kw.get("temperature", 1.0),
-                top_p=kw.get("top_p", DEFAULT_TOP_P),
+                top_p=kw.get("top_p", CLOSED_LOOP_TOP_P),
                 greedy=choice == "greedy",
                 num_steps=plan_tokens,
             )
@@ -555,6 +559,14 @@ def policy_kind(spec: str | Path) -> str:
         "checkpoints/, a step dir with pretrained_model/, a pretrained_model dir with "
         "config.json + model.safetensors, or an export dir with export.json)"
     )
+
+
+def reset_policy(policy: Any, env: Any, seed: int, recorder: Any) -> None:
+    """`policy.reset` sharing the caller's SceneRecorder (one recorder per env)."""
+    try:
+        policy.reset(env, int(seed), recorder=recorder)
+    except TypeError:  # a policy without the recorder keyword
+        policy.reset(env, int(seed))
 
 
 def load_policy(spec: str | Path, **kwargs: Any) -> Any:
