@@ -10,12 +10,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from motionlm.cli.data import add_cli, run_cli
 from motionlm.dataset import (
     Dataset,
     DatasetError,
-    add_cli,
     load_info,
-    run_cli,
     verify,
     write_dataset,
 )
