@@ -169,8 +169,8 @@ def test_serialisation_and_mismatches(fitted, tmp_path):
 
 
 def test_cli_fit_then_stats(tmp_path, capsys):
+    from motionlm.cli.tokenizer import add_cli, run_cli
     from motionlm.dataset import write_dataset
-    from motionlm.tokenizer.cli import add_cli, run_cli
 
     data = tmp_path / "data"
     write_dataset(data, [synthetic_scene(seed=s) for s in range(2)], shard_size=2)

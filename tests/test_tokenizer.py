@@ -284,8 +284,8 @@ def test_stats_on_windows():
 
 
 def test_cli_stats_on_a_written_dataset(tmp_path, capsys):
+    from motionlm.cli.tokenizer import add_cli, run_cli
     from motionlm.dataset import write_dataset
-    from motionlm.tokenizer.cli import add_cli, run_cli
 
     data = tmp_path / "data"
     write_dataset(data, [synthetic_scene(seed=s) for s in range(2)], shard_size=2)

@@ -6,6 +6,9 @@ Everything takes a list of `motionlm.features.Window`, so tests need no dataset:
     batch = windows_to_batch(windows)                  # futures + start states, (W, A, ...)
     samples = local_actions(windows)                   # (S, 3) for fit_kdisks
     report = reconstruction_stats(tok, windows)        # ADE / FDE / max at 1, 3, 5, 8 s, usage
+    print(format_stats(report))                        # what `motionlm tokenizer stats` prints
+    windows = dataset_windows("data/highway", tok.token_dt)   # from a dataset directory
+    tok, radius, n = fit_kdisks_tokenizer(windows, 384)       # `motionlm tokenizer fit`
 
 Reconstruction errors are measured on the modeled agents' valid future waypoints (the greedy
 encoding's decoded positions vs the ground truth, in metres). At horizon h (seconds) the step is
@@ -19,6 +22,7 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, Protocol
@@ -29,6 +33,7 @@ import torch
 from motionlm.features import FeatureConfig, Window, make_window
 from motionlm.scene import Scene
 from motionlm.tokenizer.base import MotionTokenizer, StartState, TokenizerError, usage_stats
+from motionlm.tokenizer.kdisks import KDisksConfig, KDisksTokenizer, fit_kdisks
 
 logger = logging.getLogger(__name__)
 
@@ -171,3 +176,74 @@ def sample_windows(
             break
     logger.info("sampled %d windows from %d scenes", len(out[:max_windows]), n)
     return out[:max_windows]
+
+
+def dataset_windows(
+    data: str | os.PathLike, token_dt: float, max_windows: int = 2000, seed: int = 0
+) -> list[Window]:
+    """`sample_windows` of the dataset directory `data`, cut at the dataset's dt for a
+    tokenizer of step `token_dt` (which must be a whole number of dataset steps)."""
+    from motionlm.dataset import Dataset
+
+    ds = Dataset(data)
+    if len(ds) == 0:
+        raise TokenizerError(f"dataset {data} has no scenes")
+    dt = float(ds[0].dt)
+    k = round(token_dt / dt)
+    if k < 1 or abs(k * dt - token_dt) > 1e-6:
+        raise TokenizerError(
+            f"tokenizer token_dt={token_dt} is not a multiple of dataset {data} dt={dt}"
+        )
+    windows = sample_windows(
+        ds, FeatureConfig(dt=dt, token_dt=token_dt), max_windows=max_windows, seed=seed
+    )
+    if not windows:
+        raise TokenizerError(f"dataset {data}: no windows with a token of future")
+    return windows
+
+
+def fit_kdisks_tokenizer(
+    windows: Sequence[Window],
+    size: int,
+    seed: int = 0,
+    heading_weight: float = KDisksConfig.heading_weight,
+    refine: bool = False,
+    coverage: float = 0.99,
+    token_dt: float = KDisksConfig.token_dt,
+) -> tuple[KDisksTokenizer, float, int]:
+    """A k-disks tokenizer of `size` tokens fitted on the windows' local actions.
+    Returns (tokenizer, disk radius in metres, number of actions it was fitted on)."""
+    samples = local_actions(windows)
+    if samples.shape[0] < size:
+        raise TokenizerError(
+            f"{samples.shape[0]} actions for a vocabulary of {size}: sample more windows or "
+            "fit fewer tokens"
+        )
+    vocab, radius = fit_kdisks(
+        samples, size, seed=seed, heading_weight=heading_weight, refine=refine, coverage=coverage
+    )
+    cfg = KDisksConfig(token_dt=token_dt, size=size, heading_weight=heading_weight)
+    return KDisksTokenizer(vocab, cfg), radius, int(samples.shape[0])
+
+
+def format_stats(report: dict[str, Any]) -> str:
+    """A small plain-text table of a `reconstruction_stats` report."""
+    u = report["usage"]
+    lines = [
+        f"{report['kind']} tokenizer, V={report['vocab_size']}: {report['windows']} windows, "
+        f"{report['agents']} agents, {report['tokens']} tokens",
+        f"{'horizon':>8} {'ADE m':>9} {'FDE m':>9} {'max m':>9} {'max unclipped':>14} {'agents':>7}",
+    ]
+    for h, r in report["horizons"].items():
+        lines.append(
+            f"{h:>8} {r['ade']:9.4f} {r['fde']:9.4f} {r['max']:9.4f} "
+            f"{r['max_unclipped']:14.4f} {r['count']:7d}"
+        )
+    lines += [
+        f"token entropy {u['entropy_bits']:.2f} bits (max {u['max_entropy_bits']:.2f}), "
+        f"dead tokens {u['dead_tokens']}/{report['vocab_size']}, "
+        f"clipped {100 * report['share_clipped']:.3f} % of steps "
+        f"({100 * report['share_agents_clipped']:.2f} % of agents), "
+        f"heading MAE {report['heading_mae_deg']:.3f} deg",
+    ]
+    return "\n".join(lines)

@@ -25,7 +25,7 @@ import sys
 COMMANDS: dict[str, tuple[str, str]] = {
     "collect": ("motionlm.train.collect", "simulate highway-env scenes and log every actor"),
     "data": ("motionlm.cli.data", "inspect or check a dataset (data info DIR, data verify DIR)"),
-    "tokenizer": ("motionlm.tokenizer.cli", "fit a k-disks vocabulary, tokenizer stats"),
+    "tokenizer": ("motionlm.cli.tokenizer", "fit a k-disks vocabulary, tokenizer stats"),
     "pretrain": ("motionlm.train.pretrain", "pre-train encoder + decoder on all actors"),
     "finetune": ("motionlm.train.finetune", "fine-tune on good driving (optionally CAT-K)"),
     "dagger": ("motionlm.eval.dagger", "DAgger / HG-DAgger rounds in closed loop"),
