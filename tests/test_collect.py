@@ -1,4 +1,4 @@
-"""train/collect.py: byte-identical output for any worker count, other envs, CLI errors."""
+"""motionlm collect: byte-identical output for any worker count, other envs, CLI errors."""
 
 from __future__ import annotations
 
@@ -10,10 +10,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from motionlm.cli.collect import add_cli, run_cli
 from motionlm.dataset import Dataset
 from motionlm.scene import DRIVER_LABELS
 from motionlm.sim import EnvConfigError
-from motionlm.train.collect import CollectConfig, add_cli, collect, collect_scene, run_cli
+from motionlm.train.collect import CollectConfig, collect, collect_scene
 
 TINY = {"vehicles_count": 8}
 

@@ -23,7 +23,7 @@ import logging
 import sys
 
 COMMANDS: dict[str, tuple[str, str]] = {
-    "collect": ("motionlm.train.collect", "simulate highway-env scenes and log every actor"),
+    "collect": ("motionlm.cli.collect", "simulate highway-env scenes and log every actor"),
     "data": ("motionlm.cli.data", "inspect or check a dataset (data info DIR, data verify DIR)"),
     "tokenizer": ("motionlm.cli.tokenizer", "fit a k-disks vocabulary, tokenizer stats"),
     "pretrain": ("motionlm.train.pretrain", "pre-train encoder + decoder on all actors"),
