@@ -1,60 +1,59 @@
-"""`motionlm finetune`: fine-tune a pre-trained model on good driving.
+"""Fine-tuning runs: a pre-trained model trained further on good driving.
 
-    motionlm finetune --init runs/pre --data data/highway --out runs/ft
-    motionlm finetune --init runs/pre/checkpoints/002000 --data data/highway --out runs/ft lr=1e-4
-    motionlm finetune --init runs/pre --data data/highway --out runs/ft --resume
-    motionlm finetune --init runs/pre --data data/highway --out runs/ft --catk   # closed loop
+    from motionlm.train.finetune import finetune
+    result = finetune("runs/pre", "data/highway", "runs/ft", overrides=["lr=1e-4"])
+    result = finetune("runs/pre", "data/highway", "runs/ft", catk=True)     # closed loop
+
     torchrun --nproc_per_node 2 -m motionlm.train.finetune --init runs/pre --data ... --out ...
 
 The model, tokenizer and feature config come from the checkpoint (strictly loaded; a dataset
 whose dt differs is refused). Windows are centred on "good" agents only (driver label in
 `good_labels` and never crashed / off road), the loss is on the centre agent (slot 0, the
-policy) unless `loss_agents=all`, and the encoder trains at `encoder_lr_scale` (default 0.1)
-of the lower fine-tuning lr (default 3e-4; `freeze_encoder=true` freezes it instead).
+policy) unless `loss_agents=all`, at the lower fine-tuning lr (default 3e-4; the encoder at
+`encoder_lr_scale` of it, `freeze_encoder=true` freezes it instead). The config resolves as
+pre-training's does (`motionlm.train.pretrain.resolve_config`) over `finetune_base`. The
+command line is `motionlm finetune` (motionlm/cli/finetune.py).
 """
 
 from __future__ import annotations
 
-import argparse
-import logging
+import os
+import sys
+from collections.abc import Sequence
 from dataclasses import replace
 from pathlib import Path
 
-from motionlm.train.pretrain import _is_rank0, add_common_cli, print_result, resolve_config
-from motionlm.train.pretrain import main as _main
-
-log = logging.getLogger(__name__)
+from motionlm.train.pretrain import resolve_config
 
 
-def add_cli(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument(
-        "--init",
-        required=True,
-        metavar="RUN_OR_CKPT",
-        help="pre-trained run dir, step dir or pretrained_model dir",
-    )
-    parser.add_argument("--catk", action="store_true", help="closed-loop CAT-K fine-tuning")
-    add_common_cli(parser)
-
-
-def run_cli(args: argparse.Namespace) -> int:
-    from motionlm.train.loop import TrainConfig, train
+def finetune_base(catk: bool = False):
+    """The defaults a fine-tuning run's config starts from (before any file or override)."""
+    from motionlm.train.loop import TrainConfig
 
     base = TrainConfig.finetune_defaults()
-    if args.catk:
+    if catk:
         # CAT-K's fine-tuning settings: lr 5e-5, no label smoothing (see motionlm.train.catk).
         base = replace(base, catk=True, lr=5e-5, label_smoothing=0.0)
-    cfg = resolve_config(base, args.config, args.overrides, Path(args.out), args.resume)
-    result = train(cfg, args.data, args.out, init=args.init, resume=args.resume, mode="finetune")
-    if _is_rank0():
-        print_result(result)
-    return 0
+    return base
 
 
-def main(argv: list[str] | None = None) -> int:
-    return _main(argv, command="finetune")
+def finetune(
+    init: str | os.PathLike,
+    data: str | os.PathLike | Sequence[str | os.PathLike],
+    out: str | os.PathLike,
+    config_file: str | os.PathLike | None = None,
+    overrides: Sequence[str] = (),
+    resume: bool = False,
+    catk: bool = False,
+):
+    """Fine-tune the checkpoint `init` (a run, step or pretrained_model dir) into run `out`."""
+    from motionlm.train.loop import train
+
+    cfg = resolve_config(finetune_base(catk), config_file, overrides, Path(out), resume)
+    return train(cfg, data, out, init=init, resume=resume, mode="finetune")
 
 
 if __name__ == "__main__":
-    logging.basicConfig(level=logging.INFO)
-    raise SystemExit(main())
+    from motionlm.cli import main
+
+    raise SystemExit(main(["finetune", *sys.argv[1:]]))
