@@ -7,8 +7,10 @@
 Modules: `policy` (Policy protocol, expert / constant-velocity / model / exported policies,
 `load_policy`), `controller` (inverse kinematic bicycle), `metrics` (registry),
 `closed_loop` (episodes, workers, outputs), `open_loop` (minADE / minFDE / miss / overlap),
-`report` (markdown + PNGs), `viz` (rerun), `cli` (`motionlm eval`). Names below are imported
-lazily so `import motionlm.eval.metrics` does not pull in highway-env or torch.
+`scenarios` (intervention replay), `probes` (open-loop reaction probes), `report` (markdown +
+PNGs), `viz` (rerun). The commands over them (`motionlm eval`, `viz`, `probe`) are in
+motionlm/cli/. Names below are imported lazily so `import motionlm.eval.metrics` does not pull
+in highway-env or torch.
 """
 
 from __future__ import annotations

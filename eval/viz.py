@@ -2,6 +2,7 @@
 
     motionlm viz --data data/highway --scene 3 --rrd scene3.rrd     # a logged dataset scene
     rerun scene3.rrd                                                  # open it in the viewer
+    save_scene("scene3.rrd", Dataset("data/highway")[3])             # the same from Python
 
     rec = new_recording("ep-100000", "runs/eval/episode.rrd")
     record_episode(rec, log)            # map, boxes, ego history, futures, metrics, events
@@ -24,7 +25,6 @@ Files are deterministic: wall-clock log times are disabled.
 
 from __future__ import annotations
 
-import argparse
 import logging
 import os
 from pathlib import Path
@@ -256,27 +256,13 @@ def save_episode(path: str | Path, episode_log: EpisodeLog) -> Path:
     return Path(path)
 
 
-def add_cli(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--data", required=True, help="dataset directory (motionlm collect output)")
-    parser.add_argument("--scene", type=int, default=0, help="scene index in the dataset")
-    parser.add_argument("--rrd", required=True, help="output .rrd file")
-
-
-def run_cli(args: argparse.Namespace) -> int:
-    from motionlm.dataset import Dataset
-
-    ds = Dataset(args.data)
-    if not 0 <= args.scene < len(ds):
-        raise ValueError(f"--scene {args.scene}: dataset {args.data} has scenes 0..{len(ds) - 1}")
-    scene = ds[args.scene]
-    rec = new_recording(str(scene.scene_id), args.rrd)
+def save_scene(path: str | Path, scene: Scene) -> Path:
+    """Write a logged scene (map, agent boxes, ego history, crash / off-road events) to its own
+    .rrd file; returns the path."""
+    rec = new_recording(str(scene.scene_id), path)
     try:
         record_scene(rec, scene)
         record_events(rec, scene)
     finally:
         rec.disconnect()
-    print(
-        f"wrote {args.rrd}: scene {scene.scene_id} ({scene.tracks.num_agents} agents, "
-        f"{scene.tracks.num_steps} steps); open with `rerun {args.rrd}`"
-    )
-    return 0
+    return Path(path)

@@ -29,8 +29,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "pretrain": ("motionlm.cli.pretrain", "pre-train encoder + decoder on all actors"),
     "finetune": ("motionlm.cli.finetune", "fine-tune on good driving (optionally CAT-K)"),
     "dagger": ("motionlm.eval.dagger", "DAgger / HG-DAgger rounds in closed loop"),
-    "eval": ("motionlm.eval.cli", "closed-loop / open-loop evaluation, scenario replay"),
-    "viz": ("motionlm.eval.viz", "record a dataset scene to a rerun file"),
+    "eval": ("motionlm.cli.eval", "closed-loop / open-loop evaluation, scenario replay"),
+    "viz": ("motionlm.cli.viz", "record a dataset scene to a rerun file"),
     "export": ("motionlm.export", "export a checkpoint to ONNX or torch.export"),
     "demo": ("motionlm.eval.demo", "the whole pipeline end to end"),
 }

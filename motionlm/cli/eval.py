@@ -11,7 +11,8 @@
 --model: "expert", "constant-velocity", a run / checkpoint dir, or an export dir; the
 diagnostics "expert-plan" / "expert-tokens" follow the expert's own continuation through the
 plan interface (raw / through the tokenizer): the ceiling of replanning + tracking.
-Evaluation seeds default to 100000.. (held out: collection uses 0..).
+Evaluation seeds default to 100000.. (held out: collection uses 0..). The evaluations are
+`motionlm.eval.closed_loop`, `motionlm.eval.open_loop` and `motionlm.eval.scenarios`.
 """
 
 from __future__ import annotations
