@@ -19,8 +19,10 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import json
 import logging
 import sys
+from typing import Any
 
 COMMANDS: dict[str, tuple[str, str]] = {
     "collect": ("motionlm.cli.collect", "simulate highway-env scenes and log every actor"),
@@ -38,6 +40,28 @@ COMMANDS: dict[str, tuple[str, str]] = {
 
 class CliError(RuntimeError):
     """A user-facing error: printed without a traceback, exit code 2."""
+
+
+def add_env_config_arg(parser: argparse.ArgumentParser) -> None:
+    """`--env-config KEY=VALUE ...`: extra highway-env config keys (collect, eval, probe)."""
+    parser.add_argument(
+        "--env-config", nargs="*", default=[], metavar="KEY=VALUE", help="highway-env config keys"
+    )
+
+
+def parse_env_config(items: list[str] | None) -> dict[str, Any]:
+    """["duration=20", "lanes_count=3"] -> {"duration": 20, "lanes_count": 3}: values parsed as
+    JSON where they parse, else kept as strings. Unknown keys are the simulator's to refuse."""
+    out: dict[str, Any] = {}
+    for item in items or []:
+        if "=" not in item:
+            raise ValueError(f"--env-config item {item!r} must look like KEY=VALUE")
+        k, v = item.split("=", 1)
+        try:
+            out[k.strip()] = json.loads(v)
+        except json.JSONDecodeError:
+            out[k.strip()] = v
+    return out
 
 
 def _usage() -> str:

@@ -10,21 +10,8 @@ The simulation is `motionlm.train.collect` (`CollectConfig`, `collect`).
 from __future__ import annotations
 
 import argparse
-import json
-from typing import Any
 
-
-def _parse_kv(items: list[str]) -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    for item in items:
-        if "=" not in item:
-            raise ValueError(f"--env-config item {item!r} must look like KEY=VALUE")
-        k, v = item.split("=", 1)
-        try:
-            out[k] = json.loads(v)
-        except json.JSONDecodeError:
-            out[k] = v
-    return out
+from motionlm.cli import add_env_config_arg, parse_env_config
 
 
 def add_cli(parser: argparse.ArgumentParser) -> None:
@@ -34,9 +21,7 @@ def add_cli(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--workers", type=int, default=1, help="simulation processes")
     parser.add_argument("--seed", type=int, default=0, help="scene i uses reset seed SEED+i")
     parser.add_argument("--duration", type=float, default=None, help="seconds per scene")
-    parser.add_argument(
-        "--env-config", nargs="*", default=[], metavar="KEY=VALUE", help="highway-env config keys"
-    )
+    add_env_config_arg(parser)
     parser.add_argument(
         "--mix",
         default=None,
@@ -68,7 +53,7 @@ def run_cli(args: argparse.Namespace) -> int:
         seed=args.seed,
         workers=args.workers,
         duration=args.duration,
-        env_config=_parse_kv(args.env_config),
+        env_config=parse_env_config(args.env_config),
         mix=_cli_mix(args.mix),
         shard_size=args.shard_size,
     )

@@ -19,25 +19,11 @@ from __future__ import annotations
 
 import argparse
 import json
-from typing import Any
 
+from motionlm.cli import add_env_config_arg, parse_env_config
 from motionlm.eval.closed_loop import DEFAULT_MIX, EVAL_SEED
 from motionlm.eval.open_loop import OPEN_LOOP_TOP_P
 from motionlm.eval.policy import DEFAULT_TOP_P, PLAN_CHOICES, PLAN_STARTS
-
-
-def parse_env_config(items: list[str] | None) -> dict[str, Any]:
-    """["duration=20", "lanes_count=3"] -> {"duration": 20, "lanes_count": 3} (JSON values)."""
-    out: dict[str, Any] = {}
-    for item in items or []:
-        if "=" not in item:
-            raise ValueError(f"--env-config item {item!r} must look like KEY=VALUE")
-        k, v = item.split("=", 1)
-        try:
-            out[k.strip()] = json.loads(v)
-        except json.JSONDecodeError:
-            out[k.strip()] = v
-    return out
 
 
 def add_cli(parser: argparse.ArgumentParser) -> None:
@@ -51,9 +37,7 @@ def add_cli(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--episodes", type=int, default=10, help="closed-loop episodes")
     parser.add_argument("--seed", type=int, default=EVAL_SEED, help="episode i uses seed SEED+i")
     parser.add_argument("--env", default="highway-v0", help="highway | merge | roundabout")
-    parser.add_argument(
-        "--env-config", nargs="*", default=[], metavar="KEY=VALUE", help="highway-env config keys"
-    )
+    add_env_config_arg(parser)
     parser.add_argument(
         "--mix",
         default=DEFAULT_MIX,
