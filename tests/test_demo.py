@@ -6,7 +6,7 @@ import json
 
 import pytest
 
-from motionlm.eval.demo import QUICK, run_demo
+from motionlm.cli.demo import QUICK, run_demo
 
 
 @pytest.mark.slow

@@ -34,7 +34,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "eval": ("motionlm.cli.eval", "closed-loop / open-loop evaluation, scenario replay"),
     "viz": ("motionlm.cli.viz", "record a dataset scene to a rerun file"),
     "export": ("motionlm.export", "export a checkpoint to ONNX or torch.export"),
-    "demo": ("motionlm.eval.demo", "the whole pipeline end to end"),
+    "demo": ("motionlm.cli.demo", "the whole pipeline end to end"),
 }
 
 

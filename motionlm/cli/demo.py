@@ -20,6 +20,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from motionlm.cli import main as cli_main
 from motionlm.config import atomic_write_text
 
 log = logging.getLogger(__name__)
@@ -63,8 +64,7 @@ QUICK = DemoConfig(
 
 
 def _cli(args: list[str]) -> None:
-    from motionlm.cli import main as cli_main
-
+    """Run one `motionlm` command as a user would type it; a failed stage stops the demo."""
     print(f"\n$ motionlm {' '.join(args)}", flush=True)
     rc = cli_main(args)
     if rc != 0:
