@@ -13,7 +13,8 @@ an open road ahead, edits one thing in them, and reads the ego's rollouts:
   an exactly constant-speed history. A good driver does not brake on an open road.
 
 The 2-s speed change of a rollout is its speed over 1.5-2 s minus the current speed.
-`motionlm probe gap|lane|brake --model CKPT --data DIR` prints them.
+`run_probe` gives any of them as a JSON-ready dict and `format_probe` as a table, which is what
+`motionlm probe gap|lane|brake --model CKPT --data DIR [--json OUT]` prints.
 """
 
 from __future__ import annotations
@@ -235,3 +236,86 @@ def open_road_brake(pre: Any, windows: Sequence[Window], rollouts: int = 32) -> 
         "brake_share_constant": float((res[:, 1] < -1).mean()),
         "windows": float(len(windows)),
     }
+
+
+# ------------------------------------------------------------------ reports (motionlm probe)
+
+PROBES = ("gap", "lane", "brake")
+LANE_AFTER_S = (2.0, 4.0, 8.0)  # the lane probe's horizons, as lane_probe reads them
+
+
+def run_probe(
+    kind: str, pre: Any, windows: Sequence[Window], rollouts: int | None = None
+) -> dict[str, Any]:
+    """Probe `kind` (gap | lane | brake) on `windows` as a JSON-ready dict:
+    {"probe", "windows", "mean_speed" (m/s at t0), "rollouts", and the probe's numbers}.
+    `rollouts` None: each probe's own default."""
+    if kind not in PROBES:
+        raise ValueError(f"unknown probe {kind!r}, expected one of {PROBES}")
+    kw = {} if rollouts is None else {"rollouts": int(rollouts)}
+    out: dict[str, Any] = {
+        "probe": kind,
+        "windows": len(windows),
+        "mean_speed": float(np.mean([_speed(w) for w in windows])) if windows else float("nan"),
+    }
+    if kind == "gap":
+        r = gap_probe(pre, windows, **kw)
+        cells = [
+            {"gap": g, "closing": c, "model": v["model"], "idm": v["idm"]}
+            for (g, c), v in r["cells"].items()
+        ]
+        out.update(no_lead=r["no_lead"], cells=cells)
+    elif kind == "lane":
+        r = lane_probe(pre, windows, **kw)
+        cells = [
+            {"offset": d, "drift": u, **{f"lateral_{s:g}s": y for s, y in zip(LANE_AFTER_S, ys)}}
+            for (d, u), ys in r.items()
+        ]
+        out.update(cells=cells)
+    else:
+        r = open_road_brake(pre, windows, **kw)
+        out.update({k: v for k, v in r.items() if k != "windows"})
+    out["rollouts"] = kw.get("rollouts", _DEFAULT_ROLLOUTS[kind])
+    return out
+
+
+_DEFAULT_ROLLOUTS = {"gap": 32, "lane": 16, "brake": 32}
+
+
+def format_probe(result: dict[str, Any]) -> str:
+    """A plain-text table of a `run_probe` result."""
+    kind = result["probe"]
+    lines = [
+        f"{kind} probe: {result['windows']} open-road ego windows, mean speed "
+        f"{result['mean_speed']:.1f} m/s, {result['rollouts']} rollouts each"
+    ]
+    if kind == "gap":
+        by = {(c["gap"], c["closing"]): c for c in result["cells"]}
+        gaps = sorted({g for g, _ in by})
+        lines += [
+            "2-s speed change (m/s) with a slower car ahead in the lane: model (IDM)",
+            f"  no car ahead: {result['no_lead']:+.2f}",
+            "  closing \\ gap " + "".join(f"{g:>14g} m" for g in gaps),
+        ]
+        for c in sorted({c for _, c in by}):
+            cells = [by[(g, c)] for g in gaps]
+            row = "".join(f"{x['model']:>+8.2f} ({x['idm']:+5.1f})" for x in cells)
+            lines.append(f"  {c:>6g} m/s    {row}")
+    elif kind == "lane":
+        keys = [f"lateral_{s:g}s" for s in LANE_AFTER_S]
+        lines += [
+            "lateral offset (m, + = left) of the median rollout from the lane centre",
+            "   drift m/s  offset m" + "".join(f"{f'after {s:g} s':>11}" for s in LANE_AFTER_S),
+        ]
+        for c in result["cells"]:
+            row = "".join(f"{c[k]:>+11.2f}" for k in keys)
+            lines.append(f"  {c['drift']:>+10.1f}{c['offset']:>+10.1f}{row}")
+    else:
+        lines += [
+            "2-s speed change (m/s) on an open road; share of windows braking > 1 m/s",
+            "  history       mean   braking",
+            f"  logged      {result['logged_history']:>+6.2f}{result['brake_share_logged']:>10.2f}",
+            f"  constant    {result['constant_history']:>+6.2f}"
+            f"{result['brake_share_constant']:>10.2f}",
+        ]
+    return "\n".join(lines)

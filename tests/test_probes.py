@@ -1,14 +1,17 @@
 """The open-loop probes: window edits are exact, the IDM reference brakes as IDM does, and the
-probes run end to end on a checkpoint."""
+probes run end to end on a checkpoint, through the library and through `motionlm probe`."""
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from motionlm.checkpoint import load_pretrained
+from motionlm.cli import main as cli_main
+from motionlm.dataset import write_dataset
 from motionlm.eval import probes
 from motionlm.features import make_window
 from motionlm.train.data import toy_scenes
@@ -104,3 +107,53 @@ def test_probes_run_on_a_checkpoint(pre, window):
     assert probes.open_road_brake(pre, [window], rollouts=4) == ob
     with pytest.raises(ValueError, match="no open-road"):
         probes.gap_probe(pre, [])
+
+
+@pytest.fixture(scope="module")
+def probe_data(tmp_path_factory):
+    root = tmp_path_factory.mktemp("probe") / "toy"
+    write_dataset(root, toy_scenes(3, num_agents=5, num_steps=200, seed=1))
+    return root
+
+
+@pytest.mark.parametrize("kind", probes.PROBES)
+def test_probe_command_prints_a_table_and_writes_finite_json(kind, probe_data, tmp_path, capsys):
+    out = tmp_path / f"{kind}.json"
+    argv = ["probe", kind, "--model", str(CKPT), "--data", str(probe_data), "--rollouts", "2"]
+    assert cli_main([*argv, "--scenes", "all", "--json", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert text.startswith(f"{kind} probe: ") and f"wrote {out}" in text
+    got = json.loads(out.read_text())
+    assert got["probe"] == kind and got["rollouts"] == 2 and got["windows"] >= 1
+    assert got["model"] == str(CKPT) and got["data"] == str(probe_data)
+    numbers = {
+        "gap": ["no_lead", *(f"cells.{k}" for k in ("gap", "closing", "model", "idm"))],
+        "lane": [
+            f"cells.{k}" for k in ("offset", "drift", "lateral_2s", "lateral_4s", "lateral_8s")
+        ],
+        "brake": [
+            "logged_history",
+            "constant_history",
+            "brake_share_logged",
+            "brake_share_constant",
+        ],
+    }[kind]
+    for key in ["mean_speed", *numbers]:
+        if key.startswith("cells."):
+            values = [c[key.removeprefix("cells.")] for c in got["cells"]]
+        else:
+            values = [got[key]]
+        assert values and all(np.isfinite(v) for v in values), key
+    if kind == "gap":
+        assert len(got["cells"]) == len(probes.GAPS) * len(probes.CLOSING)
+    if kind == "lane":
+        assert len(got["cells"]) == len(probes.OFFSETS) * len(probes.DRIFTS)
+
+
+def test_probe_command_errors(probe_data, capsys):
+    argv = ["probe", "gap", "--model", str(CKPT), "--data", str(probe_data)]
+    # Three scenes have no held-out tail: the error says how to pick scenes.
+    assert cli_main(argv) == 2
+    assert "try --scenes all" in capsys.readouterr().err
+    assert cli_main([*argv, "--scenes", "0-7"]) == 2
+    assert "scenes 0..2" in capsys.readouterr().err

@@ -8,6 +8,7 @@
     motionlm finetune --init runs/pre --data data/highway --out runs/ft
     motionlm dagger --init runs/ft --data data/highway --rounds 2 --episodes 8 --out runs/dagger
     motionlm eval --model runs/ft --episodes 20 --seed 1000 --out runs/eval
+    motionlm probe gap --model runs/ft --data data/highway
     motionlm export --model runs/ft --format onnx --out runs/export
     motionlm demo --out runs/demo
 
@@ -32,6 +33,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "finetune": ("motionlm.cli.finetune", "fine-tune on good driving (optionally CAT-K)"),
     "dagger": ("motionlm.eval.dagger", "DAgger / HG-DAgger rounds in closed loop"),
     "eval": ("motionlm.cli.eval", "closed-loop / open-loop evaluation, scenario replay"),
+    "probe": ("motionlm.cli.probe", "open-loop probes: gap, lane, brake"),
     "viz": ("motionlm.cli.viz", "record a dataset scene to a rerun file"),
     "export": ("motionlm.export", "export a checkpoint to ONNX or torch.export"),
     "demo": ("motionlm.cli.demo", "the whole pipeline end to end"),
