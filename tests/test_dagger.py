@@ -314,7 +314,7 @@ def test_expert_label_equals_tokenised_continuation_both_ways(tmp_path):
     # Exactly one window per label, at the labelled state.
     assert len(index) == len(lw) == len(ep.labels)
     assert (index.t0 == feat.history_steps).all()
-    # Windows from the first step (`window_start_step=0`, the v4+ fine-tuning recipe) would
+    # Windows from the first step (`window_start_step=0`, the default fine-tuning recipe) would
     # add one 1 s before each label, whose first tokens are the learner's own driving: the
     # label source pins its window to the labelled state.
     early = WindowIndex.build(
@@ -585,8 +585,10 @@ def test_label_share_sets_the_repeat_of_the_labelled_windows(tmp_path):
     write_dataset(tmp_path / "lab", toy_scenes(1, num_agents=5, num_steps=120, seed=2))
     tcfg = TrainConfig.finetune_defaults()
     labels = [Source(Dataset(tmp_path / "lab"), centre="ego")]
-    n_good = len(WindowIndex.build(open_sources([tmp_path / "good"], "good", ("expert",)), feat))
-    n_lab = len(WindowIndex.build(labels, feat))
+    # Counted as the training loop enumerates them (fine-tuning windows start at step 0).
+    args = (feat, tcfg.window_stride, tcfg.min_future_tokens, tcfg.window_start_step)
+    n_good = len(WindowIndex.build(open_sources([tmp_path / "good"], "good", ("expert",)), *args))
+    n_lab = len(WindowIndex.build(labels, *args))
     assert 0 < n_lab < n_good
     cfg = DaggerConfig(label_share=0.3)
     rep = _label_repeat(cfg, labels, tmp_path / "good", feat, tcfg)

@@ -141,6 +141,8 @@ def test_cli_pretrain_then_finetune(data_dir, tmp_path, capsys):
     assert (
         saved["lr"] == 0.002 and saved["max_steps"] == 4 and saved["model"]["vocab_size"] == VOCAB
     )
+    # The README's pre-training recipe is the default.
+    assert saved["oversample_interactions"] == 3 and saved["features"]["start_delta"] == "velocity"
     # Resume with a longer schedule from the run's own config.
     assert (
         cli_main(
@@ -170,22 +172,48 @@ def test_cli_pretrain_then_finetune(data_dir, tmp_path, capsys):
     )
     cfg = json.loads((ft / "config.json").read_text())
     assert cfg["mode"] == "finetune" and cfg["loss_agents"] == "centre"
-    assert cfg["lr"] == 3e-4 and cfg["encoder_lr_scale"] == 0.1
+    assert cfg["lr"] == 3e-4 and cfg["encoder_lr_scale"] == 1.0
+    # The README's fine-tuning recipe is the default.
+    assert cfg["oversample_interactions"] == 4 and cfg["window_start_step"] == 0
     # Model and features came from the checkpoint, not from the finetune defaults.
     assert cfg["model"]["d_model"] == 32 and cfg["features"]["num_context"] == 6
     out = capsys.readouterr().out
     assert "run:" in out and "val_nll" in out
 
 
+def test_resume_keeps_a_run_recorded_before_the_recipe_defaults(data_dir, tmp_path):
+    """A run whose config.json predates oversample_interactions and features.start_delta
+    continues with the values it was trained with (1, past), not today's defaults (3,
+    velocity): the checkpoint's features and the schedule stay the run's own."""
+    pre = tmp_path / "old"
+    args = ["--data", str(data_dir), "--out", str(pre)]
+    old = ["oversample_interactions=1", "features.start_delta=past"]
+    assert cli_main(["pretrain", *args, *TINY, "batch_size=8", "max_steps=2", *old]) == 0
+    saved = json.loads((pre / "config.json").read_text())
+    del saved["oversample_interactions"], saved["features"]["start_delta"]
+    (pre / "config.json").write_text(json.dumps(saved))
+    assert cli_main(["pretrain", *args, "--resume", "max_steps=3"]) == 0
+    resumed = json.loads((pre / "config.json").read_text())
+    assert resumed["oversample_interactions"] == 1 and resumed["features"]["start_delta"] == "past"
+    assert (pre / "checkpoints" / "last").read_text().strip() == "000003"
+
+
 def test_finetune_uses_only_good_centre_agents(data_dir, tmp_path):
     cfg = tiny_cfg("max_steps=2", "batch_size=4")
     train(cfg, data_dir, tmp_path / "pre")
-    ft_cfg = tiny_cfg("max_steps=2", "batch_size=4", base=TrainConfig.finetune_defaults())
+    ft_cfg = tiny_cfg(
+        "max_steps=2",
+        "batch_size=4",
+        "oversample_interactions=1",  # count each window once
+        base=TrainConfig.finetune_defaults(),
+    )
     train(ft_cfg, data_dir, tmp_path / "ft", init=tmp_path / "pre", mode="finetune")
     info = next(json.loads(x) for x in (tmp_path / "ft" / "metrics.jsonl").read_text().splitlines())
     ds = Dataset(data_dir)
     good = WindowIndex.build(
-        [Source(ds, centre="good")], load_pretrained(tmp_path / "pre").features
+        [Source(ds, centre="good")],
+        load_pretrained(tmp_path / "pre").features,
+        first_t0=ft_cfg.window_start_step,
     )
     assert info["train_windows"] + info["val_windows"] == len(good)
     assert info["data"] == [{"source": str(data_dir), "fingerprint": ds.fingerprint}]
@@ -232,7 +260,7 @@ def test_bad_inputs_give_clear_errors(data_dir, tmp_path, capsys):
     # trained on them): an error, not a silently ignored key.
     with pytest.raises(ConfigError, match=r"features.\* overrides .* do not apply"):
         train(
-            tiny_cfg("features.start_delta=velocity", base=TrainConfig.finetune_defaults()),
+            tiny_cfg("features.start_delta=past", base=TrainConfig.finetune_defaults()),
             data_dir,
             tmp_path / "ft_sd",
             init=pre,

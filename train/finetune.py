@@ -49,7 +49,7 @@ def finetune(
     """Fine-tune the checkpoint `init` (a run, step or pretrained_model dir) into run `out`."""
     from motionlm.train.loop import train
 
-    cfg = resolve_config(finetune_base(catk), config_file, overrides, Path(out), resume)
+    cfg = resolve_config(finetune_base(catk), config_file, overrides, Path(out), resume, "finetune")
     return train(cfg, data, out, init=init, resume=resume, mode="finetune")
 
 

@@ -93,8 +93,11 @@ class TrainConfig:
 
     model: ModelConfig = field(default_factory=_default_model)
     """Model size; vocab / agents / horizon are synchronised from `features` and the tokenizer."""
-    features: FeatureConfig = field(default_factory=FeatureConfig)
-    """How windows are cut (saved with every checkpoint)."""
+    features: FeatureConfig = field(default_factory=lambda: FeatureConfig(start_delta="velocity"))
+    """How windows are cut (saved with every checkpoint). Pre-training defaults to tokens
+    relative to the current velocity (`start_delta="velocity"`: a zero-change token keeps the
+    current speed), the recipe behind the README's results; FeatureConfig's own default stays
+    "past" (MotionLM's Verlet start), which checkpoints saved without the key were trained on."""
     tokenizer: dict[str, Any] = field(default_factory=lambda: {"kind": "verlet"})
     """Tokenizer config for motionlm.tokenizer.build_tokenizer (ignored when starting from a checkpoint)."""
     seed: int = 0
@@ -139,10 +142,11 @@ class TrainConfig:
     """First window start (scene step) in each scene; None = history_steps (a full history).
     0 adds windows with a partial history: what the policy sees in an episode's first second,
     when highway-env's spawn conflicts ask for the hardest braking."""
-    oversample_interactions: int = 1
+    oversample_interactions: int = 3
     """Training windows in which the centre agent brakes (>= 3 m/s within 3 s) or moves
-    sideways (>= 1.5 m) appear this many times per epoch (1 = uniform). Highway logs are mostly
-    steady cruising; the rare braking windows are what closed-loop safety depends on."""
+    sideways (>= 1.5 m) appear this many times per epoch (1 = uniform; 3 in pre-training and 4
+    in fine-tuning by default). Highway logs are mostly steady cruising; the rare braking
+    windows are what closed-loop safety depends on."""
     min_future_tokens: int = 8
     good_labels: tuple[str, ...] = GOOD_DRIVERS
     """Driver labels treated as good driving (fine-tuning centre agents)."""
@@ -228,16 +232,36 @@ class TrainConfig:
 
     @classmethod
     def finetune_defaults(cls) -> TrainConfig:
-        """Defaults of `motionlm finetune`: lower lr, centre-agent loss, encoder at lr x 0.1."""
+        """Defaults of `motionlm finetune` (and of DAgger's fine-tuning rounds): the
+        pre-training defaults with a lower lr and a shorter schedule, the loss on the centre
+        agent, interaction windows 4x, windows from a scene's first step (the partial
+        histories a policy sees in an episode's first second) and the encoder at the full lr."""
         return cls(
             lr=3e-4,
             warmup_steps=50,
             max_steps=500,
             loss_agents="centre",
-            encoder_lr_scale=0.1,
+            oversample_interactions=4,
+            window_start_step=0,
+            encoder_lr_scale=1.0,
             eval_every=250,
             save_every=250,
         )
+
+
+# The defaults that changed when the recipe behind the README's results became the default,
+# as they were before. A run's config.json records every key TrainConfig had when it was
+# written; `--resume` of a run recorded before a key existed takes the key from here, so the
+# run continues as it was trained (motionlm.train.pretrain.resolve_config).
+DEFAULTS_BEFORE_RECIPE: dict[str, dict[str, Any]] = {
+    "pretrain": {"oversample_interactions": 1, "features": {"start_delta": "past"}},
+    "finetune": {
+        "oversample_interactions": 1,
+        "window_start_step": None,
+        "encoder_lr_scale": 0.1,
+        "features": {"start_delta": "past"},
+    },
+}
 
 
 @dataclass(frozen=True)
@@ -679,7 +703,8 @@ def _train(
         features = cfg.features
         model_cfg = sync_model_config(cfg.model, features, tokenizer)
         weights = None
-    if (resume or init is not None) and cfg.features not in (features, FeatureConfig()):
+    unset = (FeatureConfig(), TrainConfig().features)  # features no override has touched
+    if (resume or init is not None) and cfg.features not in (features, *unset):
         raise ConfigError(
             f"features.* overrides ({cfg.features}) do not apply: the features come from "
             f"the checkpoint ({features}); pretrain a new model to change them"

@@ -16,6 +16,7 @@ is what torchrun starts in every process.
 
 from __future__ import annotations
 
+import copy
 import os
 import sys
 from collections.abc import Sequence
@@ -31,8 +32,13 @@ def resolve_config(
     overrides: Sequence[str],
     run: Path,
     resume: bool,
+    mode: str = "pretrain",
 ):
-    """base defaults <- RUN/config.json (resume) <- config_file <- overrides."""
+    """base defaults <- RUN/config.json (resume) <- config_file <- overrides.
+
+    On resume, keys the run's config.json lacks (it was written before they existed) take
+    the values the run was trained with, `DEFAULTS_BEFORE_RECIPE` of its mode, not today's
+    defaults."""
     layers = []
     if resume and (run / "checkpoints").is_dir() and not (run / "config.json").exists():
         # Defaults in place of the run's settings would continue a different schedule.
@@ -41,15 +47,30 @@ def resolve_config(
             "and other settings are unknown)"
         )
     if resume and (run / "config.json").exists():
+        from motionlm.train.loop import DEFAULTS_BEFORE_RECIPE
+
         p = run / "config.json"
         saved = read_json_object(p, "run config")
-        saved.pop("mode", None)
+        run_mode = saved.pop("mode", None)
+        run_mode = run_mode if isinstance(run_mode, str) else mode
         saved.pop("init", None)
-        layers.append((f"run config {p}", saved))
+        recorded = _with_missing(saved, DEFAULTS_BEFORE_RECIPE.get(run_mode, {}))
+        layers.append((f"run config {p}", recorded))
     if config_file:
         p = Path(config_file)
         layers.append((f"config file {p}", read_json_object(p, "config file")))
     return merge_config(base, layers, list(overrides))
+
+
+def _with_missing(data: dict[str, Any], defaults: dict[str, Any]) -> dict[str, Any]:
+    """`data` with the (nested) keys of `defaults` it lacks added; `data` wins."""
+    out = copy.deepcopy(defaults)
+    for k, v in data.items():
+        if isinstance(v, dict) and isinstance(out.get(k), dict):
+            out[k] = _with_missing(v, out[k])
+        else:
+            out[k] = v
+    return out
 
 
 def pretrain(
@@ -62,7 +83,7 @@ def pretrain(
     """Pre-train (or with `resume` continue) the run `out` on every actor of `data`."""
     from motionlm.train.loop import TrainConfig, train
 
-    cfg = resolve_config(TrainConfig(), config_file, overrides, Path(out), resume)
+    cfg = resolve_config(TrainConfig(), config_file, overrides, Path(out), resume, "pretrain")
     return train(cfg, data, out, resume=resume, mode="pretrain")
 
 

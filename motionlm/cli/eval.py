@@ -68,8 +68,9 @@ def add_cli(parser: argparse.ArgumentParser) -> None:
         default="trained",
         choices=PLAN_STARTS,
         help="where a plan's tokens start: trained (as the checkpoint was trained, "
-        "features.start_delta: by default the ego's position 0.5 s ago) or velocity (its "
-        "current velocity: a zero-change token keeps the current speed)",
+        "features.start_delta: the ego's position 0.5 s ago, or its current velocity, the "
+        "pre-training default) or velocity (its current velocity: a zero-change token keeps "
+        "the current speed)",
     )
     parser.add_argument(
         "--replan-every",
