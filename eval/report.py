@@ -2,6 +2,8 @@
 
     write_report("runs/eval", {"model": summary, "expert": summary_e}, logs={"model": [log]})
     # -> runs/eval/report.md, runs/eval/metrics.png, runs/eval/topdown.png
+    compare_report({"expert": "runs/eval-expert", "model": "runs/eval"}, "runs/compare")
+    # -> runs/compare/report.md, runs/compare/comparison.png: separate evaluations side by side
 
 `summary` dicts are `metrics.json` contents (`aggregate_metrics` keys plus config). The first
 policy is the one under evaluation; the others are baselines. Plots use matplotlib's Agg
@@ -11,8 +13,11 @@ down, like highway-env's screen), so the picture matches highway-env's own rende
 
 from __future__ import annotations
 
+import json
 import logging
 import math
+import os
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -324,3 +329,143 @@ def write_report(
 
 def _safe(name: str) -> str:
     return "".join(c if c.isalnum() or c in "-_." else "_" for c in name)
+
+
+# ------------------------------------------------------------------ several evaluations side by side
+
+
+def load_summaries(eval_dirs: Mapping[str, str | Path]) -> dict[str, dict[str, Any]]:
+    """{name: DIR/metrics.json} for `motionlm eval` output directories, in the given order."""
+    from motionlm.config import read_json_object
+
+    if not eval_dirs:
+        raise ValueError("compare_report: no evaluation directories")
+    return {
+        name: read_json_object(Path(d) / "metrics.json", f"evaluation of {name!r}")
+        for name, d in eval_dirs.items()
+    }
+
+
+def _comparable(summaries: dict[str, dict[str, Any]]) -> list[str]:
+    """Notes on what differs between the evaluations (env, its overrides, traffic, seeds)."""
+    notes = []
+    for key, what in (("env", "env"), ("env_overrides", "env overrides"), ("mix", "traffic")):
+        seen = {n: s.get("config", {}).get(key) for n, s in summaries.items()}
+        if len({json.dumps(v, sort_keys=True) for v in seen.values()}) > 1:
+            notes.append(f"{what} differ: " + ", ".join(f"`{n}` {v}" for n, v in seen.items()))
+    seeds = {n: tuple(s.get("seeds", [])) for n, s in summaries.items()}
+    if len(set(seeds.values())) > 1:
+        notes.append("the policies were evaluated on different seeds")
+    return notes
+
+
+def plot_comparison(summaries: dict[str, dict[str, Any]], path: str | Path) -> Path:
+    """One PNG: grouped bars, one group per metric and one bar (one colour) per policy. The
+    rates share a 0..1 panel; metrics with units (progress, speed, jerk, time) get a panel
+    each, so one metric's scale does not flatten the others."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = list(summaries)
+    rows = [r for r in TABLE_ROWS if any(r[0] in s for s in summaries.values())]
+    rates = [r for r in rows if r[0].endswith("_rate")]
+    others = [r for r in rows if not r[0].endswith("_rate")]
+    palette = plt.get_cmap("tab10")
+    colors = [palette(i % 10) for i in range(len(names))]
+
+    def value(name: str, key: str) -> float:
+        v = summaries[name].get(key)
+        return float(v) if isinstance(v, int | float) and math.isfinite(v) else math.nan
+
+    def bars(ax: Any, group: list[tuple[str, str, str, str]]) -> None:
+        width = 0.8 / max(len(names), 1)
+        for i, name in enumerate(names):
+            xs = [g + (i - (len(names) - 1) / 2) * width for g in range(len(group))]
+            vals = [value(name, key) for key, *_ in group]
+            ax.bar(xs, [0.0 if math.isnan(v) else v for v in vals], width, color=colors[i])
+            for x, v in zip(xs, vals):
+                ax.text(
+                    x,
+                    0.0 if math.isnan(v) else v,
+                    _fmt(v),
+                    ha="center",
+                    va="bottom",
+                    fontsize=6,
+                    rotation=90 if len(names) > 3 else 0,
+                )
+        labels = [
+            f"{label}{f' ({unit})' if unit else ''} {'↓' if better == 'lower' else '↑'}"
+            for _, label, unit, better in group
+        ]
+        ax.set_xticks(range(len(group)), labels, fontsize=8)
+        ax.grid(axis="y", alpha=0.3)
+        top = max(
+            [value(n, k) for n in names for k, *_ in group if not math.isnan(value(n, k))] or [0]
+        )
+        ax.set_ylim(0.0, 1.3 * top if top > 0 else 1.0)
+
+    ncols = max(len(others), 1)
+    fig = plt.figure(figsize=(14.0, 8.0))
+    grid = fig.add_gridspec(2, ncols, height_ratios=[1.2, 1.0])
+    if rates:
+        ax = fig.add_subplot(grid[0, :])
+        bars(ax, rates)
+        ax.set_ylim(0.0, 1.25)
+        ax.set_title("rates (share of episodes)", fontsize=9)
+        plt.setp(ax.get_xticklabels(), rotation=10, ha="right")
+    for j, row in enumerate(others):
+        ax = fig.add_subplot(grid[1, j])
+        bars(ax, [row])
+    fig.legend(
+        handles=[matplotlib.patches.Patch(color=c, label=n) for n, c in zip(names, colors)],
+        loc="upper center",
+        ncol=min(len(names), 6),
+        fontsize=8,
+        frameon=False,
+    )
+    fig.tight_layout(rect=(0, 0, 1, 0.95))
+    path = Path(path)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def compare_report(
+    eval_dirs: Mapping[str, str | Path],
+    out_dir: str | Path,
+    title: str = "Policies compared",
+    notes: Sequence[str] = (),
+) -> Path:
+    """OUT/report.md and OUT/comparison.png: the evaluations in `eval_dirs` ({policy name:
+    `motionlm eval` output directory}) side by side, one table column and one bar colour per
+    policy, in the given order. `notes`: extra markdown lines under the title. Returns the
+    report path."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    summaries = load_summaries(eval_dirs)
+    first = next(iter(summaries.values()))
+    cfg = first.get("config", {})
+    seeds = first.get("seeds", [])
+    md = [f"# {title}", ""]
+    md.append(
+        f"{len(summaries)} policies on `{cfg.get('env', '?')}`, {first.get('episodes', 0)} "
+        f"episodes each, seeds {seeds[0] if seeds else '?'}..{seeds[-1] if seeds else '?'}"
+        + (f", env overrides `{cfg.get('env_overrides')}`" if cfg.get("env_overrides") else "")
+        + "."
+    )
+    md += [*(f"**Not like for like:** {n}." for n in _comparable(summaries)), *notes]
+    md += ["", metrics_table(summaries), ""]
+    md.append(
+        "Rates are fractions of episodes; definitions in `motionlm/eval/metrics.py` "
+        "(ego only; kinematics before the first crash)."
+    )
+    plot_comparison(summaries, out / "comparison.png")
+    md += ["", "![comparison](comparison.png)", "", "Each evaluation's own report:", ""]
+    for name, d in eval_dirs.items():
+        md.append(f"- `{name}`: [{d}]({os.path.relpath(Path(d) / 'report.md', out)})")
+    path = out / "report.md"
+    atomic_write_text(path, "\n".join(md) + "\n")
+    log.info("wrote %s", path)
+    return path

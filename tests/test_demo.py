@@ -32,4 +32,13 @@ def test_quick_demo_runs_every_stage(tmp_path):
     assert (out / "eval" / "finetuned.rrd").stat().st_size > 0
     assert json.loads((out / "export" / "export.json").read_text())
     assert set(result["times"]) == {"collect", "pretrain", "finetune", "dagger", "eval", "export"}
-    assert "| dagger |" in (out / "summary.md").read_text()
+    summary = (out / "summary.md").read_text()
+    assert "| dagger |" in summary
+    assert "| policy | collision rate | off-road rate | failure rate |" in summary
+    # One report with every policy beside the others: a table column and a bar colour each.
+    assert result["report"] == str(out / "report.md")
+    report = (out / "report.md").read_text()
+    header = next(line for line in report.splitlines() if line.startswith("| metric |"))
+    assert header == "| metric | " + " | ".join(f"`{n}`" for n in names) + " |"
+    assert "![comparison](comparison.png)" in report
+    assert (out / "comparison.png").stat().st_size > 0

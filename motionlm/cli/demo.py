@@ -6,9 +6,15 @@
 
 Stages (each is one `motionlm <command>` call, logged with its arguments):
 collect -> data info -> pretrain -> finetune -> dagger -> eval (expert, constant velocity,
-fine-tuned, DAgger; a rerun recording) -> export (ONNX) -> eval of the exported model.
-It ends with a table (collision rate, progress, expert labels used per policy) written to
-OUT/summary.md and the paths of the report, the .rrd file and the export.
+pretrained, fine-tuned, DAgger; a rerun recording) -> export (ONNX) -> eval of the exported
+model. Pre-training and fine-tuning run with the default recipe (`motionlm pretrain` /
+`finetune` without recipe flags), at the preset's sizes.
+
+It ends with a table per policy (collision, off-road and failure rate, progress, speed,
+hard-brake rate, expert labels used) written to OUT/summary.md and printed, and one report
+in which every policy stands beside the others, OUT/report.md with OUT/comparison.png
+(`motionlm.eval.report.compare_report` over the evaluations in OUT/eval/), and the paths of
+the .rrd file and the export.
 """
 
 from __future__ import annotations
@@ -246,7 +252,7 @@ def run_demo(out: Path, cfg: DemoConfig, start: str = "collect") -> dict:
     stage("export", run_export)
     policies["dagger (exported, onnxruntime)"] = str(export)
 
-    rows = []
+    rows, eval_dirs = [], {}
     for name in policies:
         d = ev / ("exported" if "exported" in name else _slug(name))
         if not (d / "metrics.json").exists():
@@ -254,25 +260,47 @@ def run_demo(out: Path, cfg: DemoConfig, start: str = "collect") -> dict:
         m = _metrics(d)
         labels = labels_used if name.startswith("dagger") else 0
         rows.append((name, m, labels))
-    lines = [
-        f"# motionlm demo ({'quick' if cfg == QUICK else 'default'} preset)",
-        "",
+        eval_dirs[name] = d
+    preset = "quick" if cfg == QUICK else "default"
+    setting = (
         f"Closed loop, highway-v0, {cfg.eval_episodes} held-out seeds from {cfg.eval_seed}, "
         f"{cfg.eval_duration:.0f} s episodes. Reproduce: `motionlm demo --out {out}"
         + (" --quick" if cfg == QUICK else "")
-        + "`.",
+        + "`."
+    )
+    report = None
+    if eval_dirs:
+        from motionlm.eval.report import compare_report
+
+        notes = [
+            f"DAgger used {labels_used} expert labels; the other policies none. Reproduce: "
+            f"`motionlm demo --out {out}" + (" --quick" if cfg == QUICK else "") + "`."
+        ]
+        report = compare_report(
+            eval_dirs, out, title=f"motionlm demo ({preset} preset)", notes=notes
+        )
+    lines = [
+        f"# motionlm demo ({preset} preset)",
         "",
-        "| policy | collision rate | progress (m) | mean speed (m/s) | hard-brake rate | expert labels used |",
-        "|---|---|---|---|---|---|",
+        setting,
+        "",
+        "| policy | collision rate | off-road rate | failure rate | progress (m) "
+        "| mean speed (m/s) | hard-brake rate | expert labels used |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for name, m, labels in rows:
         lines.append(
-            f"| {name} | {m['collision_rate']:.2f} | {m['progress_m']:.1f} | "
-            f"{m['mean_speed']:.1f} | {m['hard_brake_rate']:.2f} | {labels} |"
+            f"| {name} | {m['collision_rate']:.2f} | {m['offroad_rate']:.2f} | "
+            f"{m['failure_rate']:.2f} | {m['progress_m']:.1f} | {m['mean_speed']:.1f} | "
+            f"{m['hard_brake_rate']:.2f} | {labels} |"
         )
     lines += [
         "",
-        f"- report: {ev / _slug('finetuned (BC)') / 'report.md'}",
+        "Failure: a collision or leaving the road.",
+        "",
+        f"- report, every policy side by side: {report} ({out / 'comparison.png'})"
+        if report
+        else "- report: none (no evaluation has run)",
         f"- rerun recording: {rrd} (open with `rerun {rrd}`)",
         f"- export: {export} (run with `motionlm.inference.load_exported`)",
         f"- DAgger rounds: {dag / 'rounds.md'}",
@@ -281,7 +309,12 @@ def run_demo(out: Path, cfg: DemoConfig, start: str = "collect") -> dict:
     text = "\n".join(lines) + "\n"
     atomic_write_text(out / "summary.md", text)
     print("\n" + text)
-    return {"rows": rows, "times": times, "summary": str(out / "summary.md")}
+    return {
+        "rows": rows,
+        "times": times,
+        "summary": str(out / "summary.md"),
+        "report": str(report) if report else None,
+    }
 
 
 def _slug(name: str) -> str:
