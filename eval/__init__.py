@@ -8,7 +8,8 @@
 The policies that drive (and their controller) live in `motionlm.agent`. Modules: `metrics`
 (registry), `closed_loop` (episodes, workers, outputs), `open_loop` (minADE / minFDE / miss /
 overlap), `scenarios` (intervention scenario replay), `probes`, `report` (markdown + PNGs),
-`viz` (rerun), `cli` (`motionlm eval`). Names below are imported lazily so
+`viz` (rerun). The commands over them (`motionlm eval`, `viz`, `probe`) are in
+motionlm/cli/. Names below are imported lazily so
 `import motionlm.eval.metrics` does not pull in highway-env or torch.
 """
 

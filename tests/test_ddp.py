@@ -47,7 +47,7 @@ def test_two_process_gloo_matches_single_process(tmp_path):
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     common = ["--data", str(data), *ARGS]
     single = subprocess.run(
-        [sys.executable, "-m", "motionlm.train.pretrain", "--out", str(tmp_path / "one"), *common],
+        [sys.executable, "-m", "motionlm.cli", "pretrain", "--out", str(tmp_path / "one"), *common],
         env=env,
         capture_output=True,
         text=True,
@@ -63,7 +63,8 @@ def test_two_process_gloo_matches_single_process(tmp_path):
             "--nproc_per_node",
             "2",
             "-m",
-            "motionlm.train.pretrain",
+            "motionlm.cli",
+            "pretrain",
             "--out",
             str(tmp_path / "two"),
             *common,

@@ -8,6 +8,7 @@
     motionlm finetune --init runs/pre --data data/highway --out runs/ft
     motionlm dagger --init runs/ft --data data/highway --rounds 2 --episodes 8 --out runs/dagger
     motionlm eval --model runs/ft --episodes 20 --seed 1000 --out runs/eval
+    motionlm probe gap --model runs/ft --data data/highway
     motionlm export --model runs/ft --format onnx --out runs/export
     motionlm demo --out runs/demo
 
@@ -19,25 +20,50 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import json
 import logging
 import sys
+from typing import Any
 
 COMMANDS: dict[str, tuple[str, str]] = {
-    "collect": ("motionlm.train.collect", "simulate highway-env scenes and log every actor"),
-    "data": ("motionlm.dataset", "inspect or check a dataset (data info DIR, data verify DIR)"),
-    "tokenizer": ("motionlm.tokenizer.cli", "fit a k-disks vocabulary, tokenizer stats"),
-    "pretrain": ("motionlm.train.pretrain", "pre-train encoder + decoder on all actors"),
-    "finetune": ("motionlm.train.finetune", "fine-tune on good driving (optionally CAT-K)"),
+    "collect": ("motionlm.cli.collect", "simulate highway-env scenes and log every actor"),
+    "data": ("motionlm.cli.data", "inspect or check a dataset (data info DIR, data verify DIR)"),
+    "tokenizer": ("motionlm.cli.tokenizer", "fit a k-disks vocabulary, tokenizer stats"),
+    "pretrain": ("motionlm.cli.pretrain", "pre-train encoder + decoder on all actors"),
+    "finetune": ("motionlm.cli.finetune", "fine-tune on good driving (optionally CAT-K)"),
     "dagger": ("motionlm.cli.dagger", "DAgger / HG-DAgger rounds in closed loop"),
-    "eval": ("motionlm.eval.cli", "closed-loop / open-loop evaluation, scenario replay"),
-    "viz": ("motionlm.eval.viz", "record a dataset scene to a rerun file"),
+    "eval": ("motionlm.cli.eval", "closed-loop / open-loop evaluation, scenario replay"),
+    "probe": ("motionlm.cli.probe", "open-loop probes: gap, lane, brake"),
+    "viz": ("motionlm.cli.viz", "record a dataset scene to a rerun file"),
     "export": ("motionlm.cli.export", "export a checkpoint to ONNX or torch.export"),
-    "demo": ("motionlm.eval.demo", "the whole pipeline end to end"),
+    "demo": ("motionlm.cli.demo", "the whole pipeline end to end"),
 }
 
 
 class CliError(RuntimeError):
     """A user-facing error: printed without a traceback, exit code 2."""
+
+
+def add_env_config_arg(parser: argparse.ArgumentParser) -> None:
+    """`--env-config KEY=VALUE ...`: extra highway-env config keys (collect, eval, probe)."""
+    parser.add_argument(
+        "--env-config", nargs="*", default=[], metavar="KEY=VALUE", help="highway-env config keys"
+    )
+
+
+def parse_env_config(items: list[str] | None) -> dict[str, Any]:
+    """["duration=20", "lanes_count=3"] -> {"duration": 20, "lanes_count": 3}: values parsed as
+    JSON where they parse, else kept as strings. Unknown keys are the simulator's to refuse."""
+    out: dict[str, Any] = {}
+    for item in items or []:
+        if "=" not in item:
+            raise ValueError(f"--env-config item {item!r} must look like KEY=VALUE")
+        k, v = item.split("=", 1)
+        try:
+            out[k.strip()] = json.loads(v)
+        except json.JSONDecodeError:
+            out[k.strip()] = v
+    return out
 
 
 def _usage() -> str:

@@ -11,31 +11,18 @@
 --model: "expert", "constant-velocity", a run / checkpoint dir, or an export dir; the
 diagnostics "expert-plan" / "expert-tokens" follow the expert's own continuation through the
 plan interface (raw / through the tokenizer): the ceiling of replanning + tracking.
-Evaluation seeds default to 100000.. (held out: collection uses 0..).
+Evaluation seeds default to 100000.. (held out: collection uses 0..). The evaluations are
+`motionlm.eval.closed_loop`, `motionlm.eval.open_loop` and `motionlm.eval.scenarios`.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-from typing import Any
 
 from motionlm.agent.policy import CLOSED_LOOP_TOP_P, OPEN_LOOP_TOP_P, PLAN_CHOICES, PLAN_STARTS
+from motionlm.cli import add_env_config_arg, parse_env_config
 from motionlm.eval.closed_loop import DEFAULT_MIX, EVAL_SEED
-
-
-def parse_env_config(items: list[str] | None) -> dict[str, Any]:
-    """["duration=20", "lanes_count=3"] -> {"duration": 20, "lanes_count": 3} (JSON values)."""
-    out: dict[str, Any] = {}
-    for item in items or []:
-        if "=" not in item:
-            raise ValueError(f"--env-config item {item!r} must look like KEY=VALUE")
-        k, v = item.split("=", 1)
-        try:
-            out[k.strip()] = json.loads(v)
-        except json.JSONDecodeError:
-            out[k.strip()] = v
-    return out
 
 
 def add_cli(parser: argparse.ArgumentParser) -> None:
@@ -49,9 +36,7 @@ def add_cli(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--episodes", type=int, default=10, help="closed-loop episodes")
     parser.add_argument("--seed", type=int, default=EVAL_SEED, help="episode i uses seed SEED+i")
     parser.add_argument("--env", default="highway-v0", help="highway | merge | roundabout")
-    parser.add_argument(
-        "--env-config", nargs="*", default=[], metavar="KEY=VALUE", help="highway-env config keys"
-    )
+    add_env_config_arg(parser)
     parser.add_argument(
         "--mix",
         default=DEFAULT_MIX,
@@ -82,8 +67,9 @@ def add_cli(parser: argparse.ArgumentParser) -> None:
         default="trained",
         choices=PLAN_STARTS,
         help="where a plan's tokens start: trained (as the checkpoint was trained, "
-        "features.start_delta: by default the ego's position 0.5 s ago) or velocity (its "
-        "current velocity: a zero-change token keeps the current speed)",
+        "features.start_delta: the ego's position 0.5 s ago, or its current velocity, the "
+        "pre-training default) or velocity (its current velocity: a zero-change token keeps "
+        "the current speed)",
     )
     parser.add_argument(
         "--replan-every",
