@@ -104,6 +104,7 @@ class Row:
 PRETRAIN = "pretrain --data {ds} --out {out} " + " ".join(TINY)
 DAGGER = "dagger --init {run} --data {ds} --out {out} --rounds 1 --episodes 1"
 EVAL_CKPT = "eval --model {run} --episodes 1 --out {out}"
+PROBE = "probe brake --model {run} --data {ds} --scenes all --rollouts 2"
 
 TABLE: list[Row] = [
     # --- dataset files
@@ -118,11 +119,13 @@ TABLE: list[Row] = [
     *(Row(DAGGER, f) for f in DATASET),
     *(Row("eval --model {run} --open-loop --data {ds} --out {out}", f) for f in DATASET),
     *(Row("viz --data {ds} --scene 0 --rrd {out}/scene.rrd", f) for f in DATASET),
+    *(Row(PROBE, f) for f in DATASET),
     # --- checkpoint files (model dir) and training state (--resume)
     *(Row("finetune --init {run} --data {ds} --out {out} " + " ".join(FT), f) for f in CHECKPOINT),
     *(Row(DAGGER, f) for f in CHECKPOINT),
     *(Row(EVAL_CKPT, f) for f in CHECKPOINT),
     *(Row("export --model {run} --out {out}", f) for f in CHECKPOINT),
+    *(Row(PROBE, f) for f in CHECKPOINT),
     Row("pretrain --data {ds} --out {run} --resume " + " ".join(TINY), STATE),
     Row("pretrain --data {ds} --out {run} --resume " + " ".join(TINY), "run/config.json"),
     Row("finetune --init {run} --data {ds} --out {run} --resume " + " ".join(FT), STATE),
@@ -172,7 +175,7 @@ def _label(row: Row) -> str:
     """`data verify --json`, `eval --scenarios`, ...: the command and the flags that tell
     rows apart (the file is in the id too)."""
     words = row.command.split()
-    sub = words[1:2] if words[0] in ("data", "tokenizer") else []
+    sub = words[1:2] if words[0] in ("data", "tokenizer", "probe") else []
     return " ".join([words[0], *sub, *(w for w in words if w in _FLAGS)])
 
 
@@ -393,3 +396,10 @@ def test_the_good_fixtures_are_accepted(good, capsys) -> None:
     load_tokenizer(good / "vocab.safetensors")
     for name in ("train.json", "dagger.json", "dg_cfg/config.json", "dg_rows/rounds.json"):
         json.loads((good / name).read_text())
+
+
+def test_every_command_is_in_the_table():
+    """A new command gets rows here. `demo` reads no input file: it makes its own data."""
+    from motionlm.cli import COMMANDS
+
+    assert set(COMMANDS) - {"demo"} <= {row.command.split()[0] for row in TABLE}
