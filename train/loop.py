@@ -27,7 +27,6 @@ step's), and rank 0 alone logs, validates and saves (with barriers around saves)
 
 from __future__ import annotations
 
-import json
 import logging
 import math
 import os
@@ -39,7 +38,6 @@ from typing import Any, Literal
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
 from motionlm.checkpoint import (
     CHECKPOINTS,
@@ -56,9 +54,9 @@ from motionlm.checkpoint import (
     save_checkpoint,
 )
 from motionlm.config import ConfigError, save_json, to_dict
-from motionlm.device import autocast, pick_device
-from motionlm.features import WINDOW_FIELDS, FeatureConfig
-from motionlm.model import ModelConfig, ModelInputs, MotionLM
+from motionlm.device import pick_device
+from motionlm.features import FeatureConfig
+from motionlm.model import ModelConfig, MotionLM
 from motionlm.scene import GOOD_DRIVERS
 from motionlm.train.data import (
     PerturbConfig,
@@ -68,18 +66,46 @@ from motionlm.train.data import (
     WindowError,
     WindowIndex,
     check_good_labels,
-    encode_batch,
     interaction_mask,
     make_loader,
     open_sources,
     oversample,
 )
+from motionlm.train.metrics_log import MetricsWriter, ProgressBar, TrainWindow, plot_losses
+from motionlm.train.step import (
+    BatchTransform,
+    StepSettings,
+    TrainStep,
+    model_inputs,
+    step_weights,
+    token_loss,
+)
+from motionlm.train.validation import constant_velocity, val_batches, validate
+
+# Names the rest of the project and the tests import from here; the step, metrics and
+# validation pieces live in motionlm.train.step / .metrics_log / .validation.
+__all__ = [
+    "DEFAULTS_BEFORE_RECIPE",
+    "BatchTransform",
+    "DistInfo",
+    "MetricsWriter",
+    "TrainConfig",
+    "TrainResult",
+    "constant_velocity",
+    "init_distributed",
+    "lr_lambda",
+    "model_inputs",
+    "param_groups",
+    "plot_losses",
+    "resolve_threads",
+    "step_weights",
+    "sync_model_config",
+    "token_loss",
+    "train",
+    "validate",
+]
 
 log = logging.getLogger(__name__)
-
-BatchTransform = Callable[
-    [torch.nn.Module, Any, dict], tuple[torch.Tensor, torch.Tensor, torch.Tensor]
-]
 
 
 def _default_model() -> ModelConfig:
@@ -390,239 +416,6 @@ def lr_lambda(cfg: TrainConfig) -> Callable[[int], float]:
     return f
 
 
-def token_loss(
-    logits: torch.Tensor,  # (B, A, T, V)
-    targets: torch.Tensor,  # (B, A, T) int64
-    valid: torch.Tensor,  # (B, A, T) bool
-    agent_weight: torch.Tensor | None = None,  # (B, A)
-    label_smoothing: float = 0.0,
-    step_weight: torch.Tensor | None = None,  # (T,)
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """(sum of weighted CE over valid targets, weight sum, correct argmax count)."""
-    V = logits.shape[-1]
-    ce = F.cross_entropy(
-        logits.float().reshape(-1, V),
-        targets.reshape(-1).clamp(0, V - 1),
-        reduction="none",
-        label_smoothing=label_smoothing,
-    ).reshape(targets.shape)
-    w = valid.float()
-    if agent_weight is not None:
-        w = w * agent_weight[..., None]
-    if step_weight is not None:
-        w = w * step_weight
-    correct = ((logits.argmax(-1) == targets).float() * w).sum()
-    return (ce * w).sum(), w.sum(), correct
-
-
-def _centre_weight(B: int, A: int, device: torch.device) -> torch.Tensor:
-    """(B, A) weights selecting the centre agent (slot 0)."""
-    w = torch.zeros(B, A, device=device)
-    w[:, 0] = 1.0
-    return w
-
-
-def _agent_weight(cfg: TrainConfig, B: int, A: int, device: torch.device) -> torch.Tensor | None:
-    return None if cfg.loss_agents == "all" else _centre_weight(B, A, device)
-
-
-def step_weights(
-    halflife_s: float | None, T: int, token_dt: float, device: torch.device | None = None
-) -> torch.Tensor | None:
-    """(T,) loss weight per future token: 2 ** -(t * token_dt / halflife_s); None = uniform."""
-    if halflife_s is None:
-        return None
-    t = torch.arange(T, dtype=torch.float32, device=device)
-    return torch.exp2(-t * token_dt / halflife_s)
-
-
-def _to_device(batch: dict[str, torch.Tensor], device: torch.device) -> dict[str, torch.Tensor]:
-    return {k: v.to(device, non_blocking=True) for k, v in batch.items()}
-
-
-def model_inputs(batch: dict[str, torch.Tensor], device: torch.device) -> ModelInputs:
-    return ModelInputs.from_batch({k: batch[k] for k in WINDOW_FIELDS if k in batch}, device)
-
-
-class MetricsWriter:
-    """Append-only RUN/metrics.jsonl (rank 0); truncated to `from_step` when resuming."""
-
-    def __init__(self, path: Path, enabled: bool, from_step: int | None = None) -> None:
-        self.path, self.enabled = path, enabled
-        self.history: list[dict[str, Any]] = []
-        if not enabled:
-            return
-        if from_step is not None and path.exists():
-            keep = []
-            for line in path.read_text().splitlines():
-                try:
-                    rec = json.loads(line)
-                except ValueError:
-                    continue
-                if rec.get("step", 0) <= from_step:
-                    keep.append(rec)
-            self.history = keep
-            path.write_text("".join(json.dumps(r) + "\n" for r in keep))
-        elif path.exists():
-            path.unlink()
-
-    def write(self, rec: dict[str, Any]) -> None:
-        if not self.enabled:
-            return
-        self.history.append(rec)
-        with self.path.open("a") as f:
-            f.write(json.dumps(rec) + "\n")
-
-
-def plot_losses(history: list[dict[str, Any]], path: Path) -> None:
-    """Train loss and validation NLL against step, as a PNG."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    tr = [(r["step"], r["loss"]) for r in history if r.get("kind") == "train"]
-    va = [(r["step"], r["val_nll"]) for r in history if r.get("kind") == "val" and "val_nll" in r]
-    fig, ax = plt.subplots(figsize=(6, 4))
-    if tr:
-        ax.plot(*zip(*tr), label="train loss", lw=1)
-    if va:
-        ax.plot(*zip(*va), "o-", label="val NLL")
-    ax.set_xlabel("step")
-    ax.set_ylabel("cross-entropy (nats / token)")
-    ax.grid(alpha=0.3)
-    ax.legend()
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-
-
-# ----------------------------------------------------------------------------- validation
-
-
-def constant_velocity(batch: dict[str, torch.Tensor], T: int, token_dt: float) -> torch.Tensor:
-    """(B, A, T, 2) constant-velocity futures of the modeled agents from start / prev position."""
-    A = batch["future_xy"].shape[1]
-    start = batch["start_xy"][:, :A].double()
-    step = start - batch["prev_xy"][:, :A].double()  # displacement per token step
-    k = torch.arange(1, T + 1, dtype=torch.float64)
-    return (start[:, :, None] + step[:, :, None] * k[None, None, :, None]).float()
-
-
-@torch.no_grad()
-def validate(
-    model: torch.nn.Module,
-    tokenizer: Any,
-    batches: list[dict[str, torch.Tensor]],
-    rollout_batches: list[dict[str, torch.Tensor]],
-    cfg: TrainConfig,
-    features: FeatureConfig,
-    device: torch.device,
-    step: int,
-) -> dict[str, float]:
-    """Teacher-forced NLL / accuracy, and minADE/minFDE @ horizon of K aggregated modes."""
-    was_training = model.training
-    model.eval()
-    out: dict[str, float] = {}
-    tot = cnt = cor = 0.0
-    c_tot = c_cnt = 0.0
-    for b in batches:
-        b = _to_device(b, device)
-        with autocast(device):
-            logits, _ = model(model_inputs(b, device), b["tokens"], b["token_valid"])
-        s, n, c = token_loss(logits, b["tokens"], b["token_valid"])
-        tot, cnt, cor = tot + float(s), cnt + float(n), cor + float(c)
-        B, A = b["tokens"].shape[:2]
-        cs, cn, _ = token_loss(logits, b["tokens"], b["token_valid"], _centre_weight(B, A, device))
-        c_tot, c_cnt = c_tot + float(cs), c_cnt + float(cn)
-    if cnt:
-        out.update(val_nll=tot / cnt, val_acc=cor / cnt, val_nll_centre=c_tot / max(c_cnt, 1.0))
-    if rollout_batches:
-        out.update(_rollout_metrics(model, tokenizer, rollout_batches, cfg, features, device, step))
-    model.train(was_training)
-    return out
-
-
-def _rollout_metrics(
-    model: torch.nn.Module,
-    tokenizer: Any,
-    batches: list[dict[str, torch.Tensor]],
-    cfg: TrainConfig,
-    features: FeatureConfig,
-    device: torch.device,
-    step: int,
-) -> dict[str, float]:
-    from motionlm.aggregate import aggregate_modes
-    from motionlm.rollout import predict
-
-    gen = torch.Generator(device=device).manual_seed(cfg.seed * 7919 + 17)
-    ade, fde, cv_ade, cv_fde = [], [], [], []
-    T = features.future_tokens
-    for b in batches:
-        np_batch = {k: v.numpy() for k, v in b.items() if k in WINDOW_FIELDS}
-        with autocast(device):
-            pred = predict(model, tokenizer, np_batch, cfg.val_rollouts, gen, top_p=cfg.val_top_p)
-        xy = torch.as_tensor(pred.xy).float().cpu()[:, :, 0]  # (B, R, T, 2) centre agent
-        gt = b["future_xy"][:, 0].float()  # (B, T, 2)
-        for i in range(xy.shape[0]):
-            modes = aggregate_modes(
-                xy[i][:, None].numpy(), np.ones(1, bool), num_modes=cfg.val_modes
-            )
-            mxy = torch.as_tensor(modes.xy[:, 0]).float()  # (K, T, 2)
-            d = torch.linalg.norm(mxy - gt[i][None], dim=-1)  # (K, T)
-            keep = torch.as_tensor(modes.prob) > 0
-            d = d[keep] if bool(keep.any()) else d
-            ade.append(float(d.mean(-1).min()))
-            fde.append(float(d[:, -1].min()))
-        cv = constant_velocity(b, T, features.token_dt)[:, 0]  # (B, T, 2)
-        dcv = torch.linalg.norm(cv - gt, dim=-1)
-        cv_ade += dcv.mean(-1).tolist()
-        cv_fde += dcv[:, -1].tolist()
-    h = T * features.token_dt
-    return {
-        f"minADE@{h:g}s": float(np.mean(ade)),
-        f"minFDE@{h:g}s": float(np.mean(fde)),
-        f"cv_ADE@{h:g}s": float(np.mean(cv_ade)),
-        f"cv_FDE@{h:g}s": float(np.mean(cv_fde)),
-        "val_rollout_windows": float(len(ade)),
-    }
-
-
-def _val_batches(
-    index: WindowIndex,
-    data: WindowData,
-    tokenizer: Any,
-    cfg: TrainConfig,
-    features: FeatureConfig,
-) -> tuple[list[dict], list[dict]]:
-    """Fixed held-out batches: a seeded subset for NLL and full-horizon centre windows for ADE."""
-    if len(index) == 0:
-        return [], []
-    g = torch.Generator().manual_seed(cfg.seed + 12345)
-    order = torch.randperm(len(index), generator=g).numpy()
-    nll_rows = order[: cfg.val_windows]
-    bs = max(cfg.batch_size, 1)
-    nll = []
-    for lo in range(0, len(nll_rows), bs):
-        b = data[nll_rows[lo : lo + bs].tolist()]
-        if "tokens" not in b:
-            encode_batch(tokenizer, b, features.num_modeled)
-        nll.append(b)
-    roll: list[dict] = []
-    if cfg.val_rollout_windows > 0:
-        picked: list[int] = []
-        for lo in range(0, len(order), bs):
-            rows = order[lo : lo + bs].tolist()
-            full = data.windows(rows)["future_valid"][:, 0].all(-1)
-            picked += [r for r, ok in zip(rows, full) if ok]
-            if len(picked) >= cfg.val_rollout_windows:
-                break
-        picked = picked[: cfg.val_rollout_windows]
-        rb = max(1, min(bs, 16))
-        roll = [data[picked[lo : lo + rb]] for lo in range(0, len(picked), rb)]
-    return nll, roll
-
-
 # ----------------------------------------------------------------------------- train
 
 
@@ -661,48 +454,52 @@ def resolve_threads(cfg: TrainConfig) -> int:
     return max(1, cores // max(1, world) - cfg.num_workers)
 
 
-def _train(
-    cfg: TrainConfig,
-    data_dir: str | os.PathLike | Sequence[str | os.PathLike] | None,
-    out_dir: str | os.PathLike,
-    init: str | os.PathLike | None,
-    resume: bool,
-    mode: str,
-    sources: Sequence[Source] | None,
-    batch_transform: BatchTransform | None,
-    stop_at: int | None,
-) -> TrainResult:
+@dataclass(frozen=True)
+class _Start:
+    """Where a run starts: tokenizer, features, model config and weights, and for a resumed
+    run its step and training state (optimizer, scheduler, RNG)."""
+
+    tokenizer: Any
+    features: FeatureConfig
+    model_cfg: ModelConfig
+    weights: Path | None = None
+    step: int = 0
+    state: dict[str, Any] | None = None
+    state_file: Path | None = None
+
+
+def _starting_point(
+    cfg: TrainConfig, run: Path, init: str | os.PathLike | None, resume: bool
+) -> _Start:
+    """From the run (resume), a checkpoint (init) or the config; checks features / tokenizer."""
     from motionlm.tokenizer import build_tokenizer
 
-    dist_info, device = init_distributed(cfg.device)
-    run = Path(out_dir)
-    if dist_info.main:
-        run.mkdir(parents=True, exist_ok=True)
-    _barrier(dist_info)
-
-    # Model, tokenizer, features: from the run (resume), a checkpoint (init) or the config.
-    start_step, state, state_file = 0, None, None
     if resume:
         if not (run / CHECKPOINTS / LAST).is_file():
             raise WindowError(f"--resume: {run} has no checkpoint ({CHECKPOINTS}/{LAST} missing)")
         ckpt = resolve_checkpoint(run)
         pre = load_pretrained(ckpt)
         state = load_training_state(ckpt)
-        state_file = ckpt / TRAINING_STATE / "state.pt"
-        start_step = int(state["step"])
-        tokenizer, features, model_cfg = pre.tokenizer, pre.features, pre.model_cfg
-        weights = pretrained_dir(ckpt) / "model.safetensors"
-        log.info("resuming %s at step %d", run, start_step)
+        start = _Start(
+            pre.tokenizer,
+            pre.features,
+            pre.model_cfg,
+            pretrained_dir(ckpt) / "model.safetensors",
+            int(state["step"]),
+            state,
+            ckpt / TRAINING_STATE / "state.pt",
+        )
+        log.info("resuming %s at step %d", run, start.step)
     elif init is not None:
         pre = load_pretrained(init)
-        tokenizer, features, model_cfg = pre.tokenizer, pre.features, pre.model_cfg
         weights = pretrained_dir(init) / "model.safetensors"
+        start = _Start(pre.tokenizer, pre.features, pre.model_cfg, weights)
         log.info("initialised from %s", pre.path)
     else:
         tokenizer = build_tokenizer(dict(cfg.tokenizer))
-        features = cfg.features
-        model_cfg = sync_model_config(cfg.model, features, tokenizer)
-        weights = None
+        model_cfg = sync_model_config(cfg.model, cfg.features, tokenizer)
+        start = _Start(tokenizer, cfg.features, model_cfg)
+    features, tokenizer = start.features, start.tokenizer
     unset = (FeatureConfig(), TrainConfig().features)  # features no override has touched
     if (resume or init is not None) and cfg.features not in (features, *unset):
         raise ConfigError(
@@ -713,20 +510,39 @@ def _train(
         raise ConfigError(
             f"tokenizer token_dt={tokenizer.token_dt} does not match features.token_dt={features.token_dt}"
         )
-    cfg = replace(cfg, model=model_cfg, features=features, tokenizer=tokenizer.to_dict())
-    if dist_info.main:
-        save_json(
-            {"mode": mode, "init": str(init) if init else None, **to_dict(cfg)}, run / "config.json"
-        )
+    return start
 
-    # Seeds: one explicit block.
+
+def _seed(seed: int) -> None:
+    """Seed every global RNG the run may draw from (Python, NumPy, torch)."""
     import random
 
-    random.seed(cfg.seed)
-    np.random.seed(cfg.seed)  # noqa: NPY002 (libraries may use the global state)
-    torch.manual_seed(cfg.seed)
+    random.seed(seed)
+    np.random.seed(seed)  # noqa: NPY002 (libraries may use the global state)
+    torch.manual_seed(seed)
 
-    # Data.
+
+@dataclass(frozen=True)
+class _Data:
+    sources: list[Source]
+    train_ix: WindowIndex
+    val_ix: WindowIndex
+    train: WindowData
+    sampler: StepBatchSampler
+
+
+def _training_data(
+    cfg: TrainConfig,
+    mode: str,
+    data_dir: str | os.PathLike | Sequence[str | os.PathLike] | None,
+    sources: Sequence[Source] | None,
+    tokenizer: Any | None,
+    start_step: int,
+    dist_info: DistInfo,
+) -> _Data:
+    """Windows of `data_dir` + `sources`, split into train / val; the train windows
+    (interaction windows oversampled, tokenised by `tokenizer` unless None) and their sampler."""
+    features = cfg.features
     centre = (
         cfg.centre_agents
         if cfg.centre_agents != "auto"
@@ -760,11 +576,10 @@ def _train(
         len(val_ix),
         val_ix.num_scenes(),
     )
-    tok_in_worker = cfg.tokenize_in == "worker" and batch_transform is None
     data = WindowData(
         train_ix,
         features,
-        tokenizer if tok_in_worker else None,
+        tokenizer,
         ego_history_dropout=cfg.ego_history_dropout,
         seed=cfg.seed,
         perturb=cfg.perturb,
@@ -778,11 +593,17 @@ def _train(
         dist_info.world_size,
         max_steps=cfg.max_steps,
     )
+    return _Data(all_sources, train_ix, val_ix, data, sampler)
 
-    # Model and optimiser.
-    model = MotionLM(model_cfg)
-    if weights is not None:
-        load_weights(model, weights)
+
+def _build_model(
+    cfg: TrainConfig, start: _Start, device: torch.device, batch_transform: BatchTransform | None
+) -> tuple[MotionLM, BatchTransform | None]:
+    """The model on `device` with its starting weights and frozen parts; under CAT-K also the
+    CAT-K batch transform (unless one was given)."""
+    model = MotionLM(start.model_cfg)
+    if start.weights is not None:
+        load_weights(model, start.weights)
     model.to(device)
     if cfg.freeze_encoder:
         for name, p in model.named_parameters():
@@ -795,177 +616,182 @@ def _train(
         freeze_for_catk(model, catk_cfg)  # attention layers + head only, as CAT-K
         if batch_transform is None:
             batch_transform = CatkTransform(catk_cfg)
-    n_params = sum(p.numel() for p in model.parameters())
-    n_train = sum(p.numel() for p in model.parameters() if p.requires_grad)
-    if dist_info.main:
-        log.info("model: %d parameters (%d trainable)", n_params, n_train)
+    return model, batch_transform
+
+
+def _optimiser(
+    cfg: TrainConfig, model: torch.nn.Module, start: _Start
+) -> tuple[torch.optim.Optimizer, torch.optim.lr_scheduler.LambdaLR]:
+    """AdamW + the lr schedule, with their state restored when resuming."""
     groups = param_groups(model, cfg.lr, cfg.weight_decay, cfg.encoder_lr_scale)
     opt = torch.optim.AdamW(groups, lr=cfg.lr, betas=(0.9, 0.95))
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_lambda(cfg))
-    if state is not None:
+    if start.state is not None:
         try:
-            opt.load_state_dict(state["optimizer"])
-            sched.load_state_dict(state["scheduler"])
+            opt.load_state_dict(start.state["optimizer"])
+            sched.load_state_dict(start.state["scheduler"])
         except (ValueError, KeyError, TypeError) as e:
             raise CheckpointError(
-                f"{state_file}: optimizer / scheduler state does not fit this model: {e}"
+                f"{start.state_file}: optimizer / scheduler state does not fit this model: {e}"
             ) from None
+    return opt, sched
+
+
+def _info_record(
+    step: int, model: torch.nn.Module, d: _Data, mode: str, world_size: int
+) -> dict[str, Any]:
+    """The "info" record that opens a run's (or a resumed run's) metrics.jsonl."""
+    return {
+        "kind": "info",
+        "step": step,
+        "num_parameters": sum(p.numel() for p in model.parameters()),
+        "trainable_parameters": sum(p.numel() for p in model.parameters() if p.requires_grad),
+        "train_windows": len(d.train_ix),
+        "val_windows": len(d.val_ix),
+        "mode": mode,
+        "world_size": world_size,
+        # which bytes this run trained on (motionlm.dataset.fingerprint)
+        "data": [
+            {"source": src.label, "fingerprint": src.dataset.fingerprint}
+            for src in d.sources
+            if hasattr(src.dataset, "fingerprint")
+        ],
+    }
+
+
+def _save(
+    run: Path,
+    step: int,
+    model: torch.nn.Module,
+    start: _Start,
+    opt: torch.optim.Optimizer,
+    sched: torch.optim.lr_scheduler.LRScheduler,
+    d: _Data,
+    cfg: TrainConfig,
+    mode: str,
+    dist_info: DistInfo,
+) -> Path:
+    """Checkpoint at `step` (rank 0, between barriers); returns the checkpoint's path."""
+    _barrier(dist_info)
+    if dist_info.main:
+        save_checkpoint(
+            run,
+            step,
+            model,
+            start.tokenizer,
+            start.features,
+            opt,
+            sched,
+            capture_rng_state(),
+            {
+                "epoch": d.sampler.epoch_of(step),
+                "sample_position": step * cfg.batch_size,
+                "mode": mode,
+                "seed": cfg.seed,
+            },
+            keep_last=cfg.keep_last or None,
+        )
+    _barrier(dist_info)
+    return resolve_checkpoint(run)
+
+
+def _train(
+    cfg: TrainConfig,
+    data_dir: str | os.PathLike | Sequence[str | os.PathLike] | None,
+    out_dir: str | os.PathLike,
+    init: str | os.PathLike | None,
+    resume: bool,
+    mode: str,
+    sources: Sequence[Source] | None,
+    batch_transform: BatchTransform | None,
+    stop_at: int | None,
+) -> TrainResult:
+    dist_info, device = init_distributed(cfg.device)
+    main, run = dist_info.main, Path(out_dir)
+    if main:
+        run.mkdir(parents=True, exist_ok=True)
+    _barrier(dist_info)
+
+    # Setup, in a fixed order: everything that draws random numbers comes after `_seed`, and
+    # a resumed run's RNG state is restored only once all of it is done.
+    start = _starting_point(cfg, run, init, resume)
+    tokenizer, features = start.tokenizer, start.features
+    cfg = replace(cfg, model=start.model_cfg, features=features, tokenizer=tokenizer.to_dict())
+    if main:
+        save_json(
+            {"mode": mode, "init": str(init) if init else None, **to_dict(cfg)}, run / "config.json"
+        )
+    _seed(cfg.seed)
+    tok_in_worker = cfg.tokenize_in == "worker" and batch_transform is None
+    d = _training_data(
+        cfg, mode, data_dir, sources, tokenizer if tok_in_worker else None, start.step, dist_info
+    )
+    model, batch_transform = _build_model(cfg, start, device, batch_transform)
+    info = _info_record(start.step, model, d, mode, dist_info.world_size)
+    if main:
+        log.info(
+            "model: %d parameters (%d trainable)",
+            info["num_parameters"],
+            info["trainable_parameters"],
+        )
+    opt, sched = _optimiser(cfg, model, start)
     net: torch.nn.Module = model
     if dist_info.enabled:
         net = torch.nn.parallel.DistributedDataParallel(model)
-
-    val_data = WindowData(val_ix, features, tokenizer)
+    val_data = WindowData(d.val_ix, features, tokenizer)
     val_nll, val_roll = (
-        _val_batches(val_ix, val_data, tokenizer, cfg, features) if dist_info.main else ([], [])
+        val_batches(d.val_ix, val_data, tokenizer, cfg, features) if main else ([], [])
     )
-    metrics = MetricsWriter(run / "metrics.jsonl", dist_info.main, start_step if resume else None)
-    if dist_info.main:
-        metrics.write(
-            {
-                "kind": "info",
-                "step": start_step,
-                "num_parameters": n_params,
-                "trainable_parameters": n_train,
-                "train_windows": len(train_ix),
-                "val_windows": len(val_ix),
-                "mode": mode,
-                "world_size": dist_info.world_size,
-                # which bytes this run trained on (motionlm.dataset.fingerprint)
-                "data": [
-                    {"source": src.label, "fingerprint": src.dataset.fingerprint}
-                    for src in all_sources
-                    if hasattr(src.dataset, "fingerprint")
-                ],
-            }
-        )
+    metrics = MetricsWriter(run / "metrics.jsonl", main, start.step if resume else None)
+    metrics.write(info)
+    if start.state is not None:
+        restore_rng_state(start.state["rng"])  # last: nothing above may consume RNG after this
 
-    if state is not None:
-        restore_rng_state(state["rng"])  # last: nothing above may consume RNG after this
-
-    def save(step: int) -> Path:
-        _barrier(dist_info)
-        if dist_info.main:
-            save_checkpoint(
-                run,
-                step,
-                model,
-                tokenizer,
-                features,
-                opt,
-                sched,
-                capture_rng_state(),
-                {
-                    "epoch": sampler.epoch_of(step),
-                    "sample_position": step * cfg.batch_size,
-                    "mode": mode,
-                    "seed": cfg.seed,
-                },
-                keep_last=cfg.keep_last or None,
-            )
-        _barrier(dist_info)
-        return resolve_checkpoint(run)
-
-    loader = make_loader(data, sampler, cfg.num_workers)
+    loader = make_loader(d.train, d.sampler, cfg.num_workers)
     it = iter(loader)
-    bar = None
-    if cfg.progress and dist_info.main:
-        from tqdm.auto import tqdm
-
-        bar = tqdm(total=cfg.max_steps, initial=start_step, desc=mode, dynamic_ncols=True)
-
+    bar = ProgressBar(cfg.progress and main, cfg.max_steps, start.step, mode)
+    settings = StepSettings(
+        num_modeled=features.num_modeled,
+        loss_agents=cfg.loss_agents,
+        label_smoothing=cfg.label_smoothing,
+        grad_clip=cfg.grad_clip,
+        token_weight=step_weights(
+            cfg.step_weight_halflife_s, features.future_tokens, features.token_dt, device
+        ),
+        world_size=dist_info.world_size,
+        batch_transform=batch_transform,
+    )
+    train_step = TrainStep(model, net, opt, sched, tokenizer, settings, device)
+    window = TrainWindow()
     last_val: dict[str, float] = {}
-    window_loss = window_tok = window_wait = window_time = 0.0
-    window_steps = 0
     last_loss = float("nan")
     ckpt_path: Path | None = None
     net.train()
-    step = start_step
+    step = start.step
     end = cfg.max_steps if stop_at is None else min(stop_at, cfg.max_steps)
-    # (T,) loss weight per future token, built once (None: uniform).
-    token_w = step_weights(
-        cfg.step_weight_halflife_s, features.future_tokens, features.token_dt, device
-    )
     while step < end:
         t0 = time.perf_counter()
         batch = next(it)
         t1 = time.perf_counter()
-        batch = _to_device(batch, device)
-        if "tokens" not in batch and batch_transform is None:
-            encode_batch(tokenizer, batch, features.num_modeled)
-        inputs = model_inputs(batch, device)
-        if batch_transform is not None:
-            inp_tok, tgt_tok, tgt_valid = batch_transform(model, tokenizer, batch)
-        else:
-            inp_tok, tgt_tok, tgt_valid = batch["tokens"], batch["tokens"], batch["token_valid"]
-        B, A = tgt_tok.shape[:2]
-        with autocast(device):
-            logits, _ = net(inputs, inp_tok, tgt_valid)
-        loss_sum, count, _ = token_loss(
-            logits,
-            tgt_tok,
-            tgt_valid,
-            _agent_weight(cfg, B, A, device),
-            cfg.label_smoothing,
-            token_w,
-        )
-        stats = torch.stack([loss_sum.detach(), count.detach()])
-        if dist_info.enabled:
-            torch.distributed.all_reduce(stats)
-        global_count = stats[1].clamp_min(1.0)
-        # DDP averages gradients over ranks: scale so the result is sum / global count.
-        loss = loss_sum * dist_info.world_size / global_count
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        if cfg.grad_clip > 0:
-            gnorm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
-        else:
-            gnorm = torch.linalg.vector_norm(
-                torch.stack([p.grad.norm() for p in model.parameters() if p.grad is not None])
-            )
-        opt.step()
-        sched.step()
+        result = train_step(batch)
         step += 1
-        t2 = time.perf_counter()
-        last_loss = float(stats[0] / global_count)
-        window_loss += last_loss
-        window_tok += float(stats[1])
-        window_wait += t1 - t0
-        window_time += t2 - t0
-        window_steps += 1
-        if bar is not None:
-            bar.update(1)
-            bar.set_postfix(loss=f"{last_loss:.3f}")
+        window.add(result, t1 - t0, time.perf_counter() - t0)
+        last_loss = result.loss
+        bar.update(last_loss)
         if step % cfg.log_every == 0 or step == end:
-            rec = {
-                "kind": "train",
-                "step": step,
-                "epoch": sampler.epoch_of(step - 1),
-                "loss": window_loss / window_steps,
-                "lr": opt.param_groups[-1]["lr"],
-                "grad_norm": float(gnorm),
-                # Rates over the steps' own time (validation and saving excluded).
-                "tokens_per_s": window_tok / max(window_time, 1e-9),
-                "steps_per_s": window_steps / max(window_time, 1e-9),
-                "data_wait_share": window_wait / max(window_time, 1e-9),
-            }
-            metrics.write(rec)
-            window_loss = window_tok = window_wait = window_time = 0.0
-            window_steps = 0
-        if (
-            dist_info.main
-            and ((cfg.eval_every and step % cfg.eval_every == 0) or step == cfg.max_steps)
-            and (val_nll or val_roll)
-        ):
+            lr = opt.param_groups[-1]["lr"]
+            metrics.write(window.record(step, d.sampler.epoch_of(step - 1), lr))
+        eval_now = (cfg.eval_every and step % cfg.eval_every == 0) or step == cfg.max_steps
+        if main and eval_now and (val_nll or val_roll):
             last_val = validate(model, tokenizer, val_nll, val_roll, cfg, features, device, step)
             metrics.write({"kind": "val", "step": step, **last_val})
             log.info("step %d validation: %s", step, {k: round(v, 4) for k, v in last_val.items()})
         if (cfg.save_every and step % cfg.save_every == 0) or step == end:
-            ckpt_path = save(step)
-    if bar is not None:
-        bar.close()
+            ckpt_path = _save(run, step, model, start, opt, sched, d, cfg, mode, dist_info)
+    bar.close()
     if ckpt_path is None:  # resumed at max_steps: nothing to do
         ckpt_path = resolve_checkpoint(run)
-    if dist_info.main:
+    if main:
         plot_losses(metrics.history, run / "loss.png")
     del it, loader
-    return TrainResult(run, step, ckpt_path, last_loss, last_val, n_params)
+    return TrainResult(run, step, ckpt_path, last_loss, last_val, info["num_parameters"])
