@@ -50,4 +50,3 @@ def finetune(
 
     cfg = resolve_config(finetune_base(catk), config_file, overrides, Path(out), resume, "finetune")
     return train(cfg, data, out, init=init, resume=resume, mode="finetune")
-

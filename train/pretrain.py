@@ -89,4 +89,3 @@ def pretrain(
 def is_rank0() -> bool:
     """Whether this is the process that prints (rank 0 under torchrun, or the only one)."""
     return os.environ.get("RANK", "0") == "0"
-
