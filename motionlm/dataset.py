@@ -54,13 +54,15 @@ from motionlm.scene import (
     AgentTracks,
     RoadMap,
     Scene,
+    TrafficSignals,
     good_agents,
 )
 
 log = logging.getLogger(__name__)
 
 FORMAT_NAME = "motionlm-scenes"
-FORMAT_VERSION = 1  # bump on any change of the layout below; readers refuse other versions
+FORMAT_VERSION = 2  # bump on any change of the layout below; readers refuse other versions
+READABLE_VERSIONS = (1, 2)  # (format_version == schema_version): 1 loads with v2 defaults
 INFO_KEYS: tuple[str, ...] = (
     "format",
     "schema_version",
@@ -94,8 +96,10 @@ _TRACK_FIELDS = (
     "agent_type",
     "driver",
     "track_id",
+    "role",
 )
-_MAP_FIELDS = ("points", "valid", "kind", "speed_limit")
+_MAP_FIELDS = ("points", "valid", "kind", "speed_limit", "feature_id", "subtype")
+_V2_FIELDS = ("tracks.role", "road.feature_id", "road.subtype")  # absent from version 1 shards
 _INDEX_FIELDS = (
     "shard",
     "row",
@@ -226,12 +230,38 @@ def _shard_tensors(scenes: list[Scene]) -> tuple[dict[str, np.ndarray], dict[str
             dtype = np.int32
         elif name in ("agent_type", "driver"):
             dtype = np.int8
+        elif name == "role":
+            dtype = np.uint8
         out[f"tracks.{name}"] = _pad_stack(arrs, dims, dtype)
     for name in _MAP_FIELDS:
         arrs = [np.asarray(getattr(s.road, name)) for s in scenes]
         dims = (M, P, 2) if name == "points" else (M, P) if name == "valid" else (M,)
-        dtype = {"points": np.float32, "valid": np.bool_, "kind": np.int8}.get(name, np.float32)
+        dtype = {
+            "points": np.float32,
+            "valid": np.bool_,
+            "kind": np.int8,
+            "feature_id": np.int64,
+            "subtype": np.int8,
+        }.get(name, np.float32)
         out[f"road.{name}"] = _pad_stack(arrs, dims, dtype)
+    # Traffic signals: (S, Q_max) lane ids / stop points, (S, Q_max, T) states; Q per scene.
+    sigs = [s.signals for s in scenes]
+    Q = max((g.num_signals for g in sigs if g is not None), default=0)
+    out["signals.lane_id"] = _pad_stack(
+        [g.lane_id if g is not None else np.zeros(0, np.int64) for g in sigs], (Q,), np.int64
+    )
+    out["signals.stop_xy"] = _pad_stack(
+        [g.stop_xy if g is not None else np.zeros((0, 2), np.float32) for g in sigs],
+        (Q, 2),
+        np.float32,
+    )
+    out["signals.state"] = _pad_stack(
+        [g.state if g is not None else np.zeros((0, 0), np.int8) for g in sigs], (Q, T), np.int8
+    )
+    out["num_signals"] = np.array(
+        [g.num_signals if g is not None else -1 for g in sigs], np.int32
+    )  # -1: the scene has no signal record (None), 0: an empty one
+    out["current_step"] = np.array([s.current_step for s in scenes], np.int32)
     out["num_agents"] = np.array([s.tracks.num_agents for s in scenes], np.int32)
     out["num_steps"] = np.array([s.tracks.num_steps for s in scenes], np.int32)
     out["num_polylines"] = np.array([s.road.num_polylines for s in scenes], np.int32)
@@ -414,10 +444,11 @@ def load_info(root: str | os.PathLike) -> dict[str, Any]:
     _check_keys(info, INFO_KEYS, "", path)
     if info["format"] != FORMAT_NAME:
         raise DatasetError(f"{path}: key 'format' is {info['format']!r}, expected {FORMAT_NAME!r}")
-    for key, want in (("schema_version", SCHEMA_VERSION), ("format_version", FORMAT_VERSION)):
-        if info[key] != want:
+    for key in ("schema_version", "format_version"):
+        if info[key] not in READABLE_VERSIONS:
             raise DatasetError(
-                f"{path}: key {key!r} is {info[key]!r}, this motionlm reads version {want}"
+                f"{path}: key {key!r} is {info[key]!r}, this motionlm reads versions "
+                f"{', '.join(map(str, READABLE_VERSIONS))}"
             )
     _check_keys(info["counts"], COUNT_KEYS, "counts.", path)
     if not isinstance(info["shards"], list) or not info["shards"]:
@@ -572,8 +603,11 @@ class Dataset:
         path = self.root / self.info["shards"][k]["file"]
         h = self._shard(k)
         P = int(self._read(h, "num_points", row, (), path))
+        v1 = int(self.info["format_version"]) < 2
         tr: dict[str, np.ndarray] = {}
         for name in _TRACK_FIELDS:
+            if v1 and f"tracks.{name}" in _V2_FIELDS:
+                continue  # the dataclass default
             trim = (
                 (A, T)
                 if name in ("xy", "heading", "speed", "valid", "crashed", "on_road")
@@ -582,8 +616,20 @@ class Dataset:
             tr[name] = self._read(h, f"tracks.{name}", row, trim, path)
         rm: dict[str, np.ndarray] = {}
         for name in _MAP_FIELDS:
+            if v1 and f"road.{name}" in _V2_FIELDS:
+                continue
             trim = (M, P) if name in ("points", "valid") else (M,)
             rm[name] = self._read(h, f"road.{name}", row, trim, path)
+        signals, current = None, -1
+        if not v1:
+            current = int(self._read(h, "current_step", row, (), path))
+            Q = int(self._read(h, "num_signals", row, (), path))
+            if Q >= 0:
+                signals = TrafficSignals(
+                    lane_id=self._read(h, "signals.lane_id", row, (Q,), path),
+                    stop_xy=self._read(h, "signals.stop_xy", row, (Q, 2), path),
+                    state=self._read(h, "signals.state", row, (Q, T), path),
+                )
         return Scene(
             scene_id=str(ix.scene_id[i]),
             env=str(ix.env[i]),
@@ -592,6 +638,8 @@ class Dataset:
             ego=int(ix.ego[i]),
             tracks=AgentTracks(**tr),
             road=RoadMap(**rm),
+            current_step=current,
+            signals=signals,
         )
 
     def scene_good_agents(self, i: int, good_labels: tuple[str, ...] = GOOD_DRIVERS) -> np.ndarray:

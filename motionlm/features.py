@@ -26,9 +26,24 @@ from motionlm import geometry
 from motionlm.scene import DRIVER_LABELS, GOOD_DRIVERS, MAP_KINDS, Scene, wrap_angle
 
 AGENT_FEATURES = 8  # x, y, cos h, sin h, vx, vy, length, width
-MAP_KIND_ENCODINGS: tuple[str, ...] = ("one_hot", "v1")
+MAP_KIND_ENCODINGS: tuple[str, ...] = ("one_hot", "v1", "all")
 START_DELTAS: tuple[str, ...] = ("past", "velocity")
-MAP_FEATURES = 4 + len(MAP_KINDS) + 1  # x, y, dir_x, dir_y, kind one-hot, speed_limit / 30
+HIGHWAY_KINDS: tuple[str, ...] = MAP_KINDS[:3]  # centre, boundary_solid, boundary_striped
+
+
+def map_kind_columns(encoding: str) -> tuple[str, ...]:
+    """The map kinds that get a one-hot column under a `FeatureConfig.map_kinds` encoding:
+    "one_hot" / "v1" the three highway-env kinds (a road edge is drawn as a solid line, the
+    kinds real maps add are not seen), "all" every kind of `motionlm.scene.MAP_KINDS`."""
+    return MAP_KINDS if encoding == "all" else HIGHWAY_KINDS
+
+
+def map_feature_width(encoding: str) -> int:
+    """Per-point map feature width: x, y, dir_x, dir_y, kind one-hot, speed_limit / 30."""
+    return 4 + len(map_kind_columns(encoding)) + 1
+
+
+MAP_FEATURES = map_feature_width("one_hot")
 
 
 @dataclass(frozen=True)
@@ -146,12 +161,21 @@ def map_features(
     """The `num_polylines` polylines nearest the origin, as (M, P, F) features and (M, P) mask."""
     road = scene.road
     P = road.points.shape[1] if road.points.ndim == 3 else 1
-    feat = np.zeros((num_polylines, P, MAP_FEATURES), np.float32)
+    cols = map_kind_columns(kinds)
+    feat = np.zeros((num_polylines, P, map_feature_width(kinds)), np.float32)
     valid = np.zeros((num_polylines, P), bool)
     if road.num_polylines == 0:
         return feat, valid
+    # Column of each stored kind (-1: not seen under this encoding).
+    col = np.array(
+        [
+            cols.index(k) if k in cols else cols.index("boundary_solid") if k == "road_edge" else -1
+            for k in MAP_KINDS
+        ]
+    )
     pts = to_frame(road.points.astype(np.float64), origin)  # (M0, P, 2)
-    dist = np.where(road.valid, np.linalg.norm(pts, axis=-1), np.inf).min(axis=1)
+    seen = col[road.kind.astype(np.int64)] >= 0  # (M0,)
+    dist = np.where(road.valid & seen[:, None], np.linalg.norm(pts, axis=-1), np.inf).min(axis=1)
     order = np.argsort(dist, kind="stable")[:num_polylines]
     order = order[np.isfinite(dist[order])]
     sel, sel_valid = pts[order], road.valid[order]
@@ -166,14 +190,12 @@ def map_features(
     m = len(order)
     feat[:m, :, 0:2] = sel
     feat[:m, :, 2:4] = direction
-    kind = road.kind[order].astype(np.int64)  # (m,)
+    kind = col[road.kind[order].astype(np.int64)]  # (m,) columns
     if kinds == "v1":  # legacy (see FeatureConfig.map_kinds): every selected kind on every row
         feat[:m, :, 4 + kind] = 1.0
     else:
-        feat[:m, :, 4 : 4 + len(MAP_KINDS)] = np.eye(len(MAP_KINDS), dtype=np.float32)[kind][
-            :, None
-        ]
-    feat[:m, :, 4 + len(MAP_KINDS)] = road.speed_limit[order, None] / 30.0
+        feat[:m, :, 4 : 4 + len(cols)] = np.eye(len(cols), dtype=np.float32)[kind][:, None]
+    feat[:m, :, 4 + len(cols)] = road.speed_limit[order, None] / 30.0
     valid[:m] = sel_valid
     feat[~valid] = 0.0
     return feat, valid

@@ -108,7 +108,7 @@ def test_map_kind_is_each_polylines_own_one_hot():
     "v1" encoding of older checkpoints set every present kind on every polyline)."""
     import dataclasses
 
-    from motionlm.scene import MAP_KINDS
+    from motionlm.features import HIGHWAY_KINDS as MAP_KINDS
 
     sc = straight_scene()
     pts = np.concatenate([sc.road.points, sc.road.points[:1] + np.float32([0, 2])])  # 3 rows

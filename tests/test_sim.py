@@ -245,7 +245,7 @@ def test_road_map_highway_kinds_and_shapes() -> None:
     # 3 centre lines + 2 solid edges + 2 striped dividers; 90 m = 19 points -> 2 pieces of
     # 10 points sharing point 9
     kinds = np.bincount(rm.kind, minlength=len(MAP_KINDS))
-    assert kinds.tolist() == [3 * 2, 2 * 2, 2 * 2]
+    assert kinds.tolist() == [3 * 2, 2 * 2, 2 * 2] + [0] * (len(MAP_KINDS) - 3)
     assert rm.points.shape == (14, 10, 2) and rm.valid.shape == (14, 10)
     assert rm.valid.all()
     np.testing.assert_allclose(rm.points[0, -1], rm.points[1, 0])
