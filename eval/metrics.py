@@ -30,10 +30,10 @@ kinematics are not the policy's):
   derived speed, curvature = heading change / distance travelled (steps shorter than
   0.1 m are skipped: curvature is undefined at a standstill). Rate.
 - ttc_violation: any active step where the time to collision with the lead vehicle is below
-  TTC_THRESHOLD_S = 1.5 s. Lead vehicle and TTC as `motionlm.geometry` defines them: the agent
-  ahead with the smallest bumper gap among those whose lateral offset in the ego's heading
-  frame is below geometry.LANE_HALF_WIDTH = 2 m (half a 4 m highway-env lane: the scene
-  stores no lane ids); TTC = bumper gap / closing speed along the ego heading. Rate.
+  TTC_THRESHOLD_S = 1.5 s. Lead vehicle as `motionlm.lanes` defines it (the one definition
+  the model's lead features use too): the agent with the smallest bumper gap ahead along the
+  ego's lane and its successors on the map (off every lane: within 2 m of its heading line);
+  TTC = bumper gap / closing speed along the ego heading (`motionlm.geometry`). Rate.
 - policy_ms_per_replan: mean wall time of one policy call that produced a new plan. Mean.
 """
 
@@ -46,7 +46,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from motionlm import geometry
+from motionlm import lanes
 from motionlm.scene import MAP_KINDS, Scene, wrap_angle
 
 HARD_BRAKE_MPS2 = -4.0
@@ -177,25 +177,12 @@ def ego_jerk(log: EpisodeLog) -> tuple[np.ndarray, np.ndarray]:
 
 
 def lead_ttc(log: EpisodeLog) -> np.ndarray:
-    """(T,) time to collision with the lead vehicle in the ego's lane (`motionlm.geometry`);
-    inf where none closes."""
+    """(T,) time to collision with the lead vehicle in the ego's lane (`motionlm.lanes`: the
+    nearest agent ahead along the ego's lane, as the model sees it); inf where none closes."""
     s = log.scene
-    tr, e = s.tracks, s.ego
     g = _ego(log)
-    ok = (tr.valid & g.valid[None]).T  # (T, A): the others present with the ego
-    ok[:, e] = False
-    vel = geometry.velocity(tr.speed.astype(np.float64), tr.heading.astype(np.float64))
-    lead = geometry.find_lead(
-        g.xy,  # (T, 2)
-        g.heading,  # (T,)
-        float(tr.length[e]),
-        tr.xy.astype(np.float64).transpose(1, 0, 2),  # (T, A, 2)
-        tr.length.astype(np.float64),  # (A,)
-        ok,
-        vel=vel[e],  # (T, 2)
-        other_vel=vel.transpose(1, 0, 2),  # (T, A, 2)
-    )
-    return lead.ttc
+    steps = np.flatnonzero(g.valid & s.tracks.valid[s.ego])
+    return lanes.scene_lead(s, s.ego, steps)["ttc"]
 
 
 # ---------------------------------------------------------------- registered metrics

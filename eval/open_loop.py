@@ -48,7 +48,7 @@ from typing import Any
 
 import numpy as np
 
-from motionlm import geometry
+from motionlm import geometry, lanes
 from motionlm.agent.policy import OPEN_LOOP_TOP_P
 from motionlm.config import save_json
 from motionlm.eval.viz import box_corners
@@ -235,19 +235,9 @@ LEAD_GAPS_M: tuple[float, ...] = (40.0, 20.0, 10.0, 5.0)
 
 
 def lead_in_lane(w: Window) -> int:
-    """Slot of the centre agent's lead at t0 (`motionlm.geometry.find_lead`: the valid agent
-    ahead in its lane with the smallest bumper gap), or -1."""
-    ok = w.start_valid.copy()
-    ok[0] = False
-    lead = geometry.find_lead(
-        w.start_xy[0],
-        w.start_heading[0],
-        w.agent_feat[0, -1, 6],
-        w.start_xy,
-        w.agent_feat[:, -1, 6],
-        ok,
-    )
-    return int(lead.index)
+    """Slot of the centre agent's lead at t0 (`motionlm.lanes`: the nearest agent ahead along
+    its lane, as the model sees it), or -1."""
+    return int(lanes.window_lanes(w)["index"][0])
 
 
 def moved_lead(

@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from motionlm import geometry
+from motionlm import geometry, lanes
 from motionlm.dataset import Dataset
 from motionlm.features import FeatureConfig, Window, make_window, stack_windows
 from motionlm.rollout import predict
@@ -37,7 +37,7 @@ GAPS = (5.0, 10.0, 15.0, 25.0, 40.0)  # bumper gaps (m)
 CLOSING = (0.0, 4.0, 8.0)  # closing speeds (m/s)
 OFFSETS = (-1.0, -0.5, 0.0, 0.5, 1.0)  # lateral offsets from the lane centre (m, + = left)
 DRIFTS = (0.0, 0.2, -0.2)  # lateral drift speeds (m/s)
-OPEN_ROAD_M = 60.0  # m: no other agent's centre this far ahead in the ego's lane: an open road
+OPEN_ROAD_M = 60.0  # m: no lead (motionlm.lanes) within this bumper gap: an open road
 WINDOW_T0 = (60, 120, 180)  # window start steps of each probed scene (6 / 12 / 18 s at 10 Hz)
 
 
@@ -62,10 +62,8 @@ def open_road_windows(
             if t0 + 40 >= sc.tracks.num_steps:
                 continue
             w = make_window(sc, t0, sc.ego, features)
-            cur, ok = w.agent_feat[:, -1], w.agent_valid[:, -1].copy()
-            ok[0] = False
-            lon, lat = geometry.relative_position(cur[0, 0:2], w.start_heading[0], cur[:, 0:2])
-            if (geometry.ahead_in_lane(lon, lat, ok) & (lon < OPEN_ROAD_M)).any():
+            lead = lanes.window_lanes(w, features.map_kinds)  # the model's own lead
+            if lead["present"][0] and lead["gap"][0] < OPEN_ROAD_M:
                 continue
             wins.append(w)
     return wins

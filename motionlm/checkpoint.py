@@ -360,13 +360,16 @@ def load_pretrained(path: str | os.PathLike, device: str | torch.device = "cpu")
                 "neighbour_mlp": False,
                 "lead_features": False,
                 "lane_features": False,
+                "lane_geometry": "band",
                 **meta["model"],
             },
             _prefix="model.",
         )
         # ... and FeatureConfig.map_kinds: they were trained on the legacy map encoding.
         features = from_dict(
-            FeatureConfig, {"map_kinds": "v1", **meta["features"]}, _prefix="features."
+            FeatureConfig,
+            {"map_kinds": "v1", "agent_types": False, **meta["features"]},
+            _prefix="features.",
         )
     except (ConfigError, TypeError) as e:
         raise CheckpointError(f"{d / 'config.json'}: {e}") from None

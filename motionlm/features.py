@@ -22,10 +22,9 @@ from typing import Any
 
 import numpy as np
 
-from motionlm import geometry
-from motionlm.scene import DRIVER_LABELS, GOOD_DRIVERS, MAP_KINDS, Scene, wrap_angle
+from motionlm.scene import AGENT_TYPES, DRIVER_LABELS, GOOD_DRIVERS, MAP_KINDS, Scene, wrap_angle
 
-AGENT_FEATURES = 8  # x, y, cos h, sin h, vx, vy, length, width
+BASE_AGENT_FEATURES = 8  # x, y, cos h, sin h, vx, vy, length, width
 MAP_KIND_ENCODINGS: tuple[str, ...] = ("one_hot", "v1", "all")
 START_DELTAS: tuple[str, ...] = ("past", "velocity")
 HIGHWAY_KINDS: tuple[str, ...] = MAP_KINDS[:3]  # centre, boundary_solid, boundary_striped
@@ -43,7 +42,15 @@ def map_feature_width(encoding: str) -> int:
     return 4 + len(map_kind_columns(encoding)) + 1
 
 
-MAP_FEATURES = map_feature_width("one_hot")
+def agent_feature_width(agent_types: bool) -> int:
+    """Per-step agent feature width: the 8 kinematic columns, then (with
+    `FeatureConfig.agent_types`) a one-hot of the agent's type (motionlm.scene.AGENT_TYPES)."""
+    return BASE_AGENT_FEATURES + (len(AGENT_TYPES) if agent_types else 0)
+
+
+# The widths under the default FeatureConfig (what ModelConfig defaults to).
+MAP_FEATURES = map_feature_width("all")
+AGENT_FEATURES = agent_feature_width(True)
 
 
 @dataclass(frozen=True)
@@ -58,12 +65,19 @@ class FeatureConfig:
     num_context: int = 16  # N >= A: agents the encoder sees (modeled ones first)
     num_polylines: int = 32  # M: map polylines nearest the centre agent (+-70 m of highway)
     agent_radius: float = 120.0  # metres: farther agents are not context
-    map_kinds: str = "one_hot"
-    """How a polyline's kind (lane centre, solid / striped line) reaches the encoder: "one_hot"
-    (its own kind) or "v1": the encoding of checkpoints written before this key existed, in
+    map_kinds: str = "all"
+    """How a polyline's kind reaches the encoder: "all" (a one-hot over every kind of
+    motionlm.scene.MAP_KINDS: lane centres, solid / striped lines, road edges, crosswalks, stop
+    signs, bike lanes), "one_hot" (over the three highway-env kinds only: centre, solid,
+    striped; a road edge is drawn as a solid line and the other kinds real maps add are not
+    selected: checkpoints from before real maps were supported use it) or "v1": the encoding of checkpoints written before this key existed, in
     which an indexing slip set every kind present among the window's polylines on every
     polyline (such a model cannot tell a lane centre from a road edge). Checkpoints without
     the key load as "v1", so they keep seeing what they were trained on."""
+    agent_types: bool = True
+    """Append a one-hot of each agent's type (car, truck, other, pedestrian, cyclist) to its
+    per-step features, so the encoder can tell a pedestrian from a car. Checkpoints without
+    the key load with False (their 8 kinematic columns only)."""
     start_delta: str = "past"
     """The tokenizer start delta of every agent (`Window.prev_xy`): "past" = its position one
     token step before t0 (MotionLM's Verlet start; checkpoints without the key load so), or
@@ -226,7 +240,7 @@ def make_window(scene: Scene, t0: int, centre: int, cfg: FeatureConfig) -> Windo
     hd = tr.heading[safe][:, ht].astype(np.float64) - origin[2]
     sp = tr.speed[safe][:, ht].astype(np.float64)
     hval = tr.valid[safe][:, ht] & hist_ok[None] & present[:, None]
-    feat = np.zeros((cfg.num_context, H, AGENT_FEATURES), np.float32)
+    feat = np.zeros((cfg.num_context, H, agent_feature_width(cfg.agent_types)), np.float32)
     feat[..., 0:2] = xy
     feat[..., 2] = np.cos(hd)
     feat[..., 3] = np.sin(hd)
@@ -234,6 +248,9 @@ def make_window(scene: Scene, t0: int, centre: int, cfg: FeatureConfig) -> Windo
     feat[..., 5] = sp * np.sin(hd)
     feat[..., 6] = tr.length[safe][:, None]
     feat[..., 7] = tr.width[safe][:, None]
+    if cfg.agent_types:
+        types = np.clip(tr.agent_type[safe].astype(np.int64), 0, len(AGENT_TYPES) - 1)
+        feat[..., BASE_AGENT_FEATURES:] = np.eye(len(AGENT_TYPES), dtype=np.float32)[types][:, None]
     feat[~hval] = 0.0
 
     # Tokenizer start state: current pose and the position one token step earlier.
@@ -337,39 +354,31 @@ def closing_windows(
     close on at > 4 m/s slow by ~4 m/s within 2 s). At most `max_scenes` scenes are read (a
     dataset without such states is not read whole).
 
-    Lead, gap and closing speed are `motionlm.geometry`'s in the lane frame of highway-v0's
-    straight road, as the live DAgger gate measures them: positions along x (not each
-    driver's heading frame, so a driver in the middle of a lane change still follows the car
-    in the lane its centre is in) and each car's speed taken along the lane."""
+    Lead, gap and closing speed are `motionlm.lanes`' (the model's own lead: along the
+    driver's lane on the scene's map)."""
+    from motionlm.lanes import scene_lead  # torch: training / export tools only
+
     good = np.array([DRIVER_LABELS.index(g) for g in good_labels])
     fut = round(horizon_s / cfg.dt)
     out: list[Window] = []
     for i in range(min(len(ds), max_scenes)):
         sc = ds[i]
         tr = sc.tracks
-        for t in range(cfg.history_steps, tr.num_steps - fut, stride_steps):
-            cand = tr.valid[:, t] & tr.valid[:, t + fut] & ~tr.crashed[:, t + fut]
-            cand &= np.isin(tr.driver, good)
-            me = np.flatnonzero(cand)  # (C,) the drivers asked about
-            if me.size == 0:
-                continue
-            ok = tr.valid[None, :, t] & (me[:, None] != np.arange(tr.num_agents)[None])  # (C, N)
-            road = np.zeros(me.size, np.float32)  # (C,) the lane direction: +x
-            vel = geometry.velocity(tr.speed[:, t], np.float32(0.0))  # (N, 2) along the lane
-            lead = geometry.find_lead(
-                tr.xy[me, t],
-                road,
-                tr.length[me],
-                tr.xy[:, t],
-                tr.length,
-                ok,
-                vel=vel[me],
-                other_vel=vel,
-            )
-            hit = lead.present & (gap_m[0] < lead.gap) & (lead.gap < gap_m[1])
-            hit &= lead.closing > min_closing_m_s
-            for a in me[hit]:
-                out.append(make_window(sc, t, int(a), cfg))
-                if len(out) >= max_windows:
-                    return out
+        steps = np.arange(cfg.history_steps, tr.num_steps - fut, stride_steps)
+        if steps.size == 0:
+            continue
+        cand = tr.valid[:, steps] & tr.valid[:, steps + fut] & ~tr.crashed[:, steps + fut]
+        cand &= np.isin(tr.driver, good)[:, None]  # (A, S) the drivers asked about
+        hits: list[tuple[int, int]] = []  # (t, agent), in time order as before
+        for a in np.flatnonzero(cand.any(axis=1)):
+            ts = steps[cand[a]]
+            lead = scene_lead(sc, int(a), ts)
+            ok = lead["present"][ts] & (gap_m[0] < lead["gap"][ts]) & (lead["gap"][ts] < gap_m[1])
+            ok &= lead["closing"][ts] > min_closing_m_s
+            hits.extend((int(t), int(a)) for t in ts[ok])
+        for t, a in sorted(hits):
+            out.append(make_window(sc, t, a, cfg))
+            if len(out) >= max_windows:
+                return out
+    return out
     return out

@@ -59,10 +59,15 @@ import torch.nn.functional as F
 from einops import rearrange
 from torch import Tensor, nn
 
-from motionlm import geometry
+from motionlm import geometry, lanes
 from motionlm.config import from_dict
 from motionlm.device import autocast
-from motionlm.features import AGENT_FEATURES, MAP_FEATURES
+from motionlm.features import (
+    AGENT_FEATURES,
+    MAP_FEATURES,
+    agent_feature_width,
+    map_feature_width,
+)
 
 log = logging.getLogger(__name__)
 
@@ -79,6 +84,9 @@ LANE_EDGE_REACH = 10.0  # metres ahead / behind within which road-edge points co
 LANE_EDGE_NONE = 20.0  # metres: the edge distance fed when no edge point is near
 # Map feature columns the lane features read (motionlm.features.map_features, one-hot kinds).
 _MAP_CENTRE_COL, _MAP_SOLID_COL = 4, 5
+
+
+LANE_GEOMETRIES: tuple[str, ...] = ("graph", "band")
 
 
 class ModelInputError(ValueError):
@@ -134,6 +142,11 @@ class ModelConfig:
     # teach the correction (the lane probe is unchanged), but with them closed-loop driving
     # no longer left the road. Needs the one-hot map kinds (FeatureConfig.map_kinds=
     # "one_hot"). Checkpoints without the key load with False.
+    lane_geometry: str = "graph"  # what "my lane" means for the lead and lane features:
+    # "graph" (`motionlm.lanes`: the lane-centre segment I am on, the lead along it and its
+    # successors, edges from road-edge polylines; holds on curves, junctions and real maps)
+    # or "band" (the nearest car within +-2 m of my heading line, edges = solid-line points:
+    # highway-env's straight roads only). Checkpoints without the key load with "band".
 
     def __post_init__(self) -> None:
         positive = (
@@ -165,6 +178,16 @@ class ModelConfig:
             )
         if not 0.0 <= self.dropout < 1.0:
             raise ModelInputError(f"ModelConfig.dropout must be in [0, 1), got {self.dropout}")
+        if self.lane_geometry not in LANE_GEOMETRIES:
+            raise ModelInputError(
+                f"ModelConfig.lane_geometry={self.lane_geometry!r}, expected one of "
+                f"{LANE_GEOMETRIES}"
+            )
+
+    @property
+    def map_kinds(self) -> str:
+        """The FeatureConfig.map_kinds family its map width implies ("all" or three kinds)."""
+        return "all" if self.map_features == map_feature_width("all") else "one_hot"
 
     @staticmethod
     def preset(name: str = "default", **overrides: Any) -> ModelConfig:
@@ -196,6 +219,8 @@ class ModelConfig:
             future_tokens=features.future_tokens,
             history_len=features.history_steps + 1,
             max_agents=max(kw.pop("max_agents", 8), features.num_modeled),
+            agent_features=kw.pop("agent_features", agent_feature_width(features.agent_types)),
+            map_features=kw.pop("map_features", map_feature_width(features.map_kinds)),
             **kw,
         )
 
@@ -521,16 +546,20 @@ class SceneEncoder(nn.Module):
             dim=-1,
         )  # (B, A, 4)
         q = a[:, :A] + self.pose_mlp(pose)
+        graph = cfg.lane_geometry == "graph" and (
+            self.lead_mlp is not None or self.lane_mlp is not None
+        )
+        lead_f, lane_f = self._graph_features(inputs) if graph else (None, None)
         if self.nbr_mlp is not None or self.lead_mlp is not None:
             rel, ok = self._relative(inputs)
             if self.nbr_mlp is not None:
                 q = q + _masked_max(self.nbr_mlp(rel), ok, dim=2)
             if self.lead_mlp is not None:
-                q = q + self.lead_mlp(
-                    lead_features(rel, ok, inputs.agent_feat[:, : cfg.num_modeled, -1, 6])
-                )
+                if lead_f is None:
+                    lead_f = lead_features(rel, ok, inputs.agent_feat[:, : cfg.num_modeled, -1, 6])
+                q = q + self.lead_mlp(lead_f)
         if self.lane_mlp is not None:
-            q = q + self.lane_mlp(self._lane(inputs))
+            q = q + self.lane_mlp(lane_f if lane_f is not None else self._lane(inputs))
         q = q * mod_ok.unsqueeze(-1).to(a.dtype)
         if cfg.fuse_tokens:
             src = torch.cat([memory, tokens], dim=1)  # (B, L + N + M, D)
@@ -547,16 +576,24 @@ class SceneEncoder(nn.Module):
         return _masked_max(self.nbr_mlp(rel), ok, dim=2)
 
     def _lead(self, inputs: ModelInputs) -> Tensor:
-        """(B, A, LEAD_FEATURES): `lead_features` of each modeled agent (before the MLP)."""
+        """(B, A, LEAD_FEATURES): the lead features of each modeled agent (before the MLP)."""
+        if self.cfg.lane_geometry == "graph":
+            return self._graph_features(inputs)[0]
         rel, ok = self._relative(inputs)
         return lead_features(rel, ok, inputs.agent_feat[:, : self.cfg.num_modeled, -1, 6])
 
     def _lane(self, inputs: ModelInputs) -> Tensor:
-        """(B, A, LANE_FEATURES): `lane_features` of each modeled agent (before the MLP)."""
+        """(B, A, LANE_FEATURES): the lane features of each modeled agent (before the MLP)."""
+        if self.cfg.lane_geometry == "graph":
+            return self._graph_features(inputs)[1]
         A = self.cfg.num_modeled
         return lane_features(
             inputs.map_feat, inputs.map_valid, inputs.start_xy[:, :A], inputs.start_heading[:, :A]
         )
+
+    def _graph_features(self, inputs: ModelInputs) -> tuple[Tensor, Tensor]:
+        """Lead and lane features of the modeled agents under lane_geometry="graph"."""
+        return graph_features(inputs, self.cfg.num_modeled, self.cfg.map_kinds)
 
     def _relative(self, inputs: ModelInputs) -> tuple[Tensor, Tensor]:
         """Every agent n's state at t0 relative to each modeled agent a, in a's heading frame:
@@ -589,6 +626,69 @@ class SceneEncoder(nn.Module):
             != torch.arange(A, device=cur.device)[:, None]
         )
         return rel, ok
+
+
+def graph_features(inputs: ModelInputs, num_modeled: int, map_kinds: str) -> tuple[Tensor, Tensor]:
+    """(lead (B, A, LEAD_FEATURES), lane (B, A, LANE_FEATURES)) of the A modeled agents on the
+    lane graph of the window's map (`motionlm.lanes`), in the layouts of `lead_features` and
+    `lane_features`: the lead along my lane (band fallback off lanes); the lane found, my
+    signed offset from it / 2 m, sin / cos of my heading minus the lane's, the road-edge
+    distances left / right / 5 m and their found flags."""
+    A = num_modeled
+    cur = inputs.agent_feat[:, :, -1].float()  # (B, N, F) at t0
+    ok = inputs.start_valid & inputs.agent_valid[:, :, -1]
+    heading = torch.atan2(cur[..., 3], cur[..., 2])
+    mf = inputs.map_feat.float()
+    is_lane, is_edge = lanes.kind_masks(mf, inputs.map_valid, map_kinds)
+    lead, m = lanes.lane_lead(
+        cur[..., 0:2],
+        heading,
+        cur[..., 6],
+        cur[..., 4:6],
+        ok,
+        mf[..., 0:2],
+        inputs.map_valid,
+        is_lane,
+        A,
+    )
+    present = lead.present.to(cur.dtype)
+    gap_m = torch.where(
+        lead.present,
+        lead.gap.clamp(0.0, LEAD_NONE_GAP),
+        torch.full_like(lead.gap, LEAD_NONE_GAP),
+    )
+    inv_ttc = lead.closing.clamp_min(0.0) / gap_m.clamp_min(geometry.INV_TTC_MIN_GAP)
+    inv_ttc = inv_ttc.clamp(0.0, geometry.INV_TTC_MAX) * present
+    lead_f = torch.stack(
+        [
+            present,
+            gap_m / _XY_SCALE,
+            lead.closing / _SPEED_SCALE,
+            inv_ttc,
+            lead.lateral / LEAD_LANE_HALF_WIDTH,
+        ],
+        dim=-1,
+    )
+    found = m.on_lane[:, :A].to(cur.dtype)
+    err = heading[:, :A] - m.lane_heading[:, :A]
+    left, right, has_l, has_r = lanes.edge_distances(
+        cur[:, :A, 0:2], heading[:, :A], mf[..., 0:2], inputs.map_valid, is_edge
+    )
+    lane_f = torch.stack(
+        [
+            found,
+            m.offset[:, :A] / 2.0,
+            torch.sin(err) * found,
+            torch.cos(err) * found,
+            left / 5.0,
+            right / 5.0,
+            has_l.to(cur.dtype),
+            has_r.to(cur.dtype),
+        ],
+        dim=-1,
+    )
+    dt = inputs.agent_feat.dtype
+    return lead_f.to(dt), lane_f.to(dt)
 
 
 def lane_features(

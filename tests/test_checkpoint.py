@@ -205,7 +205,7 @@ def test_dataset_dt_check(tmp_path, setup):
 def test_checkpoints_without_map_kinds_keep_the_legacy_map_encoding(tmp_path, setup):
     tok, model, *_ = setup
     d = ck.save_pretrained(tmp_path / "m", model, tok, FEAT)
-    assert ck.load_pretrained(d).features.map_kinds == "one_hot"  # new checkpoints
+    assert ck.load_pretrained(d).features.map_kinds == "all"  # new checkpoints
     meta = json.loads((d / "config.json").read_text())
     meta["features"].pop("map_kinds")
     (d / "config.json").write_text(json.dumps(meta))

@@ -505,7 +505,7 @@ def _lead_scene() -> dict:
 def test_lead_features_of_a_hand_built_scene():
     """present, bumper gap / 20, closing / 20, inverse TTC, lateral / 2 of the nearest agent
     ahead within 2 m laterally; none ahead -> [0, 100 / 20, 0, 0, 0]."""
-    model = make_model(lead_features=True)
+    model = make_model(lead_features=True, lane_geometry="band")
     with torch.no_grad():
         lead = model.encoder._lead(ModelInputs.from_batch(_lead_scene()))[0].numpy()
     np.testing.assert_allclose(lead[0], [1, 15 / 20, 5 / 20, 5 / 15, 0.25], atol=1e-6)
@@ -515,7 +515,7 @@ def test_lead_features_of_a_hand_built_scene():
 
 def test_lead_features_follow_the_lead_and_ignore_invalid_agents():
     batch = _lead_scene()
-    model = make_model(lead_features=True)
+    model = make_model(lead_features=True, lane_geometry="band")
     near = {k: v.copy() for k, v in batch.items()}
     near["agent_feat"][0, 3, -1, 0] = 8.0  # the lead now 3 m bumper gap
     gone = {k: v.copy() for k, v in batch.items()}
@@ -578,7 +578,7 @@ def test_lane_features_without_a_map_and_in_the_model():
         torch.zeros(1, 1),
     )[0, 0].numpy()
     np.testing.assert_allclose(none, [0, 0, 0, 0, LANE_EDGE_NONE / 5, LANE_EDGE_NONE / 5, 0, 0])
-    model = make_model(lane_features=True)
+    model = make_model(lane_features=True, lane_geometry="band")
     batch = _lead_scene()
     batch["map_feat"], batch["map_valid"] = _lane_map()
     moved = {k: v.copy() for k, v in batch.items()}

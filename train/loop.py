@@ -55,7 +55,7 @@ from motionlm.checkpoint import (
 )
 from motionlm.config import ConfigError, save_json, to_dict
 from motionlm.device import pick_device
-from motionlm.features import FeatureConfig
+from motionlm.features import FeatureConfig, agent_feature_width, map_feature_width
 from motionlm.model import ModelConfig, MotionLM
 from motionlm.scene import GOOD_DRIVERS
 from motionlm.train.data import (
@@ -350,6 +350,8 @@ def sync_model_config(model: ModelConfig, features: FeatureConfig, tokenizer: An
         "future_tokens": features.future_tokens,
         "history_len": features.history_steps + 1,
         "max_agents": max(model.max_agents, features.num_modeled),
+        "agent_features": agent_feature_width(features.agent_types),
+        "map_features": map_feature_width(features.map_kinds),
     }
     names = set(getattr(model, "__dataclass_fields__", {}))
     changes = {k: v for k, v in want.items() if k in names and getattr(model, k) != v}
