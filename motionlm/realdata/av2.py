@@ -157,12 +157,8 @@ _TYPE = {name: np.int8(i) for i, name in enumerate(AGENT_TYPES)}
 _LOGGED = np.int8(DRIVER_LABELS.index("logged"))
 
 
-def _has_scenario(folder: str) -> bool:
-    try:
-        names = os.listdir(folder)
-    except OSError:
-        return False
-    return any(n.startswith("scenario_") and n.endswith(".parquet") for n in names)
+def _is_scenario_file(name: str) -> bool:
+    return name.startswith("scenario_") and name.endswith(".parquet")
 
 
 def list_av2_records(paths: list[str]) -> list[RecordRef]:
@@ -176,20 +172,21 @@ def list_av2_records(paths: list[str]) -> list[RecordRef]:
     for p in paths:
         path = Path(p)
         if path.is_file():
-            if not (path.name.startswith("scenario_") and path.suffix == ".parquet"):
+            if not _is_scenario_file(path.name):
                 raise RealDataError(f"{path}: not an AV2 scenario_*.parquet file or folder")
             found.add(str(path.parent))
             continue
         if not path.is_dir():
             raise RealDataError(f"{path}: no such AV2 scenario file or folder")
-        before = len(found)
-        for root, dirs, _files in os.walk(path):
-            if _has_scenario(root):
+        here = 0
+        for root, dirs, files in os.walk(path):
+            if any(_is_scenario_file(f) for f in files):
                 found.add(root)
+                here += 1
                 dirs[:] = []  # a scenario folder holds no further scenarios
             else:
                 dirs.sort()
-        if len(found) == before:
+        if not here:
             raise RealDataError(f"{path}: holds no AV2 scenario folder (scenario_*.parquet)")
     return [RecordRef(format="av2", path=f) for f in sorted(found)]
 
@@ -230,19 +227,22 @@ def av2_track_id(track_id: str) -> int:
 
 
 def _read_table(parquet: Path) -> Any:
+    """The COLUMNS of the scenario parquet as a pyarrow Table (the file is parsed once; its
+    schema is consulted only to explain a failure)."""
     import pyarrow.parquet as pq
 
     try:
-        schema = pq.read_schema(parquet)
-    except Exception as e:  # pyarrow raises ArrowInvalid / OSError on a bad file
-        raise RealDataError(f"{parquet}: unreadable parquet file ({e})") from e
-    missing = [c for c in COLUMNS if c not in schema.names]
-    if missing:
-        raise RealDataError(f"{parquet}: missing column(s) {', '.join(missing)}")
-    try:
         return pq.read_table(parquet, columns=list(COLUMNS), use_threads=False)
-    except Exception as e:
-        raise RealDataError(f"{parquet}: unreadable parquet file ({e})") from e
+    except Exception as e:  # pyarrow raises ArrowInvalid / OSError / ... on a bad file
+        error = e
+    try:
+        names = pq.read_schema(parquet).names
+    except Exception:
+        names = None
+    missing = [c for c in COLUMNS if names is not None and c not in names]
+    if missing:
+        raise RealDataError(f"{parquet}: missing column(s) {', '.join(missing)}") from error
+    raise RealDataError(f"{parquet}: unreadable parquet file ({error})") from error
 
 
 def _column(table: Any, name: str, parquet: Path, dtype: Any) -> np.ndarray:
