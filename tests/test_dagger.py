@@ -562,6 +562,17 @@ def test_lead_ttc_on_a_hand_built_highway_situation():
     gate = InterventionGate(GateConfig(kinds=("ttc",), ttc_threshold=2.5, warmup_s=0), dt=0.1)
     lead.speed = 15.0
     assert gate.update(ttc=lead_ttc(env)) == (True, "ttc")
+    # With the rollout's recorder: motionlm.lanes on the recorded frame gives the same numbers.
+    from motionlm.sim.recorder import SceneRecorder
+
+    rec = SceneRecorder(env, ego_label="learner")  # records the current frame
+    assert lead_ttc(env, rec) == pytest.approx(2.0, abs=1e-3)
+    lead.speed = 30.0
+    rec.record()
+    assert lead_ttc(env, rec) == float("inf")
+    lead.position = lane.position(s + 4.0, 0.0)
+    rec.record()
+    assert lead_ttc(env, rec) == 0.0
 
 
 def test_label_share_sets_the_repeat_of_the_labelled_windows(tmp_path):

@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from motionlm import geometry
+from motionlm import geometry, lanes
 
 log = logging.getLogger(__name__)
 
@@ -96,13 +96,25 @@ def plan_discrepancy(
     return float(d[m].mean()) if m.any() else 0.0
 
 
-def lead_ttc(env: Any) -> float:
+def lead_ttc(env: Any, recorder: Any = None) -> float:
     """TTC (s) of the controlled vehicle of a live highway-env to the vehicle ahead in its lane.
 
-    The lead is highway-env's own lane neighbour (the road knows its lanes); the bumper gap
+    With the rollout's `recorder` (a `motionlm.sim.recorder.SceneRecorder` that has logged the
+    current frame) the lead, gap and closing speed are `motionlm.lanes`' on the recorded frame
+    and its map: the definition the model and the metrics use. Without one (a bare env), the
+    lead is highway-env's own lane neighbour (the road knows its lanes); the bumper gap
     (along the lane) and the TTC are `motionlm.geometry`'s, with both speeds along the lane.
     One rule of the gate's own: a lane neighbour whose rear overlaps the ego's front (gap <= 0)
     counts as touching, 0 s, even while it pulls away, so the expert takes over."""
+    if recorder is not None:
+        sc = recorder.recent_scene(0)
+        t = sc.tracks.num_steps - 1
+        lead = lanes.scene_lead(sc, sc.ego, np.array([t]))
+        if not lead["present"][t]:
+            return float("inf")
+        if lead["gap"][t] <= 0:
+            return 0.0
+        return float(lead["ttc"][t])
     u = env.unwrapped
     ego = u.vehicle
     front, _ = u.road.neighbour_vehicles(ego, ego.lane_index)

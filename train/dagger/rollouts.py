@@ -127,7 +127,7 @@ def rollout_episode(
                     expert_tok = cont[0][k - 1 :: k]  # (S/k, 2) at the token rate
                     disc = plan_discrepancy(plan, expert_tok)
             was_active = gate.active
-            expert_drives, reason = gate.update(ttc=lead_ttc(env), discrepancy=disc)
+            expert_drives, reason = gate.update(ttc=lead_ttc(env, rec), discrepancy=disc)
             if reason:
                 current = {
                     "round": round_index,
