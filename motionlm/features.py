@@ -42,6 +42,10 @@ def map_feature_width(encoding: str) -> int:
     return 4 + len(map_kind_columns(encoding)) + 1
 
 
+MIN_MAP_POINTS = 3  # windows hold at least this many points per polyline (invalid padding):
+# the exported encoder's lane graph (motionlm.lanes) is traced for P >= 3 segments' worth
+
+
 def agent_feature_width(agent_types: bool) -> int:
     """Per-step agent feature width: the 8 kinematic columns, then (with
     `FeatureConfig.agent_types`) a one-hot of the agent's type (motionlm.scene.AGENT_TYPES)."""
@@ -174,7 +178,8 @@ def map_features(
 ) -> tuple[np.ndarray, np.ndarray]:
     """The `num_polylines` polylines nearest the origin, as (M, P, F) features and (M, P) mask."""
     road = scene.road
-    P = road.points.shape[1] if road.points.ndim == 3 else 1
+    P0 = road.points.shape[1] if road.points.ndim == 3 else 1
+    P = max(P0, MIN_MAP_POINTS)  # padded with invalid points: see MIN_MAP_POINTS
     cols = map_kind_columns(kinds)
     feat = np.zeros((num_polylines, P, map_feature_width(kinds)), np.float32)
     valid = np.zeros((num_polylines, P), bool)
@@ -187,12 +192,16 @@ def map_features(
             for k in MAP_KINDS
         ]
     )
-    pts = to_frame(road.points.astype(np.float64), origin)  # (M0, P, 2)
+    pts = to_frame(road.points.astype(np.float64), origin)  # (M0, P0, 2)
+    rvalid = road.valid
+    if P > P0:
+        pts = np.concatenate([pts, np.zeros((len(pts), P - P0, 2))], axis=1)
+        rvalid = np.concatenate([rvalid, np.zeros((len(rvalid), P - P0), bool)], axis=1)
     seen = col[road.kind.astype(np.int64)] >= 0  # (M0,)
-    dist = np.where(road.valid & seen[:, None], np.linalg.norm(pts, axis=-1), np.inf).min(axis=1)
+    dist = np.where(rvalid & seen[:, None], np.linalg.norm(pts, axis=-1), np.inf).min(axis=1)
     order = np.argsort(dist, kind="stable")[:num_polylines]
     order = order[np.isfinite(dist[order])]
-    sel, sel_valid = pts[order], road.valid[order]
+    sel, sel_valid = pts[order], rvalid[order]
     nxt = np.concatenate([sel[:, 1:] - sel[:, :-1], sel[:, -1:] - sel[:, -2:-1]], axis=1)
     last = np.maximum(sel_valid.sum(axis=1) - 1, 0)
     # The last valid point has no successor: reuse the segment before it.

@@ -79,6 +79,21 @@ class LaneLead:
     along_lane: Tensor  # (B, A) bool: found along my lane (False: band fallback or none)
 
 
+def _at_least_one_segment(
+    map_xy: Tensor, map_valid: Tensor, keep: Tensor
+) -> tuple[Tensor, Tensor, Tensor]:
+    """A map with no polyline or fewer than 2 points per polyline gets one invalid 2-point
+    polyline, so that every reduction below has something to reduce over."""
+    B, M, P = map_valid.shape
+    if M > 0 and P > 1:
+        return map_xy, map_valid, keep
+    xy = map_xy.new_zeros(B, M + 1, max(P, 2), 2)
+    xy[:, :M, :P] = map_xy
+    valid = map_valid.new_zeros(B, M + 1, max(P, 2))
+    valid[:, :M, :P] = map_valid
+    return xy, valid, torch.cat([keep, keep.new_zeros(B, 1)], dim=1)
+
+
 def _segments(map_xy: Tensor, map_valid: Tensor, keep: Tensor) -> tuple[Tensor, ...]:
     """Segments of the kept polylines: start (B, M, S, 2), delta, unit direction, length
     (B, M, S), ok (B, M, S) bool, arc at the segment start (B, M, S), polyline length (B, M)."""
@@ -112,6 +127,7 @@ def match_lanes(
     is_lane: Tensor,  # (B, M) bool
 ) -> LaneMatch:
     """The lane segment each agent is on (see the module docstring)."""
+    map_xy, map_valid, is_lane = _at_least_one_segment(map_xy, map_valid, is_lane)
     a, d, u, seg_len, seg_ok, s0, _ = _segments(map_xy, map_valid, is_lane)
     B, M, S = seg_len.shape
     t, diff, dist = _project(pos, a, d, seg_len)
@@ -123,14 +139,14 @@ def match_lanes(
         & (dist < LANE_MATCH_RADIUS)
         & ok[..., None, None]
     )
-    score = torch.where(cand, dist, torch.full_like(dist, _BIG)).reshape(B, -1, M * S)
+    score = torch.where(cand, dist, torch.full_like(dist, _BIG)).reshape(B, pos.shape[1], M * S)
     best, idx = score.min(dim=-1)  # (B, N)
     on = best < _BIG * 0.5
     poly = torch.div(idx, S, rounding_mode="floor")
     flat = idx[..., None]
 
     def pick(x: Tensor) -> Tensor:  # (B, N, M, S) -> (B, N) at the best segment
-        return torch.gather(x.reshape(B, -1, M * S), 2, flat).squeeze(2)
+        return torch.gather(x.reshape(B, pos.shape[1], M * S), 2, flat).squeeze(2)
 
     t_b = pick(t)
     seg = lambda x: pick(x[:, None].expand(B, pos.shape[1], M, S))  # noqa: E731
@@ -141,7 +157,7 @@ def match_lanes(
     zero = torch.zeros_like(arc)
     return LaneMatch(
         on_lane=on,
-        poly=torch.where(on, poly, torch.zeros_like(poly)),
+        poly=poly * on.to(poly.dtype),
         arc=torch.where(on, arc, zero),
         offset=torch.where(on, offset, zero),
         lane_heading=torch.where(on, torch.atan2(uy, ux), zero),
@@ -151,14 +167,17 @@ def match_lanes(
 def successor_distances(map_xy: Tensor, map_valid: Tensor, is_lane: Tensor) -> Tensor:
     """(B, M, M): metres from the end of polyline i to the start of polyline j along up to
     SUCCESSOR_DEPTH successors (0 when j directly follows i, _BIG when j is not reached)."""
+    M0 = map_xy.shape[1]
+    map_xy, map_valid, is_lane = _at_least_one_segment(map_xy, map_valid, is_lane)
     _, _, u, seg_len, seg_ok, _, length = _segments(map_xy, map_valid, is_lane)
     B, M, _ = seg_len.shape
     P = map_xy.shape[2]
     n_seg = seg_ok.sum(-1)  # (B, M) valid segments
     steps = torch.arange(P - 1, device=map_xy.device)
     # First / last valid segment (a valid prefix in windows; any mask is handled).
-    first_seg = torch.where(seg_ok, P - 1 - steps, torch.zeros_like(steps)).argmax(-1)
-    last_seg = torch.where(seg_ok, steps + 1, torch.zeros_like(steps)).argmax(-1)
+    okf = seg_ok.to(map_xy.dtype)  # float scores: argmax over ints is not in every runtime
+    first_seg = (okf * (P - 1 - steps).to(map_xy.dtype)).argmax(-1)
+    last_seg = (okf * (steps + 1).to(map_xy.dtype)).argmax(-1)
     first = torch.gather(map_xy, 2, first_seg[..., None, None].expand(B, M, 1, 2)).squeeze(2)
     last = torch.gather(map_xy, 2, (last_seg + 1)[..., None, None].expand(B, M, 1, 2)).squeeze(2)
     u_first = torch.gather(u, 2, first_seg[..., None, None].expand(B, M, 1, 2)).squeeze(2)
@@ -174,7 +193,7 @@ def successor_distances(map_xy: Tensor, map_valid: Tensor, is_lane: Tensor) -> T
     for _ in range(SUCCESSOR_DEPTH - 1):  # one more polyline in between per pass
         via = dist[:, :, :, None] + length[:, None, :, None] + d1[:, None, :, :]  # (B,M,K,M)
         dist = torch.minimum(dist, via.amin(dim=2)).clamp(max=_BIG)
-    return dist
+    return dist[:, :M0, :M0]
 
 
 def lane_lead(
@@ -192,6 +211,7 @@ def lane_lead(
     agent's lane match."""
     A = num_queries
     B, N = ok.shape
+    map_xy, map_valid, is_lane = _at_least_one_segment(map_xy, map_valid, is_lane)
     m = match_lanes(pos, heading, ok, map_xy, map_valid, is_lane)
     _, _, _, _, _, _, poly_len = _segments(map_xy, map_valid, is_lane)
     dsucc = successor_distances(map_xy, map_valid, is_lane)  # (B, M, M)
@@ -253,6 +273,7 @@ def edge_distances(
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """Distance to the nearest road-edge point on my left / right within +-LANE_EDGE_REACH m
     along my heading (LANE_EDGE_NONE where none), and whether one was found: (B, A) each."""
+    map_xy, map_valid, is_edge = _at_least_one_segment(map_xy, map_valid, is_edge)
     a, d, _, seg_len, seg_ok, _, _ = _segments(map_xy, map_valid, is_edge)
     _, diff, dist = _project(pos, a, d, seg_len)  # diff = me - nearest point
     c, s = torch.cos(heading)[..., None, None], torch.sin(heading)[..., None, None]
@@ -262,10 +283,11 @@ def edge_distances(
     B, Aq = pos.shape[:2]
     none = torch.full_like(dist, LANE_EDGE_NONE)
     left_c, right_c = near & (lat > 0), near & (lat <= 0)
-    left = torch.where(left_c, dist, none).reshape(B, Aq, -1).amin(-1).clamp(max=LANE_EDGE_NONE)
-    right = torch.where(right_c, dist, none).reshape(B, Aq, -1).amin(-1).clamp(max=LANE_EDGE_NONE)
-    has_l = left_c.reshape(B, Aq, -1).any(-1)
-    has_r = right_c.reshape(B, Aq, -1).any(-1)
+    MS = dist.shape[2] * dist.shape[3]
+    left = torch.where(left_c, dist, none).reshape(B, Aq, MS).amin(-1).clamp(max=LANE_EDGE_NONE)
+    right = torch.where(right_c, dist, none).reshape(B, Aq, MS).amin(-1).clamp(max=LANE_EDGE_NONE)
+    has_l = left_c.reshape(B, Aq, MS).any(-1)
+    has_r = right_c.reshape(B, Aq, MS).any(-1)
     return left, right, has_l, has_r
 
 
@@ -291,7 +313,7 @@ def kind_masks(
     if "road_edge" in cols:
         edge = kind[..., cols.index("road_edge")] & present
         has_edge = edge.any(dim=1, keepdim=True)
-        is_edge = torch.where(has_edge, edge, solid)
+        is_edge = (edge & has_edge) | (solid & ~has_edge)
     else:
         is_edge = solid
     return is_lane, is_edge

@@ -549,7 +549,7 @@ def test_encoder_and_decoder_step_match_eager(exported, runtimes, backend):
     rt = runtimes[backend]
     enc = lambda f: rt.run_graph("encoder", f)  # noqa: E731 (checked against the spec)
     dec = lambda f: rt.run_graph("decoder_step", f)  # noqa: E731
-    for B, P, seed in ((1, 1, 0), (2, 3, 1), (5, 7, 2)):
+    for B, P, seed in ((1, 3, 0), (2, 4, 1), (5, 7, 2)):  # P >= 3: MIN_MAP_POINTS
         batch = example_batch(pre.features, pre.model_cfg, B, P, seed)
         assert encoder_parity(pre.model, enc, batch) <= 1e-4, (B, P)
     A = pre.model_cfg.num_modeled
@@ -958,7 +958,7 @@ def test_bad_inputs_and_dirs_on_a_real_export(exported, runtimes, tmp_path):
     rt = runtimes["onnx"]
     batch = example_batch(pre.features, pre.model_cfg, 2, 4)
     bad = {**batch, "agent_feat": batch["agent_feat"][:, :, :, :6]}
-    with pytest.raises(InputSpecError, match=r"'agent_feat'.*axis 3 must be 8"):
+    with pytest.raises(InputSpecError, match=r"'agent_feat'.*axis 3 must be 13"):
         rt.predict(bad)
     bad = {**batch, "agent_feat": batch["agent_feat"][:, :4]}  # N = 4, the export has N = 5
     with pytest.raises(InputSpecError, match=r"'agent_feat'.*axis 1 must be 5"):

@@ -74,7 +74,7 @@ def test_curved_lane_lead_is_in_my_lane_not_the_one_the_heading_line_crosses():
     assert abs(float(lead.gap[0, 0]) - 26.0) < 0.1
     assert abs(float(lead.closing[0, 0]) - (10.0 - 6.0 * np.cos(30.0 / 50.0))) < 1e-3
     # the heading band would have picked nothing (the lead is 8.6 m to my left) or the outer car
-    lon, lat = geometry.relative_position(me[0], me[1], np.stack([lead_car[0], outer[0]]))
+    _, lat = geometry.relative_position(me[0], me[1], np.stack([lead_car[0], outer[0]]))
     assert abs(lat[0]) > geometry.LANE_HALF_WIDTH
     assert m.on_lane.all() and int(m.poly[0, 2]) != int(m.poly[0, 0])
 

@@ -3,12 +3,15 @@
 from __future__ import annotations
 
 from collections import Counter
+from pathlib import Path
 
 import numpy as np
 
 from motionlm.eval.metrics import EpisodeLog
 from motionlm.eval.viz import box_corners, flip_y, new_recording, prob_colors, record_episode
 from tests.fixtures import hand_scene, lane_lines
+
+AV2_DIR = Path(__file__).parent / "data" / "av2"
 
 
 def episode(T: int = 12, A: int = 3) -> EpisodeLog:
@@ -119,3 +122,36 @@ def test_viz_cli_records_a_dataset_scene(tmp_path):
     assert rows["/world/agents"] == scene.tracks.num_steps and static["/world/map/centre"]
     assert "/world/plan/futures" not in rows
     assert main(["viz", "--data", str(tmp_path / "data"), "--scene", "5", "--rrd", str(rrd)]) == 2
+
+
+def test_real_scene_recording_has_every_map_kind_logged_futures_and_sampled_modes(tmp_path):
+    """The AV2 fixture in rerun: map by kind (no y flip for a y-up log), agents by type, the
+    logged futures from the current step and a model's sampled joint modes."""
+    import torch
+
+    from motionlm.checkpoint import Pretrained
+    from motionlm.eval.viz import save_scene, scene_predictions, y_down
+    from motionlm.features import FeatureConfig
+    from motionlm.model import ModelConfig, MotionLM
+    from motionlm.realdata import list_records, read_record
+    from motionlm.tokenizer import VerletTokenizer
+    scene = read_record(list_records("av2", [str(AV2_DIR)])[0])
+    assert not y_down(scene)
+    feats = FeatureConfig(num_modeled=2, num_context=8, num_polylines=16, future_tokens=4)
+    tok = VerletTokenizer()
+    torch.manual_seed(0)
+    model = MotionLM(
+        ModelConfig.for_features(feats, tok.vocab_size, d_model=16, num_heads=2, num_latents=4)
+    ).eval()
+    pred = scene_predictions(scene, Pretrained(model, tok, feats, model.cfg), num_rollouts=8)
+    assert int(pred["step"]) == scene.current_step == 49
+    K = len(pred["prob"])
+    assert 1 <= K <= 6 and abs(float(pred["prob"].sum()) - 1.0) < 1e-5
+    assert pred["xy"].shape == (K, 2, 4, 2) and np.isfinite(pred["xy"]).all()
+    path = save_scene(tmp_path / "av2.rrd", scene, pred)
+    rows, static = read_rows(path)
+    for kind in ("centre", "bike_lane", "boundary_solid", "boundary_striped", "road_edge"):
+        assert static[f"/world/map/{kind}"], kind
+    assert static["/world/map/crosswalk"] and static["/world/logged/futures"]
+    assert rows["/world/agents"] == scene.tracks.num_steps
+    assert sum(rows[f"/world/sampled/mode_{k}"] for k in range(K)) == K

@@ -46,7 +46,8 @@ def _dynamic_shapes(model_cfg: Any) -> tuple[dict[str, Any], tuple[Any, ...]]:
     B = Dim("B", min=1, max=MAX_BATCH)
     # N stays static (= FeatureConfig.num_context): slicing the first A of N agents makes
     # torch.export guard on N != A, which a dynamic N cannot satisfy over its whole range.
-    M, P = Dim("M", min=1, max=4096), Dim("P", min=1, max=4096)
+    M = Dim("M", min=1, max=4096)
+    P = Dim("P", min=3, max=4096)  # the lane graph (motionlm.lanes) specialises P < 3
     enc = {
         "agent_feat": {0: B},
         "agent_valid": {0: B},
