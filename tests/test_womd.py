@@ -427,16 +427,11 @@ def test_varint_and_fields():
 
 def test_run_of_fixed_stops_at_other_layout():
     dtype, template = pw.fixed_layout_dtype(2, [(1, "d"), (2, "d"), (3, "d")])
-    pt = lambda x, y: (
-        b"\x12\x1b\x09"
-        + struct.pack("<d", x)
-        + b"\x11"
-        + struct.pack(  # noqa: E731
-            "<d", y
-        )
-        + b"\x19"
-        + struct.pack("<d", 0.0)
-    )
+
+    def pt(x: float, y: float) -> bytes:
+        xy = b"\x09" + struct.pack("<d", x) + b"\x11" + struct.pack("<d", y)
+        return b"\x12\x1b" + xy + b"\x19" + struct.pack("<d", 0.0)
+
     odd = b"\x12\x12\x09" + struct.pack("<d", 9.0) + b"\x11" + struct.pack("<d", 9.0)  # no z
     buf = pt(1, 2) + pt(3, 4) + odd + pt(5, 6)
     run = pw.run_of_fixed(buf, 0, len(buf), dtype, template)

@@ -18,8 +18,9 @@ stops at the first one that differs, so the caller can go on with `fields` from 
 from __future__ import annotations
 
 import struct
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from functools import lru_cache
+from typing import Any
 
 import numpy as np
 
@@ -180,13 +181,11 @@ def run_of_fixed(buf: bytes, pos: int, end: int, dtype: np.dtype, template: byte
 @lru_cache(maxsize=32)
 def tag_columns(dtype: np.dtype) -> tuple[int, ...]:
     """Byte positions of the tag / length bytes in a `fixed_layout_dtype` record."""
-    return tuple(dtype.fields[n][1] for n in dtype.names if n.startswith("_"))
+    fields: Mapping[str, Any] = dtype.fields or {}
+    return tuple(fields[n][1] for n in fields if n.startswith("_"))
 
 
 @lru_cache(maxsize=32)
 def _bool_columns(dtype: np.dtype) -> tuple[int, ...]:
-    return tuple(
-        dtype.fields[n][1]
-        for n in dtype.names
-        if n.startswith("f") and dtype.fields[n][0] == np.uint8
-    )
+    fields: Mapping[str, Any] = dtype.fields or {}
+    return tuple(fields[n][1] for n in fields if n.startswith("f") and fields[n][0] == np.uint8)

@@ -27,7 +27,9 @@ What a Scene gets from a Scenario:
   not cross); road_edge -> "road_edge"; crosswalk -> "crosswalk" (closed polygon); stop_sign ->
   "stop_sign" (one point, its position). Subtype = the source type code. Speed bumps and
   driveways are not stored (no kind for them), nor features with no points. Every polyline is
-  resampled and cut by `resample_pieces`; the pieces keep the feature id. Lane entry / exit
+  resampled and cut as `resample_pieces` does (`resample_all`: all polylines in one batch);
+  the pieces keep the feature id. A feature's points are read where its repeated MapPoint
+  field is written contiguously (as every protobuf serializer writes it). Lane entry / exit
   lanes and neighbours are not stored: the lane graph is rebuilt from end points, and a lane's
   point order is its driving direction.
 - signals: dynamic_map_states[t].lane_states -> one row per controlled lane (sorted by lane
@@ -230,17 +232,33 @@ def _scan_body(buf: bytes, s: int, e: int, point_field: int) -> tuple[dict[int, 
     return ints, -1, dbl
 
 
+def _usual_feature(buf: bytes, a: int, b: int) -> tuple[int, tuple[int, int, int]] | None:
+    """(id, (kind field, start, end)) of a MapFeature laid out as id then its one kind field
+    (the usual layout); None otherwise."""
+    if a >= b or buf[a] != 0x08:
+        return None
+    v, p = pw.varint(buf, a + 1)
+    if p >= b or buf[p] >= 0x80 or buf[p] & 7 != pw.LEN:
+        return None
+    n, q = pw.varint(buf, p + 1)
+    return (pw.signed64(v), (buf[p] >> 3, q, b)) if q + n == b else None
+
+
 def _scan_feature(buf: bytes, a: int, b: int) -> _Feature | None:
     """A map feature's id, kind, type code and where its points start; None for the kinds
     not stored (speed bump, driveway) and for an empty feature."""
     fid = 0
     body: tuple[int, int, int] | None = None  # (oneof field, start, end)
-    for num, wt, val in pw.fields(buf, a, b):
-        if num == _F_ID and wt == pw.VARINT:
-            fid = pw.signed64(val)  # type: ignore[arg-type]
-        elif wt == pw.LEN and num in (_F_LANE, _F_LINE, _F_EDGE, _F_STOP, _F_CROSS):
-            body = (num, *val)  # type: ignore[assignment]
-    if body is None:
+    usual = _usual_feature(buf, a, b)
+    if usual is not None:
+        fid, body = usual
+    else:
+        for num, wt, val in pw.fields(buf, a, b):
+            if num == _F_ID and wt == pw.VARINT:
+                fid = pw.signed64(val)  # type: ignore[arg-type]
+            elif wt == pw.LEN and num in (_F_LANE, _F_LINE, _F_EDGE, _F_STOP, _F_CROSS):
+                body = (num, *val)  # type: ignore[assignment, misc]
+    if body is None or body[0] not in (_F_LANE, _F_LINE, _F_EDGE, _F_STOP, _F_CROSS):
         return None
     which, s, e = body
     if which == _F_STOP:  # one point: its position (field 2)
@@ -413,7 +431,8 @@ def _decode_map(buf: bytes, ranges: list[tuple[int, int]]) -> RoadMap:
 
 def _lane_state(buf: bytes, a: int, b: int) -> tuple[int, int, tuple[int, int] | None]:
     """(lane, state, stop-point range) of a TrafficSignalLaneState."""
-    lane, state, stop = 0, 0, None
+    lane, state = 0, 0
+    stop: tuple[int, int] | None = None
     pos = a
     # Usual layout: lane (tag 0x08), state (0x10, one byte), stop point (0x1a, last field).
     if pos < b and buf[pos] == 0x08:
@@ -474,12 +493,12 @@ def _decode_signals(buf: bytes, ranges: list[tuple[int, int]], num_steps: int) -
     remap = np.empty(len(order), np.int64)
     for new, lane in enumerate(order):
         remap[rows[lane]] = new
-    state = np.zeros((len(order), num_steps), np.int8)
+    codes = np.zeros((len(order), num_steps), np.int8)  # (Q, T)
     if cells:
         c = np.array(cells, np.int64)
-        state[remap[c[:, 0]], c[:, 1]] = c[:, 2]
+        codes[remap[c[:, 0]], c[:, 1]] = c[:, 2]
     stop_xy = np.array([stops[rows[k]] for k in order], np.float32).reshape(-1, 2)
-    return TrafficSignals(lane_id=np.array(order, np.int64), stop_xy=stop_xy, state=state)
+    return TrafficSignals(lane_id=np.array(order, np.int64), stop_xy=stop_xy, state=codes)
 
 
 def decode_scenario(buf: bytes) -> Scene:
