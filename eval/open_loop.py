@@ -5,9 +5,23 @@
 
 Windows: every scene's ego is the centre agent at t0 = history_steps, +2 s, ... while its
 whole 8 s future is logged; the model samples R joint rollouts of the A modeled agents,
-`aggregate_modes` turns them into K = 6 joint modes with probabilities.
+`aggregate_modes` turns them into K = 6 joint modes with probabilities. A logged scenario
+(`Scene.current_step` >= 0: WOMD, AV2) gives one window at t0 = current_step, centred on the
+ego (the SDC / AV), whose modeled agents are the ego, then the interactive pair
+(ROLE_INTEREST), then the agents to predict (ROLE_PREDICT), then the nearest others.
 
-Metrics at 3, 5 and 8 s (token indices 5, 9, 15 at 2 Hz) and their mean over the three:
+WOMD-style metrics (`motionlm.eval.motion_metrics`, written to motion_metrics.json / .md and
+under "motion_metrics" in open_loop.json): the same modes, tokens decoded to positions at the
+2 Hz token rate (3 / 5 / 8 s = token 6 / 10 / 16), ground truth from the scene with its own
+validity. "per_agent" scores the modeled agents with ROLE_PREDICT or ROLE_INTEREST (all
+modeled agents in a scene without roles); "joint" scores the interactive pair where two of it
+are modeled, else the per-agent set (`scored_masks`; the counts are in "joint_agents").
+Context agents (window slots past A) enter the overlap test at their logged positions.
+
+The metrics below are this module's own (`window_metrics`, kept for comparison with earlier
+runs):
+
+At 3, 5 and 8 s (token indices 5, 9, 15 at 2 Hz) and their mean over the three:
 - minADE / minFDE (joint): min over the K modes of the mean over modeled agents (those logged
   at the horizon) of the average / final displacement; `ego_` variants use slot 0 only.
 - miss rate (joint): no mode has *every* modeled agent within the lateral / longitudinal
@@ -43,6 +57,7 @@ import logging
 import math
 import time
 from collections.abc import Callable, Iterator
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -51,36 +66,33 @@ import numpy as np
 from motionlm import geometry
 from motionlm.agent.policy import OPEN_LOOP_TOP_P
 from motionlm.config import save_json
+from motionlm.eval.motion_metrics import (
+    HORIZONS_S,
+    MISS_THRESHOLDS,
+    MotionInputs,
+    boxes_overlap,
+    concat_inputs,
+    metrics_markdown,
+    motion_metrics,
+    speed_scale,
+)
 from motionlm.eval.viz import box_corners
-from motionlm.features import FeatureConfig, Window, closing_windows, make_window, stack_windows
+from motionlm.features import (
+    FeatureConfig,
+    Window,
+    closing_windows,
+    make_window,
+    stack_windows,
+    to_frame,
+)
+from motionlm.scene import ROLE_INTEREST, ROLE_PREDICT, Scene, wrap_angle
 
 log = logging.getLogger(__name__)
 
-HORIZONS_S: tuple[float, ...] = (3.0, 5.0, 8.0)
-# Waymo motion metrics: (lateral, longitudinal) miss thresholds in metres per horizon.
-MISS_THRESHOLDS: dict[float, tuple[float, float]] = {
-    3.0: (1.0, 2.0),
-    5.0: (1.8, 3.6),
-    8.0: (3.0, 6.0),
-}
-
 Predictor = Callable[[dict[str, np.ndarray]], np.ndarray]  # batch -> xy (B, R, A, T, 2)
 
-
-def speed_scale(speed: np.ndarray) -> np.ndarray:
-    """Waymo's threshold scale: 0.5 below 1.4 m/s, linear to 1.0 at 11 m/s."""
-    return np.clip(0.5 + 0.5 * (np.asarray(speed) - 1.4) / (11.0 - 1.4), 0.5, 1.0)
-
-
-def boxes_overlap(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """(...) bool: do oriented boxes a and b (..., 4, 2 corners in order) intersect (SAT)?"""
-    axes = np.concatenate(
-        [a[..., 1:3, :] - a[..., 0:2, :], b[..., 1:3, :] - b[..., 0:2, :]], axis=-2
-    )  # (..., 4, 2): two edge directions per box
-    pa = np.einsum("...kd,...cd->...kc", axes, a)  # (..., 4 axes, 4 corners)
-    pb = np.einsum("...kd,...cd->...kc", axes, b)
-    sep = (pa.max(-1) < pb.min(-1)) | (pb.max(-1) < pa.min(-1))  # (..., 4)
-    return ~sep.any(-1)
+# Roles modeled first after the centre agent in a real log's window (`modeled_priority`).
+PRIORITY_ROLES: tuple[int, ...] = (ROLE_INTEREST, ROLE_PREDICT)
 
 
 def _headings(xy: np.ndarray, start_xy: np.ndarray, start_heading: np.ndarray) -> np.ndarray:
@@ -166,18 +178,147 @@ def _overlap(xy: np.ndarray, valid: np.ndarray | None, w: Window, size: np.ndarr
     return float(ov.any())
 
 
-def _windows(ds: Any, cfg: FeatureConfig, max_windows: int, stride_steps: int) -> Iterator[Window]:
+def modeled_priority(scene: Scene) -> list[int]:
+    """Agents a real log asks about, in the order they are modeled after the ego: the
+    interactive pair (ROLE_INTEREST), then the agents to predict (ROLE_PREDICT: WOMD
+    tracks_to_predict, AV2 scored tracks), each group in track order."""
+    role = np.asarray(scene.tracks.role)
+    out: list[int] = []
+    for flag in PRIORITY_ROLES:
+        out += [int(a) for a in np.flatnonzero(role & flag) if int(a) not in out]
+    return [a for a in out if a != scene.ego]
+
+
+@dataclass(frozen=True)
+class WindowTruth:
+    """What the motion metrics need of a window beyond the Window itself, cut from the scene
+    in the window frame: the logged futures of the A modeled agents at the token rate (with
+    the log's own validity, gaps kept), their boxes, types, roles and speed at t0, and the
+    logged futures of the context agents (for the overlap test)."""
+
+    gt_xy: np.ndarray  # (A, T, 2)
+    gt_heading: np.ndarray  # (A, T)
+    gt_valid: np.ndarray  # (A, T) bool
+    speed: np.ndarray  # (A,) |speed| at t0
+    length: np.ndarray  # (A,)
+    width: np.ndarray  # (A,)
+    agent_type: np.ndarray  # (A,) AGENT_TYPES index
+    role: np.ndarray  # (A,) ROLE_* flags
+    ctx_xy: np.ndarray  # (C, T, 2) context agents (window slots A..N-1)
+    ctx_heading: np.ndarray  # (C, T)
+    ctx_valid: np.ndarray  # (C, T) bool
+    ctx_length: np.ndarray  # (C,)
+    ctx_width: np.ndarray  # (C,)
+
+
+def window_truth(scene: Scene, w: Window, t0: int, cfg: FeatureConfig) -> WindowTruth:
+    """The `WindowTruth` of window w cut from `scene` at step t0 (see `make_window`)."""
+    tr = scene.tracks
+    A, k, T = cfg.num_modeled, cfg.steps_per_token, cfg.future_tokens
+    idx = w.agent_index
+    present = idx >= 0
+    safe = np.where(present, idx, 0)
+    fut_t = t0 + k * np.arange(1, T + 1)
+    ok_t = fut_t < tr.num_steps
+    ft = np.clip(fut_t, 0, tr.num_steps - 1)
+    xy = to_frame(tr.xy[safe][:, ft].astype(np.float64), w.origin)  # (N, T, 2)
+    hd = wrap_angle(tr.heading[safe][:, ft].astype(np.float64) - w.origin[2])
+    valid = tr.valid[safe][:, ft] & ok_t[None] & present[:, None]
+    xy = xy * valid[..., None]
+    hd = hd * valid
+    L = np.where(present, tr.length[safe], 0.0)
+    W = np.where(present, tr.width[safe], 0.0)
+    return WindowTruth(
+        gt_xy=xy[:A],
+        gt_heading=hd[:A],
+        gt_valid=valid[:A],
+        speed=np.where(present[:A], np.abs(tr.speed[safe[:A], t0]), 0.0),
+        length=L[:A],
+        width=W[:A],
+        agent_type=np.where(present[:A], tr.agent_type[safe[:A]], 0).astype(np.int64),
+        role=np.where(present[:A], tr.role[safe[:A]], 0).astype(np.int64),
+        ctx_xy=xy[A:],
+        ctx_heading=hd[A:],
+        ctx_valid=valid[A:],
+        ctx_length=L[A:],
+        ctx_width=W[A:],
+    )
+
+
+def scored_masks(w: Window, truth: WindowTruth) -> tuple[np.ndarray, np.ndarray, str]:
+    """(per_agent (A,), joint (A,), joint_source) masks of the modeled agents to score.
+
+    per_agent: the modeled agents with ROLE_PREDICT or ROLE_INTEREST when the window has
+    any (a real log's agents to predict), else every modeled agent present at t0 (simulated
+    scenes carry no roles). joint: the interactive pair (ROLE_INTEREST) when at least two of
+    it are modeled ("interest"), else the per-agent set ("scored")."""
+    A = truth.role.shape[0]
+    present = w.start_valid[:A]
+    asked = present & ((truth.role & (ROLE_PREDICT | ROLE_INTEREST)) > 0)
+    per = asked if asked.any() else present.copy()
+    pair = present & ((truth.role & ROLE_INTEREST) > 0)
+    if pair.sum() >= 2:
+        return per, pair, "interest"
+    return per, per, "scored"
+
+
+def motion_inputs(
+    modes_xy: np.ndarray,  # (K, A, T, 2)
+    prob: np.ndarray,  # (K,)
+    mode_valid: np.ndarray,  # (K,)
+    w: Window,
+    truth: WindowTruth,
+    mask: np.ndarray,  # (A,)
+    token_dt: float,
+) -> MotionInputs:
+    """One window's `MotionInputs` (B = 1) for the agents in `mask`."""
+    A = modes_xy.shape[1]
+    return MotionInputs(
+        pred_xy=np.asarray(modes_xy, np.float64)[None],
+        pred_prob=np.asarray(prob, np.float64)[None],
+        gt_xy=truth.gt_xy[None],
+        gt_valid=truth.gt_valid[None],
+        gt_heading=truth.gt_heading[None],
+        current_xy=w.start_xy[None, :A].astype(np.float64),
+        current_heading=w.start_heading[None, :A].astype(np.float64),
+        current_speed=truth.speed[None].astype(np.float64),
+        current_valid=w.start_valid[None, :A].copy(),
+        length=truth.length[None].astype(np.float64),
+        width=truth.width[None].astype(np.float64),
+        agent_type=truth.agent_type[None],
+        agent_mask=np.asarray(mask, bool)[None],
+        mode_valid=np.asarray(mode_valid, bool)[None],
+        ctx_xy=truth.ctx_xy[None],
+        ctx_heading=truth.ctx_heading[None],
+        ctx_valid=truth.ctx_valid[None],
+        ctx_length=truth.ctx_length[None].astype(np.float64),
+        ctx_width=truth.ctx_width[None].astype(np.float64),
+        steps_per_second=1.0 / token_dt,
+    )
+
+
+def _windows(
+    ds: Any, cfg: FeatureConfig, max_windows: int, stride_steps: int
+) -> Iterator[tuple[Window, WindowTruth]]:
+    """Windows of a dataset with their truth. A logged scenario (current_step >= 0: WOMD,
+    AV2) gives one window at t0 = current_step centred on the ego, modeling the agents of
+    `modeled_priority` first; a simulated scene gives one every `stride_steps` from
+    history_steps while the ego's whole future is logged."""
     n = 0
     for i in range(len(ds)):
         sc = ds[i]
         T = sc.tracks.num_steps
-        for t0 in range(cfg.history_steps, T - cfg.future_steps, stride_steps):
+        if sc.current_step >= 0:
+            starts, prio = [int(sc.current_step)], modeled_priority(sc)
+        else:
+            starts, prio = list(range(cfg.history_steps, T - cfg.future_steps, stride_steps)), []
+        for t0 in starts:
             if not sc.tracks.valid[sc.ego, t0]:
                 continue
-            w = make_window(sc, t0, sc.ego, cfg)
-            if not w.future_valid[0, -1]:
+            w = make_window(sc, t0, sc.ego, cfg, prio)
+            if sc.current_step < 0 and not w.future_valid[0, -1]:
                 continue
-            yield w
+            yield w, window_truth(sc, w, t0, cfg)
             n += 1
             if n >= max_windows:
                 return
@@ -402,26 +543,39 @@ def evaluate_open_loop(
 
         check_dataset_compatible(pre, float(ds.info.get("dt", cfg.dt)), str(data_dir))
     stride = max(1, round(stride_s / cfg.dt))
-    windows = list(_windows(ds, cfg, max_windows, stride))
-    if not windows:
+    pairs = list(_windows(ds, cfg, max_windows, stride))
+    if not pairs:
         raise ValueError(
             f"{data_dir}: no window with a fully logged {cfg.future_tokens * cfg.token_dt:g} s "
-            "ego future (scenes too short?)"
+            "ego future (scenes too short?), and no logged scenario whose ego is valid at its "
+            "current step"
         )
+    windows = [w for w, _ in pairs]
     results: dict[str, Any] = {}
+    motion: dict[str, Any] = {}
     t_start = time.perf_counter()
     for name, fn in predictors.items():
         rows = []
-        for b in range(0, len(windows), batch_size):
-            chunk = windows[b : b + batch_size]
-            xy = np.asarray(fn(stack_windows(chunk)))  # (B, R, A, T, 2)
+        per_parts: list[MotionInputs] = []
+        joint_parts: list[MotionInputs] = []
+        sources = {"interest": 0, "scored": 0}
+        for b in range(0, len(pairs), batch_size):
+            chunk = pairs[b : b + batch_size]
+            xy = np.asarray(fn(stack_windows([w for w, _ in chunk])))  # (B, R, A, T, 2)
             A = xy.shape[2]
-            for k, w in enumerate(chunk):
+            for k, (w, truth) in enumerate(chunk):
                 valid = w.future_valid[:A] & w.start_valid[:A, None]  # (A, T)
                 modes = aggregate_modes(xy[k], valid, num_modes)
                 rows.append(window_metrics(modes.xy, modes.mode_valid, w, cfg.token_dt))
+                per, joint, source = scored_masks(w, truth)
+                sources[source] += 1
+                args = (modes.xy, modes.prob, modes.mode_valid, w, truth)
+                per_parts.append(motion_inputs(*args, per, cfg.token_dt))
+                joint_parts.append(motion_inputs(*args, joint, cfg.token_dt))
         results[name] = _summarise(rows)
         log.info("open loop (%s): %s", name, {k: round(v, 3) for k, v in results[name].items()})
+        motion[name] = _motion_results(per_parts, joint_parts, sources)
+    results["motion_metrics"] = motion
     first = next(iter(predictors))
     results["lead_response"] = lead_response(windows, predictors[first], cfg.token_dt, dt=cfg.dt)
     results["lead_response"]["decoding"] = first
@@ -451,8 +605,51 @@ def evaluate_open_loop(
         out["note"] = note
     if out_dir is not None:
         Path(out_dir).mkdir(parents=True, exist_ok=True)
-        save_json(_nan_to_none(out), Path(out_dir) / "open_loop.json")
+        save_json(_nan_to_none(_json_keys(out)), Path(out_dir) / "open_loop.json")
+        write_motion_metrics(motion, out_dir, out["config"])
     return out
+
+
+def _motion_results(
+    per_parts: list[MotionInputs], joint_parts: list[MotionInputs], sources: dict[str, int]
+) -> dict[str, Any]:
+    """`motion_metrics` of the per-agent and joint selections of every window, in one dict:
+    {"joint", "per_agent", "per_agent_by_type", "buckets", "joint_agents"}."""
+    per = motion_metrics(concat_inputs(per_parts))
+    joint = motion_metrics(concat_inputs(joint_parts))
+    return {
+        "joint": joint["joint"],
+        "per_agent": per["per_agent"],
+        "per_agent_by_type": per["per_agent_by_type"],
+        "buckets": {"joint": joint["buckets"]["joint"], "per_agent": per["buckets"]["per_agent"]},
+        "joint_agents": {
+            "windows_scoring_the_interactive_pair": sources["interest"],
+            "windows_scoring_every_scored_agent": sources["scored"],
+        },
+    }
+
+
+def _json_keys(obj: Any) -> Any:
+    """Horizon keys as "3" / "5" / "8" (seconds) for JSON."""
+    if isinstance(obj, dict):
+        return {(f"{k:g}" if isinstance(k, float) else k): _json_keys(v) for k, v in obj.items()}
+    return obj
+
+
+def write_motion_metrics(
+    motion: dict[str, Any], out_dir: str | Path, config: dict[str, Any] | None = None
+) -> tuple[Path, Path]:
+    """Write motion_metrics.json ({decoding: results}, horizons as "3"/"5"/"8" s keys, NaN as
+    null) and motion_metrics.md (tables per decoding) into out_dir; returns both paths."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    body = {"metrics": motion, "config": config or {}}
+    jp, mp = out / "motion_metrics.json", out / "motion_metrics.md"
+    save_json(_nan_to_none(_json_keys(body)), jp)
+    md = ["# Motion metrics (WOMD style, see motionlm.eval.motion_metrics)\n"]
+    md += [metrics_markdown(res, title=f"{name} decoding") for name, res in motion.items()]
+    mp.write_text("\n".join(md))
+    return jp, mp
 
 
 def _summarise(rows: list[dict[str, float]]) -> dict[str, float]:

@@ -17,6 +17,7 @@ T = future_tokens.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from typing import Any
 
@@ -141,15 +142,29 @@ def from_frame(xy: np.ndarray, origin: np.ndarray) -> np.ndarray:
     )
 
 
-def select_agents(scene: Scene, t0: int, centre: int, cfg: FeatureConfig) -> np.ndarray:
-    """(N,) indices of the centre agent, its A-1 nearest neighbours, then context; -1 pads."""
+def select_agents(
+    scene: Scene, t0: int, centre: int, cfg: FeatureConfig, priority: Sequence[int] = ()
+) -> np.ndarray:
+    """(N,) indices of the centre agent, its A-1 nearest neighbours, then context; -1 pads.
+
+    priority: scene agent indices placed right after the centre, in this order, before the
+    nearest ones (e.g. a real log's agents to predict, so that they are modeled); like every
+    agent they must be valid at t0 and within `agent_radius`, otherwise they are skipped."""
     tr = scene.tracks
     here = tr.valid[:, t0]
     d = np.linalg.norm(tr.xy[:, t0] - tr.xy[centre, t0], axis=-1)
     d = np.where(here & (d <= cfg.agent_radius), d, np.inf)
     d[centre] = -1.0
     order = np.argsort(d, kind="stable")
-    order = order[np.isfinite(d[order])][: cfg.num_context]
+    order = order[np.isfinite(d[order])]
+    if len(priority):
+        first = [centre]
+        for p in priority:
+            p = int(p)
+            if 0 <= p < len(d) and np.isfinite(d[p]) and p not in first:
+                first.append(p)
+        order = np.concatenate([first, order[~np.isin(order, first)]]).astype(np.int64)
+    order = order[: cfg.num_context]
     out = np.full(cfg.num_context, -1, dtype=np.int64)
     out[: len(order)] = order
     return out
@@ -201,8 +216,12 @@ def map_features(
     return feat, valid
 
 
-def make_window(scene: Scene, t0: int, centre: int, cfg: FeatureConfig) -> Window:
-    """Cut one window. Future steps past the scene's end are masked, not an error."""
+def make_window(
+    scene: Scene, t0: int, centre: int, cfg: FeatureConfig, priority: Sequence[int] = ()
+) -> Window:
+    """Cut one window. Future steps past the scene's end are masked, not an error.
+
+    priority: agents modeled first after the centre (`select_agents`); () = nearest first."""
     tr = scene.tracks
     if abs(scene.dt - cfg.dt) > 1e-6:
         raise ValueError(
@@ -214,7 +233,7 @@ def make_window(scene: Scene, t0: int, centre: int, cfg: FeatureConfig) -> Windo
         )
     H, k, T, A = cfg.history_steps + 1, cfg.steps_per_token, cfg.future_tokens, cfg.num_modeled
     origin = np.array([*tr.xy[centre, t0].astype(np.float64), float(tr.heading[centre, t0])])
-    idx = select_agents(scene, t0, centre, cfg)
+    idx = select_agents(scene, t0, centre, cfg, priority)
     present = idx >= 0
     safe = np.where(present, idx, 0)
 

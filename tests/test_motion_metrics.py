@@ -327,3 +327,110 @@ def test_bad_inputs_name_the_field_and_markdown_table():
     cut = {k: v[..., :8, :] if k in ("pred_xy", "gt_xy") else v for k, v in x.__dict__.items()}
     cut.update(gt_valid=x.gt_valid[..., :8], gt_heading=x.gt_heading[..., :8])
     assert list(motion_metrics(MotionInputs(**cut))["joint"]) == [3.0]
+
+
+# ---------------------------------------------------------------- motionlm eval --open-loop
+
+
+def logged_scenes(n: int = 3) -> list:
+    """toy_scenes dressed as logged scenarios: env "womd", current step 10, driver "logged",
+    the ego the SDC, two agents valid at t0 the interactive pair, one more to predict, and a
+    pedestrian among the pair (its type only: the metrics split per type)."""
+    import dataclasses
+
+    from motionlm.scene import (
+        AGENT_TYPES,
+        DRIVER_LABELS,
+        ROLE_INTEREST,
+        ROLE_PREDICT,
+        ROLE_SDC,
+    )
+    from tests.fixtures import toy_scenes
+
+    out = []
+    for sc in toy_scenes(n, num_agents=7, num_steps=100, seed=3):
+        tr = sc.tracks
+        role = np.zeros(tr.num_agents, np.uint8)
+        role[sc.ego] = ROLE_SDC
+        here = [a for a in range(tr.num_agents) if a != sc.ego and tr.valid[a, 10]]
+        role[here[-1]] |= ROLE_INTEREST | ROLE_PREDICT  # farthest first: priority, not distance
+        role[here[-2]] |= ROLE_INTEREST | ROLE_PREDICT
+        role[here[-3]] |= ROLE_PREDICT
+        types = tr.agent_type.copy()
+        types[here[-1]] = AGENT_TYPES.index("pedestrian")
+        tracks = dataclasses.replace(
+            tr,
+            role=role,
+            agent_type=types,
+            driver=np.full(tr.num_agents, DRIVER_LABELS.index("logged"), np.int8),
+        )
+        out.append(sc.replace(env="womd", current_step=10, tracks=tracks).validate())
+    return out
+
+
+def test_priority_agents_are_modeled_first():
+    from motionlm.eval.open_loop import modeled_priority
+    from motionlm.features import FeatureConfig, make_window, select_agents
+
+    sc = logged_scenes(1)[0]
+    prio = modeled_priority(sc)
+    role = sc.tracks.role
+    assert len(prio) == 3 and all(role[a] & 4 for a in prio[:2]) and role[prio[2]] == 2
+    cfg = FeatureConfig()
+    w = make_window(sc, 10, sc.ego, cfg, prio)
+    assert list(w.agent_index[:4]) == [sc.ego, *prio]
+    # Without a priority list: nearest first, as before (the pair is the farthest).
+    near = select_agents(sc, 10, sc.ego, cfg)
+    assert list(near[:4]) != [sc.ego, *prio]
+    d = np.linalg.norm(sc.tracks.xy[near[1:4], 10] - sc.tracks.xy[sc.ego, 10], axis=-1)
+    assert np.all(np.diff(d) >= 0)
+    # An agent not present at t0 is skipped, not modeled as padding.
+    late = [a for a in range(sc.tracks.num_agents) if not sc.tracks.valid[a, 10]]
+    if late:
+        assert late[0] not in select_agents(sc, 10, sc.ego, cfg, [late[0]])
+
+
+def test_open_loop_eval_on_logged_scenes_writes_womd_metrics(tmp_path):
+    import json
+
+    import torch
+
+    from motionlm.checkpoint import save_pretrained
+    from motionlm.cli import main
+    from motionlm.dataset import write_dataset
+    from motionlm.features import FeatureConfig
+    from motionlm.model import ModelConfig, MotionLM
+    from motionlm.tokenizer import build_tokenizer
+
+    scenes = logged_scenes(3)
+    write_dataset(tmp_path / "data", scenes)
+    torch.manual_seed(0)
+    f = FeatureConfig()
+    tok = build_tokenizer({"kind": "verlet"})
+    cfg = ModelConfig.for_features(
+        f, tok.vocab_size, d_model=16, num_heads=2, enc_layers=0, dec_layers=1, num_latents=4
+    )
+    save_pretrained(tmp_path / "m" / "pretrained_model", MotionLM(cfg), tok, f)
+    out = tmp_path / "ol"
+    argv = ["eval", "--model", str(tmp_path / "m"), "--open-loop", "--data", str(tmp_path / "data")]
+    assert main([*argv, "--out", str(out), "--rollouts", "8"]) == 0
+    ol = json.loads((out / "open_loop.json").read_text())
+    assert ol["windows"] == 3  # one per logged scenario, at its current step
+    mm = json.loads((out / "motion_metrics.json").read_text())
+    assert set(mm["metrics"]) == {"joint", "marginal"}
+    md = (out / "motion_metrics.md").read_text()
+    assert "## joint decoding" in md and "| 8 s |" in md and "### per_agent: pedestrian" in md
+    for res in mm["metrics"].values():
+        assert res["joint_agents"]["windows_scoring_the_interactive_pair"] == 3
+        for h in ("3", "5", "8"):
+            j, p = res["joint"][h], res["per_agent"][h]
+            assert j["count"] == 3 and p["count"] == 9  # 3 pairs + 3 more agents to predict
+            for r in (j, p):
+                assert r["minFDE"] >= 0 and r["minADE"] >= 0
+                for k in ("miss_rate", "overlap_rate", "mAP", "soft_mAP"):
+                    assert 0.0 <= r[k] <= 1.0, (h, k)
+                assert r["mAP"] <= r["soft_mAP"] + 1e-12
+            assert res["per_agent_by_type"]["pedestrian"][h]["count"] == 3
+        # Longer horizons are harder for a random model.
+        assert res["joint"]["8"]["minFDE"] > res["joint"]["3"]["minFDE"]
+        assert sum(res["buckets"]["per_agent"].values()) == 9

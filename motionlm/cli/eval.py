@@ -6,6 +6,7 @@
     motionlm eval --model runs/ft --env merge --env-config duration=20 vehicles_count=15 --out /tmp/m
     motionlm eval --model runs/export --episodes 10 --out runs/eval-onnx      # exported model
     motionlm eval --model runs/ft --open-loop --data data/highway --max-windows 500 --out /tmp/ol
+    motionlm eval --model runs/ft --open-loop --data data/womd-val --out /tmp/womd  # real logs
     motionlm eval --model runs/ft --scenarios runs/dagger/scenarios --out /tmp/s
 
 --model: "expert", "constant-velocity", a run / checkpoint dir, or an export dir; the
@@ -89,7 +90,12 @@ def add_cli(parser: argparse.ArgumentParser) -> None:
         "minADE over 6 modes wants diverse rollouts)",
     )
     parser.add_argument("--open-loop", action="store_true", help="open-loop metrics on --data")
-    parser.add_argument("--data", default=None, help="dataset dir for --open-loop")
+    parser.add_argument(
+        "--data",
+        default=None,
+        help="dataset dir for --open-loop: simulated scenes, or logged scenarios (WOMD / AV2, "
+        "one window at each scene's current step; WOMD-style metrics in motion_metrics.md)",
+    )
     parser.add_argument("--max-windows", type=int, default=500, help="open-loop windows")
     parser.add_argument("--scenarios", default=None, help="replay a scenario directory")
 
@@ -111,7 +117,13 @@ def run_cli(args: argparse.Namespace) -> int:
             top_p=OPEN_LOOP_TOP_P if args.top_p is None else args.top_p,
             temperature=args.temperature,
         )
-        print(json.dumps({k: v for k, v in res.items() if k != "config"}, indent=2))
+        from motionlm.eval.motion_metrics import metrics_markdown
+
+        skip = ("config", "motion_metrics")
+        print(json.dumps({k: v for k, v in res.items() if k not in skip}, indent=2))
+        for name, m in res["motion_metrics"].items():
+            print("\n" + metrics_markdown(m, title=f"{name} decoding"))
+        print(f"\nwrote {out}/open_loop.json, motion_metrics.json, motion_metrics.md")
         return 0
     model_kw = {
         "num_rollouts": args.rollouts,
