@@ -447,8 +447,8 @@ def _overlaps(x: MotionInputs, best: np.ndarray, last: int) -> np.ndarray:
     ov = boxes_overlap(corners[:, :, None], corners[:, None, :])  # (B, A, A, t)
     ov &= gv[:, :, None] & gv[:, None, :]
     ov &= ~np.eye(A, dtype=bool)[None, :, :, None]
-    out = ov.any(axis=(2, 3))
-    if x.ctx_xy is not None and x.ctx_xy.shape[1]:
+    out = np.asarray(ov.any(axis=(2, 3)))
+    if x.ctx_xy is not None and x.ctx_valid is not None and x.ctx_xy.shape[1]:
         cc = box_corners(
             np.asarray(x.ctx_xy, np.float64)[:, :, : last + 1],
             np.asarray(x.ctx_heading, np.float64)[:, :, : last + 1],
@@ -457,8 +457,8 @@ def _overlaps(x: MotionInputs, best: np.ndarray, last: int) -> np.ndarray:
         )  # (B, N, t, 4, 2)
         oc = boxes_overlap(corners[:, :, None], cc[:, None])  # (B, A, N, t)
         oc &= gv[:, :, None] & x.ctx_valid[:, None, :, : last + 1]
-        out |= oc.any(axis=(2, 3))
-    return out
+        out = out | oc.any(axis=(2, 3))
+    return np.asarray(out, bool)
 
 
 def _horizon(x: MotionInputs, hs: float, mode_ok: np.ndarray, best: np.ndarray) -> _Horizon:
