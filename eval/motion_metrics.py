@@ -28,6 +28,8 @@ step is not logged). Padding modes (`mode_valid` False) never count.
   another agent of the same mode (at its predicted position) or of a context agent (at its
   logged position), at steps where both ground truths are valid. Per agent: its own boxes;
   joint: any eligible agent of the scene. Rotated rectangles are tested by separating axes.
+  logged overlap rate: the same test on the logged futures and headings (not a WOMD metric:
+  the floor a perfect prediction would get, nonzero where logged boxes touch).
 - mAP. Every eligible ground truth (an agent, or a scene for "joint") falls in one of 8
   shape buckets (`BUCKETS`, `classify_trajectories`). Its K modes are predictions scored by
   `pred_prob`; a mode is a true positive if it is a hit (as in the miss rate) and the
@@ -101,7 +103,15 @@ U_TURN_MAX_LONGITUDINAL_M = -5.0
 
 MIN_HEADING_STEP_M = 0.2  # predicted headings: shorter steps keep the previous heading
 
-METRIC_KEYS: tuple[str, ...] = ("minADE", "minFDE", "miss_rate", "overlap_rate", "mAP", "soft_mAP")
+METRIC_KEYS: tuple[str, ...] = (
+    "minADE",
+    "minFDE",
+    "miss_rate",
+    "overlap_rate",
+    "logged_overlap_rate",
+    "mAP",
+    "soft_mAP",
+)
 
 
 class MotionMetricsError(ValueError):
@@ -431,15 +441,20 @@ class _Horizon:
     hit: np.ndarray  # (B, K, A) within the miss thresholds
     eligible: np.ndarray  # (B, A)
     overlap: np.ndarray  # (B, A) the most likely mode's box overlaps another
+    logged_overlap: np.ndarray  # (B, A) the same test on the logged future
 
 
-def _overlaps(x: MotionInputs, best: np.ndarray, last: int) -> np.ndarray:
+def _overlaps(x: MotionInputs, best: np.ndarray, last: int, logged: bool = False) -> np.ndarray:
     """(B, A) bool: the most likely mode's box of each agent overlaps another box at some step
-    0..last where both ground truths are valid."""
+    0..last where both ground truths are valid. logged: the same test with every agent at its
+    logged position and heading instead (how often the log itself overlaps: a floor)."""
     B, _, A, _ = x.shape
-    b = np.arange(B)
-    xy = np.asarray(x.pred_xy, np.float64)[b, best]  # (B, A, T, 2)
-    head = predicted_headings(xy, x.current_xy, x.current_heading)
+    if logged:
+        xy = np.asarray(x.gt_xy, np.float64)
+        head = np.asarray(x.gt_heading, np.float64)
+    else:
+        xy = np.asarray(x.pred_xy, np.float64)[np.arange(B), best]  # (B, A, T, 2)
+        head = predicted_headings(xy, x.current_xy, x.current_heading)
     L = np.asarray(x.length, np.float64)[..., None]
     W = np.asarray(x.width, np.float64)[..., None]
     corners = box_corners(xy, head, L, W)[:, :, : last + 1]  # (B, A, t, 4, 2)
@@ -473,7 +488,9 @@ def _horizon(x: MotionInputs, hs: float, mode_ok: np.ndarray, best: np.ndarray) 
     lat_t, lon_t = miss_thresholds(hs, x.current_speed)  # (B, A)
     hit = (lat <= lat_t[:, None]) & (lon <= lon_t[:, None]) & mode_ok[:, :, None]
     eligible = x.agent_mask & x.current_valid & x.gt_valid[:, :, hi]
-    return _Horizon(ade, fde, hit, eligible, _overlaps(x, best, hi))
+    return _Horizon(
+        ade, fde, hit, eligible, _overlaps(x, best, hi), _overlaps(x, best, hi, logged=True)
+    )
 
 
 def _ap_entries(hit: np.ndarray, prob: np.ndarray, ok: np.ndarray):
@@ -517,7 +534,7 @@ def _mean(v: np.ndarray) -> float:
 
 
 def _group(
-    ade, fde, hit, overlap, prob, ok, bucket
+    ade, fde, hit, overlap, logged_overlap, prob, ok, bucket
 ) -> dict[str, Any]:  # all (G, K) but overlap (G,), bucket (G,)
     big = np.where(ok, 0.0, np.inf)
     m, soft, by = _map(hit, prob, ok, bucket)
@@ -526,6 +543,7 @@ def _group(
         "minFDE": _mean((fde + big).min(-1)),
         "miss_rate": _mean(~hit.any(-1)),
         "overlap_rate": _mean(overlap.astype(np.float64)),
+        "logged_overlap_rate": _mean(logged_overlap.astype(np.float64)),
         "mAP": m,
         "soft_mAP": soft,
         "count": len(ade),
@@ -539,7 +557,8 @@ def motion_metrics(x: MotionInputs) -> dict[str, Any]:
     Returns {"joint": {horizon_s: metrics}, "per_agent": {horizon_s: metrics},
     "per_agent_by_type": {type name: {horizon_s: metrics}} (types with a scored agent),
     "buckets": {"joint" | "per_agent": {bucket: count at the longest horizon}}}, metrics =
-    {"minADE", "minFDE", "miss_rate", "overlap_rate", "mAP", "soft_mAP": float (NaN when
+    {"minADE", "minFDE", "miss_rate", "overlap_rate", "logged_overlap_rate", "mAP",
+    "soft_mAP": float (NaN when
     nothing is eligible), "count": scenes (joint) / agents (per agent) scored,
     "ap_by_bucket": {bucket: AP}}. Horizons past the last predicted step are left out."""
     x.validate()
@@ -571,6 +590,7 @@ def motion_metrics(x: MotionInputs) -> dict[str, Any]:
             h.fde[bi, :, ai],
             h.hit[bi, :, ai],
             h.overlap[bi, ai],
+            h.logged_overlap[bi, ai],
             prob[bi],
             ok[bi],
             bucket[bi, ai],
@@ -584,6 +604,7 @@ def motion_metrics(x: MotionInputs) -> dict[str, Any]:
                     h.fde[bi[sel], :, ai[sel]],
                     h.hit[bi[sel], :, ai[sel]],
                     h.overlap[bi[sel], ai[sel]],
+                    h.logged_overlap[bi[sel], ai[sel]],
                     prob[bi[sel]],
                     ok[bi[sel]],
                     bucket[bi[sel], ai[sel]],
@@ -598,6 +619,7 @@ def motion_metrics(x: MotionInputs) -> dict[str, Any]:
             ((h.fde * e).sum(-1) / n)[scenes],
             ((h.hit | ~e).all(-1) & ok)[scenes],
             (h.overlap & h.eligible).any(-1)[scenes],
+            (h.logged_overlap & h.eligible).any(-1)[scenes],
             prob[scenes],
             ok[scenes],
             bucket[np.arange(B), first][scenes],
@@ -633,7 +655,8 @@ def group_markdown(group: dict[Any, dict[str, Any]]) -> str:
     """A markdown table of one group: rows = horizons and their mean, columns = metrics.
 
     Horizon keys may be floats or their JSON strings ("3.0")."""
-    head = ["horizon", "minADE", "minFDE", "miss rate", "overlap rate", "mAP", "soft mAP", "count"]
+    head = ["horizon", "minADE", "minFDE", "miss rate", "overlap rate", "logged overlap"]
+    head += ["mAP", "soft mAP", "count"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for h in sorted(group, key=float):
         r = group[h]

@@ -188,6 +188,7 @@ def test_overlap_of_crossing_boxes_in_the_most_likely_mode():
     for h in (3.0, 5.0, 8.0):
         assert res["joint"][h]["overlap_rate"] == 1.0
         assert res["per_agent"][h]["overlap_rate"] == 1.0  # both agents overlap
+        assert res["joint"][h]["logged_overlap_rate"] == 0.0  # agent 1 passes 3 s later
     res = motion_metrics(inputs(gt, np.stack([crash, safe]), [0.4, 0.6], **kw))
     assert res["joint"][8.0]["overlap_rate"] == 0.0  # the most likely mode is the safe one
     # A parked context car where agent 0's most likely (safe) mode passes at 4 s (x = 20).
@@ -201,6 +202,7 @@ def test_overlap_of_crossing_boxes_in_the_most_likely_mode():
     res = motion_metrics(inputs(gt, np.stack([crash, safe]), [0.4, 0.6], **kw, **ctx))
     assert res["joint"][3.0]["overlap_rate"] == 0.0  # by 3 s agent 0 is at x = 10
     assert res["joint"][5.0]["overlap_rate"] == 1.0
+    assert res["joint"][5.0]["logged_overlap_rate"] == 1.0  # the log drives into it too
     assert res["per_agent"][5.0]["overlap_rate"] == 0.5  # agent 0 only
     # The context car is not logged after 3.5 s: nothing to hit.
     ctx["ctx_valid"] = np.broadcast_to(STEP_S <= 3.5, (1, 1, T)).copy()
@@ -321,7 +323,7 @@ def test_bad_inputs_name_the_field_and_markdown_table():
     with pytest.raises(MotionMetricsError, match="non-finite"):
         motion_metrics(MotionInputs(**{**x.__dict__, "gt_xy": gt[None] * np.nan}))
     md = metrics_markdown(motion_metrics(x), title="demo")
-    assert "| 3 s | 0.0000 | 0.0000 | 0.0000 | 0.0000 | 1.0000 | 1.0000 | 1 |" in md
+    assert "| 3 s | 0.0000 | 0.0000 | 0.0000 | 0.0000 | 0.0000 | 1.0000 | 1.0000 | 1 |" in md
     assert "| mean |" in md and "### per_agent: car" in md and "straight 1" in md
     # 4 s of predictions: only the 3 s horizon is reported.
     cut = {k: v[..., :8, :] if k in ("pred_xy", "gt_xy") else v for k, v in x.__dict__.items()}
@@ -427,7 +429,7 @@ def test_open_loop_eval_on_logged_scenes_writes_womd_metrics(tmp_path):
             assert j["count"] == 3 and p["count"] == 9  # 3 pairs + 3 more agents to predict
             for r in (j, p):
                 assert r["minFDE"] >= 0 and r["minADE"] >= 0
-                for k in ("miss_rate", "overlap_rate", "mAP", "soft_mAP"):
+                for k in ("miss_rate", "overlap_rate", "logged_overlap_rate", "mAP", "soft_mAP"):
                     assert 0.0 <= r[k] <= 1.0, (h, k)
                 assert r["mAP"] <= r["soft_mAP"] + 1e-12
             assert res["per_agent_by_type"]["pedestrian"][h]["count"] == 3
