@@ -320,16 +320,29 @@ def box_corners(
 
 
 def boxes_overlap(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """(...) bool: do rectangles a and b (..., 4, 2 corners in order) intersect?
+    """(...) bool: do rectangles a and b (..., 4, 2 corners in order; broadcast) intersect?
 
     Separating-axis test: two convex polygons are disjoint iff their projections on one of
     their edge normals do not overlap; a rectangle's edge normals are its edge directions, so
-    two edges per box suffice. Touching boxes count as overlapping."""
-    a, b = np.broadcast_arrays(a, b)
-    axes = np.concatenate([a[..., 1:3, :] - a[..., 0:2, :], b[..., 1:3, :] - b[..., 0:2, :]], -2)
-    pa = np.einsum("...kd,...cd->...kc", axes, a)  # (..., 4 axes, 4 corners)
-    pb = np.einsum("...kd,...cd->...kc", axes, b)
-    sep = (pa.max(-1) < pb.min(-1)) | (pb.max(-1) < pa.min(-1))
+    two edges per box suffice. Touching boxes count as overlapping. Pairs whose circumscribed
+    circles are apart are answered without the test (most pairs of a scene)."""
+    a, b = np.broadcast_arrays(np.asarray(a, np.float64), np.asarray(b, np.float64))
+    ca, cb = a.mean(-2), b.mean(-2)  # (..., 2) centres
+    ra = np.linalg.norm(a - ca[..., None, :], axis=-1).max(-1)
+    rb = np.linalg.norm(b - cb[..., None, :], axis=-1).max(-1)
+    near = np.linalg.norm(ca - cb, axis=-1) <= ra + rb
+    out = np.zeros(near.shape, bool)
+    if near.any():
+        out[near] = _separating_axes_overlap(a[near], b[near])
+    return out
+
+
+def _separating_axes_overlap(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(P,) bool for P pairs of rectangles a, b (P, 4, 2)."""
+    axes = np.concatenate([a[:, 1:3] - a[:, 0:2], b[:, 1:3] - b[:, 0:2]], 1)  # (P, 4, 2)
+    pa = axes[:, :, None, 0] * a[:, None, :, 0] + axes[:, :, None, 1] * a[:, None, :, 1]
+    pb = axes[:, :, None, 0] * b[:, None, :, 0] + axes[:, :, None, 1] * b[:, None, :, 1]
+    sep = (pa.max(-1) < pb.min(-1)) | (pb.max(-1) < pa.min(-1))  # (P, 4 axes)
     return ~sep.any(-1)
 
 
@@ -444,9 +457,9 @@ class _Horizon:
     logged_overlap: np.ndarray  # (B, A) the same test on the logged future
 
 
-def _overlaps(x: MotionInputs, best: np.ndarray, last: int, logged: bool = False) -> np.ndarray:
-    """(B, A) bool: the most likely mode's box of each agent overlaps another box at some step
-    0..last where both ground truths are valid. logged: the same test with every agent at its
+def _overlaps(x: MotionInputs, best: np.ndarray, logged: bool = False) -> np.ndarray:
+    """(B, A, T) bool: the most likely mode's box of each agent overlaps another box at that
+    step, where both ground truths are valid. logged: the same test with every agent at its
     logged position and heading instead (how often the log itself overlaps: a floor)."""
     B, _, A, _ = x.shape
     if logged:
@@ -457,26 +470,29 @@ def _overlaps(x: MotionInputs, best: np.ndarray, last: int, logged: bool = False
         head = predicted_headings(xy, x.current_xy, x.current_heading)
     L = np.asarray(x.length, np.float64)[..., None]
     W = np.asarray(x.width, np.float64)[..., None]
-    corners = box_corners(xy, head, L, W)[:, :, : last + 1]  # (B, A, t, 4, 2)
-    gv = x.gt_valid[:, :, : last + 1] & x.current_valid[:, :, None]  # (B, A, t)
+    corners = box_corners(xy, head, L, W)  # (B, A, T, 4, 2)
+    gv = x.gt_valid & x.current_valid[:, :, None]  # (B, A, T)
     ov = boxes_overlap(corners[:, :, None], corners[:, None, :])  # (B, A, A, t)
     ov &= gv[:, :, None] & gv[:, None, :]
     ov &= ~np.eye(A, dtype=bool)[None, :, :, None]
-    out = np.asarray(ov.any(axis=(2, 3)))
+    out = np.asarray(ov.any(axis=2))
     if x.ctx_xy is not None and x.ctx_valid is not None and x.ctx_xy.shape[1]:
         cc = box_corners(
-            np.asarray(x.ctx_xy, np.float64)[:, :, : last + 1],
-            np.asarray(x.ctx_heading, np.float64)[:, :, : last + 1],
+            np.asarray(x.ctx_xy, np.float64),
+            np.asarray(x.ctx_heading, np.float64),
             np.asarray(x.ctx_length, np.float64)[..., None],
             np.asarray(x.ctx_width, np.float64)[..., None],
-        )  # (B, N, t, 4, 2)
-        oc = boxes_overlap(corners[:, :, None], cc[:, None])  # (B, A, N, t)
-        oc &= gv[:, :, None] & x.ctx_valid[:, None, :, : last + 1]
-        out = out | oc.any(axis=(2, 3))
+        )  # (B, N, T, 4, 2)
+        oc = boxes_overlap(corners[:, :, None], cc[:, None])  # (B, A, N, T)
+        oc &= gv[:, :, None] & x.ctx_valid[:, None]
+        out = out | oc.any(axis=2)
     return np.asarray(out, bool)
 
 
-def _horizon(x: MotionInputs, hs: float, mode_ok: np.ndarray, best: np.ndarray) -> _Horizon:
+def _horizon(
+    x: MotionInputs, hs: float, mode_ok: np.ndarray, overlap: np.ndarray, logged: np.ndarray
+) -> _Horizon:
+    """One horizon's quantities; overlap / logged: (B, A, T) per-step overlaps (`_overlaps`)."""
     hi = round(hs * x.steps_per_second) - 1
     pred = np.asarray(x.pred_xy, np.float64)[..., : hi + 1, :]  # (B, K, A, h, 2)
     gt = np.asarray(x.gt_xy, np.float64)[:, None, :, : hi + 1]  # (B, 1, A, h, 2)
@@ -489,7 +505,7 @@ def _horizon(x: MotionInputs, hs: float, mode_ok: np.ndarray, best: np.ndarray) 
     hit = (lat <= lat_t[:, None]) & (lon <= lon_t[:, None]) & mode_ok[:, :, None]
     eligible = x.agent_mask & x.current_valid & x.gt_valid[:, :, hi]
     return _Horizon(
-        ade, fde, hit, eligible, _overlaps(x, best, hi), _overlaps(x, best, hi, logged=True)
+        ade, fde, hit, eligible, overlap[..., : hi + 1].any(-1), logged[..., : hi + 1].any(-1)
     )
 
 
@@ -579,10 +595,12 @@ def motion_metrics(x: MotionInputs) -> dict[str, Any]:
     )  # (B, A)
     types = np.asarray(x.agent_type, np.int64)
     out: dict[str, Any] = {"joint": {}, "per_agent": {}, "per_agent_by_type": {}, "buckets": {}}
+    ov_pred = _overlaps(x, best)  # (B, A, T) per step, every horizon reads a prefix
+    ov_log = _overlaps(x, best, logged=True)
     for hs in x.horizons_s:
         if round(hs * x.steps_per_second) > T:
             continue
-        h = _horizon(x, hs, ok, best)
+        h = _horizon(x, hs, ok, ov_pred, ov_log)
         # Per agent: each eligible (b, a) is one ground truth with K predictions.
         bi, ai = np.nonzero(h.eligible)
         per = _group(
