@@ -749,8 +749,23 @@ def dir_size(root: str | os.PathLike) -> int:
     return sum(p.stat().st_size for p in Path(root).rglob("*") if p.is_file())
 
 
-def summary(ds: Dataset) -> dict[str, Any]:
-    """What `motionlm data info` prints."""
+def _label_masks(ds: Dataset, i: int) -> tuple[np.ndarray, np.ndarray]:
+    """(valid (A, T), good (A,) by the default labels) of scene i, without its trajectories."""
+    ix = ds.index
+    k, row = int(ix.shard[i]), int(ix.row[i])
+    A, T = int(ix.num_agents[i]), int(ix.num_steps[i])
+    path = ds.root / ds.info["shards"][k]["file"]
+    valid = ds._read(ds._shard(k), "tracks.valid", row, (A, T), path)
+    return valid, ds.scene_good_agents(i)
+
+
+def summary(ds: Dataset, good_driving: Any = None) -> dict[str, Any]:
+    """What `motionlm data info` prints. "good_driving": the agents and fine-tuning windows
+    that `motionlm.selection` selects under `good_driving` (default GoodDrivingConfig(),
+    what `motionlm finetune` uses), per rule where scenes are judged by rules; datasets that
+    select by label are counted without reading trajectories, others read every scene."""
+    from motionlm.selection import dataset_selection
+
     info = ds.info
     dt = float(info["dt"])
     c = info["counts"]
@@ -769,4 +784,7 @@ def summary(ds: Dataset) -> dict[str, Any]:
         "shards": len(info["shards"]),
         "size_bytes": dir_size(ds.root),
         "fingerprint": fingerprint(info),
+        "good_driving": dataset_selection(
+            ds, good_driving, label_masks=lambda i: _label_masks(ds, i)
+        ),
     }

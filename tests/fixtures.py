@@ -48,9 +48,11 @@ def hand_scene(
     crashed: np.ndarray | None = None,  # (A, T) bool; None: nobody
     on_road: np.ndarray | None = None,  # (A, T) bool; None: always
     driver: np.ndarray | None = None,  # (A,) DRIVER_LABELS indices; None: 0
+    agent_type: np.ndarray | None = None,  # (A,) AGENT_TYPES indices; None: 0 (car)
+    role: np.ndarray | None = None,  # (A,) ROLE_* bit flags; None: 0
     track_id: np.ndarray | None = None,  # (A,); None: 0..A-1
-    length: float = 5.0,
-    width: float = 2.0,
+    length: float | np.ndarray = 5.0,  # scalar or (A,)
+    width: float | np.ndarray = 2.0,
     road_valid: np.ndarray | None = None,  # (M, P) bool; None: all points
     road_kind: np.ndarray | None = None,  # (M,) MAP_KINDS indices; None: 0
     speed_limit: float = 30.0,
@@ -83,11 +85,14 @@ def hand_scene(
             valid=mask(valid, True),
             crashed=mask(crashed, False),
             on_road=mask(on_road, True),
-            length=np.full(A, length, np.float32),
-            width=np.full(A, width, np.float32),
-            agent_type=np.zeros(A, np.int8),
+            length=np.broadcast_to(np.asarray(length, np.float32), (A,)).copy(),
+            width=np.broadcast_to(np.asarray(width, np.float32), (A,)).copy(),
+            agent_type=(
+                np.zeros(A, np.int8) if agent_type is None else np.asarray(agent_type, np.int8)
+            ),
             driver=np.zeros(A, np.int8) if driver is None else np.asarray(driver, np.int8),
             track_id=np.arange(A, dtype=np.int32) if track_id is None else np.asarray(track_id),
+            role=np.zeros(A, np.uint8) if role is None else np.asarray(role, np.uint8),
         ),
         road=RoadMap(
             points=np.asarray(road_points, np.float32),

@@ -11,8 +11,9 @@
 Windows start at t0 = history_steps and repeat every `window_stride` scene steps while at
 least `min_future_tokens` future tokens fit in the scene. Centre agents are all agents valid
 at t0 (and at the `min_future_tokens`-th token) that pass the source's filter: "all"
-(pre-training: every actor, sub-optimal drivers included), "good" (fine-tuning: the driver
-label is good and the agent never crashes or leaves the road in the scene, see
+(pre-training: every actor, sub-optimal drivers included), "good" (fine-tuning: the source's
+`good_driving` selector, `motionlm.selection.select_good`; without one, or in its "label" mode,
+the driver label is good and the agent never crashes or leaves the road in the scene, see
 `motionlm.scene.good_agents`) or "ego" (closed-loop aggregate datasets label only the ego).
 
 Order is deterministic and resumable: the sample stream is the concatenation of one seeded
@@ -41,6 +42,7 @@ import torch
 
 from motionlm.features import FeatureConfig, Window, make_window, stack_windows
 from motionlm.scene import DRIVER_LABELS, GOOD_DRIVERS, Scene, good_agents, wrap_angle
+from motionlm.selection import GoodDrivingConfig, select_good, selects_by_label
 
 log = logging.getLogger(__name__)
 
@@ -60,7 +62,8 @@ class Source:
     labels counted as good for "good" (default: motionlm.scene.GOOD_DRIVERS). `window_t0`
     set: the only window start of every scene, whatever the index's stride and first start
     (DAgger label scenes: the labelled state; a window 1 s earlier would teach the learner's
-    own driving as the first tokens).
+    own driving as the first tokens). `good_driving`: how "good" agents are chosen
+    (`motionlm.selection`); None = by label (`motionlm.scene.good_agents`).
     """
 
     dataset: Any  # motionlm.dataset.Dataset (len, ds[i] -> Scene, ds.info, ds.index)
@@ -68,6 +71,7 @@ class Source:
     good_labels: tuple[str, ...] = GOOD_DRIVERS
     name: str = ""
     window_t0: int | None = None
+    good_driving: GoodDrivingConfig | None = None
 
     @property
     def label(self) -> str:
@@ -82,14 +86,31 @@ def _dataset_dir(ds: Any) -> str:
     return type(ds).__name__
 
 
-def scene_masks(ds: Any, i: int, good_labels: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray]:
-    """(valid (A, T), good (A,)) of scene i, from the dataset's cheap accessors when it has them."""
+def scene_masks(
+    ds: Any,
+    i: int,
+    good_labels: tuple[str, ...],
+    good_driving: GoodDrivingConfig | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """(valid (A, T), good (A,)) of scene i, from the dataset's cheap accessors when it has
+    them. `good_driving` other than by label (mode "rules", or "auto" on a dataset with
+    "logged" drivers) reads the whole scene: the rules need the trajectories and the map."""
+    if good_driving is not None and not _by_label(ds, good_driving):
+        scene: Scene = ds[i]
+        return scene.tracks.valid, select_good(scene, good_driving, good_labels)
     masks = getattr(ds, "scene_masks", None)
     if callable(masks):  # optional fast path: the validity arrays only
         valid, good = masks(i, good_labels)
         return np.asarray(valid, bool), np.asarray(good, bool)
-    scene: Scene = ds[i]
+    scene = ds[i]
     return scene.tracks.valid, good_agents(scene, good_labels)
+
+
+def _by_label(ds: Any, cfg: GoodDrivingConfig) -> bool:
+    """Whether every scene of `ds` selects by label under `cfg` (`selects_by_label` of the
+    dataset's info.json driver counts)."""
+    info = getattr(ds, "info", None)
+    return selects_by_label(cfg, info.get("drivers") if isinstance(info, dict) else None)
 
 
 @dataclass(frozen=True)
@@ -138,7 +159,9 @@ class WindowIndex:
             n_before = sum(len(r) for r in rows)
             crashed = candidates = 0
             for i in range(len(ds)):
-                valid, good = scene_masks(ds, i, src.good_labels)
+                valid, good = scene_masks(
+                    ds, i, src.good_labels, src.good_driving if src.centre == "good" else None
+                )
                 A, T = valid.shape
                 if src.window_t0 is None:
                     t0s = np.arange(start, T - need, window_stride)
@@ -166,10 +189,12 @@ class WindowIndex:
                     )
             n_src = sum(len(r) for r in rows) - n_before
             if n_src == 0 and src.centre == "good":
+                mode = "label" if src.good_driving is None else src.good_driving.mode
                 raise WindowError(
-                    f"no good-driving windows in {where} (labels {list(src.good_labels)}, "
-                    f"{crashed} of {candidates} candidate agents are not good: wrong label, "
-                    f"crashed or left the road)"
+                    f"no good-driving windows in {where} (good_driving.mode {mode!r}, labels "
+                    f"{list(src.good_labels)}; {crashed} of {candidates} candidate agents are "
+                    "not good: wrong label, crashed or left the road, or failed a rule of "
+                    "motionlm.selection; `motionlm data info` counts them per rule)"
                 )
             log.info("%s: %d windows (centre=%s)", where, n_src, src.centre)
         table = np.concatenate(rows) if rows else np.zeros((0, 4), np.int32)
@@ -610,7 +635,12 @@ def _mp_context() -> str:
     return "fork" if os.name == "posix" and hasattr(os, "fork") else "spawn"
 
 
-def open_sources(data_dirs: Sequence[str | os.PathLike], centre: str, good_labels: tuple[str, ...]):
+def open_sources(
+    data_dirs: Sequence[str | os.PathLike],
+    centre: str,
+    good_labels: tuple[str, ...],
+    good_driving: GoodDrivingConfig | None = None,
+):
     """Sources for directories (imports motionlm.dataset lazily)."""
     from motionlm.dataset import Dataset
 
@@ -619,5 +649,13 @@ def open_sources(data_dirs: Sequence[str | os.PathLike], centre: str, good_label
         p = Path(d)
         if not p.is_dir():
             raise WindowError(f"data directory {p} does not exist")
-        out.append(Source(Dataset(p), centre=centre, good_labels=good_labels, name=str(p)))
+        out.append(
+            Source(
+                Dataset(p),
+                centre=centre,
+                good_labels=good_labels,
+                name=str(p),
+                good_driving=good_driving,
+            )
+        )
     return out

@@ -7,8 +7,11 @@
     torchrun --nproc_per_node 2 -m motionlm.train.finetune --init runs/pre --data ... --out ...
 
 The model, tokenizer and feature config come from the checkpoint (strictly loaded; a dataset
-whose dt differs is refused). Windows are centred on "good" agents only (driver label in
-`good_labels` and never crashed / off road), the loss is on the centre agent (slot 0, the
+whose dt differs is refused). Windows are centred on "good" agents only, as the config key
+`good_driving` (`motionlm.selection.GoodDrivingConfig`) selects them: by default ("auto") the
+driver label in `good_labels` and never crashed / off road in simulated scenes, and in real
+logs (every driver "logged") the log rules: a vehicle that drives smoothly, never overlaps
+another box and stays on a lane (`good_driving.mode=rules|label` forces one), the loss is on the centre agent (slot 0, the
 policy) unless `loss_agents=all`, at the lower fine-tuning lr (default 3e-4; the encoder at
 `encoder_lr_scale` of it, `freeze_encoder=true` freezes it instead). The config resolves as
 pre-training's does (`motionlm.train.pretrain.resolve_config`) over `finetune_base`. The

@@ -58,6 +58,7 @@ from motionlm.device import pick_device
 from motionlm.features import FeatureConfig
 from motionlm.model import ModelConfig, MotionLM
 from motionlm.scene import GOOD_DRIVERS
+from motionlm.selection import GoodDrivingConfig
 from motionlm.train.data import (
     PerturbConfig,
     Source,
@@ -175,7 +176,12 @@ class TrainConfig:
     windows are what closed-loop safety depends on."""
     min_future_tokens: int = 8
     good_labels: tuple[str, ...] = GOOD_DRIVERS
-    """Driver labels treated as good driving (fine-tuning centre agents)."""
+    """Driver labels treated as good driving (fine-tuning centre agents, mode "label")."""
+    good_driving: GoodDrivingConfig = field(default_factory=GoodDrivingConfig)
+    """How fine-tuning picks its good drivers (`motionlm.selection`): "auto" (default) selects
+    by `good_labels` in scenes with driver labels (simulated: highway-env runs select as they
+    always did) and by log rules (vehicle, smooth, no box overlap, on a lane) in real logs,
+    whose drivers are all "logged". Runs recorded before this key existed resume as "label"."""
     centre_agents: Literal["auto", "all", "good"] = "auto"
     """Which agents become centre agents; auto = all for pretrain, good for finetune."""
     loss_agents: Literal["all", "centre"] = "all"
@@ -280,12 +286,17 @@ class TrainConfig:
 # written; `--resume` of a run recorded before a key existed takes the key from here, so the
 # run continues as it was trained (motionlm.train.pretrain.resolve_config).
 DEFAULTS_BEFORE_RECIPE: dict[str, dict[str, Any]] = {
-    "pretrain": {"oversample_interactions": 1, "features": {"start_delta": "past"}},
+    "pretrain": {
+        "oversample_interactions": 1,
+        "features": {"start_delta": "past"},
+        "good_driving": {"mode": "label"},
+    },
     "finetune": {
         "oversample_interactions": 1,
         "window_start_step": None,
         "encoder_lr_scale": 0.1,
         "features": {"start_delta": "past"},
+        "good_driving": {"mode": "label"},
     },
 }
 
@@ -553,7 +564,9 @@ def _training_data(
         if data_dir is None
         else ([data_dir] if isinstance(data_dir, str | os.PathLike) else list(data_dir))
     )
-    all_sources = open_sources(dirs, centre, cfg.good_labels) + list(sources or [])
+    all_sources = open_sources(dirs, centre, cfg.good_labels, cfg.good_driving) + list(
+        sources or []
+    )
     if not all_sources:
         raise WindowError("train: no data (give data_dir or sources)")
     index = WindowIndex.build(

@@ -52,6 +52,11 @@ def run_info(args: argparse.Namespace) -> int:
     print(f"crashes      {cr['agents']} agents ({cr['ego']} ego)")
     print(f"off-road     {off['agents']} agents ({off['ego']} ego)")
     print(f"fingerprint  {s['fingerprint']}")
+    # good driving (motionlm.selection): what fine-tuning selects under its default selector
+    g = s["good_driving"]
+    print(f"good driving {g['agents']} agents, {g['windows']} fine-tuning windows (mode {g['mode']}: {g['scenes_label']} scenes by label, {g['scenes_rules']} by rules)")  # fmt: skip
+    if g["by_rule"]:
+        print("  per rule   " + ", ".join(f"{k}: {v['agents']}" for k, v in g["by_rule"].items()))
     return 0
 
 
