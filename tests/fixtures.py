@@ -256,3 +256,48 @@ def synthetic_scene(A: int = 3, T: int = 120, seed: int = 0) -> Scene:
         env="synthetic",
         seed=seed,
     )
+
+
+def typed_scenes(num_scenes: int = 3, seed: int = 0, fast_speed: float = 48.0) -> list[Scene]:
+    """Real-log-like scenes (9.1 s at 10 Hz, current_step 10, every driver "logged") with one
+    agent of each moving type: a fast car at `fast_speed` m/s (48 m/s moves 24 m per 0.5 s
+    token, beyond the default Verlet range of +-22 m), a car turning at 10 m/s, a truck at
+    20 m/s, a cyclist at 5 m/s and a pedestrian walking at 1.4 m/s that appears at step 20.
+    Agent 1 (the turning car) is the SDC. Deterministic for a seed."""
+    from motionlm.scene import AGENT_TYPES, ROLE_SDC
+
+    out = []
+    T, dt = 91, 0.1
+    t = np.arange(T) * dt
+    for i in range(num_scenes):
+        rng = np.random.default_rng([seed, i])
+        fast = np.stack([fast_speed * t, np.zeros(T)], -1)
+        yaw = 0.15 * t  # a gentle left curve: 0.15 rad/s at 10 m/s
+        turn = np.stack([np.sin(yaw) / 0.15 * 10.0, (1 - np.cos(yaw)) / 0.15 * 10.0 + 8.0], -1)
+        truck = np.stack([20.0 * t + 40.0, np.full(T, -4.0)], -1)
+        cyc = np.stack([5.0 * t + 10.0, np.full(T, 12.0) + 0.2 * np.sin(t)], -1)
+        walk = 1.4 * t + rng.uniform(0, 1)
+        ped = np.stack([walk + 5.0, 16.0 + 0.3 * np.sin(0.8 * t)], -1)
+        xy = np.stack([fast, turn, truck, cyc, ped]) + rng.uniform(-5, 5, 2)  # (5, T, 2)
+        valid = np.ones((5, T), bool)
+        valid[4, :20] = False
+        d = np.gradient(xy, dt, axis=1)
+        kinds = [AGENT_TYPES.index(k) for k in ("car", "car", "truck", "cyclist", "pedestrian")]
+        sc = hand_scene(
+            xy * valid[..., None],
+            lane_lines((0.0, -4.0, 8.0), -50.0, 500.0, 60),
+            heading=wrap_angle(np.arctan2(d[..., 1], d[..., 0])) * valid,
+            speed=np.linalg.norm(d, axis=-1) * valid,
+            valid=valid,
+            driver=np.full(5, DRIVER_LABELS.index("logged")),
+            agent_type=kinds,
+            role=[0, ROLE_SDC, 0, 0, 0],
+            length=np.array([4.8, 4.8, 10.0, 1.8, 0.6]),
+            width=np.array([2.0, 2.0, 2.6, 0.8, 0.6]),
+            scene_id=f"typed-{seed}-{i:03d}",
+            env="logged",
+            seed=seed * 1000 + i,
+            dt=dt,
+        )
+        out.append(sc.replace(current_step=10).validate())
+    return out
