@@ -188,7 +188,7 @@ def select_good(
 
 def good_agents_by_rules(scene: Scene, cfg: GoodDrivingConfig) -> np.ndarray:
     """(A,) bool: agents that pass every rule of `rule_report`."""
-    rep = rule_report(scene, cfg)
+    rep = _rules(scene, cfg, lazy=True)
     out = np.ones(scene.tracks.num_agents, bool)
     for r in RULES:
         out &= rep[r]
@@ -198,6 +198,12 @@ def good_agents_by_rules(scene: Scene, cfg: GoodDrivingConfig) -> np.ndarray:
 def rule_report(scene: Scene, cfg: GoodDrivingConfig) -> dict[str, np.ndarray]:
     """{rule: (A,) bool} for every rule of RULES (True = passes). overlap and lane are only
     computed for agents passing type and role (False for the others)."""
+    return _rules(scene, cfg, lazy=False)
+
+
+def _rules(scene: Scene, cfg: GoodDrivingConfig, lazy: bool) -> dict[str, np.ndarray]:
+    """`rule_report`; `lazy`: overlap and lane only for agents that pass every other rule
+    (all that selection needs: the lane rule costs the most)."""
     tr = scene.tracks
     A = tr.num_agents
     dt = float(scene.dt)
@@ -213,6 +219,9 @@ def rule_report(scene: Scene, cfg: GoodDrivingConfig) -> dict[str, np.ndarray]:
     out["length"] = (longest_run(tr.valid) - 1) * dt >= cfg.min_valid_s - 1e-9
     out.update(kinematic_rules(tr.xy, tr.heading, tr.valid, dt, cfg))
     cand = out["type"] & out["role"]
+    if lazy:
+        for r in ("length", "acceleration", "jerk", "yaw_rate", "curvature"):
+            cand = cand & out[r]
     out["overlap"] = cand & ~box_overlaps(tr.xy, tr.heading, tr.length, tr.width, tr.valid, cand)
     out["lane"] = cand & on_lane_centres(scene, cfg, cand)
     return out
@@ -290,23 +299,32 @@ def box_overlaps(
     xy = xy.astype(np.float64)
     half = np.stack([length, width], -1).astype(np.float64) / 2  # (A, 2)
     radius = np.linalg.norm(half, axis=-1)  # (A,)
-    d = xy[None, :, :, :] - xy[idx, None, :, :]  # (C, A, T, 2)
-    close = (
-        valid[idx, None, :]
-        & valid[None, :, :]
-        & (np.linalg.norm(d, axis=-1) < (radius[idx, None] + radius[None, :])[..., None])
+    # Pairs whose whole tracks come close (bounding boxes of the valid positions), then steps.
+    v3 = valid[..., None]
+    lo = np.where(v3, xy, np.inf).min(axis=1)  # (A, 2); inf / -inf: never valid (no pair)
+    hi = np.where(v3, xy, -np.inf).max(axis=1)
+    reach = radius[idx, None] + radius[None, :]  # (C, A)
+    near = np.all(
+        (lo[idx, None] <= hi[None] + reach[..., None])
+        & (lo[None] <= hi[idx, None] + reach[..., None]),
+        axis=-1,
     )
-    close[np.arange(idx.size), idx] = False  # not with itself
-    c, b, t = np.nonzero(close)
-    if c.size == 0:
+    near[np.arange(idx.size), idx] = False  # not with itself
+    pc, pb = np.nonzero(near)
+    if pc.size == 0:
         return out
-    a = idx[c]
-    dd = d[c, b, t]  # (n, 2)
+    d = xy[pb] - xy[idx[pc]]  # (n_pairs, T, 2)
+    close = valid[idx[pc]] & valid[pb] & (np.linalg.norm(d, axis=-1) < reach[pc, pb][:, None])
+    k, t = np.nonzero(close)
+    if k.size == 0:
+        return out
+    a, b = idx[pc[k]], pb[k]
+    dd = d[k, t]  # (n, 2)
     ha, hb = heading[a, t].astype(np.float64), heading[b, t].astype(np.float64)
     ua = np.stack([np.cos(ha), np.sin(ha)], -1)  # (n, 2) box a's length axis
     ub = np.stack([np.cos(hb), np.sin(hb)], -1)
     va, vb = np.stack([-ua[:, 1], ua[:, 0]], -1), np.stack([-ub[:, 1], ub[:, 0]], -1)
-    hit = np.ones(c.size, bool)
+    hit = np.ones(k.size, bool)
     for axis in (ua, va, ub, vb):
         ra = half[a, 0] * np.abs((axis * ua).sum(-1)) + half[a, 1] * np.abs((axis * va).sum(-1))
         rb = half[b, 0] * np.abs((axis * ub).sum(-1)) + half[b, 1] * np.abs((axis * vb).sum(-1))
@@ -343,22 +361,27 @@ def on_lane_centres(
     lo, hi = np.minimum(p0, p1) - r, np.maximum(p0, p1) + r  # (S, 2) segment boxes + r
     seg = p1 - p0
     seg_len2 = np.maximum((seg**2).sum(-1), 1e-12)
+    chunk = 10  # steps whose bounding box picks the segments they are measured against
     for a in idx:
         pts = tr.xy[a][tr.valid[a]].astype(np.float64)  # (n, 2)
-        if pts.shape[0] == 0:
+        good = pts.shape[0] > 0
+        if not good:
             continue
-        near = np.all((lo <= pts.max(0)) & (hi >= pts.min(0)), axis=1)  # segments near the track
-        if not near.any():
-            continue
-        q0, s, l2 = p0[near], seg[near], seg_len2[near]
-        ok = np.zeros(pts.shape[0], bool)
-        step = max(1, 2_000_000 // max(1, q0.shape[0]))
-        for k in range(0, pts.shape[0], step):
-            p = pts[k : k + step, None, :]  # (n', 1, 2)
-            u = np.clip(((p - q0) * s).sum(-1) / l2, 0.0, 1.0)  # (n', S')
-            dist2 = ((p - q0 - u[..., None] * s) ** 2).sum(-1)
-            ok[k : k + step] = dist2.min(axis=1) <= r * r
-        out[a] = bool(ok.all())
+        track = np.all((lo <= pts.max(0)) & (hi >= pts.min(0)), axis=1)  # near the whole track
+        tlo, thi, tq0, tsg, tl2 = lo[track], hi[track], p0[track], seg[track], seg_len2[track]
+        for k in range(0, pts.shape[0], chunk):
+            p = pts[k : k + chunk]
+            near = np.all((tlo <= p.max(0)) & (thi >= p.min(0)), axis=1)  # near these steps
+            if not near.any():
+                good = False
+                break
+            q0, sg, l2 = tq0[near], tsg[near], tl2[near]
+            u = np.clip(((p[:, None] - q0) * sg).sum(-1) / l2, 0.0, 1.0)  # (n', S')
+            dist2 = ((p[:, None] - q0 - u[..., None] * sg) ** 2).sum(-1)
+            if not (dist2.min(axis=1) <= r * r).all():
+                good = False
+                break
+        out[a] = good
     return out
 
 
