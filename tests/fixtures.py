@@ -48,9 +48,11 @@ def hand_scene(
     crashed: np.ndarray | None = None,  # (A, T) bool; None: nobody
     on_road: np.ndarray | None = None,  # (A, T) bool; None: always
     driver: np.ndarray | None = None,  # (A,) DRIVER_LABELS indices; None: 0
+    agent_type: np.ndarray | None = None,  # (A,) AGENT_TYPES indices; None: 0 (car)
+    role: np.ndarray | None = None,  # (A,) ROLE_* bit flags; None: 0
     track_id: np.ndarray | None = None,  # (A,); None: 0..A-1
-    length: float = 5.0,
-    width: float = 2.0,
+    length: float | np.ndarray = 5.0,  # scalar or (A,)
+    width: float | np.ndarray = 2.0,
     road_valid: np.ndarray | None = None,  # (M, P) bool; None: all points
     road_kind: np.ndarray | None = None,  # (M,) MAP_KINDS indices; None: 0
     speed_limit: float = 30.0,
@@ -83,11 +85,14 @@ def hand_scene(
             valid=mask(valid, True),
             crashed=mask(crashed, False),
             on_road=mask(on_road, True),
-            length=np.full(A, length, np.float32),
-            width=np.full(A, width, np.float32),
-            agent_type=np.zeros(A, np.int8),
+            length=np.broadcast_to(np.asarray(length, np.float32), (A,)).copy(),
+            width=np.broadcast_to(np.asarray(width, np.float32), (A,)).copy(),
+            agent_type=(
+                np.zeros(A, np.int8) if agent_type is None else np.asarray(agent_type, np.int8)
+            ),
             driver=np.zeros(A, np.int8) if driver is None else np.asarray(driver, np.int8),
             track_id=np.arange(A, dtype=np.int32) if track_id is None else np.asarray(track_id),
+            role=np.zeros(A, np.uint8) if role is None else np.asarray(role, np.uint8),
         ),
         road=RoadMap(
             points=np.asarray(road_points, np.float32),
@@ -251,3 +256,48 @@ def synthetic_scene(A: int = 3, T: int = 120, seed: int = 0) -> Scene:
         env="synthetic",
         seed=seed,
     )
+
+
+def typed_scenes(num_scenes: int = 3, seed: int = 0, fast_speed: float = 48.0) -> list[Scene]:
+    """Real-log-like scenes (9.1 s at 10 Hz, current_step 10, every driver "logged") with one
+    agent of each moving type: a fast car at `fast_speed` m/s (48 m/s moves 24 m per 0.5 s
+    token, beyond the default Verlet range of +-22 m), a car turning at 10 m/s, a truck at
+    20 m/s, a cyclist at 5 m/s and a pedestrian walking at 1.4 m/s that appears at step 20.
+    Agent 1 (the turning car) is the SDC. Deterministic for a seed."""
+    from motionlm.scene import AGENT_TYPES, ROLE_SDC
+
+    out = []
+    T, dt = 91, 0.1
+    t = np.arange(T) * dt
+    for i in range(num_scenes):
+        rng = np.random.default_rng([seed, i])
+        fast = np.stack([fast_speed * t, np.zeros(T)], -1)
+        yaw = 0.15 * t  # a gentle left curve: 0.15 rad/s at 10 m/s
+        turn = np.stack([np.sin(yaw) / 0.15 * 10.0, (1 - np.cos(yaw)) / 0.15 * 10.0 + 8.0], -1)
+        truck = np.stack([20.0 * t + 40.0, np.full(T, -4.0)], -1)
+        cyc = np.stack([5.0 * t + 10.0, np.full(T, 12.0) + 0.2 * np.sin(t)], -1)
+        walk = 1.4 * t + rng.uniform(0, 1)
+        ped = np.stack([walk + 5.0, 16.0 + 0.3 * np.sin(0.8 * t)], -1)
+        xy = np.stack([fast, turn, truck, cyc, ped]) + rng.uniform(-5, 5, 2)  # (5, T, 2)
+        valid = np.ones((5, T), bool)
+        valid[4, :20] = False
+        d = np.gradient(xy, dt, axis=1)
+        kinds = [AGENT_TYPES.index(k) for k in ("car", "car", "truck", "cyclist", "pedestrian")]
+        sc = hand_scene(
+            xy * valid[..., None],
+            lane_lines((0.0, -4.0, 8.0), -50.0, 500.0, 60),
+            heading=wrap_angle(np.arctan2(d[..., 1], d[..., 0])) * valid,
+            speed=np.linalg.norm(d, axis=-1) * valid,
+            valid=valid,
+            driver=np.full(5, DRIVER_LABELS.index("logged")),
+            agent_type=kinds,
+            role=[0, ROLE_SDC, 0, 0, 0],
+            length=np.array([4.8, 4.8, 10.0, 1.8, 0.6]),
+            width=np.array([2.0, 2.0, 2.6, 0.8, 0.6]),
+            scene_id=f"typed-{seed}-{i:03d}",
+            env="logged",
+            seed=seed * 1000 + i,
+            dt=dt,
+        )
+        out.append(sc.replace(current_step=10).validate())
+    return out
