@@ -48,8 +48,11 @@ import numpy as np
 
 from motionlm.config import atomic_write_text, os_error_text, read_json
 from motionlm.scene import (
+    AGENT_TYPES,
     DRIVER_LABELS,
     GOOD_DRIVERS,
+    MAP_KINDS,
+    ROLE_NAMES,
     SCHEMA_VERSION,
     AgentTracks,
     RoadMap,
@@ -285,6 +288,228 @@ def _version() -> str:
     return f"motionlm {__version__}"
 
 
+def _scene_row(sc: Scene) -> dict[str, Any]:
+    """What the index and info.json need of one scene, JSON-ready (a resumed writer reloads
+    the rows of the shards already on disk instead of their scenes)."""
+    st = _scene_stats(sc)
+    tr = sc.tracks
+    n = len(DRIVER_LABELS)
+    row = {k: st[k] for k in _INDEX_FIELDS[2:]}
+    row.update(
+        scene_id=sc.scene_id,
+        env=sc.env,
+        dt=float(sc.dt),
+        agent_steps=int(tr.valid.sum()),
+        drivers=np.bincount(tr.driver, minlength=n).tolist(),
+        crashed_by=np.bincount(tr.driver[st["crashed"]], minlength=n).tolist(),
+        offroad_by=np.bincount(tr.driver[st["offroad"]], minlength=n).tolist(),
+        ego_offroad=bool(st["offroad"][sc.ego]),
+    )
+    return row
+
+
+@dataclass(frozen=True)
+class WrittenShard:
+    """One shard file on disk: its info.json entry and the rows of its scenes."""
+
+    index: int  # position in info["shards"]
+    entry: dict[str, Any]  # {file, scenes, sha256, bytes}
+    rows: list[dict[str, Any]]  # `_scene_row` per scene, in row order
+
+
+class DatasetWriter:
+    """A dataset written incrementally: `add(scene)` fills shards of `shard_size` scenes and
+    writes each as it fills (memory holds one shard), `close()` writes the index and
+    meta/info.json. `write_dataset` is this writer over an iterable.
+
+        w = DatasetWriter("data/x", shard_size=64)
+        for sc in scenes:
+            w.add(sc)               # a WrittenShard when this scene completed one, else None
+        w.close(info_extra={...})   # -> Path; raises DatasetError when no scene was added
+
+    `adopt(shard)` takes a shard a previous run left on disk (its entry and rows, as `add`
+    returned them), so a stopped conversion resumes without rewriting it. Opening a writer on
+    a directory that holds a dataset deletes its meta/info.json first (only with `overwrite`):
+    the directory stops being a dataset before any shard changes.
+    """
+
+    def __init__(
+        self,
+        out_dir: str | os.PathLike,
+        shard_size: int = 64,
+        overwrite: bool = False,
+        validate: bool = True,
+        info_extra: dict[str, Any] | None = None,
+    ) -> None:
+        self.root = Path(out_dir)
+        self.info_path = self.root / "meta" / "info.json"
+        if self.info_path.exists() and not overwrite:
+            raise DatasetError(
+                f"{self.info_path} exists: refusing to overwrite a dataset (overwrite=True)"
+            )
+        if shard_size < 1:
+            raise DatasetError(f"write_dataset: shard_size must be >= 1, got {shard_size}")
+        if info_extra is not None:
+            json.dumps(info_extra)  # fail early if not JSON-ready
+        self.shard_size = int(shard_size)
+        self.validate = bool(validate)
+        self.info_extra = info_extra
+        self.shards: list[dict[str, Any]] = []
+        self.rows: list[dict[str, Any]] = []
+        self._shard_of: list[int] = []  # per row: its shard
+        self._buf: list[Scene] = []
+        self._buf_rows: list[dict[str, Any]] = []
+        self._seen: set[str] = set()
+        if self.info_path.exists():  # overwrite: no longer a dataset before any shard changes
+            self.info_path.unlink()
+        (self.root / "shards").mkdir(parents=True, exist_ok=True)
+
+    @property
+    def num_scenes(self) -> int:
+        """Scenes added so far (written or buffered)."""
+        return len(self.rows) + len(self._buf)
+
+    @property
+    def pending(self) -> int:
+        """Scenes added but not yet in a shard file."""
+        return len(self._buf)
+
+    def add(self, sc: Scene) -> WrittenShard | None:
+        if self.validate:
+            sc.validate()
+        if sc.scene_id in self._seen:
+            raise DatasetError(f"write_dataset: duplicate scene_id {sc.scene_id!r}")
+        self._seen.add(sc.scene_id)
+        self._buf.append(sc)
+        self._buf_rows.append(_scene_row(sc))
+        return self.flush() if len(self._buf) >= self.shard_size else None
+
+    def flush(self) -> WrittenShard | None:
+        """Write the buffered scenes as the next shard (none buffered: None)."""
+        if not self._buf:
+            return None
+        k = len(self.shards)
+        rel = f"shards/{k:06d}.safetensors"
+        tensors, meta = _shard_tensors(self._buf)
+        _atomic_save(tensors, meta, self.root / rel)
+        entry = {
+            "file": rel,
+            "scenes": len(self._buf),
+            "sha256": _sha256(self.root / rel),
+            "bytes": (self.root / rel).stat().st_size,
+        }
+        done = WrittenShard(k, entry, list(self._buf_rows))
+        self._append(done)
+        self._buf.clear()
+        self._buf_rows.clear()
+        return done
+
+    def adopt(self, shard: WrittenShard) -> None:
+        """Take a shard already on disk (a resumed run): it must be the next one, in order."""
+        if self._buf:
+            raise DatasetError("DatasetWriter.adopt: scenes are buffered; adopt shards first")
+        want = f"shards/{len(self.shards):06d}.safetensors"
+        if shard.index != len(self.shards) or shard.entry["file"] != want:
+            raise DatasetError(
+                f"DatasetWriter.adopt: shard {shard.entry['file']} is not the next one ({want})"
+            )
+        for r in shard.rows:
+            if r["scene_id"] in self._seen:
+                raise DatasetError(f"write_dataset: duplicate scene_id {r['scene_id']!r}")
+            self._seen.add(r["scene_id"])
+        self._append(shard)
+
+    def _append(self, shard: WrittenShard) -> None:
+        self.shards.append(dict(shard.entry))
+        self.rows.extend(shard.rows)
+        self._shard_of.extend([shard.index] * len(shard.rows))
+
+    def close(self, info_extra: dict[str, Any] | None = None) -> Path:
+        """Write the last shard, the index and meta/info.json (`info_extra`, else the one given
+        to the constructor, as info["extra"]); returns the directory."""
+        extra = self.info_extra if info_extra is None else info_extra
+        if extra is not None:
+            json.dumps(extra)
+        self.flush()
+        root, rows = self.root, self.rows
+        if not rows:
+            raise DatasetError(f"write_dataset: no scenes to write to {root}")
+        dts = {float(r["dt"]) for r in rows}
+        if len(dts) != 1:
+            raise DatasetError(f"write_dataset: scenes have different dt values {sorted(dts)}")
+        S = len(rows)
+        idx: dict[str, list[Any]] = {"shard": list(self._shard_of), "row": []}
+        for sh in self.shards:
+            idx["row"].extend(range(int(sh["scenes"])))
+        for k in _INDEX_FIELDS[2:]:
+            idx[k] = [r[k] for r in rows]
+        index_tensors = {
+            k: np.asarray(
+                v, np.int64 if k == "seed" else np.bool_ if k == "ego_crashed" else np.int32
+            )
+            for k, v in idx.items()
+        }
+        for k, v in index_tensors.items():
+            if v.shape != (S,):
+                raise DatasetError(
+                    f"write_dataset: index field {k} has shape {v.shape}, want ({S},)"
+                )
+        ids = [r["scene_id"] for r in rows]
+        envs_list = [r["env"] for r in rows]
+        envs: dict[str, int] = {}
+        for e in envs_list:
+            envs[e] = envs.get(e, 0) + 1
+        counts = {
+            "scenes": S,
+            "agents": sum(int(r["num_agents"]) for r in rows),
+            "steps": sum(int(r["num_steps"]) for r in rows),
+            "agent_steps": sum(int(r["agent_steps"]) for r in rows),
+        }
+
+        def by_driver(key: str) -> dict[str, int]:
+            tot = np.sum([r[key] for r in rows], axis=0, dtype=np.int64)
+            return {lab: int(tot[j]) for j, lab in enumerate(DRIVER_LABELS)}
+
+        drivers, crash_by, off_by = (
+            by_driver("drivers"),
+            by_driver("crashed_by"),
+            by_driver("offroad_by"),
+        )
+        index_rel = "meta/index.safetensors"
+        _atomic_save(index_tensors, {"scene_ids": ids, "envs": envs_list}, root / index_rel)
+        info = {
+            "format": FORMAT_NAME,
+            "schema_version": SCHEMA_VERSION,
+            "format_version": FORMAT_VERSION,
+            "created_by": _version(),
+            "counts": counts,
+            "dt": dts.pop(),
+            "envs": dict(sorted(envs.items())),
+            "drivers": drivers,
+            "crashes": {
+                "agents": sum(crash_by.values()),
+                "ego": sum(int(r["ego_crashed"]) for r in rows),
+                "by_driver": crash_by,
+            },
+            "offroad": {
+                "agents": sum(off_by.values()),
+                "ego": sum(int(r["ego_offroad"]) for r in rows),
+                "by_driver": off_by,
+            },
+            "seeds": [int(r["seed"]) for r in rows],
+            "shards": self.shards,
+            "index": {"file": index_rel, "sha256": _sha256(root / index_rel)},
+            "extra": extra or {},
+        }
+        keep = {root / sh["file"] for sh in self.shards}
+        for stale in (root / "shards").glob("*.safetensors"):  # left by an overwritten dataset
+            if stale not in keep:
+                stale.unlink()
+        atomic_write_text(self.info_path, json.dumps(info, indent=1, sort_keys=False) + "\n")
+        log.info("wrote %d scenes in %d shards to %s", S, len(self.shards), root)
+        return root
+
+
 def write_dataset(
     out_dir: str | os.PathLike,
     scenes_iter: Iterable[Scene],
@@ -299,125 +524,10 @@ def write_dataset(
     info["extra"] (e.g. the collect config). Refuses an existing dataset unless `overwrite`.
     Output bytes depend only on the scenes and `info_extra` (no timestamps).
     """
-    root = Path(out_dir)
-    info_path = root / "meta" / "info.json"
-    if info_path.exists() and not overwrite:
-        raise DatasetError(f"{info_path} exists: refusing to overwrite a dataset (overwrite=True)")
-    if shard_size < 1:
-        raise DatasetError(f"write_dataset: shard_size must be >= 1, got {shard_size}")
-    if info_extra is not None:
-        json.dumps(info_extra)  # fail early if not JSON-ready
-    if info_path.exists():  # overwrite: the old dataset stops being one before any shard changes
-        info_path.unlink()
-    (root / "shards").mkdir(parents=True, exist_ok=True)
-    shards: list[dict[str, Any]] = []
-    idx: dict[str, list[Any]] = {k: [] for k in _INDEX_FIELDS}
-    ids: list[str] = []
-    envs_list: list[str] = []
-    envs: dict[str, int] = {}
-    drivers = dict.fromkeys(DRIVER_LABELS, 0)
-    crash_by = dict.fromkeys(DRIVER_LABELS, 0)
-    off_by = dict.fromkeys(DRIVER_LABELS, 0)
-    dts: set[float] = set()
-    seeds: list[int] = []
-    counts = dict.fromkeys(COUNT_KEYS, 0)
-    ego_crashes = ego_off = 0
-    buf: list[Scene] = []
-
-    def flush() -> None:
-        if not buf:
-            return
-        k = len(shards)
-        rel = f"shards/{k:06d}.safetensors"
-        tensors, meta = _shard_tensors(buf)
-        _atomic_save(tensors, meta, root / rel)
-        shards.append(
-            {
-                "file": rel,
-                "scenes": len(buf),
-                "sha256": _sha256(root / rel),
-                "bytes": (root / rel).stat().st_size,
-            }
-        )
-        for r in range(len(buf)):
-            idx["shard"].append(k)
-            idx["row"].append(r)
-        buf.clear()
-
-    seen: set[str] = set()
+    w = DatasetWriter(out_dir, shard_size, overwrite, validate, info_extra)
     for sc in scenes_iter:
-        if validate:
-            sc.validate()
-        if sc.scene_id in seen:
-            raise DatasetError(f"write_dataset: duplicate scene_id {sc.scene_id!r}")
-        seen.add(sc.scene_id)
-        st = _scene_stats(sc)
-        for k in _INDEX_FIELDS[2:]:
-            idx[k].append(st[k])
-        ids.append(sc.scene_id)
-        envs_list.append(sc.env)
-        envs[sc.env] = envs.get(sc.env, 0) + 1
-        dts.add(float(sc.dt))
-        seeds.append(int(sc.seed))
-        tr = sc.tracks
-        counts["scenes"] += 1
-        counts["agents"] += tr.num_agents
-        counts["steps"] += tr.num_steps
-        counts["agent_steps"] += int(tr.valid.sum())
-        dcount = np.bincount(tr.driver, minlength=len(DRIVER_LABELS))
-        ccount = np.bincount(tr.driver[st["crashed"]], minlength=len(DRIVER_LABELS))
-        ocount = np.bincount(tr.driver[st["offroad"]], minlength=len(DRIVER_LABELS))
-        for j, lab in enumerate(DRIVER_LABELS):
-            drivers[lab] += int(dcount[j])
-            crash_by[lab] += int(ccount[j])
-            off_by[lab] += int(ocount[j])
-        ego_crashes += int(st["ego_crashed"])
-        ego_off += int(st["offroad"][sc.ego])
-        buf.append(sc)
-        if len(buf) >= shard_size:
-            flush()
-    flush()
-    if counts["scenes"] == 0:
-        raise DatasetError(f"write_dataset: no scenes to write to {root}")
-    if len(dts) != 1:
-        raise DatasetError(f"write_dataset: scenes have different dt values {sorted(dts)}")
-    S = counts["scenes"]
-    index_tensors = {
-        k: np.asarray(v, np.int64 if k == "seed" else np.bool_ if k == "ego_crashed" else np.int32)
-        for k, v in idx.items()
-    }
-    for k, v in index_tensors.items():
-        if v.shape != (S,):
-            raise DatasetError(f"write_dataset: index field {k} has shape {v.shape}, want ({S},)")
-    index_rel = "meta/index.safetensors"
-    _atomic_save(
-        index_tensors,
-        {"scene_ids": ids, "envs": envs_list},
-        root / index_rel,
-    )
-    info = {
-        "format": FORMAT_NAME,
-        "schema_version": SCHEMA_VERSION,
-        "format_version": FORMAT_VERSION,
-        "created_by": _version(),
-        "counts": counts,
-        "dt": dts.pop(),
-        "envs": dict(sorted(envs.items())),
-        "drivers": drivers,
-        "crashes": {"agents": sum(crash_by.values()), "ego": ego_crashes, "by_driver": crash_by},
-        "offroad": {"agents": sum(off_by.values()), "ego": ego_off, "by_driver": off_by},
-        "seeds": seeds,
-        "shards": shards,
-        "index": {"file": index_rel, "sha256": _sha256(root / index_rel)},
-        "extra": info_extra or {},
-    }
-    keep = {root / sh["file"] for sh in shards}
-    for stale in (root / "shards").glob("*.safetensors"):  # left by an overwritten dataset
-        if stale not in keep:
-            stale.unlink()
-    atomic_write_text(info_path, json.dumps(info, indent=1, sort_keys=False) + "\n")
-    log.info("wrote %d scenes in %d shards to %s", S, len(shards), root)
-    return root
+        w.add(sc)
+    return w.close()
 
 
 # --------------------------------------------------------------------------- reading
@@ -749,8 +859,50 @@ def dir_size(root: str | os.PathLike) -> int:
     return sum(p.stat().st_size for p in Path(root).rglob("*") if p.is_file())
 
 
+def composition(ds: Dataset) -> dict[str, dict[str, int]]:
+    """Agents per `AGENT_TYPES` entry, agents carrying each `ROLE_NAMES` flag (an agent can
+    carry several) and map polylines per `MAP_KINDS` entry, over the whole dataset.
+
+    info.json does not hold these (simulated data has one type, no roles): they are counted
+    from each shard's small integer tensors (agent_type, role, kind and the per-scene counts,
+    a few bytes per agent), without reading trajectories. Format 1 shards have no roles.
+    """
+    types = np.zeros(len(AGENT_TYPES), np.int64)
+    kinds = np.zeros(len(MAP_KINDS), np.int64)
+    roles = dict.fromkeys(ROLE_NAMES, 0)
+    for k, sh in enumerate(ds.info["shards"]):
+        h = ds._shard(k)
+        path = ds.root / sh["file"]
+        try:
+            n_agents = h.get_tensor("num_agents")  # (S,)
+            n_lines = h.get_tensor("num_polylines")  # (S,)
+            agent_type = h.get_tensor("tracks.agent_type")  # (S, A_max)
+            kind = h.get_tensor("road.kind")  # (S, M_max)
+            has_role = "tracks.role" in h.keys()
+            role = h.get_tensor("tracks.role") if has_role else None  # (S, A_max)
+        except Exception as e:
+            raise DatasetError(f"shard file {path} cannot be read: {_one_line(e)}") from None
+        agents = np.arange(agent_type.shape[1])[None, :] < n_agents[:, None]  # (S, A_max)
+        lines = np.arange(kind.shape[1])[None, :] < n_lines[:, None]  # (S, M_max)
+        types += np.bincount(agent_type[agents].astype(np.int64), minlength=len(AGENT_TYPES))[
+            : len(AGENT_TYPES)
+        ]
+        kinds += np.bincount(kind[lines].astype(np.int64), minlength=len(MAP_KINDS))[
+            : len(MAP_KINDS)
+        ]
+        if role is not None:
+            r = role[agents]
+            for name, flag in ROLE_NAMES.items():
+                roles[name] += int(((r & flag) != 0).sum())
+    return {
+        "agent_types": {t: int(types[j]) for j, t in enumerate(AGENT_TYPES)},
+        "roles": roles,
+        "map_kinds": {m: int(kinds[j]) for j, m in enumerate(MAP_KINDS)},
+    }
+
+
 def summary(ds: Dataset) -> dict[str, Any]:
-    """What `motionlm data info` prints."""
+    """What `motionlm data info` prints (`composition` included)."""
     info = ds.info
     dt = float(info["dt"])
     c = info["counts"]
@@ -769,4 +921,5 @@ def summary(ds: Dataset) -> dict[str, Any]:
         "shards": len(info["shards"]),
         "size_bytes": dir_size(ds.root),
         "fingerprint": fingerprint(info),
+        **composition(ds),
     }
