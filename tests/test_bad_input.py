@@ -10,6 +10,7 @@ every kind of damage:
     empty       truncated to 0 bytes
     truncated   its first half kept
     garbage     replaced by 256 bytes that are neither UTF-8 nor any format read here
+    flipped     one byte in the middle inverted (same size: only a checksum tells)
     json        replaced by valid JSON of the wrong shape (`[1, 2, 3]`, or a JSON object
                 where a binary file is expected)
     directory   replaced by an empty directory
@@ -22,7 +23,9 @@ garbage (a file where the directory should be). Config override rows spoil a key
 a file (`typo`): the key must be named.
 
 Exit 2 everywhere except `motionlm data verify` on a shard or the index: a bad data file is
-its finding (exit 1, the file named on its own line), only a bad meta/info.json is bad input.
+its finding (exit 1, the file named on its own line), only a bad meta/info.json is bad input;
+and `motionlm data convert` on a source file whose records do not decode: the data is bad,
+not the command (exit 1, one error line naming the file).
 
 Each case runs `motionlm.cli.main(argv)` in-process; an exception escaping main() fails the
 test with its traceback, as it would reach a user.
@@ -105,6 +108,7 @@ PRETRAIN = "pretrain --data {ds} --out {out} " + " ".join(TINY)
 DAGGER = "dagger --init {run} --data {ds} --out {out} --rounds 1 --episodes 1"
 EVAL_CKPT = "eval --model {run} --episodes 1 --out {out}"
 PROBE = "probe brake --model {run} --data {ds} --scenes all --rollouts 2"
+CONVERT = "data convert --format womd {womd.tfrecord} --out {out}"
 
 TABLE: list[Row] = [
     # --- dataset files
@@ -166,6 +170,16 @@ TABLE: list[Row] = [
         kinds=("typo",),
     ),
     Row("collect --scenes 1 --out {out} --env-config lanes_cont=3", "lanes_cont", kinds=("typo",)),
+    # --- data convert: its arguments, its sources, its output directory
+    Row(CONVERT.replace("womd", "waymo", 1), "waymo", kinds=("typo",)),  # unknown --format
+    Row(CONVERT, "womd.tfrecord", kinds=("missing", "empty", "directory")),  # no such SRC
+    Row(  # a folder without records (a file in its place is a source file: exit 1 above)
+        CONVERT.replace("{womd.tfrecord}", "{womd_dir}"), "womd_dir", kinds=("missing", "empty")
+    ),
+    Row(CONVERT + " --workers 0", "--workers", kinds=("typo",)),
+    Row(CONVERT + " --limit -1", "--limit", kinds=("typo",)),
+    Row(CONVERT.replace("{out}", "{ds}"), "ds/meta/info.json", kinds=("typo",)),  # not converted
+    Row(CONVERT, "womd.tfrecord", exit=1, kinds=("truncated", "garbage", "flipped")),
 ]
 
 _FLAGS = ("--open-loop", "--scenarios", "--resume", "--config", "--vocab", "--json")
@@ -177,6 +191,17 @@ def _label(row: Row) -> str:
     words = row.command.split()
     sub = words[1:2] if words[0] in ("data", "tokenizer", "probe") else []
     return " ".join([words[0], *sub, *(w for w in words if w in _FLAGS)])
+
+
+def _real_sources(root: Path) -> None:
+    """The WOMD fixture as `data convert` rows read it: a file, and a folder holding it."""
+    from tests.realdata_paths import WOMD_FILE
+
+    if not (root / "womd.tfrecord").exists():
+        shutil.copy(WOMD_FILE, root / "womd.tfrecord")
+        (root / "womd.tfrecord").chmod(0o644)
+        (root / "womd_dir").mkdir()
+        shutil.copy(root / "womd.tfrecord", root / "womd_dir" / "part-00000.tfrecord")
 
 
 CASES = [
@@ -289,6 +314,10 @@ def _spoil(path: Path, kind: str) -> None:
         path.mkdir()
     elif kind == "unreadable":
         path.chmod(0)
+    elif kind == "flipped":
+        data = bytearray(path.read_bytes())
+        data[len(data) // 2] ^= 0xFF
+        path.write_bytes(bytes(data))
     else:
         raise AssertionError(kind)
 
@@ -327,6 +356,8 @@ def test_bad_input_exits_2_naming_the_file(good, tmp_path, capsys, row: Row, kin
     switch_user = kind == "unreadable" and ROOT
     if switch_user and NOBODY is None:
         pytest.skip("running as root without a 'nobody' user: root reads a chmod-000 file")
+    if row.command.startswith("data convert"):
+        _real_sources(good)  # only these rows need the real-data fixtures
     work = Path(tempfile.mkdtemp(prefix="motionlm-bad-input-")) if switch_user else tmp_path
     try:
         # Copies of the fixtures the command reads: the spoiled one must be a copy, and an
@@ -366,6 +397,10 @@ def test_bad_input_exits_2_naming_the_file(good, tmp_path, capsys, row: Row, kin
         assert rc == 2, f"exit {rc}, stderr:\n{err}"
         assert len(lines) == 1, f"want one error line, stderr:\n{err}"
         assert name in lines[0], f"{name!r} not named:\n{err}"
+    elif argv[:2] == ["data", "convert"]:  # a bad record: one error line naming its file
+        assert rc == row.exit, f"exit {rc}, stderr:\n{err}"
+        assert len(lines) == 1, f"want one error line, stderr:\n{err}"
+        assert name in lines[0], f"{name!r} not named:\n{err}"
     else:  # data verify: the bad file on its own line of the report, the rest intact
         assert rc == row.exit, f"exit {rc}, stderr:\n{err}"
         if "--json" in argv:
@@ -396,6 +431,15 @@ def test_the_good_fixtures_are_accepted(good, capsys) -> None:
     load_tokenizer(good / "vocab.safetensors")
     for name in ("train.json", "dagger.json", "dg_cfg/config.json", "dg_rows/rounds.json"):
         json.loads((good / name).read_text())
+
+
+def test_the_convert_fixtures_are_accepted(good, tmp_path, capsys) -> None:
+    """The WOMD file and folder the `data convert` rows spoil convert as they are."""
+    _real_sources(good)
+    for src in ("womd.tfrecord", "womd_dir"):
+        argv = ["data", "convert", "--format", "womd", str(good / src), "--out"]
+        assert main([*argv, str(tmp_path / src)]) == 0
+        assert "wrote 1 scenes of 1 womd records" in capsys.readouterr().out
 
 
 def test_every_command_is_in_the_table():

@@ -168,7 +168,7 @@ def test_same_bytes_for_1_and_2_workers_and_unique_ids(src: Path, tmp_path: Path
         np.testing.assert_array_equal(got.road.kind, want.road.kind)
         assert got.current_step == 5 and (got.signals is None) == (want.signals is None)
     c = ds.info["extra"]["convert"]
-    assert c["format"] == "fake" and c["sources"] == [str(src.resolve())]
+    assert c["format"] == "fake" and c["sources"] == [os.path.abspath(src)]
     assert (c["shard_size"], c["limit"], c["seed"], c["records_listed"]) == (16, None, 5, 200)
     assert c["skipped"] == {"count": 0, "records": []} and c["duplicate_ids"] == 193
     assert c["motionlm"].startswith("motionlm ")

@@ -281,7 +281,7 @@ def _prepare_out(root: Path, params: dict[str, Any]) -> dict[str, Any] | None:
 
 
 def _check_sources(cfg: ConvertConfig) -> list[str]:
-    """The sources as absolute paths; ConvertError for one that is missing, an empty file or
+    """The sources as absolute paths (not resolved); ConvertError for one that is missing, an empty file or
     a folder without any file (no format has records there)."""
     out = []
     for s in cfg.sources:
@@ -292,7 +292,7 @@ def _check_sources(cfg: ConvertConfig) -> list[str]:
             raise ConvertError(f"data convert: SRC {s} is empty: no {cfg.format} records")
         if p.is_dir() and next((q for q in p.rglob("*") if q.is_file()), None) is None:
             raise ConvertError(f"data convert: SRC {s} holds no file: no {cfg.format} records")
-        out.append(str(p.resolve()))
+        out.append(os.path.abspath(s))  # symlinks kept: a copy is a record of its own
     return out
 
 
