@@ -11,9 +11,9 @@ the parent's shard writer alone sustains: the ceiling the decoders are measured 
 
 Each (format, workers) configuration converts in a fresh Python process, so its numbers are
 its own: wall time from the start of `convert` (listing included, process start and imports
-excluded: a worker's first import of the reader is included), peak RSS as `getrusage`'s
-ru_maxrss of that process (RUSAGE_SELF: the writer, and the decoder when workers=1) and of
-its reaped children (RUSAGE_CHILDREN: the largest decode worker). The rate after the first
+excluded: a worker's first import of the reader is included), peak RSS as VmHWM from /proc
+of that process (the writer, and the decoder when workers=1) and of its children, sampled
+every 0.1 s (the largest decode worker; see `_ChildPeaks` for why not getrusage). The rate after the first
 shard (config after_first_shard_scenes_per_s) leaves out the workers' start-up, which a
 487k-scenario run pays once. Disk bytes per 1000 scenes
 count every file of the dataset (shards, index, info.json).
@@ -29,6 +29,7 @@ import os
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -128,10 +129,45 @@ def synthetic_read(ref):  # -> Scene; module level: workers import it by name
 # ------------------------------------------------------------------ one configuration
 
 
+def _hwm_mb(pid: int | str = "self") -> float:
+    """VmHWM (peak resident set) of a process from /proc, in MB; 0 if it is gone."""
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) * 1024 / 1e6
+    except (OSError, ValueError):
+        pass
+    return 0.0
+
+
+class _ChildPeaks(threading.Thread):
+    """Samples the VmHWM of this process's children every 0.1 s (the decode workers): the
+    largest value seen per child. VmHWM is a high-water mark, so a sample late in a worker's
+    life is its peak; getrusage(RUSAGE_CHILDREN) would not do: Linux carries the forking
+    parent's mark across exec into the child's ru_maxrss."""
+
+    def __init__(self) -> None:
+        super().__init__(daemon=True)
+        self.peaks: dict[int, float] = {}
+        self.done = threading.Event()
+
+    def run(self) -> None:
+        me = os.getpid()
+        while not self.done.wait(0.1):
+            for name in os.listdir("/proc"):
+                if not name.isdigit():
+                    continue
+                try:
+                    stat = Path(f"/proc/{name}/stat").read_text()
+                except OSError:
+                    continue
+                if int(stat.rsplit(")", 1)[1].split()[1]) == me:
+                    pid = int(name)
+                    self.peaks[pid] = max(self.peaks.get(pid, 0.0), _hwm_mb(pid))
+
+
 def run_one(fmt: str, workers: int, copies: int, tmp: Path, shard_size: int) -> dict[str, Any]:
     """Convert `copies` records in this process; the measurements as a dict."""
-    import resource
-
     from motionlm.dataset import dir_size
     from motionlm.realdata import RecordRef
     from motionlm.train.convert import ConvertConfig, convert
@@ -152,13 +188,16 @@ def run_one(fmt: str, workers: int, copies: int, tmp: Path, shard_size: int) -> 
             "read": synthetic_read,
         }
     first: list[float] = []  # when the first shard was on disk (workers started, warm)
+    peaks = _ChildPeaks()
+    peaks.start()
     t = time.perf_counter()
     r = convert(cfg, on_shard=lambda sh: first or first.append(time.perf_counter()), **kw)
     end = time.perf_counter()
+    peaks.done.set()
+    peaks.join()
     wall = end - t
     after_first = r.scenes - min(shard_size, r.scenes)
     steady = after_first / (end - first[0]) if first and after_first and end > first[0] else None
-    kib = 1024  # Linux reports ru_maxrss in KiB
     return {
         "format": fmt,
         "workers": workers,
@@ -166,8 +205,8 @@ def run_one(fmt: str, workers: int, copies: int, tmp: Path, shard_size: int) -> 
         "wall_s": wall,
         "scenes_per_s": r.scenes / wall,
         "steady_scenes_per_s": steady,
-        "rss_parent_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * kib / 1e6,
-        "rss_worker_mb": resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss * kib / 1e6,
+        "rss_parent_mb": _hwm_mb(),
+        "rss_worker_mb": max(peaks.peaks.values(), default=0.0),
         "bytes": dir_size(out),
         "shard_size": shard_size,
     }
@@ -229,8 +268,8 @@ def bench_format(fmt: str, copies: int, shard_size: int = 64) -> list[dict]:
                 workers=w,
                 parent_mb=m["rss_parent_mb"],
                 worker_mb=m["rss_worker_mb"] if w == 2 else None,
-                measured="getrusage ru_maxrss: RUSAGE_CHILDREN (largest worker) for w2, "
-                "RUSAGE_SELF (writer and decoder in one process) for w1",
+                measured="VmHWM from /proc: the largest decode worker for w2, the one "
+                "process (writer and decoder) for w1",
             )
         )
     m = res[1]
