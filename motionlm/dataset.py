@@ -6,6 +6,8 @@
     len(ds), ds[3]                     # a motionlm.scene.Scene, trimmed to its true A and T
     ds.index.num_steps                 # (S,) per-scene arrays, no scene loaded
     ds.scene_good_agents(3)            # (A,) bool, motionlm.scene.good_agents
+    w = DatasetWriter("data/womd", shard_size=64)   # incremental: w.add(scene) ..., w.close()
+    composition(ds)                    # agents per type and role, polylines per map kind
 
     motionlm data info data/highway [--json]     # also checks every file's recorded size
     motionlm data verify data/highway [--json]   # every file's size and sha256; exit 1 if bad
