@@ -203,3 +203,42 @@ def test_window_lanes_and_the_model_agree(curved_window):
     got = lanes.scene_lead(sc, 0, np.array([10]))
     assert bool(got["present"][10]) and int(got["index"][10]) == 1
     assert abs(float(got["gap"][10]) - float(r["gap"][0])) < 1e-4
+
+
+def test_real_map_curved_lane_lead_is_in_my_lane_not_the_next_one():
+    """WOMD fixture 637f20cafde22ff8, step 42: car 1691 waits at the start of a right turn.
+    Along its lane, which curves 90 degrees to the right, the car ahead is 1668 (through the
+    turn, heading -86 degrees relative, ~26 m of lane ahead). 1677 crosses 13 m in front of
+    1691, 1.9 m to its left, on the next lane of the road it turns into: the heading band
+    takes it for the lead; the lane graph does not."""
+    from motionlm.features import FeatureConfig, make_window
+    from motionlm.realdata import list_records, read_record
+    from tests.realdata_paths import WOMD_FILE
+
+    sc = read_record(list_records("womd", [str(WOMD_FILE)])[0])
+    ids = [int(i) for i in sc.tracks.track_id]
+    me = ids.index(1691)
+    cfg = FeatureConfig(num_modeled=1, num_context=16, num_polylines=32, future_tokens=1)
+    w = make_window(sc, 42, me, cfg)
+    slot = {ids[int(a)]: s for s, a in enumerate(w.agent_index) if a >= 0}
+    r = lanes.window_lanes(w, num_queries=len(w.agent_index))
+    lead = int(r["index"][0])
+    assert ids[int(w.agent_index[lead])] == 1668
+    assert bool(r["along_lane"][0]) and 20.0 < float(r["gap"][0]) < 35.0
+    rel_heading = np.degrees(np.arctan2(w.agent_feat[lead, -1, 3], w.agent_feat[lead, -1, 2]))
+    assert rel_heading < -80.0  # the lead is through the curve
+    ok = w.start_valid.copy()
+    ok[0] = False
+    band = geometry.find_lead(
+        w.start_xy[0],
+        w.start_heading[0],
+        w.agent_feat[0, -1, 6],
+        w.start_xy,
+        w.agent_feat[:, -1, 6],
+        ok,
+    )
+    assert ids[int(w.agent_index[int(band.index)])] == 1677  # the band's pick: the next lane
+    assert bool(r["on_lane"][slot[1677]])  # 1677 is on a lane, just not on 1691's path
+    # the same numbers through a Scene (what metrics and gates call)
+    got = lanes.scene_lead(sc, me, np.array([42]))
+    assert ids[int(got["index"][42])] == 1668
