@@ -505,7 +505,12 @@ def _horizon(
     hit = (lat <= lat_t[:, None]) & (lon <= lon_t[:, None]) & mode_ok[:, :, None]
     eligible = x.agent_mask & x.current_valid & x.gt_valid[:, :, hi]
     return _Horizon(
-        ade, fde, hit, eligible, overlap[..., : hi + 1].any(-1), logged[..., : hi + 1].any(-1)
+        ade,
+        fde,
+        hit,
+        eligible,
+        np.asarray(overlap[..., : hi + 1].any(-1)),
+        np.asarray(logged[..., : hi + 1].any(-1)),
     )
 
 

@@ -398,14 +398,14 @@ def closing_windows(
         cand = tr.valid[:, steps] & tr.valid[:, steps + fut] & ~tr.crashed[:, steps + fut]
         cand &= np.isin(tr.driver, good)[:, None]  # (A, S) the drivers asked about
         hits: list[tuple[int, int]] = []  # (t, agent), in time order as before
-        for a in np.flatnonzero(cand.any(axis=1)):
-            ts = steps[cand[a]]
-            lead = scene_lead(sc, int(a), ts)
+        for who in np.flatnonzero(cand.any(axis=1)):
+            ts = steps[cand[who]]
+            lead = scene_lead(sc, int(who), ts)
             ok = lead["present"][ts] & (gap_m[0] < lead["gap"][ts]) & (lead["gap"][ts] < gap_m[1])
             ok &= lead["closing"][ts] > min_closing_m_s
-            hits.extend((int(t), int(a)) for t in ts[ok])
-        for t, a in sorted(hits):
-            out.append(make_window(sc, t, a, cfg))
+            hits.extend((int(t), int(who)) for t in ts[ok])
+        for t0, centre in sorted(hits):
+            out.append(make_window(sc, t0, centre, cfg))
             if len(out) >= max_windows:
                 return out
     return out

@@ -122,7 +122,12 @@ def test_batches_tokens_and_worker_equivalence(ds):
     encode_batch(tok, main, FEAT.num_modeled)
     B, A, T = 12, FEAT.num_modeled, FEAT.future_tokens
     assert in_worker["tokens"].shape == (B, A, T)
-    assert in_worker["agent_feat"].shape == (B, FEAT.num_context, FEAT.history_steps + 1, AGENT_FEATURES)
+    assert in_worker["agent_feat"].shape == (
+        B,
+        FEAT.num_context,
+        FEAT.history_steps + 1,
+        AGENT_FEATURES,
+    )
     torch.testing.assert_close(in_worker["tokens"], main["tokens"])
     torch.testing.assert_close(in_worker["token_valid"], main["token_valid"])
     # Centre agent (slot 0) has at least min_future_tokens valid tokens in every window.

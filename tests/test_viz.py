@@ -135,6 +135,7 @@ def test_real_scene_recording_has_every_map_kind_logged_futures_and_sampled_mode
     from motionlm.model import ModelConfig, MotionLM
     from motionlm.realdata import list_records, read_record
     from motionlm.tokenizer import VerletTokenizer
+
     scene = read_record(list_records("av2", [str(AV2_DIR)])[0])
     assert not y_down(scene)
     feats = FeatureConfig(num_modeled=2, num_context=8, num_polylines=16, future_tokens=4)
