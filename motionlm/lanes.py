@@ -319,6 +319,47 @@ def kind_masks(
     return is_lane, is_edge
 
 
+@dataclass(frozen=True)
+class WindowLanes:
+    """`window_lane_lead`'s result: the lead, every agent's lane match, and what it used."""
+
+    lead: LaneLead
+    match: LaneMatch
+    heading: Tensor  # (B, N) every agent's heading at t0 (window frame)
+    is_edge: Tensor  # (B, M) bool: the polylines taken as road edges
+
+
+def window_lane_lead(
+    agent_feat: Tensor,  # (B, N, H, F) window agent features (x, y, cos, sin, vx, vy, L, W...)
+    agent_valid: Tensor,  # (B, N, H) bool
+    start_valid: Tensor,  # (B, N) bool
+    map_feat: Tensor,  # (B, M, P, F_map)
+    map_valid: Tensor,  # (B, M, P) bool
+    num_queries: int,
+    map_kinds: str | None = None,
+) -> WindowLanes:
+    """`lane_lead` on windows (the model's inputs): agents at t0, lanes and edges from the
+    one-hot map kinds. The model and `window_lanes` both call this."""
+    cur = agent_feat[:, :, -1].float()  # (B, N, F) at t0
+    ok = start_valid.bool() & agent_valid[:, :, -1].bool()
+    heading = torch.atan2(cur[..., 3], cur[..., 2])
+    mf = map_feat.float()
+    mv = map_valid.bool()
+    is_lane, is_edge = kind_masks(mf, mv, map_kinds)
+    lead, m = lane_lead(
+        cur[..., 0:2],
+        heading,
+        cur[..., 6],
+        cur[..., 4:6],
+        ok,
+        mf[..., 0:2],
+        mv,
+        is_lane,
+        num_queries,
+    )
+    return WindowLanes(lead, m, heading, is_edge)
+
+
 def window_lanes(batch: Any, map_kinds: str | None = None, num_queries: int = 1) -> dict[str, Any]:
     """Lead and lane state of the first `num_queries` agents of windows, as numpy: `batch` is
     one `motionlm.features.Window` or `stack_windows` output (numpy or torch arrays). Returns
@@ -334,24 +375,17 @@ def window_lanes(batch: Any, map_kinds: str | None = None, num_queries: int = 1)
     def t(x: Any) -> Tensor:
         return x if isinstance(x, Tensor) else torch.from_numpy(np.ascontiguousarray(x))
 
-    af = t(batch["agent_feat"]).float()
-    cur = af[:, :, -1]  # (B, N, F) x, y, cos, sin, vx, vy, length, width
-    ok = t(batch["start_valid"]).bool() & t(batch["agent_valid"])[:, :, -1].bool()
-    mf, mv = t(batch["map_feat"]).float(), t(batch["map_valid"]).bool()
-    is_lane, _ = kind_masks(mf, mv, map_kinds)
-    heading = torch.atan2(cur[..., 3], cur[..., 2])
     with torch.no_grad():
-        lead, m = lane_lead(
-            cur[..., 0:2],
-            heading,
-            cur[..., 6],
-            cur[..., 4:6],
-            ok,
-            mf[..., 0:2],
-            mv,
-            is_lane,
+        wl = window_lane_lead(
+            t(batch["agent_feat"]),
+            t(batch["agent_valid"]),
+            t(batch["start_valid"]),
+            t(batch["map_feat"]),
+            t(batch["map_valid"]),
             num_queries,
+            map_kinds,
         )
+    lead, m, heading = wl.lead, wl.match, wl.heading
     A = num_queries
     err = torch.atan2(
         torch.sin(heading[:, :A] - m.lane_heading[:, :A]),

@@ -635,22 +635,18 @@ def graph_features(inputs: ModelInputs, num_modeled: int, map_kinds: str) -> tup
     signed offset from it / 2 m, sin / cos of my heading minus the lane's, the road-edge
     distances left / right / 5 m and their found flags."""
     A = num_modeled
-    cur = inputs.agent_feat[:, :, -1].float()  # (B, N, F) at t0
-    ok = inputs.start_valid & inputs.agent_valid[:, :, -1]
-    heading = torch.atan2(cur[..., 3], cur[..., 2])
-    mf = inputs.map_feat.float()
-    is_lane, is_edge = lanes.kind_masks(mf, inputs.map_valid, map_kinds)
-    lead, m = lanes.lane_lead(
-        cur[..., 0:2],
-        heading,
-        cur[..., 6],
-        cur[..., 4:6],
-        ok,
-        mf[..., 0:2],
+    wl = lanes.window_lane_lead(
+        inputs.agent_feat,
+        inputs.agent_valid,
+        inputs.start_valid,
+        inputs.map_feat,
         inputs.map_valid,
-        is_lane,
         A,
+        map_kinds,
     )
+    lead, m, heading, is_edge = wl.lead, wl.match, wl.heading, wl.is_edge
+    cur = inputs.agent_feat[:, :, -1].float()  # (B, N, F) at t0
+    mf = inputs.map_feat.float()
     present = lead.present.to(cur.dtype)
     gap_m = torch.where(
         lead.present,
