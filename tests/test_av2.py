@@ -23,9 +23,8 @@ from motionlm.realdata.av2 import (
     av2_track_id,
     list_av2_records,
     read_av2_record,
-    resample_batch,
 )
-from motionlm.realdata.polylines import POINT_SPACING, POLYLINE_POINTS, resample_pieces
+from motionlm.realdata.polylines import POINT_SPACING, POLYLINE_POINTS
 from motionlm.scene import (
     AGENT_TYPES,
     DRIVER_LABELS,
@@ -311,23 +310,6 @@ def test_boundaries_by_mark_type(scene, raw_map):
         assert kind == ("boundary_striped" if mark.startswith("DASHED") else "boundary_solid")
     marks = {g[1] for g in got}
     assert marks == {"DASHED_YELLOW", "SOLID_WHITE", "DASHED_WHITE", "DOUBLE_SOLID_YELLOW"}
-
-
-def test_resample_batch_equals_resample_pieces(raw_map):
-    lanes = raw_map["lane_segments"].values()
-    lines = [_pts(v["centerline"]) for v in lanes] + [_pts(v["left_lane_boundary"]) for v in lanes]
-    lines += [np.zeros((0, 2)), np.ones((3, 2)), np.array([[0.0, 0.0], [45.0, 0.0]])]
-    rng = np.random.default_rng(0)
-    lines += [
-        np.cumsum(rng.normal(size=(int(rng.integers(1, 60)), 2)) * 4, axis=0) for _ in range(50)
-    ]
-    closed = [i % 3 == 0 for i in range(len(lines))]
-    pts, valid, src = resample_batch(lines, closed)
-    want = [(i, p) for i, (x, c) in enumerate(zip(lines, closed)) for p in resample_pieces(x, c)]
-    assert src.tolist() == [i for i, _ in want]
-    for m, (_, p) in enumerate(want):
-        assert valid[m].sum() == len(p)
-        np.testing.assert_allclose(pts[m, : len(p)], p, rtol=1e-6, atol=1e-4)
 
 
 # ---- listing -----------------------------------------------------------------------------

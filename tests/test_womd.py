@@ -26,7 +26,6 @@ from motionlm.realdata.womd import (
     TRUCK_LENGTH,
     list_womd_records,
     read_womd_record,
-    resample_all,
 )
 from motionlm.scene import (
     AGENT_TYPES,
@@ -450,18 +449,3 @@ def test_crc32c_known_vectors(womd_file):
         assert tfr.crc32c(data) == tfr._raw_small(data, 0xFFFFFFFF) ^ 0xFFFFFFFF, n
     head = struct.pack("<Q", 952947)
     assert tfr.masked_crc32c(head) == struct.unpack("<I", womd_file.read_bytes()[8:12])[0]
-
-
-def test_resample_all_matches_resample_pieces():
-    rng = np.random.default_rng(1)
-    polys = [np.cumsum(rng.normal(0, 3, (k, 2)), axis=0) + 5000 for k in (0, 1, 2, 7, 40, 3)]
-    polys.append(np.array([[1.0, 1.0], [1.0, 1.0], [4.0, 5.0]]))  # repeated point
-    polys.append(np.array([[0.0, 0.0], [10.0, 0.0], [10.0, 10.0]]))  # open polygon
-    closed = np.zeros(len(polys), bool)
-    closed[-1] = True
-    pts, valid, src = resample_all(polys, closed)
-    want = [(i, p) for i, xy in enumerate(polys) for p in resample_pieces(xy, closed[i])]
-    assert src.tolist() == [i for i, _ in want]
-    for r, (_, p) in enumerate(want):
-        assert valid[r].sum() == len(p)
-        np.testing.assert_allclose(pts[r, : len(p)], p, rtol=1e-6, atol=1e-4)

@@ -23,8 +23,8 @@ A step is valid where the track has a row. Per agent:
 - `role`: ROLE_SDC for "AV", ROLE_PREDICT for scored tracks (object_category >= 2), ROLE_FOCAL
   for the focal track (category 3, and `focal_track_id`).
 
-Map (each polyline resampled by `motionlm.realdata.polylines.resample_pieces`, feature_id the
-AV2 id, speed_limit 0 = unknown: AV2 maps have no speed limits):
+Map (each polyline resampled as `motionlm.realdata.polylines.resample_pieces` does, all in one
+`resample_batch` pass; feature_id the AV2 id; speed_limit 0 = unknown: AV2 maps have none):
 - a lane segment's centre line -> "centre" ("bike_lane" for BIKE lanes; VEHICLE and BUS
   lanes are "centre"), subtype = index of its lane_type in `LANE_TYPES`;
 - its left and right boundaries -> by mark type (`MARK_KINDS`): solid, double solid and the
@@ -51,7 +51,7 @@ from typing import Any
 import numpy as np
 
 from motionlm.realdata import RealDataError, RecordRef
-from motionlm.realdata.polylines import POINT_SPACING, POLYLINE_POINTS
+from motionlm.realdata.polylines import resample_batch
 from motionlm.scene import (
     AGENT_TYPES,
     DRIVER_LABELS,
@@ -366,74 +366,6 @@ def _field(obj: dict, key: str, where: str, map_json: Path) -> Any:
         return obj[key]
     except (KeyError, TypeError):
         raise RealDataError(f"{map_json}: {where} has no field {key!r}") from None
-
-
-def resample_batch(
-    lines: list[np.ndarray],
-    closed: list[bool],
-    spacing: float = POINT_SPACING,
-    points: int = POLYLINE_POINTS,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """`motionlm.realdata.polylines.resample_pieces` of many polylines at once, padded.
-
-    Returns (pts (M, points, 2) float32, valid (M, points) bool, source (M,) int64: the index
-    in `lines` of each piece). The pieces are those `resample_pieces(lines[i], closed[i])`
-    gives, in order (the test checks it to 1e-6 m); one vectorised pass instead of a call per
-    polyline, which made the map ~80% of an AV2 read (~120 polylines a scenario)."""
-    if points < 2:
-        raise ValueError(f"resample_batch: points must be >= 2, got {points}")
-    lines = list(lines)  # closed rings get their first point appended; the caller's list stays
-    for i, (xy, c) in enumerate(zip(lines, closed, strict=True)):
-        if c and len(xy) > 2 and np.hypot(*(xy[0] - xy[-1])) > 1e-9:
-            lines[i] = np.concatenate([xy, xy[:1]])
-    sizes = [len(x) for x in lines]
-    if not sum(sizes):
-        return (
-            np.zeros((0, points, 2), np.float32),
-            np.zeros((0, points), bool),
-            np.zeros(0, np.int64),
-        )
-    xy = np.concatenate(lines).astype(np.float64, copy=False)  # (K, 2) all source points
-    lid = np.repeat(np.arange(len(lines)), sizes)  # (K,) polyline of each point
-    new = np.ones(len(xy), bool)  # first point of a polyline
-    new[1:] = lid[1:] != lid[:-1]
-    step_len = np.zeros(len(xy))
-    step_len[1:] = np.hypot(*(xy[1:] - xy[:-1]).T)
-    keep = new | (step_len > 1e-9)  # repeated points dropped, as resample does
-    xy, lid, new = xy[keep], lid[keep], new[keep]
-    seg = np.zeros(len(xy))
-    seg[1:] = np.hypot(*(xy[1:] - xy[:-1]).T)
-    seg[new] = 0.0
-    # Arc length along all polylines, each shifted 1 m past the previous one's end so a
-    # single np.interp never mixes two polylines.
-    s = np.cumsum(seg) + lid
-    first = np.flatnonzero(new)  # (N,) first point of each non-empty polyline
-    last = np.append(first[1:], len(xy)) - 1
-    ids = lid[first]  # polyline index in `lines`
-    length = s[last] - s[first]  # (N,)
-    n = np.where(last > first, np.maximum(np.ceil(length / spacing - 1e-9), 1), 0).astype(np.int64)
-    count = n + 1  # resampled points per polyline
-    start = np.cumsum(count) - count
-    j = np.arange(count.sum()) - np.repeat(start, count)  # point number within its polyline
-    q = np.minimum(j * spacing, np.repeat(length, count))
-    q[start + count - 1] = length  # the last point is exactly the end
-    q += np.repeat(s[first], count)
-    rs = np.stack([np.interp(q, s, xy[:, 0]), np.interp(q, s, xy[:, 1])], axis=1)
-    stride = points - 1
-    n_pieces = np.where(count <= points, 1, (count - 2) // stride + 1)
-    M = int(n_pieces.sum())
-    pts = np.zeros((M, points, 2), np.float32)  # (M, P, 2)
-    valid = np.zeros((M, points), bool)  # (M, P)
-    source = np.repeat(ids, n_pieces)
-    m = 0
-    for a0, c, k in zip(start.tolist(), count.tolist(), n_pieces.tolist(), strict=True):
-        for p in range(k):
-            a = p * stride
-            b = min(a + points, c)
-            pts[m, : b - a] = rs[a0 + a : a0 + b]
-            valid[m, : b - a] = True
-            m += 1
-    return pts, valid, source
 
 
 def _read_map(map_json: Path) -> RoadMap:

@@ -27,7 +27,7 @@ What a Scene gets from a Scenario:
   not cross); road_edge -> "road_edge"; crosswalk -> "crosswalk" (closed polygon); stop_sign ->
   "stop_sign" (one point, its position). Subtype = the source type code. Speed bumps and
   driveways are not stored (no kind for them), nor features with no points. Every polyline is
-  resampled and cut as `resample_pieces` does (`resample_all`: all polylines in one batch);
+  resampled and cut as `resample_pieces` does (`polylines.resample_batch`: all in one pass);
   the pieces keep the feature id. A feature's points are read where its repeated MapPoint
   field is written contiguously (as every protobuf serializer writes it). Lane entry / exit
   lanes and neighbours are not stored: the lane graph is rebuilt from end points, and a lane's
@@ -46,7 +46,7 @@ import numpy as np
 
 from motionlm.realdata import RealDataError, RecordRef
 from motionlm.realdata import protowire as pw
-from motionlm.realdata.polylines import POINT_SPACING, POLYLINE_POINTS
+from motionlm.realdata.polylines import resample_batch
 from motionlm.realdata.tfrecord import read_payload, scan
 from motionlm.scene import (
     AGENT_TYPES,
@@ -340,74 +340,6 @@ def _feature_points(buf: bytes, feats: list[_Feature]) -> list[np.ndarray]:
     return out
 
 
-def resample_all(
-    polys: list[np.ndarray],
-    closed: np.ndarray,
-    spacing: float = POINT_SPACING,
-    points: int = POLYLINE_POINTS,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """`resample_pieces` of many polylines at once (a scene has hundreds; one call each costs
-    more than the rest of the decoding). Same pieces as `resample_pieces(polys[i], closed[i])`
-    in the same order, to ~1e-9 m (per-polyline arc lengths come from one global cumulative
-    sum, and the interpolation runs on all polylines laid end to end with gaps).
-
-    Returns points (M, points, 2) float32, valid (M, points) bool, source (M,) int64 = the
-    index in `polys` of each piece."""
-    f_count = len(polys)
-    polys = [np.asarray(p, np.float64).reshape(-1, 2) for p in polys]
-    for i in np.flatnonzero(closed).tolist():
-        p = polys[i]
-        if len(p) > 2 and np.linalg.norm(p[0] - p[-1]) > 1e-9:
-            polys[i] = np.concatenate([p, p[:1]])
-    counts = np.array([len(p) for p in polys], np.int64)  # (F,)
-    if f_count == 0 or counts.sum() == 0:
-        return (
-            np.zeros((0, points, 2), np.float32),
-            np.zeros((0, points), bool),
-            np.zeros(0, np.int64),
-        )
-    xy = np.concatenate(polys)  # (N, 2)
-    pid = np.repeat(np.arange(f_count), counts)  # (N,)
-    start = np.cumsum(counts) - counts
-    is_first = np.zeros(len(xy), bool)
-    is_first[start[counts > 0]] = True
-    step = np.zeros(len(xy))
-    step[1:] = np.linalg.norm(np.diff(xy, axis=0), axis=1)
-    keep = is_first | (step > 1e-9)  # repeated points dropped, as `resample` does
-    xy, pid, is_first = xy[keep], pid[keep], is_first[keep]
-    kept = np.bincount(pid, minlength=f_count)  # (F,)
-    seg = np.zeros(len(xy))
-    seg[1:] = np.linalg.norm(np.diff(xy, axis=0), axis=1)
-    seg[is_first] = 0.0
-    cum = np.cumsum(seg)
-    kstart = np.cumsum(kept) - kept
-    s = cum - cum[kstart[pid]]  # (N,) arc length inside each polyline
-    length = np.zeros(f_count)
-    has = kept > 0
-    length[has] = s[(kstart + kept - 1)[has]]
-    n = np.maximum(np.ceil(length / spacing - 1e-9).astype(np.int64), 1)
-    samples = np.where(kept >= 2, n + 1, kept)  # (F,) resampled points per polyline
-    opid = np.repeat(np.arange(f_count), samples)
-    ostart = np.cumsum(samples) - samples
-    j = np.arange(len(opid)) - ostart[opid]
-    q = np.minimum(j * spacing, length[opid])
-    q[(ostart + samples - 1)[samples > 0]] = length[samples > 0]
-    base = np.cumsum(length + 1.0) - (length + 1.0)  # polylines end to end, 1 m apart
-    xs, qs = s + base[pid], q + base[opid]
-    rs = np.stack([np.interp(qs, xs, xy[:, 0]), np.interp(qs, xs, xy[:, 1])], axis=1)
-    # Cut into pieces of <= `points` points sharing end points (`polylines.cut`).
-    stride = points - 1
-    pieces = np.where(samples <= points, np.minimum(samples, 1), -(-(samples - 1) // stride))
-    source = np.repeat(np.arange(f_count), pieces)  # (M,)
-    k = np.arange(len(source)) - (np.cumsum(pieces) - pieces)[source]
-    first_pt = ostart[source] + k * stride
-    size = np.minimum(points, samples[source] - k * stride)
-    valid = np.arange(points)[None, :] < size[:, None]  # (M, points)
-    idx = np.where(valid, first_pt[:, None] + np.arange(points)[None, :], 0)
-    out = np.where(valid[..., None], rs[idx], 0.0).astype(np.float32)
-    return out, valid, source.astype(np.int64)
-
-
 def _decode_map(buf: bytes, ranges: list[tuple[int, int]]) -> RoadMap:
     feats = []
     for i, (a, b) in enumerate(ranges):
@@ -418,7 +350,7 @@ def _decode_map(buf: bytes, ranges: list[tuple[int, int]]) -> RoadMap:
         if f is not None:
             feats.append(f)
     polys = _feature_points(buf, feats)
-    pts, valid, src = resample_all(polys, np.array([f.closed for f in feats], bool))
+    pts, valid, src = resample_batch(polys, [f.closed for f in feats])
     return RoadMap(
         points=pts,
         valid=valid,
