@@ -4,6 +4,8 @@
     motionlm dagger --init runs/ft --data data/highway --rounds 3 --episodes 8 --out runs/hg \\
         --gate ttc,discrepancy gate.ttc_threshold=2.0 train_steps=300
     motionlm dagger ... --out runs/dagger          # rerun: continues after the last finished round
+    motionlm dagger --init runs/womd_ft --data data/womd --env replay --rounds 2 --episodes 16 \\
+        --out runs/womd_dagger                     # real logs: rollouts in the log replay
 
 Flags and `key=value` overrides set DaggerConfig fields; the round evaluation is
 motionlm.eval.closed_loop.evaluate, wired in here (motionlm.train never imports motionlm.eval).
@@ -38,6 +40,21 @@ def add_cli(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--gate", default=None, help="HG-DAgger gates, e.g. ttc,discrepancy")
     parser.add_argument("--label-horizon", type=float, default=None, help="seconds (default 4)")
     parser.add_argument("--seed", type=int, default=None, help="rollout seed base (default 200000)")
+    parser.add_argument(
+        "--env",
+        default=None,
+        help="highway | merge | roundabout | replay (converted real scenes, see --replay-data)",
+    )
+    parser.add_argument(
+        "--replay-data",
+        action="append",
+        default=None,
+        help="--env replay: converted datasets whose scenes the rollouts and the round "
+        "evaluations replay (repeatable; default: the --data dirs)",
+    )
+    parser.add_argument(
+        "--others", choices=("log", "idm"), default=None, help="--env replay: the other agents"
+    )
     parser.add_argument("--config", default=None, help="JSON file of DaggerConfig fields")
     parser.add_argument("overrides", nargs="*", help="key=value DaggerConfig overrides")
 
@@ -52,6 +69,15 @@ def config_from_args(args: argparse.Namespace) -> DaggerConfig:
         "seed": args.seed,
     }
     ov = [f"{k}={json.dumps(v)}" for k, v in flags.items() if v is not None]
+    if args.env is not None:
+        ov.append(f"env={json.dumps(args.env)}")
+    if args.env is not None and args.env.strip().lower() == "replay":
+        replay: dict[str, object] = {"data": list(args.replay_data or args.data)}
+        if args.others is not None:
+            replay["others"] = args.others
+        ov.append(f"env_overrides={json.dumps(replay)}")
+    elif args.replay_data or args.others:
+        raise DaggerError("--replay-data / --others need --env replay")
     if args.gate is not None:
         ov.append(f"gate.kinds={json.dumps(list(parse_gate_kinds(args.gate)))}")
     return load_config(

@@ -32,6 +32,9 @@ class DaggerConfig:
     label_horizon_s: float = 4.0  # expert continuation per labelled state (see package doc)
     replan_every_steps: int = 5  # 0.5 s: mixture switching and label interval
     seed: int = 200000  # rollout seeds: seed + r * episodes + i
+    # "replay": the rollouts and round evaluations drive converted real scenes in the log
+    # replay (motionlm.sim.replay); env_overrides then holds its keys (data: [DIR, ...], ego,
+    # others, ego_control) and the expert is the log re-aligned to the visited state.
     env: str = "highway-v0"
     env_overrides: dict[str, Any] = field(default_factory=dict)
     # NPC driver mix (motionlm.sim.parse_mix). None = highway-env's own NPCs, which is what
@@ -113,12 +116,35 @@ class DaggerConfig:
             )
         if self.eval_episodes < 0 or self.train_steps < 0:
             raise DaggerError("DaggerConfig: eval_episodes and train_steps must be >= 0")
+        if self.env.strip().lower() == "replay":
+            data = self.env_overrides.get("data")
+            if not data:
+                raise DaggerError(
+                    "DaggerConfig: env=replay needs env_overrides.data, the converted datasets "
+                    "whose scenes the rollouts replay (CLI: --env replay --replay-data DIR)"
+                )
+            unknown = sorted(set(self.env_overrides) - set(REPLAY_KEYS))
+            if unknown:
+                raise DaggerError(
+                    f"DaggerConfig: unknown replay env_overrides key {unknown[0]!r}; known: "
+                    f"{', '.join(REPLAY_KEYS)}"
+                )
+            if self.mix:
+                raise DaggerError("DaggerConfig: mix (NPC drivers) does not apply to env=replay")
         lo, hi = self.seed, self.seed + 10_000 * self.episodes
         if lo < self.eval_seed + self.eval_episodes and self.eval_seed < hi:
             raise DaggerError(
                 f"DaggerConfig: rollout seeds {lo}.. overlap the evaluation seeds "
                 f"{self.eval_seed}..{self.eval_seed + self.eval_episodes - 1}"
             )
+
+
+REPLAY_KEYS = ("data", "ego", "others", "ego_control")  # motionlm.sim.replay.make_replay_env
+
+
+def is_replay(cfg: DaggerConfig) -> bool:
+    """The rollouts replay converted real scenes (env "replay")."""
+    return cfg.env.strip().lower() == "replay"
 
 
 def beta_schedule(kind: str, beta0: float, r: int, rounds: int, decay: float = 0.5) -> float:

@@ -31,6 +31,7 @@ from motionlm.train.dagger.config import (
     beta_schedule,
     check_run_config,
     is_model,
+    is_replay,
     label_steps,
     learner_kwargs,
     mix_spec,
@@ -67,6 +68,10 @@ class RoundHooks:
 
 
 def _make_env(cfg: DaggerConfig) -> Any:
+    if is_replay(cfg):
+        from motionlm.sim.replay import make_replay_env
+
+        return make_replay_env(**dict(cfg.env_overrides))
     from motionlm.sim import make_env, parse_mix
 
     return make_env(
@@ -329,6 +334,9 @@ def run_round(
 def _make_expert(hooks: RoundHooks, env: Any) -> Any:
     if hooks.make_expert is not None:
         return hooks.make_expert(env)
+    own = getattr(env.unwrapped, "make_expert", None)
+    if own is not None:  # the log replay: the logged continuation re-aligned to the state
+        return own()
     from motionlm.sim import Expert
 
     return Expert(env)
