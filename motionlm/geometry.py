@@ -202,3 +202,52 @@ def find_lead(
         gap=pick(gap, np.inf),
         closing=pick(closing, 0.0),
     )
+
+
+# ------------------------------------------------------------------ oriented boxes (numpy)
+# The one oriented-box overlap test of the project: open-loop overlap rates
+# (`motionlm.eval.motion_metrics`), the good-driving selector (`motionlm.selection`) and the
+# log-replay simulator's collisions (`motionlm.sim.replay`) all call these.
+
+
+def box_corners(
+    xy: np.ndarray, heading: np.ndarray, length: np.ndarray, width: np.ndarray
+) -> np.ndarray:
+    """(..., 4, 2) corners, in order around the box, of rectangles centred at xy (..., 2)."""
+    c, s = np.cos(heading)[..., None], np.sin(heading)[..., None]
+    lx = np.array([0.5, 0.5, -0.5, -0.5]) * np.asarray(length)[..., None]
+    ly = np.array([0.5, -0.5, -0.5, 0.5]) * np.asarray(width)[..., None]
+    x = np.asarray(xy)[..., None, 0] + c * lx - s * ly
+    y = np.asarray(xy)[..., None, 1] + s * lx + c * ly
+    return np.stack([x, y], -1)
+
+
+def boxes_overlap(a: np.ndarray, b: np.ndarray, touching: bool = True) -> np.ndarray:
+    """(...) bool: do rectangles a and b (..., 4, 2 corners in order; broadcast) intersect?
+
+    Separating-axis test: two convex polygons are disjoint iff their projections on one of
+    their edge normals do not overlap; a rectangle's edge normals are its edge directions, so
+    two edges per box suffice. `touching`: whether boxes that only touch (projections that
+    meet at one value) count as overlapping. Pairs whose circumscribed circles are apart are
+    answered without the test (most pairs of a scene)."""
+    a, b = np.broadcast_arrays(np.asarray(a, np.float64), np.asarray(b, np.float64))
+    ca, cb = a.mean(-2), b.mean(-2)  # (..., 2) centres
+    ra = np.linalg.norm(a - ca[..., None, :], axis=-1).max(-1)
+    rb = np.linalg.norm(b - cb[..., None, :], axis=-1).max(-1)
+    near = np.linalg.norm(ca - cb, axis=-1) <= ra + rb
+    out = np.zeros(near.shape, bool)
+    if near.any():
+        out[near] = _separating_axes_overlap(a[near], b[near], touching)
+    return out
+
+
+def _separating_axes_overlap(a: np.ndarray, b: np.ndarray, touching: bool = True) -> np.ndarray:
+    """(P,) bool for P pairs of rectangles a, b (P, 4, 2)."""
+    axes = np.concatenate([a[:, 1:3] - a[:, 0:2], b[:, 1:3] - b[:, 0:2]], 1)  # (P, 4, 2)
+    pa = axes[:, :, None, 0] * a[:, None, :, 0] + axes[:, :, None, 1] * a[:, None, :, 1]
+    pb = axes[:, :, None, 0] * b[:, None, :, 0] + axes[:, :, None, 1] * b[:, None, :, 1]
+    if touching:
+        sep = (pa.max(-1) < pb.min(-1)) | (pb.max(-1) < pa.min(-1))  # (P, 4 axes)
+    else:
+        sep = (pa.max(-1) <= pb.min(-1)) | (pb.max(-1) <= pa.min(-1))
+    return ~sep.any(-1)

@@ -67,6 +67,7 @@ from typing import Any, Literal
 import numpy as np
 
 from motionlm.config import ConfigError
+from motionlm.geometry import box_corners, boxes_overlap
 from motionlm.scene import (
     AGENT_TYPES,
     DRIVER_LABELS,
@@ -319,16 +320,9 @@ def box_overlaps(
     if k.size == 0:
         return out
     a, b = idx[pc[k]], pb[k]
-    dd = d[k, t]  # (n, 2)
-    ha, hb = heading[a, t].astype(np.float64), heading[b, t].astype(np.float64)
-    ua = np.stack([np.cos(ha), np.sin(ha)], -1)  # (n, 2) box a's length axis
-    ub = np.stack([np.cos(hb), np.sin(hb)], -1)
-    va, vb = np.stack([-ua[:, 1], ua[:, 0]], -1), np.stack([-ub[:, 1], ub[:, 0]], -1)
-    hit = np.ones(k.size, bool)
-    for axis in (ua, va, ub, vb):
-        ra = half[a, 0] * np.abs((axis * ua).sum(-1)) + half[a, 1] * np.abs((axis * va).sum(-1))
-        rb = half[b, 0] * np.abs((axis * ub).sum(-1)) + half[b, 1] * np.abs((axis * vb).sum(-1))
-        hit &= np.abs((dd * axis).sum(-1)) < ra + rb
+    ca = box_corners(xy[a, t], heading[a, t].astype(np.float64), 2 * half[a, 0], 2 * half[a, 1])
+    cb = box_corners(xy[b, t], heading[b, t].astype(np.float64), 2 * half[b, 0], 2 * half[b, 1])
+    hit = boxes_overlap(ca, cb, touching=False)  # (n,) motionlm.geometry's one test
     np.logical_or.at(out, a, hit)
     return out
 
