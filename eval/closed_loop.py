@@ -45,8 +45,35 @@ class EvalError(ValueError):
     """Bad evaluation arguments (episode count, env name, output dir)."""
 
 
+REPLAY_ENV = "replay"  # the log replay over converted real scenes (motionlm.sim.replay)
+REPLAY_KEYS = ("data", "ego", "others", "ego_control")  # its env_overrides
+
+
+def env_canon(env_name: str) -> str:
+    """'replay', or highway-env's canonical name ('highway' -> 'highway-v0')."""
+    if str(env_name).strip().lower() == REPLAY_ENV:
+        return REPLAY_ENV
+    from motionlm.sim.env import canonical_env_name
+
+    return canonical_env_name(env_name)
+
+
 def make_eval_env(env_name: str, env_overrides: dict[str, Any] | None, mix: str | None) -> Any:
-    """make_env with the NPC driver mix: "default", "none"/None (stock IDM) or "a=p,b=q"."""
+    """make_env with the NPC driver mix: "default", "none"/None (stock IDM) or "a=p,b=q".
+    "replay": `motionlm.sim.replay.make_replay_env(**env_overrides)` (data=[DIR, ...], ego,
+    others, ego_control; the driver mix does not apply)."""
+    if env_canon(env_name) == REPLAY_ENV:
+        from motionlm.sim.replay import make_replay_env
+
+        over = dict(env_overrides or {})
+        unknown = sorted(set(over) - set(REPLAY_KEYS))
+        if unknown:
+            raise EvalError(
+                f"unknown replay env config key {unknown[0]!r}; known: {', '.join(REPLAY_KEYS)}"
+            )
+        if not over.get("data"):
+            raise EvalError("--env replay needs --data DIR [DIR ...] (converted datasets)")
+        return make_replay_env(**over)
     from motionlm.sim.drivers import parse_mix
     from motionlm.sim.env import make_env
 
@@ -64,6 +91,7 @@ def run_episode(
     max_steps: int | None = None,
     env: Any = None,
     mix: str | None = DEFAULT_MIX,
+    reset_options: dict[str, Any] | None = None,
 ) -> tuple[dict[str, Any], EpisodeLog]:
     """One episode: reset(seed) -> act / step until terminated or truncated -> metrics row.
 
@@ -71,16 +99,20 @@ def run_episode(
     rerun / top-down plots. `env` reuses an environment made with the same name/overrides.
     `mix`: NPC drivers ("none" = highway-env's stock IDM cars, the default; "default" = the
     labelled collection mix; or "label=p,..." as `motionlm collect --mix`).
-    Returns (row: {"seed", "policy", "steps", "wall_s", <metric>: value, ...}, EpisodeLog).
+    `reset_options` go to env.reset (the log replay: {"scene": i} picks scene i).
+    Returns (row: {"seed", "policy", "steps", "wall_s", <metric>: value, ...}, EpisodeLog);
+    a replay row also names the replayed scene ("scene").
     """
-    from motionlm.sim.env import canonical_env_name, env_action
-    from motionlm.sim.recorder import SceneRecorder
+    from motionlm.sim import env_action, make_recorder
 
-    canon = canonical_env_name(env_name)
+    canon = env_canon(env_name)
     env = env if env is not None else make_eval_env(canon, env_overrides, mix)
     t_start = time.perf_counter()
-    env.reset(seed=int(seed))
-    recorder = SceneRecorder(env, ego_label=getattr(policy, "ego_label", "learner"))
+    if reset_options is None:
+        env.reset(seed=int(seed))
+    else:
+        env.reset(seed=int(seed), options=dict(reset_options))
+    recorder = make_recorder(env, ego_label=getattr(policy, "ego_label", "learner"))
     try:
         policy.reset(env, int(seed), recorder=recorder)
     except TypeError:  # a policy without the recorder keyword
@@ -106,6 +138,8 @@ def run_episode(
         step += 1
         done = bool(terminated or truncated)
     scene = recorder.scene(scene_id=f"{canon}-{policy.name}-{seed}", seed=int(seed), env_name=canon)
+    extras_fn = getattr(env.unwrapped, "episode_extras", None)
+    extras = extras_fn() if extras_fn is not None else {}
     T = scene.tracks.num_steps
     ctrl = np.full((T, 2), np.nan)
     if controls:
@@ -121,8 +155,11 @@ def run_episode(
         seed=int(seed),
         wall_s=time.perf_counter() - t_start,
         plans=tuple(plans),
+        **extras,
     )
     row: dict[str, Any] = {"seed": int(seed), "policy": str(policy.name), "steps": step}
+    if ep.source_scene:
+        row["scene"] = ep.source_scene
     row.update(compute_metrics(ep))
     row["wall_s"] = ep.wall_s
     row["policy_s"] = float(np.sum(policy_ms)) / 1e3
@@ -151,10 +188,18 @@ def _worker_init(
     _WORKER["args"] = (env_name, env_overrides)
 
 
-def _worker_episode(seed: int, keep: bool) -> tuple[dict[str, Any], EpisodeLog | None]:
+def _worker_episode(
+    seed: int, keep: bool, options: dict | None = None
+) -> tuple[dict[str, Any], EpisodeLog | None]:
     env_name, env_overrides = _WORKER["args"]
     row, ep = run_episode(
-        _WORKER["policy"], env_name, seed, env_overrides, record=keep, env=_WORKER["env"]
+        _WORKER["policy"],
+        env_name,
+        seed,
+        env_overrides,
+        record=keep,
+        env=_WORKER["env"],
+        reset_options=options,
     )
     return row, ep if keep else None
 
@@ -168,15 +213,17 @@ def _run(
     keep: set[int],
     progress: bool = False,
     mix: str | None = DEFAULT_MIX,
+    options: list[dict | None] | None = None,
 ) -> tuple[list[dict[str, Any]], list[EpisodeLog]]:
     keeps = [s in keep for s in seeds]
+    opts = list(options) if options is not None else [None] * len(seeds)
     if workers <= 1 or len(seeds) == 1:
         import torch
 
         threads = torch.get_num_threads()
         try:  # the same single thread as a worker process: identical floats, identical metrics
             _worker_init(policy_factory, env_name, env_overrides, mix, 1)
-            it: Iterable = map(_worker_episode, seeds, keeps)
+            it: Iterable = map(_worker_episode, seeds, keeps, opts)
             results = list(_progress(it, len(seeds), progress))
         finally:
             _WORKER.clear()
@@ -189,7 +236,8 @@ def _run(
             initializer=_worker_init,
             initargs=(policy_factory, env_name, env_overrides, mix),
         ) as pool:
-            results = list(_progress(pool.map(_worker_episode, seeds, keeps), len(seeds), progress))
+            res = pool.map(_worker_episode, seeds, keeps, opts)
+            results = list(_progress(res, len(seeds), progress))
     rows = [r for r, _ in results]
     logs = [e for _, e in results if e is not None]
     return rows, logs
@@ -234,16 +282,20 @@ def evaluate(
 ) -> dict[str, Any]:
     """Evaluate a policy spec on seeds seed..seed+episodes-1 and write DIR/metrics.json,
     DIR/episodes.jsonl, DIR/report.md (+ PNGs) and, with `rrd`, the first episode's rerun
-    recording. Returns the metrics.json dict."""
-    from motionlm.sim.env import canonical_env_name
+    recording. Returns the metrics.json dict.
 
+    env="replay" (`motionlm.sim.replay`): env_overrides={"data": [DIR, ...], "ego", "others",
+    "ego_control"}; the scenes are the datasets' in order (dirs as given, each in its index
+    order) and episode i replays scene i mod n with seed seed+i (the policy's sampling seed).
+    """
     if scenarios is not None:
         raise EvalError("evaluate: scenario replay goes through evaluate_scenarios()")
     if int(episodes) < 1:
         raise EvalError(f"--episodes must be >= 1, got {episodes}")
-    canon = canonical_env_name(env)  # unknown env -> ValueError listing the known ones
+    canon = env_canon(env)  # unknown env -> ValueError listing the known ones
     policy_kind(policy_spec)  # "not a model: ..." here, not inside a worker process
-    if int(workers) > 1:
+    replay = canon == REPLAY_ENV
+    if int(workers) > 1 or replay:
         make_eval_env(canon, env_overrides, mix).close()  # unknown config keys fail here too
     policy_kwargs = dict(policy_kwargs or {})
     factory = functools.partial(load_policy, policy_spec, **policy_kwargs)
@@ -251,8 +303,17 @@ def evaluate(
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
+    options = [{"scene": i} for i in range(len(seeds))] if replay else None
     rows, logs = _run(
-        factory, canon, seeds, env_overrides, int(workers), set(seeds[:KEEP_LOGS]), progress, mix
+        factory,
+        canon,
+        seeds,
+        env_overrides,
+        int(workers),
+        set(seeds[:KEEP_LOGS]),
+        progress,
+        mix,
+        options,
     )
     wall = time.perf_counter() - t0
     name = rows[0]["policy"]

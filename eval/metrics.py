@@ -35,6 +35,16 @@ kinematics are not the policy's):
   ego's lane and its successors on the map (off every lane: within 2 m of its heading line);
   TTC = bumper gap / closing speed along the ego heading (`motionlm.geometry`). Rate.
 - policy_ms_per_replan: mean wall time of one policy call that produced a new plan. Mean.
+- red_light: the ego crossed the stop point of its lane on red (log replay,
+  `motionlm.sim.replay`; 0 without traffic signals, e.g. highway-env). Rate.
+- log_divergence_m: mean distance to the logged ego position at the same step (log replay;
+  NaN for highway-env). Mean.
+
+Only the policy's steps count: steps >= scene.current_step (a replayed log's history before
+it is the log's, not the policy's; highway-env's current_step -1 keeps every step). On a log
+replay (EpisodeLog.route_xy set) progress_m is the distance along the logged ego route (the
+arc length of the ego's projection on the logged path, last policy step minus first), and
+collision / offroad come from the replay's own box-overlap and drivable-area tests.
 """
 
 from __future__ import annotations
@@ -72,6 +82,11 @@ class EpisodeLog:
     seed: int = 0
     wall_s: float = 0.0  # wall time of the whole episode
     plans: tuple[dict, ...] = field(default=(), repr=False)  # policy.last_plan per replan
+    # Log replay (`motionlm.sim.replay`, ReplayEnv.episode_extras()); None for highway-env:
+    route_xy: np.ndarray | None = field(default=None, repr=False)  # (T, 2) the logged ego
+    route_valid: np.ndarray | None = field(default=None, repr=False)  # (T,) bool
+    red_light: np.ndarray | None = field(default=None, repr=False)  # (T,) bool events
+    source_scene: str = ""  # the replayed scene's id
 
     @property
     def num_steps(self) -> int:
@@ -150,10 +165,18 @@ class _Ego:
     dt: float
 
 
+def policy_steps(log: EpisodeLog) -> np.ndarray:
+    """(T,) bool: the steps the policy drove, >= scene.current_step (every step for
+    highway-env, whose current_step is -1; a replayed log's history before it is not
+    scored)."""
+    T = log.scene.tracks.num_steps
+    return np.arange(T) >= max(int(log.scene.current_step), 0)
+
+
 def _ego(log: EpisodeLog) -> _Ego:
     s = log.scene
     tr, e = s.tracks, s.ego
-    valid = tr.valid[e].astype(bool)
+    valid = tr.valid[e].astype(bool) & policy_steps(log)
     return _Ego(
         xy=tr.xy[e].astype(np.float64),
         heading=tr.heading[e].astype(np.float64),
@@ -191,13 +214,13 @@ def lead_ttc(log: EpisodeLog) -> np.ndarray:
 @register_metric("collision", aggregate="rate")
 def collision(log: EpisodeLog) -> float:
     tr, e = log.scene.tracks, log.scene.ego
-    return float(np.any(tr.crashed[e] & tr.valid[e]))
+    return float(np.any(tr.crashed[e] & tr.valid[e] & policy_steps(log)))
 
 
 @register_metric("offroad", aggregate="rate")
 def offroad(log: EpisodeLog) -> float:
     tr, e = log.scene.tracks, log.scene.ego
-    return float(np.any(~tr.on_road[e] & tr.valid[e]))
+    return float(np.any(~tr.on_road[e] & tr.valid[e] & policy_steps(log)))
 
 
 @register_metric("failure", aggregate="rate")
@@ -210,6 +233,8 @@ def failure(log: EpisodeLog) -> float:
 @register_metric("progress_m")
 def progress_m(log: EpisodeLog) -> float:
     g = _ego(log)
+    if log.route_xy is not None:
+        return route_progress(log)
     ok = g.valid[1:] & g.valid[:-1]
     disp = np.diff(g.xy, axis=0)[ok]  # (S, 2)
     if disp.size == 0:
@@ -271,6 +296,57 @@ def kinematic_infeasibility(log: EpisodeLog) -> float:
 def ttc_violation(log: EpisodeLog) -> float:
     g = _ego(log)
     return float(np.any(g.active & (lead_ttc(log) < TTC_THRESHOLD_S)))
+
+
+@register_metric("red_light", aggregate="rate")
+def red_light(log: EpisodeLog) -> float:
+    """The ego crossed a stop point on red (log replay's event; 0 without signals)."""
+    if log.red_light is None:
+        return 0.0
+    r = np.asarray(log.red_light, bool)
+    return float(np.any(r & policy_steps(log)[: len(r)]))
+
+
+@register_metric("log_divergence_m")
+def log_divergence_m(log: EpisodeLog) -> float:
+    """Mean distance (m) between the ego and its logged position at the same step, over the
+    policy's steps where both are valid (Waymax's log divergence). NaN without a log."""
+    if log.route_xy is None:
+        return math.nan
+    g = _ego(log)
+    rv = np.asarray(log.route_valid, bool)
+    n = min(len(rv), len(g.valid))
+    ok = g.valid[:n] & rv[:n]
+    if not ok.any():
+        return math.nan
+    return float(np.linalg.norm(g.xy[:n][ok] - np.asarray(log.route_xy)[:n][ok], axis=-1).mean())
+
+
+def route_progress(log: EpisodeLog) -> float:
+    """Metres along the logged ego route (log replay's progress_m): the arc length of the
+    ego's last valid position projected on the logged path from current_step on, minus that
+    of its first policy step. 0 when the log does not move."""
+    g = _ego(log)
+    rv = np.asarray(log.route_valid, bool) & policy_steps(log)[: len(log.route_valid)]
+    route = np.asarray(log.route_xy, np.float64)[rv]
+    steps = np.flatnonzero(g.valid)
+    if len(route) < 2 or steps.size == 0:
+        return 0.0
+    seg = np.diff(route, axis=0)
+    seg_len = np.linalg.norm(seg, axis=-1)
+    keep = seg_len > 1e-6
+    if not keep.any():
+        return 0.0
+    a, seg, seg_len = route[:-1][keep], seg[keep], seg_len[keep]
+    s0 = np.concatenate([[0.0], np.cumsum(seg_len)[:-1]])
+
+    def arc(p: np.ndarray) -> float:
+        t = np.clip(((p - a) * seg).sum(-1) / seg_len**2, 0.0, 1.0)
+        d = np.linalg.norm(a + t[:, None] * seg - p, axis=-1)
+        k = int(np.argmin(d))
+        return float(s0[k] + t[k] * seg_len[k])
+
+    return arc(g.xy[steps[-1]]) - arc(g.xy[steps[0]])
 
 
 @register_metric("policy_ms_per_replan")

@@ -25,7 +25,7 @@ import numpy as np
 
 from motionlm.config import atomic_write_text
 from motionlm.eval.metrics import METRICS, EpisodeLog
-from motionlm.eval.viz import box_corners
+from motionlm.eval.viz import box_corners, y_down
 from motionlm.scene import DRIVER_LABELS, MAP_KINDS
 
 log = logging.getLogger(__name__)
@@ -179,7 +179,8 @@ def plot_topdown(
                 "centre": dict(color="#5a5a5a", lw=0.6, ls=(0, (2, 4))),
                 "boundary_solid": dict(color="white", lw=1.6, ls="-"),
                 "boundary_striped": dict(color="#dddddd", lw=1.0, ls=(0, (6, 6))),
-            }[kind]
+                "road_edge": dict(color="white", lw=1.6, ls="-"),
+            }.get(kind, dict(color="#8a8a8a", lw=0.8, ls=":"))  # real maps' other kinds
             ax.plot(pts[:, 0], -pts[:, 1], zorder=1, **style)
         # Ego history (fading) up to t.
         lo = max(0, t - 60)
@@ -243,6 +244,9 @@ def plot_topdown(
             ax.set_ylim(-(near.max() + 3), -(near.min() - 3))
         else:
             ax.set_ylim(-(ey + 12), -(ey - 12))
+        if not y_down(sc):  # a real log (y up), any heading: a square view around the ego
+            ax.set_xlim(ex - 60.0, ex + 60.0)
+            ax.set_ylim(-(ey - 40.0), -(ey + 40.0))  # inverted: world y up on screen
         ax.set_aspect("equal")
         ax.tick_params(labelsize=7)
         # Display y is -world y (the world frame has y down); label ticks in world metres.

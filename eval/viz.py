@@ -80,7 +80,7 @@ TYPE_COLORS: dict[str, tuple[int, int, int]] = {
     "cyclist": (200, 80, 200),
 }
 LOGGED_FUTURE_COLOR = (255, 255, 255)
-Y_UP_ENVS: tuple[str, ...] = ("womd", "av2")  # real logs: map frames with y up
+Y_UP_ENVS: tuple[str, ...] = ("womd", "av2", "replay")  # real logs (and their replay): y up
 LOW_PROB, HIGH_PROB = np.array([120, 180, 255]), np.array([255, 60, 30])
 
 

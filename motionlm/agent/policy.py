@@ -79,6 +79,10 @@ BUILTIN_POLICIES: dict[str, str] = {
     "expert-tokens": "expert-tokens",
     # The expert with correlated acceleration noise (a DAgger rollout policy, DART-style).
     "perturbed-expert": "perturbed-expert",
+    # Log replay baselines (`motionlm.agent.baselines`): the logged ego continuation through
+    # the plan interface, and IDM speed along the lane graph.
+    "logged": "logged",
+    "idm": "idm",
 }
 
 
@@ -101,6 +105,18 @@ class Policy(Protocol):
 # ------------------------------------------------------------------------------- expert
 
 
+def make_expert(env: Any) -> Any:
+    """The expert of an env: its own (`env.unwrapped.make_expert()`: the log replay's
+    ReplayExpert) or highway-env's IDM + MOBIL `motionlm.sim.Expert`. Both give
+    `act(vehicle)` and `continuation(env, S)`."""
+    own = getattr(env.unwrapped, "make_expert", None)
+    if own is not None:
+        return own()
+    from motionlm.sim.expert import Expert
+
+    return Expert(env)
+
+
 class ExpertPolicy:
     """The IDM + MOBIL shadow expert (`motionlm.sim.Expert`) driving the ego directly."""
 
@@ -113,9 +129,7 @@ class ExpertPolicy:
         self._expert: Any = None
 
     def reset(self, env: Any, seed: int, recorder: Any = None) -> None:
-        from motionlm.sim.expert import Expert
-
-        self._expert = Expert(env)
+        self._expert = make_expert(env)
         self.last_plan = None
 
     def act(self, env: Any) -> np.ndarray:
@@ -207,9 +221,9 @@ class PlanFollower:
         self.last_plan, self._dense, self._since, self.replanned = None, None, 0, False
         self.seed = int(seed)
         if recorder is None and self.needs_history:
-            from motionlm.sim.recorder import SceneRecorder
+            from motionlm.sim import make_recorder
 
-            recorder = SceneRecorder(env, ego_label=self.ego_label)
+            recorder = make_recorder(env, ego_label=self.ego_label)
             self._own_recorder = True
         else:
             self._own_recorder = False
@@ -294,10 +308,8 @@ class ExpertPlanPolicy(PlanFollower):
         self._hist: list[np.ndarray] = []
 
     def reset(self, env: Any, seed: int, recorder: Any = None) -> None:
-        from motionlm.sim.expert import Expert
-
         super().reset(env, seed, recorder)
-        self._expert = Expert(env)
+        self._expert = make_expert(env)
         self._hist = []
         if self.tokenize and self._tokenizer is None:
             from motionlm.tokenizer import build_tokenizer
@@ -580,6 +592,12 @@ def load_policy(spec: str | Path, **kwargs: Any) -> Any:
         return ConstantVelocityPolicy()
     if kind == "perturbed-expert":
         return PerturbedExpertPolicy()
+    if kind in ("logged", "idm"):
+        from motionlm.agent.baselines import LaneIDMPolicy, LoggedPolicy
+
+        every = kwargs.get("replan_every_s", 0.5)
+        cls = LoggedPolicy if kind == "logged" else LaneIDMPolicy
+        return cls(replan_every_s=every)
     if kind in ("expert-plan", "expert-tokens"):
         every = kwargs.get("replan_every_s", 0.5)
         return ExpertPlanPolicy(kind, tokenize=kind == "expert-tokens", replan_every_s=every)

@@ -8,6 +8,13 @@
     motionlm eval --model runs/ft --open-loop --data data/highway --max-windows 500 --out /tmp/ol
     motionlm eval --model runs/ft --open-loop --data data/womd-val --out /tmp/womd  # real logs
     motionlm eval --model runs/ft --scenarios runs/dagger/scenarios --out /tmp/s
+    motionlm eval --env replay --data data/womd-val data/av2-val --model runs/ft \
+        --episodes 20 --baselines logged,constant-velocity,idm --out /tmp/r   # log replay
+
+--env replay drives the ego of converted real scenes (`motionlm.sim.replay`): the scenes of
+all --data dirs in order (dirs as given, each dataset in its index order); episode i replays
+scene i mod n from its current step, the policy sampling with seed --seed + i. --ego picks
+the driven agent (sdc, an agent index or track:<id>), --others log | idm the other agents.
 
 --model: "expert", "constant-velocity", a run / checkpoint dir, or an export dir; the
 diagnostics "expert-plan" / "expert-tokens" follow the expert's own continuation through the
@@ -36,7 +43,9 @@ def add_cli(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, help="output directory")
     parser.add_argument("--episodes", type=int, default=10, help="closed-loop episodes")
     parser.add_argument("--seed", type=int, default=EVAL_SEED, help="episode i uses seed SEED+i")
-    parser.add_argument("--env", default="highway-v0", help="highway | merge | roundabout")
+    parser.add_argument(
+        "--env", default="highway-v0", help="highway | merge | roundabout | replay (real logs)"
+    )
     add_env_config_arg(parser)
     parser.add_argument(
         "--mix",
@@ -93,8 +102,23 @@ def add_cli(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--data",
         default=None,
+        nargs="+",
         help="dataset dir for --open-loop: simulated scenes, or logged scenarios (WOMD / AV2, "
-        "one window at each scene's current step; WOMD-style metrics in motion_metrics.md)",
+        "one window at each scene's current step; WOMD-style metrics in motion_metrics.md); "
+        "with --env replay: one or more converted datasets whose scenes are replayed",
+    )
+    parser.add_argument(
+        "--ego",
+        default="sdc",
+        help="--env replay: the driven agent: sdc (the logging vehicle), an agent index, or "
+        "track:<id>",
+    )
+    parser.add_argument(
+        "--others",
+        default="log",
+        choices=("log", "idm"),
+        help="--env replay: the other agents replay the log, or (idm) vehicles the ego blocks "
+        "follow their logged path at IDM speed",
     )
     parser.add_argument("--max-windows", type=int, default=500, help="open-loop windows")
     parser.add_argument("--scenarios", default=None, help="replay a scenario directory")
@@ -102,9 +126,13 @@ def add_cli(parser: argparse.ArgumentParser) -> None:
 
 def run_cli(args: argparse.Namespace) -> int:
     out = args.out
+    replay = str(args.env).strip().lower() == "replay"
     if args.open_loop:
         if not args.data:
             raise ValueError("--open-loop needs --data DIR (a dataset from motionlm collect)")
+        if len(args.data) != 1:
+            raise ValueError(f"--open-loop takes one --data dir, got {len(args.data)}")
+        args.data = args.data[0]
         from motionlm.eval.open_loop import evaluate_open_loop
 
         res = evaluate_open_loop(
@@ -150,11 +178,23 @@ def run_cli(args: argparse.Namespace) -> int:
         return 0 if s["failed"] == 0 else 1
     from motionlm.eval.closed_loop import evaluate, evaluate_with_baselines
 
+    env_overrides = parse_env_config(args.env_config)
+    if replay:
+        if not args.data:
+            raise ValueError("--env replay needs --data DIR [DIR ...] (converted datasets)")
+        env_overrides = {
+            **(env_overrides or {}),
+            "data": [str(d) for d in args.data],
+            "ego": args.ego,
+            "others": args.others,
+        }
+    elif args.data:
+        raise ValueError("--data is for --open-loop or --env replay")
     kw = dict(
         episodes=args.episodes,
         seed=args.seed,
         env=args.env,
-        env_overrides=parse_env_config(args.env_config),
+        env_overrides=env_overrides,
         workers=args.workers,
         rrd=args.rrd,
         policy_kwargs=policy_kwargs,

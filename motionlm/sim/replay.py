@@ -150,7 +150,7 @@ class Path2D:
                 keep.append(i)
         p = p[keep]
         if len(p) == 1:
-            p = np.concatenate([p, p + [1e-3, 0.0]])
+            p = np.concatenate([p, p + np.array([1e-3, 0.0])])
         self.points = p  # (K, 2)
         seg = np.diff(p, axis=0)
         self.seg_len = np.linalg.norm(seg, axis=1)  # (K-1,)
@@ -214,7 +214,7 @@ class RoadGeometry:
             return a[keep], b[keep], poly[keep]
 
         ca, cb, cpoly = segs("centre")
-        ea, eb, epoly = segs("road_edge")
+        ea, eb, _ = segs("road_edge")
         d = cb - ca
         cu = d / np.maximum(np.linalg.norm(d, axis=-1, keepdims=True), 1e-9)
         areas = []

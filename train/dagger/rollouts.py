@@ -85,7 +85,7 @@ def rollout_episode(
     label interval). The mixture coin is a numpy Generator seeded from (seed, round), separate from
     the simulator's RNG, so the same round replays identically.
     """
-    from motionlm.sim import SceneRecorder, env_action
+    from motionlm.sim import env_action, make_recorder
 
     t_start = time.perf_counter()
     env.reset(seed=seed)
@@ -93,7 +93,7 @@ def rollout_episode(
     dt = 1.0 / float(u.config["policy_frequency"])
     S = label_steps(cfg, dt)
     k = cfg.replan_every_steps
-    rec = (recorder_factory or (lambda e: SceneRecorder(e, ego_label="learner")))(env)
+    rec = (recorder_factory or (lambda e: make_recorder(e, ego_label="learner")))(env)
     reset_policy(learner, env, seed, rec)
     gate = InterventionGate(cfg.gate, dt)
     coin = np.random.default_rng([seed, round_index, 7])
