@@ -48,6 +48,10 @@ class ScenarioResult:
 
 
 def scenario_env(scenario: Scenario) -> Any:
+    if str(scenario.env).strip().lower() == "replay":  # a DAgger round on real logs
+        from motionlm.sim.replay import make_replay_env
+
+        return make_replay_env(**dict(scenario.env_overrides or {}))
     from motionlm.sim import make_env, parse_mix  # lazy: highway-env only when replaying
 
     mix = parse_mix(scenario.mix) if scenario.mix else None
@@ -62,12 +66,12 @@ def replay_scenario(
     The policy shares a SceneRecorder that logs every frame of the prefix, so a model has its
     full history at the hand-over; it is first called (and plans) at ``start_step``.
     """
-    from motionlm.sim import SceneRecorder, env_action
+    from motionlm.sim import env_action, make_recorder
 
     env = (make_env or scenario_env)(scenario)
     try:
         env.reset(seed=scenario.seed)
-        rec = SceneRecorder(env, ego_label="learner")
+        rec = make_recorder(env, ego_label="learner")
         reset_policy(policy, env, scenario.seed, rec)
         dt = 1.0 / float(env.unwrapped.config.get("policy_frequency", 10))
         ego = env.unwrapped.vehicle

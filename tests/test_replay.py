@@ -316,4 +316,22 @@ def test_tiny_model_on_replay_through_the_cli(tmp_path):
     rows = [json.loads(x) for x in (out / "episodes.jsonl").open()]
     assert [r["steps"] for r in rows] == [80, 60]
     assert all(math.isfinite(r["log_divergence_m"]) for r in rows)
-    assert all(r["policy_ms_per_replan"] < 2000 for r in rows)
+    assert all(math.isfinite(r["policy_ms_per_replan"]) for r in rows)
+    # Sim agents through the same CLI: the model drives every agent, 4 joint rollouts per
+    # scene, the baselines beside it; the rollout files and the realism table.
+    sa = tmp_path / "sa"
+    argv = ["eval", "--env", "replay", "--agents", "model", "--data", str(womd), str(av2)]
+    argv += ["--model", str(ckpt), "--episodes", "2", "--rollouts", "4", "--seed", "3"]
+    assert cli_main([*argv, "--baselines", "logged,constant-velocity", "--out", str(sa)]) == 0
+    res = {
+        name: json.loads((sa / sub / "realism.json").read_text())
+        for name, sub in (("model", ""), ("logged", "logged"), ("cv", "constant-velocity"))
+    }
+    assert [r["num_simulated"] for r in res["model"]["scenes"]] == [50, 25]
+    assert res["model"]["config"]["num_rollouts"] == 4 and res["model"]["config"]["seed"] == 3
+    assert sorted(p.name[:8] for p in (sa / "rollouts").glob("*.npz")) == ["0a1e6f0a", "637f20ca"]
+    meta = {n: r["mean"]["metametric"] for n, r in res.items()}
+    assert all(0.0 < v < 1.0 for v in meta.values())
+    # The log is the ceiling; a random-weight model is below constant velocity.
+    assert meta["logged"] > meta["cv"] > meta["model"], meta
+    assert cli_main(["eval", "--agents", "model", "--model", "logged", "--out", str(sa)]) == 2

@@ -60,7 +60,23 @@ def add_cli(parser: argparse.ArgumentParser) -> None:
         default="",
         help="comma list of policies to compare, e.g. expert,constant-velocity",
     )
-    parser.add_argument("--rollouts", type=int, default=16, help="rollouts per replan")
+    parser.add_argument(
+        "--rollouts",
+        type=int,
+        default=None,
+        help="rollouts per replan (default 16); with --agents model: rollouts per scene "
+        "(default 32, as WOSAC)",
+    )
+    parser.add_argument(
+        "--agents",
+        default="log",
+        choices=("log", "model"),
+        help="--env replay: log = the ego is driven, the others as --others says; model = sim "
+        "agents: --model drives every agent valid at the current step (logged | "
+        "constant-velocity | a checkpoint), --rollouts joint rollouts per scene of the first "
+        "--episodes scenes, saved in OUT/rollouts/ (a WOSAC submission's content) and scored "
+        "for realism (OUT/realism.json, realism.md)",
+    )
     parser.add_argument(
         "--plan-choice",
         default="mode",
@@ -127,6 +143,12 @@ def add_cli(parser: argparse.ArgumentParser) -> None:
 def run_cli(args: argparse.Namespace) -> int:
     out = args.out
     replay = str(args.env).strip().lower() == "replay"
+    if args.agents == "model":
+        if not replay:
+            raise ValueError("--agents model (sim agents) needs --env replay and --data")
+        return _sim_agents(args)
+    if args.rollouts is None:
+        args.rollouts = 16
     if args.open_loop:
         if not args.data:
             raise ValueError("--open-loop needs --data DIR (a dataset from motionlm collect)")
@@ -214,4 +236,35 @@ def run_cli(args: argparse.Namespace) -> int:
         f"\nwrote {out}/metrics.json, episodes.jsonl, report.md"
         + (f", {args.rrd}" if args.rrd else "")
     )
+    return 0
+
+
+def _sim_agents(args: argparse.Namespace) -> int:
+    """`--env replay --agents model`: sim-agent rollouts and realism (motionlm.eval.sim_agents)."""
+    from pathlib import Path
+
+    from motionlm.agent.sim_agents import SIM_AGENTS_TOP_P, WOSAC_ROLLOUTS
+    from motionlm.eval.sim_agents import evaluate_sim_agents
+
+    if not args.data:
+        raise ValueError("--env replay --agents model needs --data DIR [DIR ...]")
+    if args.episodes < 1:
+        raise ValueError(f"--episodes must be >= 1, got {args.episodes}")
+    kw = dict(
+        num_rollouts=WOSAC_ROLLOUTS if args.rollouts is None else args.rollouts,
+        seed=args.seed,
+        temperature=args.temperature,
+        top_p=SIM_AGENTS_TOP_P if args.top_p is None else args.top_p,
+        max_scenes=args.episodes,
+    )
+    out = Path(args.out)
+    results = {str(args.model): evaluate_sim_agents(args.model, args.data, out, **kw)}
+    for b in (b.strip() for b in args.baselines.split(",") if b.strip()):
+        results[b] = evaluate_sim_agents(b, args.data, out / b, **kw)
+    lines = ["| policy | scenes | realism meta-metric | minADE (m) |", "|---|---|---|---|"]
+    for name, r in results.items():
+        m = r["mean"]
+        lines.append(f"| {name} | {m['num_scenes']} | {m['metametric']:.4f} | {m['min_ade']:.2f} |")
+    print("\n".join(lines))
+    print(f"\nwrote {out}/realism.json, realism.md, rollouts/")
     return 0

@@ -851,10 +851,21 @@ class ReplayExpert:
     """
 
     def __init__(self, env: Any) -> None:
-        u = env.unwrapped
-        tr, e = u.scene.tracks, u.ego
-        self.env = u
+        self.env = env.unwrapped
         self.dt = 1.0 / POLICY_HZ
+        self.cfg = ControllerConfig()
+        self._key: tuple | None = None  # (scene index, scene id, ego) of the log arrays
+
+    def _sync(self) -> None:
+        """The logged path of the env's current scene and ego: one expert serves every
+        episode of an env (a DAgger round makes it once, before the first reset)."""
+        u = self.env
+        if u.scene is None:
+            raise ReplayError("ReplayExpert: the replay env has no scene yet (call reset())")
+        key = (int(u.scene_index), str(u.scene.scene_id), int(u.ego))
+        if key == self._key:
+            return
+        tr, e = u.scene.tracks, u.ego
         ok = tr.valid[e]
         self.path = Path2D(tr.xy[e][ok])
         steps = np.flatnonzero(ok)
@@ -862,7 +873,7 @@ class ReplayExpert:
         s = np.maximum.accumulate(s)
         self.s_log = np.interp(np.arange(tr.num_steps), steps, s)  # (T,) arc per step
         self.v_end = float(max(tr.speed[e, steps[-1]], 0.0))
-        self.cfg = ControllerConfig()
+        self._key = key
 
     def _s_at(self, k: np.ndarray) -> np.ndarray:
         T = len(self.s_log)
@@ -872,6 +883,7 @@ class ReplayExpert:
     def continuation(
         self, env: Any, horizon_steps: int
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        self._sync()
         u = env.unwrapped
         v = u.vehicle
         S, t = int(horizon_steps), int(u.t)

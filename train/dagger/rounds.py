@@ -148,7 +148,7 @@ def _label_repeat(
     # The same enumeration as the training loop's, so the share is of what it will sample.
     args = (features, tcfg.window_stride, tcfg.min_future_tokens, tcfg.window_start_step)
     dirs = list(data_dir) if isinstance(data_dir, (list, tuple)) else [data_dir]
-    good = WindowIndex.build(open_sources(dirs, "good", tcfg.good_labels), *args)
+    good = WindowIndex.build(open_sources(dirs, "good", tcfg.good_labels, tcfg.good_driving), *args)
     labels = WindowIndex.build(sources, *args)
     want = cfg.label_share / (1.0 - cfg.label_share) * len(good) / max(1, len(labels))
     repeat = max(1, round(want))
@@ -355,7 +355,9 @@ def _write_scenarios(
         ]
         if ep.learner_crashed:
             events.append((len(ep.actions), "crash", cfg.scenario_crash_lead_s, None))
-        ego_xy = ep.scene.tracks.xy[ep.scene.ego].astype(np.float64)  # (T, 2)
+        # (T, 2) from the first driven step: a replayed log's scene starts with its history
+        ego_xy = ep.scene.tracks.xy[ep.scene.ego, max(ep.scene.current_step, 0) :]
+        ego_xy = ego_xy.astype(np.float64)
         for step, reason, lead, ego in events:
             start = max(0, int(step) - round(lead / dt))
             sc = make_scenario(
