@@ -335,3 +335,21 @@ def test_tiny_model_on_replay_through_the_cli(tmp_path):
     # The log is the ceiling; a random-weight model is below constant velocity.
     assert meta["logged"] > meta["cv"] > meta["model"], meta
     assert cli_main(["eval", "--agents", "model", "--model", "logged", "--out", str(sa)]) == 2
+
+
+def test_logged_plan_holds_a_standing_ego_still(tmp_path):
+    """The WOMD fixture's SDC stands at a red light for the whole log: its path has no
+    direction of its own. The logged plan must keep it standing (no creeping sideways, no
+    oscillating brake commands that grow replan after replan)."""
+    from motionlm.agent.policy import load_policy
+    from motionlm.eval.closed_loop import run_episode
+    from motionlm.realdata import list_records, read_record
+
+    scene = read_record(list_records("womd", [WOMD_FILE])[0])
+    env = ReplayEnv([scene])
+    row, ep = run_episode(load_policy("logged"), "replay", 0, env=env)
+    tr, e, cs = ep.scene.tracks, ep.scene.ego, ep.scene.current_step
+    moved = np.linalg.norm(tr.xy[e, cs:] - tr.xy[e, cs], axis=-1)
+    assert row["steps"] == 80 and float(moved.max()) < 0.05
+    assert row["hard_brake"] == 0 and row["mean_abs_jerk"] < 0.1
+    assert float(np.abs(ep.controls[: row["steps"], 0]).max()) < 0.1

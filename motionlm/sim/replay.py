@@ -142,7 +142,9 @@ def idm_acceleration(v: float, v0: float, gap: float, closing: float) -> float:
 class Path2D:
     """A polyline parametrised by arc length, extrapolated straight past both ends."""
 
-    def __init__(self, points: np.ndarray) -> None:
+    def __init__(self, points: np.ndarray, heading: float | None = None) -> None:
+        """heading: the direction of a path that never moves (a car standing all log: its
+        logged heading), which has no direction of its own; default +x."""
         p = np.asarray(points, np.float64).reshape(-1, 2)
         keep = [0]
         for i in range(1, len(p)):  # drop standstill jitter (< 5 cm): no direction there
@@ -150,7 +152,8 @@ class Path2D:
                 keep.append(i)
         p = p[keep]
         if len(p) == 1:
-            p = np.concatenate([p, p + np.array([1e-3, 0.0])])
+            h = 0.0 if heading is None else float(heading)
+            p = np.concatenate([p, p + 1e-3 * np.array([math.cos(h), math.sin(h)])])
         self.points = p  # (K, 2)
         seg = np.diff(p, axis=0)
         self.seg_len = np.linalg.norm(seg, axis=1)  # (K-1,)
@@ -636,7 +639,8 @@ class ReplayEnv:
         p = self._paths.get(i)
         if p is None:
             tr = self.scene.tracks
-            p = Path2D(tr.xy[i][tr.valid[i]])
+            ok = tr.valid[i]
+            p = Path2D(tr.xy[i][ok], heading=float(tr.heading[i][ok][0]) if ok.any() else None)
             self._paths[i] = p
         return p
 
@@ -867,8 +871,8 @@ class ReplayExpert:
             return
         tr, e = u.scene.tracks, u.ego
         ok = tr.valid[e]
-        self.path = Path2D(tr.xy[e][ok])
         steps = np.flatnonzero(ok)
+        self.path = Path2D(tr.xy[e][ok], heading=float(tr.heading[e, steps[0]]))
         s = np.array([self.path.project(p)[0] for p in tr.xy[e][ok]])
         s = np.maximum.accumulate(s)
         self.s_log = np.interp(np.arange(tr.num_steps), steps, s)  # (T,) arc per step
