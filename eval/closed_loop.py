@@ -12,6 +12,13 @@ EVAL_SEED = 100000 and up, held out from any training data.
 Workers are separate processes (spawn context, so no highway-env / torch state is shared;
 highway-env mutates class attributes per env type). Each worker builds the policy once;
 results come back ordered by seed, so the output does not depend on the worker count.
+
+`envs_per_worker` = E > 1: each worker steps E environments in lockstep
+(`run_episodes_lockstep`, `motionlm.agent.batching`): a pool task is a chunk of E seeds, and
+at each replan the E episodes' windows are encoded and sampled in ONE model call. Each
+episode keeps its own sampling generator, so the episodes are identical to sequential ones
+(only the wall-time fields differ; in lockstep an episode's policy_s includes waiting for the
+others' simulator steps before the batched call).
 """
 
 from __future__ import annotations
@@ -21,7 +28,7 @@ import json
 import logging
 import multiprocessing as mp
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
@@ -166,6 +173,61 @@ def run_episode(
     return row, ep
 
 
+def run_episodes_lockstep(
+    policies: Sequence[Any],
+    env_name: str,
+    seeds: Sequence[int],
+    env_overrides: dict[str, Any] | None = None,
+    records: Sequence[bool] | None = None,
+    envs: Sequence[Any] | None = None,
+    mix: str | None = DEFAULT_MIX,
+    reset_options: Sequence[dict[str, Any] | None] | None = None,
+    batcher: Any = None,
+) -> list[tuple[dict[str, Any], EpisodeLog]]:
+    """len(seeds) episodes stepped in lockstep in this process -> [(row, log)] in seed order,
+    identical to `run_episode` on each seed (but the wall-time fields).
+
+    Episode i drives `policies[i]` (distinct objects: `motionlm.agent.batching.replicas`) in
+    `envs[i]` (made here when None) with `records[i]` / `reset_options[i]`. Model policies'
+    replans go through one `PlanBatcher` (`batcher`, made here when None; its `stats` count
+    the batched calls): at each replan every waiting episode's window is planned in one call.
+    An exception in one episode stops the others and is raised here.
+    """
+    from motionlm.agent.batching import PlanBatcher, attach, run_lockstep
+
+    n = len(seeds)
+    if len(policies) < n or (envs is not None and len(envs) < n):
+        raise EvalError(f"run_episodes_lockstep: {n} seeds need {n} policies and envs")
+    canon = env_canon(env_name)
+    envs = (
+        list(envs)
+        if envs is not None
+        else [make_eval_env(canon, env_overrides, mix) for _ in range(n)]
+    )
+    recs = list(records) if records is not None else [False] * n
+    opts = list(reset_options) if reset_options is not None else [None] * n
+    batcher = batcher if batcher is not None else PlanBatcher(n)
+    attach(policies[:n], batcher)
+    tasks = [
+        functools.partial(
+            run_episode,
+            policies[i],
+            canon,
+            int(seeds[i]),
+            env_overrides,
+            record=bool(recs[i]),
+            env=envs[i],
+            mix=mix,
+            reset_options=opts[i],
+        )
+        for i in range(n)
+    ]
+    try:
+        return run_lockstep(tasks, batcher)
+    finally:
+        attach(policies[:n], None)
+
+
 # ------------------------------------------------------------------------------ workers
 
 _WORKER: dict[str, Any] = {}
@@ -177,14 +239,20 @@ def _worker_init(
     env_overrides: dict | None,
     mix: str | None,
     threads: int = 1,
+    envs_per_worker: int = 1,
 ) -> None:
     import torch
+
+    from motionlm.agent.batching import replicas
 
     # One intra-op thread per episode process: on small CPUs several threads per process
     # oversubscribe the cores (10x slower), and results must not depend on the worker count.
     torch.set_num_threads(threads)
-    _WORKER["policy"] = factory()
-    _WORKER["env"] = make_eval_env(env_name, env_overrides, mix)
+    E = max(1, int(envs_per_worker))
+    # E policies sharing one loaded model (replicas) and E environments: lockstep chunks.
+    _WORKER["policies"] = replicas(factory, E)
+    _WORKER["envs"] = [make_eval_env(env_name, env_overrides, mix) for _ in range(E)]
+    _WORKER["policy"], _WORKER["env"] = _WORKER["policies"][0], _WORKER["envs"][0]
     _WORKER["args"] = (env_name, env_overrides)
 
 
@@ -204,6 +272,25 @@ def _worker_episode(
     return row, ep if keep else None
 
 
+def _worker_episodes(
+    seeds: list[int], keeps: list[bool], options: list[dict | None]
+) -> list[tuple[dict[str, Any], EpisodeLog | None]]:
+    """One pool task: a chunk of up to envs_per_worker seeds, stepped in lockstep."""
+    if len(seeds) == 1:
+        return [_worker_episode(seeds[0], keeps[0], options[0])]
+    env_name, env_overrides = _WORKER["args"]
+    results = run_episodes_lockstep(
+        _WORKER["policies"],
+        env_name,
+        seeds,
+        env_overrides,
+        records=keeps,
+        envs=_WORKER["envs"],
+        reset_options=options,
+    )
+    return [(row, ep if keep else None) for (row, ep), keep in zip(results, keeps)]
+
+
 def _run(
     policy_factory: Callable[[], Any],
     env_name: str,
@@ -214,30 +301,34 @@ def _run(
     progress: bool = False,
     mix: str | None = DEFAULT_MIX,
     options: list[dict | None] | None = None,
+    envs_per_worker: int = 1,
 ) -> tuple[list[dict[str, Any]], list[EpisodeLog]]:
     keeps = [s in keep for s in seeds]
     opts = list(options) if options is not None else [None] * len(seeds)
-    if workers <= 1 or len(seeds) == 1:
+    E = max(1, min(int(envs_per_worker), len(seeds)))  # each pool task: a chunk of E seeds
+    cut = lambda xs: [xs[i : i + E] for i in range(0, len(xs), E)]  # noqa: E731
+    chunks = (cut(seeds), cut(keeps), cut(opts))
+    if workers <= 1 or len(chunks[0]) == 1:
         import torch
 
         threads = torch.get_num_threads()
         try:  # the same single thread as a worker process: identical floats, identical metrics
-            _worker_init(policy_factory, env_name, env_overrides, mix, 1)
-            it: Iterable = map(_worker_episode, seeds, keeps, opts)
-            results = list(_progress(it, len(seeds), progress))
+            _worker_init(policy_factory, env_name, env_overrides, mix, 1, E)
+            it: Iterable = map(_worker_episodes, *chunks)
+            results = [x for c in _progress(it, len(chunks[0]), progress) for x in c]
         finally:
             _WORKER.clear()
             torch.set_num_threads(threads)
     else:
         ctx = mp.get_context("spawn")
         with ProcessPoolExecutor(
-            max_workers=min(workers, len(seeds)),
+            max_workers=min(workers, len(chunks[0])),
             mp_context=ctx,
             initializer=_worker_init,
-            initargs=(policy_factory, env_name, env_overrides, mix),
+            initargs=(policy_factory, env_name, env_overrides, mix, 1, E),
         ) as pool:
-            res = pool.map(_worker_episode, seeds, keeps, opts)
-            results = list(_progress(res, len(seeds), progress))
+            res = pool.map(_worker_episodes, *chunks)
+            results = [x for c in _progress(res, len(chunks[0]), progress) for x in c]
     rows = [r for r, _ in results]
     logs = [e for _, e in results if e is not None]
     return rows, logs
@@ -258,10 +349,21 @@ def run_episodes(
     env_overrides: dict[str, Any] | None = None,
     workers: int = 1,
     mix: str | None = DEFAULT_MIX,
+    envs_per_worker: int = 1,
 ) -> list[dict[str, Any]]:
     """Metric rows of one episode per seed, in seed order. `policy_factory` must be picklable
-    (e.g. `functools.partial(load_policy, "runs/ft")`) when workers > 1."""
-    rows, _ = _run(policy_factory, env_name, list(seeds), env_overrides, workers, set(), mix=mix)
+    (e.g. `functools.partial(load_policy, "runs/ft")`) when workers > 1. `envs_per_worker`:
+    episodes each worker steps in lockstep (batched replans; the same rows)."""
+    rows, _ = _run(
+        policy_factory,
+        env_name,
+        list(seeds),
+        env_overrides,
+        workers,
+        set(),
+        mix=mix,
+        envs_per_worker=envs_per_worker,
+    )
     return rows
 
 
@@ -279,6 +381,7 @@ def evaluate(
     report: bool = True,
     progress: bool = False,
     mix: str | None = DEFAULT_MIX,
+    envs_per_worker: int = 1,
 ) -> dict[str, Any]:
     """Evaluate a policy spec on seeds seed..seed+episodes-1 and write DIR/metrics.json,
     DIR/episodes.jsonl, DIR/report.md (+ PNGs) and, with `rrd`, the first episode's rerun
@@ -287,7 +390,12 @@ def evaluate(
     env="replay" (`motionlm.sim.replay`): env_overrides={"data": [DIR, ...], "ego", "others",
     "ego_control"}; the scenes are the datasets' in order (dirs as given, each in its index
     order) and episode i replays scene i mod n with seed seed+i (the policy's sampling seed).
+
+    `envs_per_worker` = E: each worker steps E episodes in lockstep with batched replans
+    (`run_episodes_lockstep`); the episodes are the same for any E.
     """
+    if int(envs_per_worker) < 1:
+        raise EvalError(f"--envs-per-worker must be >= 1, got {envs_per_worker}")
     if scenarios is not None:
         raise EvalError("evaluate: scenario replay goes through evaluate_scenarios()")
     if int(episodes) < 1:
@@ -314,6 +422,7 @@ def evaluate(
         progress,
         mix,
         options,
+        int(envs_per_worker),
     )
     wall = time.perf_counter() - t0
     name = rows[0]["policy"]
@@ -331,6 +440,7 @@ def evaluate(
         "env_overrides": dict(env_overrides or {}),
         "mix": mix,
         "workers": int(workers),
+        "envs_per_worker": int(envs_per_worker),
         "seed": int(seed),
     }
     summary["seeds"] = seeds

@@ -1100,7 +1100,7 @@ class MotionLM(nn.Module):
         self,
         inputs: ModelInputs,
         num_rollouts: int,
-        generator: torch.Generator,
+        generator: torch.Generator | Sequence[torch.Generator],
         temperature: float = 1.0,
         top_k: int = 0,
         top_p: float = 1.0,
@@ -1111,7 +1111,13 @@ class MotionLM(nn.Module):
         memory repeated R times; T steps of the decoder sample all A agents of a step at once
         (Gumbel-max with the explicit generator, so the same seed gives the same tokens on the
         cached and uncached paths). temperature == 0 is greedy. `use_cache=False` recomputes
-        the whole sequence every step (reference path for tests and benchmarks)."""
+        the whole sequence every step (reference path for tests and benchmarks).
+
+        `generator` is one torch.Generator for the whole batch, or a sequence of B, one per
+        scene: scene b's noise then comes from generator[b] alone, with the shapes and order
+        of a batch-of-one call, so row b of a batched call gives the tokens of
+        `sample(scene b, ..., generator[b])` (closed-loop episodes batched at the plan call
+        stay identical to sequential ones; tests/test_batched.py)."""
         if num_rollouts < 1:
             raise ModelInputError(f"num_rollouts must be >= 1, got {num_rollouts}")
         if temperature < 0 or top_k < 0 or not 0.0 < top_p <= 1.0:
@@ -1127,6 +1133,11 @@ class MotionLM(nn.Module):
         self.eval()
         try:
             B, R, A = inputs.batch_size, num_rollouts, cfg.num_modeled
+            if not isinstance(generator, torch.Generator) and len(generator) != B:
+                raise ModelInputError(
+                    f"sample: {len(generator)} generators for a batch of {B} scenes "
+                    "(one torch.Generator, or one per scene)"
+                )
             dev = inputs.agent_feat.device
             memory, memory_valid, agent_emb = self.encode(inputs)
             rep = lambda x: x.repeat_interleave(R, dim=0)  # noqa: E731  (B*R, ...), b*R + r
@@ -1215,18 +1226,37 @@ def _sorted_desc(probs: Tensor) -> Tensor:
 
 
 def sample_logits(
-    logits: Tensor,  # (..., V) float32
-    generator: torch.Generator,
+    logits: Tensor,  # (N, ..., V) float32
+    generator: torch.Generator | Sequence[torch.Generator],
     temperature: float = 1.0,
     top_k: int = 0,
     top_p: float = 1.0,
 ) -> Tensor:
-    """Token ids (...) int64: argmax when temperature == 0, else Gumbel-max over the filtered,
-    tempered logits with noise drawn from `generator` (which must live on logits' device)."""
+    """Token ids (N, ...) int64: argmax when temperature == 0, else Gumbel-max over the
+    filtered, tempered logits with noise drawn from `generator` (on logits' device).
+
+    A sequence of G generators splits the N rows into G equal consecutive blocks (scene-major
+    rows: block g = scene g's rollouts) and draws block g's noise from generator g with the
+    block's shape: the same numbers a call on that block alone with generator g draws."""
     logits = logits.float()
     if temperature == 0:
         return logits.argmax(dim=-1)
     logits = filter_logits(logits / temperature, top_k, top_p)
-    u = torch.rand(logits.shape, generator=generator, device=logits.device)
+    u = _uniform_noise(logits.shape, generator, logits.device)
     gumbel = -torch.log(-torch.log(u.clamp(1e-10, 1.0 - 1e-7)))
     return (logits + gumbel).argmax(dim=-1)
+
+
+def _uniform_noise(
+    shape: torch.Size, generator: torch.Generator | Sequence[torch.Generator], device: Any
+) -> Tensor:
+    """U[0, 1) noise of `shape` from one generator, or block-wise from one per row block."""
+    if isinstance(generator, torch.Generator):
+        return torch.rand(shape, generator=generator, device=device)
+    gens = list(generator)
+    if not gens or shape[0] % len(gens):
+        raise ModelInputError(
+            f"sample_logits: {len(gens)} generators cannot split {shape[0]} rows into equal blocks"
+        )
+    block = (shape[0] // len(gens), *shape[1:])
+    return torch.cat([torch.rand(block, generator=g, device=device) for g in gens])

@@ -15,7 +15,7 @@ lives there because the runtime cannot import torch); it unpacks as (tokens, xy,
 from __future__ import annotations
 
 import logging
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -50,15 +50,18 @@ def predict(
     tokenizer: Any,
     batch: Mapping[str, Any],
     num_rollouts: int,
-    generator: torch.Generator,
+    generator: torch.Generator | Sequence[torch.Generator],
     temperature: float = 1.0,
     top_k: int = 0,
     top_p: float = 1.0,
     use_cache: bool = True,
+    num_steps: int | None = None,
 ) -> Prediction:
     """Sample `num_rollouts` joint futures per scene of a `stack_windows` batch and decode
-    them with `tokenizer` -> Prediction in the window frame. `generator` must live on the
-    model's device. Raises ModelInputError if the tokenizer's vocabulary is not the model's."""
+    them with `tokenizer` -> Prediction in the window frame. `generator` (one, or one per
+    scene: `MotionLM.sample`) must live on the model's device; `num_steps` samples only the
+    first tokens (shorter plans). Raises ModelInputError if the tokenizer's vocabulary is not
+    the model's."""
     cfg = model.cfg
     cfg.check_vocab(tokenizer.vocab_size)
     inputs = ModelInputs.from_batch(dict(batch), model.device)
@@ -70,6 +73,7 @@ def predict(
         top_k=top_k,
         top_p=top_p,
         use_cache=use_cache,
+        num_steps=num_steps,
     )  # (B, R, A, T)
     tokens = tokens.cpu()
     start = start_state(batch, cfg.num_modeled, num_rollouts)

@@ -37,13 +37,17 @@ log = logging.getLogger(__name__)
 
 @dataclass(frozen=True)
 class CollectConfig:
-    """What to simulate. Everything but `out` and `workers` is saved into info.json."""
+    """What to simulate. Everything but `out`, `workers` and `envs_per_worker` is saved into
+    info.json."""
 
     out: str = "data/highway"  # dataset directory to create
     env: str = "highway-v0"  # highway-v0 | merge-v0 | roundabout-v0 (short names work)
     scenes: int = 100  # number of scenes; scene i uses reset seed `seed + i`
     seed: int = 0  # first reset seed (evaluation uses 100000+, DAgger 200000+)
     workers: int = 1  # simulation processes; does not change the output bytes
+    # Scenes per worker task (`motionlm eval --envs-per-worker` batches model replans; the
+    # expert has none, so here it only sizes the tasks); does not change the output bytes.
+    envs_per_worker: int = 1
     duration: float | None = None  # seconds per scene (None: the env's default duration)
     env_config: dict[str, Any] = field(default_factory=dict)  # extra highway-env config keys
     # NPC driver mix (labels -> probabilities). None: highway-env's stock IDM cars, which the
@@ -60,6 +64,10 @@ class CollectConfig:
             raise ValueError(f"CollectConfig: scenes must be >= 1, got {self.scenes}")
         if self.workers < 1:
             raise ValueError(f"CollectConfig: workers must be >= 1, got {self.workers}")
+        if self.envs_per_worker < 1:
+            raise ValueError(
+                f"CollectConfig: envs_per_worker must be >= 1, got {self.envs_per_worker}"
+            )
         if self.duration is not None and self.duration <= 0:
             raise ValueError(f"CollectConfig: duration must be > 0, got {self.duration}")
 
@@ -70,10 +78,11 @@ class CollectConfig:
         return ov
 
     def saved(self) -> dict[str, Any]:
-        """The config as stored in info.json (no output path, no worker count)."""
+        """The config as stored in info.json (no output path, no worker / task sizes)."""
         d = to_dict(self)
         d.pop("out")
         d.pop("workers")
+        d.pop("envs_per_worker")
         d["env"] = canonical_env_name(self.env)
         return d
 
@@ -137,7 +146,9 @@ def _scenes(cfg: CollectConfig, progress: bool) -> Iterator[Scene]:
         cfg_d = to_dict(cfg)
         with ctx.Pool(processes=min(cfg.workers, n)) as pool:
             # imap keeps the input order: scenes come back by index whatever finishes first.
-            for sc in pool.imap(_work, ((cfg_d, i) for i in range(n)), chunksize=1):
+            # A task is envs_per_worker scenes simulated one after the other in one worker.
+            tasks = ((cfg_d, i) for i in range(n))
+            for sc in pool.imap(_work, tasks, chunksize=cfg.envs_per_worker):
                 yield sc
                 if bar is not None:
                     bar.update(1)

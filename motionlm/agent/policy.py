@@ -354,7 +354,12 @@ class ModelPolicy(PlanFollower):
     """A motion model in the loop (eager checkpoint by default; see module docstring).
 
     `plan_fn_factory(seed) -> plan_fn` and `features` replace the checkpoint: that is how
-    `ExportedPolicy` (onnxruntime) and tests plug in another runtime.
+    tests plug in another runtime. `planner` (a `motionlm.agent.batching.BatchPlanner`:
+    `generator(seed)`, `plan(batches, generators)`) does too, and can plan several episodes'
+    windows in one call: eager checkpoints (`EagerPlanner`) and `ExportedPolicy`
+    (`ExportedPlanner`) plan through one. A policy with a planner plans a window as a batch
+    of one, or, attached to a `PlanBatcher` (`attach_batcher`), batched with the other
+    lockstep episodes' windows: the same function, so the tokens are the same.
     """
 
     needs_history = True
@@ -375,6 +380,7 @@ class ModelPolicy(PlanFollower):
         device: str = "cpu",
         plan_tokens: int | None = None,
         plan_start: PlanStart = "trained",
+        planner: Any = None,
     ) -> None:
         if plan_choice not in PLAN_CHOICES:
             raise PolicyError(f"plan_choice={plan_choice!r}: expected one of {PLAN_CHOICES}")
@@ -395,58 +401,72 @@ class ModelPolicy(PlanFollower):
         # Tokens sampled per replan (None: the model's full horizon, 16 = 8 s). Fewer tokens
         # cost proportionally less; the ego only follows the first replan_every_s of a plan.
         self.plan_tokens = None if plan_tokens is None else int(plan_tokens)
-        if self.plan_tokens is not None and plan_fn_factory is not None:
+        if self.plan_tokens is not None and (plan_fn_factory or planner) is not None:
             raise PolicyError("plan_tokens needs the eager checkpoint runtime (not a plan_fn)")
-        if plan_fn_factory is None:
+        if plan_fn_factory is None and planner is None:
             if checkpoint_path is None:
-                raise PolicyError("ModelPolicy: give checkpoint_path or plan_fn_factory")
-            plan_fn_factory, features = self._eager(checkpoint_path, device)
+                raise PolicyError("ModelPolicy: give checkpoint_path, planner or plan_fn_factory")
+            planner, features = self._eager(checkpoint_path, device)
         if features is None:
-            raise PolicyError("ModelPolicy: plan_fn_factory needs the FeatureConfig (features=)")
+            raise PolicyError(
+                "ModelPolicy: a plan_fn or planner needs the FeatureConfig (features=)"
+            )
         self.features = features
+        self.planner = planner
         self._factory = plan_fn_factory
         self._plan_fn: PlanFn | None = None
+        self._gen: Any = None  # the episode's sampling generator (planner policies)
+        self.batcher: Any = None  # a PlanBatcher (lockstep episodes), or None
+        self.batch_slot = 0
         super().__init__(
             name or (Path(checkpoint_path).name if checkpoint_path else "model"),
             replan_every_s=replan_every_s,
             token_dt=features.token_dt,
         )
 
-    def _eager(self, path: str | Path, device: str) -> tuple[Callable[[int], PlanFn], Any]:
-        import torch
-
+    def _eager(self, path: str | Path, device: str) -> tuple[EagerPlanner, Any]:
         from motionlm.checkpoint import load_pretrained
-        from motionlm.rollout import predict
 
         pre = load_pretrained(path, device=device)
         self.pretrained = pre  # model, tokenizer, features (e.g. for DAgger fine-tuning)
         log.info("loaded %s (%s tokenizer)", path, pre.tokenizer.kind)
-
-        def factory(seed: int) -> PlanFn:
-            gen = torch.Generator(device=pre.model.device).manual_seed(seed)
-
-            def plan_fn(batch: Mapping[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
-                if self.plan_tokens is not None:
-                    return _short_plan(pre, batch, self.num_rollouts, gen, self)
-                pred = predict(
-                    pre.model,
-                    pre.tokenizer,
-                    batch,
-                    self.num_rollouts,
-                    gen,
-                    temperature=self.temperature,
-                    top_p=self.top_p,
-                )
-                return pred.xy[0], pred.tokens[0]
-
-            return plan_fn
-
-        return factory, pre.features
+        planner = EagerPlanner(
+            pre, self.num_rollouts, self.temperature, self.top_p, self.plan_tokens
+        )
+        return planner, pre.features
 
     def reset(self, env: Any, seed: int, recorder: Any = None) -> None:
         super().reset(env, seed, recorder)
         # One generator per episode: the same seed gives the same rollouts.
-        self._plan_fn = self._factory(self.base_seed * 1_000_003 + int(seed))
+        gen_seed = self.base_seed * 1_000_003 + int(seed)
+        if self.planner is not None:
+            self._gen = self.planner.generator(gen_seed)
+            self._plan_fn = self._plan_window
+        else:
+            self._plan_fn = self._factory(gen_seed)
+
+    def _plan_window(self, batch: Mapping[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+        """A one-window batch through the planner: alone, or batched by the PlanBatcher."""
+        if self.batcher is not None:
+            return self.batcher.plan(self.batch_slot, self.planner, batch, self._gen)
+        return self.planner.plan([batch], [self._gen])[0]
+
+    def attach_batcher(self, batcher: Any, slot: int) -> None:
+        """Plan through `batcher` (a PlanBatcher) as lockstep episode `slot`; None detaches.
+        Policies without a planner (a plan_fn_factory) keep planning on their own."""
+        self.batcher = batcher if self.planner is not None else None
+        self.batch_slot = int(slot)
+
+    def replica(self) -> ModelPolicy:
+        """Another policy of the same configuration sharing the loaded model and planner (one
+        per lockstep episode; each has its own episode state and generator after reset)."""
+        import copy
+
+        rep = copy.copy(self)
+        rep.last_plan, rep._dense, rep._since, rep.replanned = None, None, 0, False
+        rep.recorder, rep._own_recorder = None, False
+        rep._plan_fn, rep._gen, rep.batcher, rep.batch_slot = None, None, None, 0
+        return rep
 
     def make_plan(self, env: Any, state: VehicleState) -> dict[str, Any]:
         from motionlm.aggregate import aggregate_modes
@@ -499,48 +519,112 @@ class ModelPolicy(PlanFollower):
         }
 
 
-def _short_plan(pre: Any, batch: Mapping[str, np.ndarray], R: int, gen: Any, pol: ModelPolicy):
-    """Sample only `pol.plan_tokens` tokens per agent and decode them (window frame)."""
-    import torch
+class EagerPlanner:
+    """A checkpoint's plans: B one-window batches sampled in ONE `motionlm.rollout.predict`
+    call, scene b from generator b (`MotionLM.sample` with one generator per scene), so a
+    batched call gives each window the plan a batch-of-one call gives it."""
 
-    from motionlm.model import ModelInputs
-    from motionlm.rollout import start_state
+    def __init__(
+        self,
+        pre: Any,
+        num_rollouts: int,
+        temperature: float,
+        top_p: float,
+        plan_tokens: int | None = None,
+    ) -> None:
+        self.pre = pre
+        self.num_rollouts, self.temperature, self.top_p = num_rollouts, temperature, top_p
+        self.plan_tokens = plan_tokens  # tokens per replan (None: the model's horizon)
 
-    inputs = ModelInputs.from_batch(dict(batch), pre.model.device)
-    tokens = pre.model.sample(
-        inputs, R, gen, temperature=pol.temperature, top_p=pol.top_p, num_steps=pol.plan_tokens
-    ).cpu()  # (1, R, A, plan_tokens)
-    with torch.no_grad():
-        xy, _ = pre.tokenizer.decode(tokens, start_state(batch, tokens.shape[2], R))
-    return xy[0].float().numpy(), tokens[0].numpy()
+    def generator(self, seed: int) -> Any:
+        import torch
+
+        return torch.Generator(device=self.pre.model.device).manual_seed(int(seed))
+
+    def plan(
+        self, batches: list[Mapping[str, np.ndarray]], generators: list[Any]
+    ) -> list[tuple[np.ndarray, np.ndarray]]:
+        from motionlm.agent.batching import concat_batches, rows_exact
+        from motionlm.rollout import predict
+
+        if len(batches) > 1 and not rows_exact(self.pre.model.cfg.num_modeled, self.num_rollouts):
+            return [self.plan([b], [g])[0] for b, g in zip(batches, generators)]
+        pred = predict(
+            self.pre.model,
+            self.pre.tokenizer,
+            concat_batches(batches),
+            self.num_rollouts,
+            list(generators),
+            temperature=self.temperature,
+            top_p=self.top_p,
+            num_steps=self.plan_tokens,
+        )
+        return [(pred.xy[b], pred.tokens[b]) for b in range(len(batches))]
+
+
+class ExportedPlanner:
+    """An export's plans (onnxruntime): B windows in one `ExportedModel.predict` call, scene b
+    drawn from its own np.random.Generator (what `plan_fn_for` does for one window)."""
+
+    def __init__(
+        self,
+        model: Any,
+        num_rollouts: int,
+        temperature: float,
+        top_p: float,
+        greedy: bool,
+        num_steps: int | None,
+    ) -> None:
+        self.model = model
+        self.num_rollouts, self.temperature, self.top_p = num_rollouts, temperature, top_p
+        self.greedy, self.num_steps = greedy, num_steps
+
+    def generator(self, seed: int) -> np.random.Generator:
+        return np.random.default_rng(int(seed))
+
+    def plan(
+        self, batches: list[Mapping[str, np.ndarray]], generators: list[Any]
+    ) -> list[tuple[np.ndarray, np.ndarray]]:
+        from motionlm.agent.batching import concat_batches, rows_exact
+
+        A = self.model.decoding.num_modeled
+        if len(batches) > 1 and not rows_exact(A, self.num_rollouts):
+            return [self.plan([b], [g])[0] for b, g in zip(batches, generators)]
+        pred = self.model.predict(
+            concat_batches(batches),
+            self.num_rollouts,
+            list(generators),
+            self.temperature,
+            0,
+            self.top_p,
+            self.greedy,
+            self.num_steps,
+        )
+        return [(pred.xy[b], pred.tokens[b]) for b in range(len(batches))]
 
 
 class ExportedPolicy(ModelPolicy):
     """ModelPolicy running an export directory through `motionlm.runtime` (onnxruntime)."""
 
     def __init__(self, export_dir: str | Path, threads: int = 1, **kw: Any) -> None:
-        from motionlm.runtime import load_exported, plan_fn_for
+        from motionlm.runtime import load_exported
 
         model = load_exported(export_dir, threads=threads)
         choice = kw.get("plan_choice", "mode")
         R = 1 if choice == "greedy" else int(kw.get("num_rollouts", 16))
         plan_tokens = kw.pop("plan_tokens", None)  # the runtime's num_steps
-
-        def factory(seed: int) -> PlanFn:
-            return plan_fn_for(
-                model,
-                num_rollouts=R,
-                seed=seed,
-                temperature=kw.get("temperature", 1.0),
-                top_p=kw.get("top_p", CLOSED_LOOP_TOP_P),
-                greedy=choice == "greedy",
-                num_steps=plan_tokens,
-            )
-
+        planner = ExportedPlanner(
+            model,
+            num_rollouts=R,
+            temperature=kw.get("temperature", 1.0),
+            top_p=kw.get("top_p", CLOSED_LOOP_TOP_P),
+            greedy=choice == "greedy",
+            num_steps=plan_tokens,
+        )
         kw.pop("device", None)
         super().__init__(
             None,
-            plan_fn_factory=factory,
+            planner=planner,
             features=model.feature_config,
             name=kw.pop("name", None) or Path(export_dir).name,
             **kw,

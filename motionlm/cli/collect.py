@@ -19,6 +19,12 @@ def add_cli(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scenes", type=int, default=100, help="number of scenes")
     parser.add_argument("--out", required=True, help="dataset directory to create")
     parser.add_argument("--workers", type=int, default=1, help="simulation processes")
+    parser.add_argument(
+        "--envs-per-worker",
+        type=int,
+        default=1,
+        help="scenes per worker task (the expert drives: nothing to batch; the same bytes)",
+    )
     parser.add_argument("--seed", type=int, default=0, help="scene i uses reset seed SEED+i")
     parser.add_argument("--duration", type=float, default=None, help="seconds per scene")
     add_env_config_arg(parser)
@@ -52,6 +58,7 @@ def run_cli(args: argparse.Namespace) -> int:
         scenes=args.scenes,
         seed=args.seed,
         workers=args.workers,
+        envs_per_worker=args.envs_per_worker,
         duration=args.duration,
         env_config=parse_env_config(args.env_config),
         mix=_cli_mix(args.mix),

@@ -55,6 +55,13 @@ def add_cli(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--others", choices=("log", "idm"), default=None, help="--env replay: the other agents"
     )
+    parser.add_argument(
+        "--envs-per-worker",
+        type=int,
+        default=None,
+        help="episodes stepped in lockstep, their learner replans batched into one model call "
+        "(rollouts and round evaluations; the same results; default 1)",
+    )
     parser.add_argument("--config", default=None, help="JSON file of DaggerConfig fields")
     parser.add_argument("overrides", nargs="*", help="key=value DaggerConfig overrides")
 
@@ -67,6 +74,7 @@ def config_from_args(args: argparse.Namespace) -> DaggerConfig:
         "beta0": args.beta0,
         "label_horizon_s": args.label_horizon,
         "seed": args.seed,
+        "envs_per_worker": args.envs_per_worker,
     }
     ov = [f"{k}={json.dumps(v)}" for k, v in flags.items() if v is not None]
     if args.env is not None:

@@ -54,6 +54,13 @@ def add_cli(parser: argparse.ArgumentParser) -> None:
         "mix, with reckless and noisy drivers) | label=p,...",
     )
     parser.add_argument("--workers", type=int, default=1, help="episode processes")
+    parser.add_argument(
+        "--envs-per-worker",
+        type=int,
+        default=1,
+        help="episodes each process steps in lockstep, their replans batched into one model "
+        "call (the same episodes; default 1)",
+    )
     parser.add_argument("--rrd", default=None, help="write the first episode to this .rrd file")
     parser.add_argument(
         "--baselines",
@@ -222,6 +229,7 @@ def run_cli(args: argparse.Namespace) -> int:
         policy_kwargs=policy_kwargs,
         progress=True,
         mix=args.mix,
+        envs_per_worker=args.envs_per_worker,
     )
     baselines = [b.strip() for b in args.baselines.split(",") if b.strip()]
     if baselines:

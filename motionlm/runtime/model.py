@@ -247,7 +247,7 @@ class ExportedModel:
         self,
         batch: Mapping[str, np.ndarray],
         num_rollouts: int = 1,
-        seed: int | np.random.Generator | None = None,
+        seed: int | np.random.Generator | Sequence[np.random.Generator] | None = None,
         temperature: float = 1.0,
         top_k: int = 0,
         top_p: float = 1.0,
@@ -259,10 +259,14 @@ class ExportedModel:
         The scene is encoded once and repeated R times (scene b's rollouts are rows
         b*R .. b*R+R-1); then T decoder steps with the KV cache, all A agents of a step sampled
         at once. `num_steps` < T samples only the first steps (shorter plans).
+
+        `seed`: one seed / Generator for the batch, or a list of B np.random.Generators, one
+        per scene: scene b's tokens are then drawn from its own generator exactly as a
+        batch-of-one call with it draws them (closed-loop episodes batched at the plan call).
         """
         if num_rollouts < 1:
             raise ValueError(f"num_rollouts must be >= 1, got {num_rollouts}")
-        rng = as_generator(seed)
+        rng = list(seed) if isinstance(seed, (list, tuple)) else as_generator(seed)
         d = self.decoding
         T = d.future_tokens if num_steps is None else int(num_steps)
         if not 1 <= T <= d.future_tokens:
@@ -271,6 +275,8 @@ class ExportedModel:
         first = self._scene_inputs[0]
         B = enc[first].shape[self._batch_axis[first]]
         R, A = num_rollouts, d.num_modeled
+        if isinstance(rng, list) and len(rng) != B:
+            raise ValueError(f"sample: {len(rng)} generators for a batch of {B} scenes")
         # Step 0 is the same for every rollout (BOS tokens, empty cache): run it once per scene
         # and repeat its logits and cache R times (1/T of the decoder's work saved).
         empty = [np.zeros((B, d.num_heads, 0, d.head_dim), np.float32)] * d.num_layers
@@ -278,7 +284,7 @@ class ExportedModel:
         res = self.decode_step(prev, 0, enc, empty, empty)
         out = np.empty((B * R, A, T), np.int64)  # scene-major: scene b's rollouts b*R ..
         # Step 0's logits are filtered once per scene and drawn R times.
-        prev = sample_tokens(res.logits, rng, temperature, top_k, top_p, greedy, repeats=R)
+        prev = _sample_rows(res.logits, rng, temperature, top_k, top_p, greedy, repeats=R)
         out[:, :, 0] = prev
         if T == 1:
             return out.reshape(B, R, A, T)
@@ -299,7 +305,7 @@ class ExportedModel:
                 o = run(feeds)
                 logits = o["logits"]  # (B * R, A, V)
                 kv = [o[m].reshape(B, R, *o[m].shape[1:]) for m in (*self._k_out, *self._v_out)]
-            prev = sample_tokens(logits, rng, temperature, top_k, top_p, greedy)
+            prev = _sample_rows(logits, rng, temperature, top_k, top_p, greedy)
             out[:, :, t] = prev
         return out.reshape(B, R, A, T)
 
@@ -307,7 +313,7 @@ class ExportedModel:
         self,
         batch: Mapping[str, np.ndarray],
         num_rollouts: int = 1,
-        seed: int | np.random.Generator | None = None,
+        seed: int | np.random.Generator | Sequence[np.random.Generator] | None = None,
         temperature: float = 1.0,
         top_k: int = 0,
         top_p: float = 1.0,
@@ -368,6 +374,30 @@ class ExportedModel:
         )
         world = from_frame(modes.xy.astype(np.float64), w.origin).astype(np.float32)
         return _replace_xy(modes, world)
+
+
+def _sample_rows(
+    logits: np.ndarray,
+    rng: np.random.Generator | list[np.random.Generator],
+    temperature: float,
+    top_k: int,
+    top_p: float,
+    greedy: bool,
+    repeats: int = 1,
+) -> np.ndarray:
+    """`sample_tokens` with one generator, or per scene with one generator per scene: the
+    rows (scene-major) split into len(rng) equal blocks, block g drawn from rng[g] alone."""
+    if not isinstance(rng, list):
+        return sample_tokens(logits, rng, temperature, top_k, top_p, greedy, repeats=repeats)
+    n = len(logits) // len(rng)
+    return np.concatenate(
+        [
+            sample_tokens(
+                logits[g * n : (g + 1) * n], r, temperature, top_k, top_p, greedy, repeats
+            )
+            for g, r in enumerate(rng)
+        ]
+    )
 
 
 def _replace_xy(modes: Modes, xy: np.ndarray) -> Modes:

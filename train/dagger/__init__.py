@@ -52,7 +52,8 @@ From Python::
     rows = run_dagger(DaggerConfig(rounds=3, episodes=8), "runs/ft", "runs/dagger", hooks)
 
 Modules: `config` (DaggerConfig, beta schedule, seeds), `gates` (HG-DAgger gates),
-`rollouts` (`rollout_episode`, `RolloutLog`), `labels` (labels file, `LabelledWindows`),
+`rollouts` (`rollout_episode`, `rollout_episodes` in lockstep, `RolloutLog`), `labels`
+(labels file, `LabelledWindows`),
 `rounds` (`run_dagger`, `run_round`, `finetune_round`, hooks), `report` (rounds.md / .png).
 The command line is `motionlm.cli.dagger`.
 """
@@ -75,7 +76,7 @@ from motionlm.train.dagger.labels import (
     load_labels,
     save_labels,
 )
-from motionlm.train.dagger.rollouts import Label, RolloutLog, rollout_episode
+from motionlm.train.dagger.rollouts import Label, RolloutLog, rollout_episode, rollout_episodes
 from motionlm.train.dagger.rounds import (
     DONE_FILE,
     INTERVENTIONS_FILE,
@@ -112,6 +113,7 @@ __all__ = [
     "load_labels",
     "parse_gate_kinds",
     "rollout_episode",
+    "rollout_episodes",
     "round_seeds",
     "run_dagger",
     "run_round",

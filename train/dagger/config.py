@@ -43,6 +43,10 @@ class DaggerConfig:
     eval_episodes: int = 8
     eval_seed: int = 100000  # held-out evaluation seeds eval_seed + i
     eval_workers: int = 1
+    # Episodes stepped in lockstep per process (rollouts and round evaluations), their learner
+    # replans batched into one model call: the same episodes for any value (not a result key:
+    # a rerun may change it).
+    envs_per_worker: int = 1
     eval_init: bool = True  # also evaluate the --init checkpoint (row "init")
     num_rollouts: int = 8  # learner policy: sampled futures per replan
     # Learner plan choice in rollouts and round evaluation (motionlm.agent.policy.PLAN_CHOICES):
@@ -113,6 +117,10 @@ class DaggerConfig:
         if self.train_from not in ("previous", "init"):
             raise DaggerError(
                 f"DaggerConfig: train_from must be 'previous' or 'init', got {self.train_from!r}"
+            )
+        if self.envs_per_worker < 1:
+            raise DaggerError(
+                f"DaggerConfig: envs_per_worker must be >= 1, got {self.envs_per_worker}"
             )
         if self.eval_episodes < 0 or self.train_steps < 0:
             raise DaggerError("DaggerConfig: eval_episodes and train_steps must be >= 0")
@@ -201,15 +209,21 @@ _LEGACY_CONFIG: dict[str, Any] = {
 }
 
 
+# Keys that do not change a run's results: a rerun may use other values.
+RESULT_FREE_KEYS = ("envs_per_worker",)
+
+
 def check_run_config(run: Path, cfg: DaggerConfig, init: str) -> None:
-    """A rerun of RUN must use the config in RUN/config.json (only `rounds` may grow)."""
+    """A rerun of RUN must use the config in RUN/config.json (only `rounds` may grow, and
+    the RESULT_FREE_KEYS may change)."""
     p = run / "config.json"
     if not p.exists():
         return
     # Runs started before a key existed ran with its legacy value.
     old = {**_LEGACY_CONFIG, **read_json_object(p, "DAgger run config", DaggerError)}
     new = {"init": str(init), **to_dict(cfg)}
-    diff = sorted(k for k in set(old) | set(new) if k != "rounds" and old.get(k) != new.get(k))
+    free = ("rounds", *RESULT_FREE_KEYS)
+    diff = sorted(k for k in set(old) | set(new) if k not in free and old.get(k) != new.get(k))
     if diff:
         raise DaggerError(
             f"{p}: this run was started with a different {diff[0]!r} "

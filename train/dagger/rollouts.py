@@ -5,13 +5,18 @@ label the visited replan states with the expert's continuation from each.
     log.labels          # [Label(step, xy, heading, speed, reason)], world frame, 10 Hz
     log.interventions   # HG-DAgger: one dict per gate firing (step, reason, ttc, ego, ...)
     log.actions         # the exact env actions: a scenario's replayable prefix
+
+    logs = rollout_episodes(envs, seeds, learner_factory, lambda e: Expert(e), cfg, 0.5, 0)
+    # len(envs) episodes at a time in lockstep, the learners' replans batched into one model
+    # call (motionlm.agent.batching); the same logs as rollout_episode seed by seed
 """
 
 from __future__ import annotations
 
+import functools
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -187,6 +192,52 @@ def rollout_episode(
         label_time_s=label_time,
         wall_s=time.perf_counter() - t_start,
     )
+
+
+def rollout_episodes(
+    envs: Sequence[Any],
+    seeds: Sequence[int],
+    learner_factory: Callable[[], Any],
+    expert_factory: Callable[[Any], Any],
+    cfg: DaggerConfig,
+    beta: float,
+    round_index: int,
+    progress: Callable[[int], Any] | None = None,
+) -> list[RolloutLog]:
+    """`rollout_episode` for every seed, len(envs) = E at a time in lockstep -> logs in seed
+    order, identical to rolling the seeds out one by one in one env.
+
+    Chunk k holds seeds[k*E : (k+1)*E]; episode i of a chunk drives envs[i] with its own
+    learner (`learner_factory()` once, then replicas sharing the loaded model) and expert
+    (`expert_factory(envs[i])`, made once per env as the sequential loop makes it once).
+    The learners' replans are batched into one model call per step (`PlanBatcher`); an
+    exception in one episode stops its chunk and is raised. `progress(n)` after each chunk.
+    """
+    from motionlm.agent.batching import PlanBatcher, attach, replicas, run_lockstep
+
+    E = len(envs)
+    if E < 1:
+        raise ValueError("rollout_episodes: no envs")
+    learners = replicas(learner_factory, min(E, len(seeds)))
+    experts = [expert_factory(env) for env in envs[: len(learners)]]
+    logs: list[RolloutLog] = []
+    for k in range(0, len(seeds), E):
+        chunk = [int(s) for s in seeds[k : k + E]]
+        batcher = PlanBatcher(len(chunk))
+        attach(learners[: len(chunk)], batcher)
+        tasks = [
+            functools.partial(
+                rollout_episode, envs[i], s, learners[i], experts[i], cfg, beta, round_index
+            )
+            for i, s in enumerate(chunk)
+        ]
+        try:
+            logs.extend(run_lockstep(tasks, batcher))
+        finally:
+            attach(learners[: len(chunk)], None)
+        if progress is not None:
+            progress(len(chunk))
+    return logs
 
 
 def _finite(x: float) -> float | None:

@@ -11,6 +11,7 @@ evaluation is a hook: this package never imports motionlm.eval.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import logging
 import shutil
@@ -39,7 +40,7 @@ from motionlm.train.dagger.config import (
 )
 from motionlm.train.dagger.labels import LABELS_FILE, LabelledWindows, num_labels, save_labels
 from motionlm.train.dagger.report import round_row, write_report
-from motionlm.train.dagger.rollouts import RolloutLog, rollout_episode
+from motionlm.train.dagger.rollouts import RolloutLog, rollout_episodes
 
 log = logging.getLogger(__name__)
 
@@ -177,6 +178,7 @@ def closed_loop_evaluation(evaluate: Callable[..., dict[str, Any]]) -> Evaluate:
             env=cfg.env,
             env_overrides=dict(cfg.env_overrides),
             workers=cfg.eval_workers,
+            **({"envs_per_worker": cfg.envs_per_worker} if cfg.envs_per_worker > 1 else {}),
             out_dir=out,
             policy_kwargs=learner_kwargs(cfg) if is_model(ckpt) else None,
             mix=mix_spec(cfg.mix),
@@ -265,20 +267,30 @@ def run_round(
         0.0 if cfg.gate.kinds else beta_schedule(cfg.beta, cfg.beta0, r, cfg.rounds, cfg.beta_decay)
     )
     t_round = time.perf_counter()
-    env = (hooks.make_env or _make_env)(cfg)
-    expert = _make_expert(hooks, env)
+    seeds = round_seeds(cfg, r)
+    # envs_per_worker envs stepped in lockstep (batched learner replans): the same episodes.
+    envs = [(hooks.make_env or _make_env)(cfg) for _ in range(min(cfg.envs_per_worker, len(seeds)))]
     if cfg.rollout_policy is not None:
-        learner = load_policy(cfg.rollout_policy)
+        learner_factory = functools.partial(load_policy, cfg.rollout_policy)
     else:
-        learner = hooks.make_learner(ckpt, cfg)
-    episodes: list[RolloutLog] = []
+        learner_factory = functools.partial(hooks.make_learner, ckpt, cfg)
     from tqdm import tqdm
 
     try:
-        for seed in tqdm(round_seeds(cfg, r), desc=f"round {r} rollouts", unit="ep"):
-            episodes.append(rollout_episode(env, seed, learner, expert, cfg, beta, r))
+        with tqdm(total=len(seeds), desc=f"round {r} rollouts", unit="ep") as bar:
+            episodes: list[RolloutLog] = rollout_episodes(
+                envs,
+                seeds,
+                learner_factory,
+                functools.partial(_make_expert, hooks),
+                cfg,
+                beta,
+                r,
+                progress=bar.update,
+            )
     finally:
-        env.close()
+        for env in envs:
+            env.close()
     t_roll = time.perf_counter() - t_round
     dt = float(episodes[0].scene.dt)
     horizon = label_steps(cfg, dt)
