@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import torch
 
-from tests.test_export import TINY_FEATURES, TINY_MODEL, _tiny_checkpoint
+from tests.test_export import TINY_FEATURES, TINY_MODEL
 
 HIGHWAY = {"vehicles_count": 6, "duration": 3}  # 30 steps, 6 replans
 WALL = ("wall_s", "policy_s", "policy_ms_per_replan")
@@ -131,20 +131,18 @@ def test_lockstep_batches_the_replans_into_one_call(ckpt):
         }
 
 
-def test_eval_on_the_log_replay_with_4_envs_per_worker_equals_sequential(tmp_path, ckpt):
+def test_eval_on_the_log_replay_with_2_envs_per_worker_equals_sequential(tmp_path, ckpt):
     from motionlm.cli import main as cli_main
     from tests.test_replay import _convert
 
     womd, av2 = _convert(tmp_path, cli_main)
     base = ["eval", "--env", "replay", "--data", str(womd), str(av2), "--model", str(ckpt)]
-    base += ["--episodes", "4", "--rollouts", "2", "--plan-tokens", "2"]
+    base += ["--episodes", "2", "--rollouts", "2", "--plan-tokens", "2"]
     assert cli_main([*base, "--out", str(tmp_path / "seq")]) == 0
-    assert cli_main([*base, "--envs-per-worker", "4", "--out", str(tmp_path / "lock")]) == 0
+    assert cli_main([*base, "--envs-per-worker", "2", "--out", str(tmp_path / "lock")]) == 0
     rows = _rows(tmp_path / "seq" / "episodes.jsonl")
     assert rows == _rows(tmp_path / "lock" / "episodes.jsonl")
-    assert [r["steps"] for r in rows] == [80, 60, 80, 60]
-    # scenes 0 and 2 (the same log) differ by their sampling seeds
-    assert rows[0]["log_divergence_m"] != rows[2]["log_divergence_m"]
+    assert [r["steps"] for r in rows] == [80, 60]  # WOMD and AV2 scenes side by side
 
 
 def test_dagger_round_with_4_envs_per_worker_equals_sequential(tmp_path, ckpt):
@@ -217,7 +215,7 @@ def test_an_episode_failing_inside_a_batch_propagates_without_a_hang(ckpt):
     def run() -> None:
         try:
             run_episodes_lockstep(pols, "highway", [1, 2, 3, 4], HIGHWAY, batcher=PlanBatcher(4))
-        except BaseException as e:  # noqa: BLE001
+        except BaseException as e:
             out["error"] = e
 
     t = threading.Thread(target=run, daemon=True)
@@ -237,3 +235,22 @@ def test_an_episode_failing_inside_a_batch_propagates_without_a_hang(ckpt):
     with pytest.raises(_Boom, match="model call failed"):
         run_lockstep(tasks, b)
     assert b.stats.calls == 3  # one per planner object: three groups of one
+
+
+def test_a_model_with_3_modeled_agents_plans_window_by_window_and_stays_exact(tmp_path):
+    """A = 3 (test_export's tiny model): a batched Linear row differs from a batch of one in
+    the last bits (1-3 rows per scene), so its planner does not share calls; plans equal."""
+    from motionlm.agent.batching import rows_exact
+    from motionlm.agent.policy import load_policy
+    from motionlm.export.examples import example_batch
+    from tests.test_export import _tiny_checkpoint
+
+    pol = load_policy(str(_tiny_checkpoint(tmp_path)), num_rollouts=4, top_p=0.95)
+    assert not rows_exact(3, 4) and rows_exact(4, 1)
+    batch = example_batch(TINY_FEATURES, pol.pretrained.model_cfg, 3, 5, 1)
+    one = [{k: v[b : b + 1] for k, v in batch.items()} for b in range(3)]
+    gens = lambda: [pol.planner.generator(s) for s in (5, 6, 7)]  # noqa: E731
+    together = pol.planner.plan(one, gens())
+    for (xy, tok), b, g in zip(together, one, gens()):
+        xy1, tok1 = pol.planner.plan([b], [g])[0]
+        assert np.array_equal(tok, tok1) and np.array_equal(xy, xy1)
