@@ -12,6 +12,8 @@ EVAL_SEED = 100000 and up, held out from any training data.
 Workers are separate processes (spawn context, so no highway-env / torch state is shared;
 highway-env mutates class attributes per env type). Each worker builds the policy once;
 results come back ordered by seed, so the output does not depend on the worker count.
+The workers come from `motionlm.parallel.run_ordered`: a local process pool, or Ray actors
+(backend="ray", the `motionlm[ray]` extra) on this machine or a cluster, same output.
 """
 
 from __future__ import annotations
@@ -19,10 +21,8 @@ from __future__ import annotations
 import functools
 import json
 import logging
-import multiprocessing as mp
 import time
 from collections.abc import Callable, Iterable
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -31,6 +31,7 @@ import numpy as np
 from motionlm.agent.policy import load_policy, policy_kind
 from motionlm.config import atomic_write_text, save_json
 from motionlm.eval.metrics import EpisodeLog, aggregate_metrics, compute_metrics
+from motionlm.parallel import RunStats, check_backend, run_ordered
 
 log = logging.getLogger(__name__)
 
@@ -204,6 +205,29 @@ def _worker_episode(
     return row, ep if keep else None
 
 
+def _episode_init(
+    policy_factory: Callable[[], Any], env_name: str, env_overrides: dict | None, mix: str | None
+) -> int:
+    """A runner worker's state: the policy and env of `_worker_init` (one torch thread, as
+    every episode process runs); returns the thread count to restore in-process."""
+    import torch
+
+    threads = torch.get_num_threads()
+    _worker_init(policy_factory, env_name, env_overrides, mix, 1)
+    return threads
+
+
+def _episode_close(threads: int) -> None:
+    import torch
+
+    _WORKER.clear()
+    torch.set_num_threads(threads)
+
+
+def _episode_task(_state: int, item: tuple[int, bool, dict | None]) -> tuple[dict, Any]:
+    return _worker_episode(*item)
+
+
 def _run(
     policy_factory: Callable[[], Any],
     env_name: str,
@@ -214,32 +238,30 @@ def _run(
     progress: bool = False,
     mix: str | None = DEFAULT_MIX,
     options: list[dict | None] | None = None,
+    backend: str = "local",
+    address: str | None = None,
+    stats: RunStats | None = None,
 ) -> tuple[list[dict[str, Any]], list[EpisodeLog]]:
+    """The episodes of `seeds` on `workers` workers of `backend` (motionlm.parallel), in seed
+    order; `stats` (if given) receives the run's worker restarts."""
     keeps = [s in keep for s in seeds]
     opts = list(options) if options is not None else [None] * len(seeds)
-    if workers <= 1 or len(seeds) == 1:
-        import torch
-
-        threads = torch.get_num_threads()
-        try:  # the same single thread as a worker process: identical floats, identical metrics
-            _worker_init(policy_factory, env_name, env_overrides, mix, 1)
-            it: Iterable = map(_worker_episode, seeds, keeps, opts)
-            results = list(_progress(it, len(seeds), progress))
-        finally:
-            _WORKER.clear()
-            torch.set_num_threads(threads)
-    else:
-        ctx = mp.get_context("spawn")
-        with ProcessPoolExecutor(
-            max_workers=min(workers, len(seeds)),
-            mp_context=ctx,
-            initializer=_worker_init,
-            initargs=(policy_factory, env_name, env_overrides, mix),
-        ) as pool:
-            res = pool.map(_worker_episode, seeds, keeps, opts)
-            results = list(_progress(res, len(seeds), progress))
-    rows = [r for r, _ in results]
-    logs = [e for _, e in results if e is not None]
+    run = run_ordered(
+        _episode_task,
+        list(zip(seeds, keeps, opts)),
+        workers=workers,
+        backend=backend,
+        init=_episode_init,
+        init_args=(policy_factory, env_name, env_overrides, mix),
+        close=_episode_close,
+        address=address,
+        progress=progress,
+        desc="episodes",
+    )
+    if stats is not None:
+        stats.__dict__.update(run.stats.__dict__)
+    rows = [r for r, _ in run.results]
+    logs = [e for _, e in run.results if e is not None]
     return rows, logs
 
 
@@ -279,6 +301,8 @@ def evaluate(
     report: bool = True,
     progress: bool = False,
     mix: str | None = DEFAULT_MIX,
+    backend: str = "local",
+    address: str | None = None,
 ) -> dict[str, Any]:
     """Evaluate a policy spec on seeds seed..seed+episodes-1 and write DIR/metrics.json,
     DIR/episodes.jsonl, DIR/report.md (+ PNGs) and, with `rrd`, the first episode's rerun
@@ -287,7 +311,12 @@ def evaluate(
     env="replay" (`motionlm.sim.replay`): env_overrides={"data": [DIR, ...], "ego", "others",
     "ego_control"}; the scenes are the datasets' in order (dirs as given, each in its index
     order) and episode i replays scene i mod n with seed seed+i (the policy's sampling seed).
+
+    backend "local" (a spawn process pool) or "ray" (Ray actors; `address` as `ray.init`'s,
+    "auto" for a running cluster): the same episodes.jsonl either way. metrics.json records
+    the backend and "worker_restarts" (Ray workers that died and whose episodes re-ran).
     """
+    backend = check_backend(backend)
     if scenarios is not None:
         raise EvalError("evaluate: scenario replay goes through evaluate_scenarios()")
     if int(episodes) < 1:
@@ -295,7 +324,7 @@ def evaluate(
     canon = env_canon(env)  # unknown env -> ValueError listing the known ones
     policy_kind(policy_spec)  # "not a model: ..." here, not inside a worker process
     replay = canon == REPLAY_ENV
-    if int(workers) > 1 or replay:
+    if int(workers) > 1 or replay or backend == "ray":
         make_eval_env(canon, env_overrides, mix).close()  # unknown config keys fail here too
     policy_kwargs = dict(policy_kwargs or {})
     factory = functools.partial(load_policy, policy_spec, **policy_kwargs)
@@ -304,6 +333,7 @@ def evaluate(
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     options = [{"scene": i} for i in range(len(seeds))] if replay else None
+    stats = RunStats()
     rows, logs = _run(
         factory,
         canon,
@@ -314,6 +344,9 @@ def evaluate(
         progress,
         mix,
         options,
+        backend,
+        address,
+        stats,
     )
     wall = time.perf_counter() - t0
     name = rows[0]["policy"]
@@ -324,6 +357,11 @@ def evaluate(
     summary["policy_time_share"] = float(
         sum(r["policy_s"] for r in rows) / max(sum(r["wall_s"] for r in rows), 1e-9)
     )
+    # How it ran, not what it measured (kept out of "config": results do not depend on it).
+    summary["backend"] = backend
+    summary["worker_restarts"] = stats.restarts
+    if backend == "ray":
+        summary["ray_connect_s"] = stats.connect_s
     summary["config"] = {
         "policy_spec": str(policy_spec),
         "policy_kwargs": policy_kwargs,

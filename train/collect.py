@@ -9,7 +9,8 @@
 
 Scene i is `env.reset(seed=seed + i)` with the NPC population drawn from the mix, the ego
 driven by the IDM+MOBIL expert until the duration or its crash. Workers are separate
-processes ('spawn' context, one env type each) that simulate scenes by index; the parent
+processes ('spawn' context, one env type each; or Ray actors, backend="ray", on this
+machine or a cluster, `motionlm.parallel`) that simulate scenes by index; the parent
 writes them in index order, so the output is byte-identical for any worker count (the
 worker count is not stored; info.json holds no timing fields).
 """
@@ -18,7 +19,6 @@ from __future__ import annotations
 
 import json
 import logging
-import multiprocessing as mp
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -26,6 +26,7 @@ from typing import Any
 
 from motionlm.config import from_dict, to_dict
 from motionlm.dataset import write_dataset
+from motionlm.parallel import RunStats, check_backend, iter_ordered
 from motionlm.scene import Scene
 from motionlm.sim.drivers import DriverMix, parse_mix
 from motionlm.sim.env import EGO_TARGET_SPEED, canonical_env_name, make_env
@@ -37,13 +38,16 @@ log = logging.getLogger(__name__)
 
 @dataclass(frozen=True)
 class CollectConfig:
-    """What to simulate. Everything but `out` and `workers` is saved into info.json."""
+    """What to simulate. Everything but `out`, `workers`, `backend` and `address` (where the
+    scenes are simulated, not what) is saved into info.json."""
 
     out: str = "data/highway"  # dataset directory to create
     env: str = "highway-v0"  # highway-v0 | merge-v0 | roundabout-v0 (short names work)
     scenes: int = 100  # number of scenes; scene i uses reset seed `seed + i`
     seed: int = 0  # first reset seed (evaluation uses 100000+, DAgger 200000+)
     workers: int = 1  # simulation processes; does not change the output bytes
+    backend: str = "local"  # "local" processes or "ray" actors (motionlm.parallel)
+    address: str | None = None  # backend "ray": ray.init's address ("auto": running cluster)
     duration: float | None = None  # seconds per scene (None: the env's default duration)
     env_config: dict[str, Any] = field(default_factory=dict)  # extra highway-env config keys
     # NPC driver mix (labels -> probabilities). None: highway-env's stock IDM cars, which the
@@ -60,6 +64,7 @@ class CollectConfig:
             raise ValueError(f"CollectConfig: scenes must be >= 1, got {self.scenes}")
         if self.workers < 1:
             raise ValueError(f"CollectConfig: workers must be >= 1, got {self.workers}")
+        check_backend(self.backend)
         if self.duration is not None and self.duration <= 0:
             raise ValueError(f"CollectConfig: duration must be > 0, got {self.duration}")
 
@@ -72,8 +77,8 @@ class CollectConfig:
     def saved(self) -> dict[str, Any]:
         """The config as stored in info.json (no output path, no worker count)."""
         d = to_dict(self)
-        d.pop("out")
-        d.pop("workers")
+        for k in ("out", "workers", "backend", "address"):
+            d.pop(k)
         d["env"] = canonical_env_name(self.env)
         return d
 
@@ -114,47 +119,46 @@ def collect_scene(cfg: CollectConfig, i: int) -> Scene:
     return rec.scene(f"{name.removesuffix('-v0')}-{seed:08d}", seed=seed, env_name=name)
 
 
-def _work(args: tuple[dict[str, Any], int]) -> Scene:
-    cfg_d, i = args
-    return collect_scene(from_dict(CollectConfig, cfg_d), i)
+def _scene_init(cfg_d: dict[str, Any]) -> CollectConfig:
+    return from_dict(CollectConfig, cfg_d)
 
 
-def _scenes(cfg: CollectConfig, progress: bool) -> Iterator[Scene]:
-    n = int(cfg.scenes)
-    bar = None
-    if progress:
-        from tqdm import tqdm
+def _scene_task(cfg: CollectConfig, i: int) -> Scene:
+    return collect_scene(cfg, i)
 
-        bar = tqdm(total=n, unit="scene", desc=f"collect {canonical_env_name(cfg.env)}")
-    try:
-        if cfg.workers == 1:
-            for i in range(n):
-                yield collect_scene(cfg, i)
-                if bar is not None:
-                    bar.update(1)
-            return
-        ctx = mp.get_context("spawn")
-        cfg_d = to_dict(cfg)
-        with ctx.Pool(processes=min(cfg.workers, n)) as pool:
-            # imap keeps the input order: scenes come back by index whatever finishes first.
-            for sc in pool.imap(_work, ((cfg_d, i) for i in range(n)), chunksize=1):
-                yield sc
-                if bar is not None:
-                    bar.update(1)
-    finally:
-        if bar is not None:
-            bar.close()
+
+def _scenes(cfg: CollectConfig, progress: bool, stats: RunStats | None = None) -> Iterator[Scene]:
+    """The scenes in index order, streamed from the workers (motionlm.parallel)."""
+    yield from iter_ordered(
+        _scene_task,
+        range(int(cfg.scenes)),
+        workers=cfg.workers,
+        backend=cfg.backend,
+        init=_scene_init,
+        init_args=(to_dict(cfg),),
+        address=cfg.address,
+        progress=progress,
+        desc=f"collect {canonical_env_name(cfg.env)}",
+        stats=stats,
+    )
 
 
 def collect(cfg: CollectConfig, progress: bool = False, overwrite: bool = False) -> Path:
     """Simulate `cfg.scenes` scenes and write the dataset to `cfg.out`; returns the path."""
     log.info(
-        "collecting %d %s scenes into %s (%d workers)", cfg.scenes, cfg.env, cfg.out, cfg.workers
-    )
-    return write_dataset(
+        "collecting %d %s scenes into %s (%d %s workers)",
+        cfg.scenes, cfg.env, cfg.out, cfg.workers, cfg.backend,
+    )  # fmt: skip
+    stats = RunStats()
+    path = write_dataset(
         cfg.out,
-        _scenes(cfg, progress),
+        _scenes(cfg, progress, stats),
         info_extra={"collect": cfg.saved()},
         shard_size=cfg.shard_size,
         overwrite=overwrite,
     )
+    if stats.restarts:
+        log.warning(
+            "%s: %d worker restart(s); their scenes were simulated again", path, stats.restarts
+        )
+    return path

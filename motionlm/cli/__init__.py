@@ -51,6 +51,24 @@ def add_env_config_arg(parser: argparse.ArgumentParser) -> None:
     )
 
 
+def add_backend_args(parser: argparse.ArgumentParser, default: str | None = "local") -> None:
+    """`--backend local|ray` and `--address`: where the workers run (motionlm.parallel).
+    default=None leaves an unset --backend to a config file (dagger)."""
+    parser.add_argument(
+        "--backend",
+        default=default,
+        choices=("local", "ray"),
+        help="workers: local processes, or Ray actors (pip install motionlm[ray]); the same "
+        "output either way",
+    )
+    parser.add_argument(
+        "--address",
+        default=None,
+        help="--backend ray: the cluster to join (auto: the running one, ray://HOST:PORT); "
+        "default: start a local Ray instance for this run",
+    )
+
+
 def parse_env_config(items: list[str] | None) -> dict[str, Any]:
     """["duration=20", "lanes_count=3"] -> {"duration": 20, "lanes_count": 3}: values parsed as
     JSON where they parse, else kept as strings. Unknown keys are the simulator's to refuse."""
@@ -92,9 +110,11 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog=f"motionlm {name}", description=COMMANDS[name][1])
     module.add_cli(parser)
     args = parser.parse_args(rest)
+    from motionlm.parallel import ParallelError
+
     try:
         return int(module.run_cli(args) or 0)
-    except (CliError, ValueError, FileNotFoundError, KeyError) as e:
+    except (CliError, ParallelError, ValueError, FileNotFoundError, KeyError) as e:
         if logging.getLogger().isEnabledFor(logging.DEBUG):
             raise
         _error(name, str(e))

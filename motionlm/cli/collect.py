@@ -1,6 +1,7 @@
 """`motionlm collect`: simulate expert-driven highway-env scenes into a dataset.
 
     motionlm collect --env highway --scenes 200 --out data/highway --workers 2 --seed 0
+    motionlm collect --scenes 100000 --out data/big --workers 64 --backend ray --address auto
     motionlm collect --env merge --scenes 20 --out data/merge --duration 15 \\
         --env-config vehicles_count=10 --mix expert=0.5,reckless=0.5 --shard-size 32
 
@@ -11,7 +12,7 @@ from __future__ import annotations
 
 import argparse
 
-from motionlm.cli import add_env_config_arg, parse_env_config
+from motionlm.cli import add_backend_args, add_env_config_arg, parse_env_config
 
 
 def add_cli(parser: argparse.ArgumentParser) -> None:
@@ -19,6 +20,7 @@ def add_cli(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scenes", type=int, default=100, help="number of scenes")
     parser.add_argument("--out", required=True, help="dataset directory to create")
     parser.add_argument("--workers", type=int, default=1, help="simulation processes")
+    add_backend_args(parser)
     parser.add_argument("--seed", type=int, default=0, help="scene i uses reset seed SEED+i")
     parser.add_argument("--duration", type=float, default=None, help="seconds per scene")
     add_env_config_arg(parser)
@@ -52,6 +54,8 @@ def run_cli(args: argparse.Namespace) -> int:
         scenes=args.scenes,
         seed=args.seed,
         workers=args.workers,
+        backend=args.backend,
+        address=args.address,
         duration=args.duration,
         env_config=parse_env_config(args.env_config),
         mix=_cli_mix(args.mix),

@@ -6,6 +6,7 @@
     motionlm dagger ... --out runs/dagger          # rerun: continues after the last finished round
     motionlm dagger --init runs/womd_ft --data data/womd --env replay --rounds 2 --episodes 16 \\
         --out runs/womd_dagger                     # real logs: rollouts in the log replay
+    motionlm dagger ... --rollout-workers 16 --backend ray --address auto   # on a Ray cluster
 
 Flags and `key=value` overrides set DaggerConfig fields; the round evaluation is
 motionlm.eval.closed_loop.evaluate, wired in here (motionlm.train never imports motionlm.eval).
@@ -17,6 +18,7 @@ import argparse
 import json
 from pathlib import Path
 
+from motionlm.cli import add_backend_args
 from motionlm.config import load_config
 from motionlm.train.dagger.config import DaggerConfig, DaggerError
 from motionlm.train.dagger.gates import parse_gate_kinds
@@ -55,6 +57,13 @@ def add_cli(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--others", choices=("log", "idm"), default=None, help="--env replay: the other agents"
     )
+    parser.add_argument(
+        "--rollout-workers",
+        type=int,
+        default=None,
+        help="rollout worker processes (default 1: in this process); the output is the same",
+    )
+    add_backend_args(parser, default=None)
     parser.add_argument("--config", default=None, help="JSON file of DaggerConfig fields")
     parser.add_argument("overrides", nargs="*", help="key=value DaggerConfig overrides")
 
@@ -67,6 +76,9 @@ def config_from_args(args: argparse.Namespace) -> DaggerConfig:
         "beta0": args.beta0,
         "label_horizon_s": args.label_horizon,
         "seed": args.seed,
+        "rollout_workers": args.rollout_workers,
+        "backend": args.backend,
+        "address": args.address,
     }
     ov = [f"{k}={json.dumps(v)}" for k, v in flags.items() if v is not None]
     if args.env is not None:

@@ -4,6 +4,8 @@
     motionlm eval --model runs/ft --episodes 20 --out runs/eval --workers 2 \\
         --baselines expert,constant-velocity --rrd runs/eval/episode.rrd
     motionlm eval --model runs/ft --env merge --env-config duration=20 vehicles_count=15 --out /tmp/m
+    motionlm eval --model runs/ft --episodes 200 --workers 32 --backend ray --address auto \\
+        --out runs/eval                      # episodes on the Ray cluster (motionlm[ray])
     motionlm eval --model runs/export --episodes 10 --out runs/eval-onnx      # exported model
     motionlm eval --model runs/ft --open-loop --data data/highway --max-windows 500 --out /tmp/ol
     motionlm eval --model runs/ft --open-loop --data data/womd-val --out /tmp/womd  # real logs
@@ -29,7 +31,7 @@ import argparse
 import json
 
 from motionlm.agent.policy import CLOSED_LOOP_TOP_P, OPEN_LOOP_TOP_P, PLAN_CHOICES, PLAN_STARTS
-from motionlm.cli import add_env_config_arg, parse_env_config
+from motionlm.cli import add_backend_args, add_env_config_arg, parse_env_config
 from motionlm.eval.closed_loop import DEFAULT_MIX, EVAL_SEED
 
 
@@ -54,6 +56,7 @@ def add_cli(parser: argparse.ArgumentParser) -> None:
         "mix, with reckless and noisy drivers) | label=p,...",
     )
     parser.add_argument("--workers", type=int, default=1, help="episode processes")
+    add_backend_args(parser)
     parser.add_argument("--rrd", default=None, help="write the first episode to this .rrd file")
     parser.add_argument(
         "--baselines",
@@ -222,6 +225,8 @@ def run_cli(args: argparse.Namespace) -> int:
         policy_kwargs=policy_kwargs,
         progress=True,
         mix=args.mix,
+        backend=args.backend,
+        address=args.address,
     )
     baselines = [b.strip() for b in args.baselines.split(",") if b.strip()]
     if baselines:

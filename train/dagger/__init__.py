@@ -13,7 +13,10 @@ Each round r (0-based) of R:
    evaluation seeds 100000+). Plain DAgger mixes: at every replan interval (0.5 s) the expert
    drives with probability beta_r (linear ``beta0 * (1 - r / R)`` or exponential
    ``beta0 * p ** r``), else the learner. HG-DAgger (``--gate``): the learner drives until a
-   gate (`gates`) fires, then the expert until it releases (`rollouts`).
+   gate (`gates`) fires, then the expert until it releases (`rollouts`). The episodes run
+   on ``rollout_workers`` workers (`motionlm.parallel`: a local process pool, or Ray actors
+   with ``backend=ray``), each building its env, expert and learner once; the episodes
+   come back in seed order, so the round's files do not depend on where they ran.
 2. Label visited replan states (every state in DAgger, only intervention states in
    HG-DAgger) with the ego's expert continuation from that exact state
    (`Expert.continuation`: a deepcopy of the simulator after ``simplify()``) over the label
@@ -84,6 +87,7 @@ from motionlm.train.dagger.rounds import (
     closed_loop_evaluation,
     default_hooks,
     finetune_round,
+    load_learner,
     run_dagger,
     run_round,
 )
@@ -110,6 +114,7 @@ __all__ = [
     "labelled_scene",
     "learner_kwargs",
     "load_labels",
+    "load_learner",
     "parse_gate_kinds",
     "rollout_episode",
     "round_seeds",

@@ -12,6 +12,7 @@ from typing import Any, Literal
 
 from motionlm.agent.policy import BUILTIN_POLICIES, DAGGER_ROLLOUT_TOP_P, PLAN_STARTS
 from motionlm.config import read_json_object, to_dict
+from motionlm.parallel import BACKENDS
 from motionlm.train.dagger.gates import GateConfig
 
 
@@ -80,6 +81,13 @@ class DaggerConfig:
     scenario_lead_s: float = 1.0  # a scenario starts the model this long before the event
     scenario_crash_lead_s: float = 3.0  # ... before a learner crash
     scenario_horizon_s: float = 5.0  # expected: no crash within this
+    # Where the rollouts run (motionlm.parallel): worker processes, "local" (a spawn pool;
+    # 1 = in this process) or "ray" (Ray actors, `address` as ray.init's: "auto" joins a
+    # running cluster). They change how fast a round runs, never what it writes: they are
+    # not saved in RUN/config.json and a rerun may change them (RUNTIME_KEYS).
+    rollout_workers: int = 1
+    backend: Literal["local", "ray"] = "local"
+    address: str | None = None
 
     def __post_init__(self) -> None:
         if self.rounds < 1 or self.episodes < 1:
@@ -114,6 +122,14 @@ class DaggerConfig:
             raise DaggerError(
                 f"DaggerConfig: train_from must be 'previous' or 'init', got {self.train_from!r}"
             )
+        if self.rollout_workers < 1:
+            raise DaggerError(
+                f"DaggerConfig: rollout_workers must be >= 1, got {self.rollout_workers}"
+            )
+        if self.backend not in BACKENDS:
+            raise DaggerError(
+                f"DaggerConfig: backend must be one of {', '.join(BACKENDS)}, got {self.backend!r}"
+            )
         if self.eval_episodes < 0 or self.train_steps < 0:
             raise DaggerError("DaggerConfig: eval_episodes and train_steps must be >= 0")
         if self.env.strip().lower() == "replay":
@@ -140,6 +156,13 @@ class DaggerConfig:
 
 
 REPLAY_KEYS = ("data", "ego", "others", "ego_control")  # motionlm.sim.replay.make_replay_env
+# How the rollouts are spread over workers: not part of a run's identity (see DaggerConfig).
+RUNTIME_KEYS = ("rollout_workers", "backend", "address")
+
+
+def saved_config(cfg: DaggerConfig) -> dict[str, Any]:
+    """The config as RUN/config.json stores it: every field but the RUNTIME_KEYS."""
+    return {k: v for k, v in to_dict(cfg).items() if k not in RUNTIME_KEYS}
 
 
 def is_replay(cfg: DaggerConfig) -> bool:
@@ -208,8 +231,9 @@ def check_run_config(run: Path, cfg: DaggerConfig, init: str) -> None:
         return
     # Runs started before a key existed ran with its legacy value.
     old = {**_LEGACY_CONFIG, **read_json_object(p, "DAgger run config", DaggerError)}
-    new = {"init": str(init), **to_dict(cfg)}
-    diff = sorted(k for k in set(old) | set(new) if k != "rounds" and old.get(k) != new.get(k))
+    new = {"init": str(init), **saved_config(cfg)}
+    skip = ("rounds", *RUNTIME_KEYS)
+    diff = sorted(k for k in set(old) | set(new) if k not in skip and old.get(k) != new.get(k))
     if diff:
         raise DaggerError(
             f"{p}: this run was started with a different {diff[0]!r} "

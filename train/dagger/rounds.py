@@ -23,7 +23,8 @@ from typing import Any
 import numpy as np
 
 from motionlm.agent.policy import load_policy
-from motionlm.config import apply_overrides, read_json, read_json_object, save_json, to_dict
+from motionlm.config import apply_overrides, read_json, read_json_object, save_json
+from motionlm.parallel import run_ordered
 from motionlm.scenario import make_scenario, write_scenario
 from motionlm.train.dagger.config import (
     DaggerConfig,
@@ -36,6 +37,7 @@ from motionlm.train.dagger.config import (
     learner_kwargs,
     mix_spec,
     round_seeds,
+    saved_config,
 )
 from motionlm.train.dagger.labels import LABELS_FILE, LabelledWindows, num_labels, save_labels
 from motionlm.train.dagger.report import round_row, write_report
@@ -86,13 +88,10 @@ def default_hooks(
     (`finetune_round`), with the caller's round evaluation (the CLI passes
     `closed_loop_evaluation(motionlm.eval.closed_loop.evaluate)`)."""
 
-    def make_learner(ckpt: str, cfg: DaggerConfig) -> Any:
-        return load_policy(str(ckpt), **learner_kwargs(cfg))
-
     def finetune(rdir: Path, init: str, round_dirs: list[Path], cfg: DaggerConfig) -> str:
         return finetune_round(rdir, init, round_dirs, data_dir, cfg)
 
-    return RoundHooks(make_learner, finetune, evaluate)
+    return RoundHooks(load_learner, finetune, evaluate)
 
 
 def finetune_round(
@@ -177,6 +176,8 @@ def closed_loop_evaluation(evaluate: Callable[..., dict[str, Any]]) -> Evaluate:
             env=cfg.env,
             env_overrides=dict(cfg.env_overrides),
             workers=cfg.eval_workers,
+            backend=cfg.backend,
+            address=cfg.address,
             out_dir=out,
             policy_kwargs=learner_kwargs(cfg) if is_model(ckpt) else None,
             mix=mix_spec(cfg.mix),
@@ -220,7 +221,7 @@ def run_dagger(
     run = Path(out_dir)
     run.mkdir(parents=True, exist_ok=True)
     check_run_config(run, cfg, str(init))
-    save_json({"init": str(init), **to_dict(cfg)}, run / "config.json")
+    save_json({"init": str(init), **saved_config(cfg)}, run / "config.json")
     # The run's own files first, so a damaged one is named before any evaluation runs.
     rows = _load_rows(run)
     done = _finished_rounds(run)
@@ -265,20 +266,25 @@ def run_round(
         0.0 if cfg.gate.kinds else beta_schedule(cfg.beta, cfg.beta0, r, cfg.rounds, cfg.beta_decay)
     )
     t_round = time.perf_counter()
-    env = (hooks.make_env or _make_env)(cfg)
-    expert = _make_expert(hooks, env)
-    if cfg.rollout_policy is not None:
-        learner = load_policy(cfg.rollout_policy)
-    else:
-        learner = hooks.make_learner(ckpt, cfg)
-    episodes: list[RolloutLog] = []
-    from tqdm import tqdm
-
-    try:
-        for seed in tqdm(round_seeds(cfg, r), desc=f"round {r} rollouts", unit="ep"):
-            episodes.append(rollout_episode(env, seed, learner, expert, cfg, beta, r))
-    finally:
-        env.close()
+    make_learner = None if cfg.rollout_policy is not None else hooks.make_learner
+    setup = (cfg, ckpt, hooks.make_env, hooks.make_expert, make_learner)
+    workers = min(cfg.rollout_workers, cfg.episodes)
+    if cfg.backend == "local" and workers > 1:
+        _check_picklable(setup)
+    seeds = round_seeds(cfg, r)
+    rollouts = run_ordered(
+        _rollout_task,
+        [(seed, beta, r) for seed in seeds],
+        workers=workers,
+        backend=cfg.backend,
+        init=_rollout_init,
+        init_args=setup,
+        close=_rollout_close,
+        address=cfg.address,
+        progress=True,
+        desc=f"round {r} rollouts",
+    )
+    episodes: list[RolloutLog] = rollouts.results
     t_roll = time.perf_counter() - t_round
     dt = float(episodes[0].scene.dt)
     horizon = label_steps(cfg, dt)
@@ -322,6 +328,7 @@ def run_round(
         "scenarios_added": n_scen,
         "label_time_s": sum(ep.label_time_s for ep in episodes),
         "rollout_s": t_roll,
+        "worker_restarts": rollouts.restarts,
         "train_s": t_train,
         "eval_s": t_eval,
     }
@@ -331,9 +338,63 @@ def run_round(
     return new_ckpt, row
 
 
-def _make_expert(hooks: RoundHooks, env: Any) -> Any:
-    if hooks.make_expert is not None:
-        return hooks.make_expert(env)
+# ------------------------------------------------------------------------ rollout workers
+# One rollout worker (this process, a pool process or a Ray actor, motionlm.parallel): its
+# env, expert and learner are built once from the config and the checkpoint; each item is
+# one seed. A rollout depends only on its seed (env.reset(seed), the learner reseeded, the
+# mixture coin from (seed, round)), so the round's files do not depend on the worker count.
+
+RolloutSetup = tuple[
+    DaggerConfig, str, Any, Any, Any
+]  # cfg, ckpt, make_env, make_expert, make_learner
+
+
+def _rollout_init(
+    cfg: DaggerConfig,
+    ckpt: str,
+    make_env: Callable[[DaggerConfig], Any] | None,
+    make_expert: Callable[[Any], Any] | None,
+    make_learner: Callable[[str, DaggerConfig], Any] | None,
+) -> tuple[DaggerConfig, Any, Any, Any]:
+    env = (make_env or _make_env)(cfg)
+    expert = _make_expert(make_expert, env)
+    learner = load_policy(cfg.rollout_policy) if make_learner is None else make_learner(ckpt, cfg)
+    return cfg, env, expert, learner
+
+
+def _rollout_task(state: tuple[DaggerConfig, Any, Any, Any], item: tuple[int, float, int]) -> Any:
+    cfg, env, expert, learner = state
+    seed, beta, r = item
+    return rollout_episode(env, seed, learner, expert, cfg, beta, r)
+
+
+def _rollout_close(state: tuple[DaggerConfig, Any, Any, Any]) -> None:
+    state[1].close()
+
+
+def _check_picklable(setup: RolloutSetup) -> None:
+    """Local rollout workers are spawned processes: the hooks they build from must pickle."""
+    import pickle
+
+    try:
+        pickle.dumps(setup)
+    except Exception as e:
+        raise DaggerError(
+            "rollout_workers > 1 with backend 'local' sends the hooks make_env / make_expert / "
+            "make_learner to worker processes: they must be picklable (module-level functions, "
+            f"e.g. motionlm.train.dagger.load_learner), got: {e}"
+        ) from e
+
+
+def load_learner(ckpt: str, cfg: DaggerConfig) -> Any:
+    """The default learner: `load_policy(ckpt)` with the config's decoding (picklable, so
+    rollout worker processes can build it)."""
+    return load_policy(str(ckpt), **learner_kwargs(cfg))
+
+
+def _make_expert(make_expert: Callable[[Any], Any] | None, env: Any) -> Any:
+    if make_expert is not None:
+        return make_expert(env)
     own = getattr(env.unwrapped, "make_expert", None)
     if own is not None:  # the log replay: the logged continuation re-aligned to the state
         return own()
