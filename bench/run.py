@@ -21,7 +21,7 @@ import time
 import traceback
 from pathlib import Path
 
-BENCHMARKS = ["collect", "convert", "tokenizer", "model", "train", "eval", "export", "dagger"]
+BENCHMARKS = ["collect", "convert", "tokenizer", "model", "train", "eval", "export", "dagger", "ray"]
 
 
 def machine() -> dict:
