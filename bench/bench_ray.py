@@ -42,11 +42,10 @@ def _timed(backend: str, seeds: list[int], overrides: dict) -> tuple[float, list
     return time.perf_counter() - t0, rows, stats.restarts
 
 
-def _strip(rows: list[dict]) -> list[dict]:
-    return [
-        {k: v for k, v in r.items() if k not in ("wall_s", "policy_s", "policy_ms_per_replan")}
-        for r in rows
-    ]
+def _strip(rows: list[dict]) -> str:
+    """The rows as episodes.jsonl writes them (NaN -> null: NaN != NaN), without timings."""
+    skip = ("wall_s", "policy_s", "policy_ms_per_replan")
+    return json.dumps(cl._jsonable([{k: v for k, v in r.items() if k not in skip} for r in rows]))
 
 
 def run(quick: bool) -> list[dict]:
