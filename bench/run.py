@@ -21,7 +21,18 @@ import time
 import traceback
 from pathlib import Path
 
-BENCHMARKS = ["collect", "convert", "tokenizer", "model", "train", "eval", "export", "dagger", "ray"]
+BENCHMARKS = [
+    "collect",
+    "convert",
+    "tokenizer",
+    "model",
+    "train",
+    "eval",
+    "export",
+    "dagger",
+    "batched",
+    "ray",
+]
 
 
 def machine() -> dict:

@@ -14,6 +14,13 @@ highway-env mutates class attributes per env type). Each worker builds the polic
 results come back ordered by seed, so the output does not depend on the worker count.
 The workers come from `motionlm.parallel.run_ordered`: a local process pool, or Ray actors
 (backend="ray", the `motionlm[ray]` extra) on this machine or a cluster, same output.
+
+`envs_per_worker` = E > 1: each worker steps E environments in lockstep
+(`run_episodes_lockstep`, `motionlm.agent.batching`): a pool task is a chunk of E seeds, and
+at each replan the E episodes' windows are encoded and sampled in ONE model call. Each
+episode keeps its own sampling generator, so the episodes are identical to sequential ones
+(only the wall-time fields differ; in lockstep an episode's policy_s includes waiting for the
+others' simulator steps before the batched call).
 """
 
 from __future__ import annotations
@@ -22,7 +29,7 @@ import functools
 import json
 import logging
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -167,6 +174,61 @@ def run_episode(
     return row, ep
 
 
+def run_episodes_lockstep(
+    policies: Sequence[Any],
+    env_name: str,
+    seeds: Sequence[int],
+    env_overrides: dict[str, Any] | None = None,
+    records: Sequence[bool] | None = None,
+    envs: Sequence[Any] | None = None,
+    mix: str | None = DEFAULT_MIX,
+    reset_options: Sequence[dict[str, Any] | None] | None = None,
+    batcher: Any = None,
+) -> list[tuple[dict[str, Any], EpisodeLog]]:
+    """len(seeds) episodes stepped in lockstep in this process -> [(row, log)] in seed order,
+    identical to `run_episode` on each seed (but the wall-time fields).
+
+    Episode i drives `policies[i]` (distinct objects: `motionlm.agent.batching.replicas`) in
+    `envs[i]` (made here when None) with `records[i]` / `reset_options[i]`. Model policies'
+    replans go through one `PlanBatcher` (`batcher`, made here when None; its `stats` count
+    the batched calls): at each replan every waiting episode's window is planned in one call.
+    An exception in one episode stops the others and is raised here.
+    """
+    from motionlm.agent.batching import PlanBatcher, attach, run_lockstep
+
+    n = len(seeds)
+    if len(policies) < n or (envs is not None and len(envs) < n):
+        raise EvalError(f"run_episodes_lockstep: {n} seeds need {n} policies and envs")
+    canon = env_canon(env_name)
+    envs = (
+        list(envs)
+        if envs is not None
+        else [make_eval_env(canon, env_overrides, mix) for _ in range(n)]
+    )
+    recs = list(records) if records is not None else [False] * n
+    opts = list(reset_options) if reset_options is not None else [None] * n
+    batcher = batcher if batcher is not None else PlanBatcher(n)
+    attach(policies[:n], batcher)
+    tasks = [
+        functools.partial(
+            run_episode,
+            policies[i],
+            canon,
+            int(seeds[i]),
+            env_overrides,
+            record=bool(recs[i]),
+            env=envs[i],
+            mix=mix,
+            reset_options=opts[i],
+        )
+        for i in range(n)
+    ]
+    try:
+        return run_lockstep(tasks, batcher)
+    finally:
+        attach(policies[:n], None)
+
+
 # ------------------------------------------------------------------------------ workers
 
 _WORKER: dict[str, Any] = {}
@@ -178,14 +240,20 @@ def _worker_init(
     env_overrides: dict | None,
     mix: str | None,
     threads: int = 1,
+    envs_per_worker: int = 1,
 ) -> None:
     import torch
+
+    from motionlm.agent.batching import replicas
 
     # One intra-op thread per episode process: on small CPUs several threads per process
     # oversubscribe the cores (10x slower), and results must not depend on the worker count.
     torch.set_num_threads(threads)
-    _WORKER["policy"] = factory()
-    _WORKER["env"] = make_eval_env(env_name, env_overrides, mix)
+    E = max(1, int(envs_per_worker))
+    # E policies sharing one loaded model (replicas) and E environments: lockstep chunks.
+    _WORKER["policies"] = replicas(factory, E)
+    _WORKER["envs"] = [make_eval_env(env_name, env_overrides, mix) for _ in range(E)]
+    _WORKER["policy"], _WORKER["env"] = _WORKER["policies"][0], _WORKER["envs"][0]
     _WORKER["args"] = (env_name, env_overrides)
 
 
@@ -205,15 +273,38 @@ def _worker_episode(
     return row, ep if keep else None
 
 
+def _worker_episodes(
+    seeds: list[int], keeps: list[bool], options: list[dict | None]
+) -> list[tuple[dict[str, Any], EpisodeLog | None]]:
+    """One pool task: a chunk of up to envs_per_worker seeds, stepped in lockstep."""
+    if len(seeds) == 1:
+        return [_worker_episode(seeds[0], keeps[0], options[0])]
+    env_name, env_overrides = _WORKER["args"]
+    results = run_episodes_lockstep(
+        _WORKER["policies"],
+        env_name,
+        seeds,
+        env_overrides,
+        records=keeps,
+        envs=_WORKER["envs"],
+        reset_options=options,
+    )
+    return [(row, ep if keep else None) for (row, ep), keep in zip(results, keeps)]
+
+
 def _episode_init(
-    policy_factory: Callable[[], Any], env_name: str, env_overrides: dict | None, mix: str | None
+    policy_factory: Callable[[], Any],
+    env_name: str,
+    env_overrides: dict | None,
+    mix: str | None,
+    envs_per_worker: int = 1,
 ) -> int:
     """A runner worker's state: the policy and env of `_worker_init` (one torch thread, as
     every episode process runs); returns the thread count to restore in-process."""
     import torch
 
     threads = torch.get_num_threads()
-    _worker_init(policy_factory, env_name, env_overrides, mix, 1)
+    _worker_init(policy_factory, env_name, env_overrides, mix, 1, envs_per_worker)
     return threads
 
 
@@ -224,8 +315,10 @@ def _episode_close(threads: int) -> None:
     torch.set_num_threads(threads)
 
 
-def _episode_task(_state: int, item: tuple[int, bool, dict | None]) -> tuple[dict, Any]:
-    return _worker_episode(*item)
+def _episode_task(
+    _state: int, item: tuple[list[int], list[bool], list[dict | None]]
+) -> list[tuple[dict, Any]]:
+    return _worker_episodes(*item)
 
 
 def _run(
@@ -241,18 +334,21 @@ def _run(
     backend: str = "local",
     address: str | None = None,
     stats: RunStats | None = None,
+    envs_per_worker: int = 1,
 ) -> tuple[list[dict[str, Any]], list[EpisodeLog]]:
     """The episodes of `seeds` on `workers` workers of `backend` (motionlm.parallel), in seed
     order; `stats` (if given) receives the run's worker restarts."""
     keeps = [s in keep for s in seeds]
     opts = list(options) if options is not None else [None] * len(seeds)
+    E = max(1, min(int(envs_per_worker), len(seeds)))  # each task: a chunk of E seeds
+    cut = lambda xs: [xs[i : i + E] for i in range(0, len(xs), E)]  # noqa: E731
     run = run_ordered(
         _episode_task,
-        list(zip(seeds, keeps, opts)),
+        list(zip(cut(seeds), cut(keeps), cut(opts))),
         workers=workers,
         backend=backend,
         init=_episode_init,
-        init_args=(policy_factory, env_name, env_overrides, mix),
+        init_args=(policy_factory, env_name, env_overrides, mix, E),
         close=_episode_close,
         address=address,
         progress=progress,
@@ -260,8 +356,9 @@ def _run(
     )
     if stats is not None:
         stats.__dict__.update(run.stats.__dict__)
-    rows = [r for r, _ in run.results]
-    logs = [e for _, e in run.results if e is not None]
+    results = [x for chunk in run.results for x in chunk]
+    rows = [r for r, _ in results]
+    logs = [e for _, e in results if e is not None]
     return rows, logs
 
 
@@ -280,10 +377,21 @@ def run_episodes(
     env_overrides: dict[str, Any] | None = None,
     workers: int = 1,
     mix: str | None = DEFAULT_MIX,
+    envs_per_worker: int = 1,
 ) -> list[dict[str, Any]]:
     """Metric rows of one episode per seed, in seed order. `policy_factory` must be picklable
-    (e.g. `functools.partial(load_policy, "runs/ft")`) when workers > 1."""
-    rows, _ = _run(policy_factory, env_name, list(seeds), env_overrides, workers, set(), mix=mix)
+    (e.g. `functools.partial(load_policy, "runs/ft")`) when workers > 1. `envs_per_worker`:
+    episodes each worker steps in lockstep (batched replans; the same rows)."""
+    rows, _ = _run(
+        policy_factory,
+        env_name,
+        list(seeds),
+        env_overrides,
+        workers,
+        set(),
+        mix=mix,
+        envs_per_worker=envs_per_worker,
+    )
     return rows
 
 
@@ -303,6 +411,7 @@ def evaluate(
     mix: str | None = DEFAULT_MIX,
     backend: str = "local",
     address: str | None = None,
+    envs_per_worker: int = 1,
 ) -> dict[str, Any]:
     """Evaluate a policy spec on seeds seed..seed+episodes-1 and write DIR/metrics.json,
     DIR/episodes.jsonl, DIR/report.md (+ PNGs) and, with `rrd`, the first episode's rerun
@@ -315,8 +424,13 @@ def evaluate(
     backend "local" (a spawn process pool) or "ray" (Ray actors; `address` as `ray.init`'s,
     "auto" for a running cluster): the same episodes.jsonl either way. metrics.json records
     the backend and "worker_restarts" (Ray workers that died and whose episodes re-ran).
+
+    `envs_per_worker` = E: each worker steps E episodes in lockstep with batched replans
+    (`run_episodes_lockstep`); the episodes are the same for any E.
     """
     backend = check_backend(backend)
+    if int(envs_per_worker) < 1:
+        raise EvalError(f"--envs-per-worker must be >= 1, got {envs_per_worker}")
     if scenarios is not None:
         raise EvalError("evaluate: scenario replay goes through evaluate_scenarios()")
     if int(episodes) < 1:
@@ -347,6 +461,7 @@ def evaluate(
         backend,
         address,
         stats,
+        int(envs_per_worker),
     )
     wall = time.perf_counter() - t0
     name = rows[0]["policy"]
@@ -369,6 +484,7 @@ def evaluate(
         "env_overrides": dict(env_overrides or {}),
         "mix": mix,
         "workers": int(workers),
+        "envs_per_worker": int(envs_per_worker),
         "seed": int(seed),
     }
     summary["seeds"] = seeds

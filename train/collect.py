@@ -38,8 +38,8 @@ log = logging.getLogger(__name__)
 
 @dataclass(frozen=True)
 class CollectConfig:
-    """What to simulate. Everything but `out`, `workers`, `backend` and `address` (where the
-    scenes are simulated, not what) is saved into info.json."""
+    """What to simulate. Everything but `out`, `workers`, `envs_per_worker`, `backend` and
+    `address` (where and how the scenes are simulated, not what) is saved into info.json."""
 
     out: str = "data/highway"  # dataset directory to create
     env: str = "highway-v0"  # highway-v0 | merge-v0 | roundabout-v0 (short names work)
@@ -48,6 +48,9 @@ class CollectConfig:
     workers: int = 1  # simulation processes; does not change the output bytes
     backend: str = "local"  # "local" processes or "ray" actors (motionlm.parallel)
     address: str | None = None  # backend "ray": ray.init's address ("auto": running cluster)
+    # Scenes per worker task (`motionlm eval --envs-per-worker` batches model replans; the
+    # expert has none, so here it only sizes the tasks); does not change the output bytes.
+    envs_per_worker: int = 1
     duration: float | None = None  # seconds per scene (None: the env's default duration)
     env_config: dict[str, Any] = field(default_factory=dict)  # extra highway-env config keys
     # NPC driver mix (labels -> probabilities). None: highway-env's stock IDM cars, which the
@@ -65,6 +68,10 @@ class CollectConfig:
         if self.workers < 1:
             raise ValueError(f"CollectConfig: workers must be >= 1, got {self.workers}")
         check_backend(self.backend)
+        if self.envs_per_worker < 1:
+            raise ValueError(
+                f"CollectConfig: envs_per_worker must be >= 1, got {self.envs_per_worker}"
+            )
         if self.duration is not None and self.duration <= 0:
             raise ValueError(f"CollectConfig: duration must be > 0, got {self.duration}")
 
@@ -75,9 +82,9 @@ class CollectConfig:
         return ov
 
     def saved(self) -> dict[str, Any]:
-        """The config as stored in info.json (no output path, no worker count)."""
+        """The config as stored in info.json (no output path, no worker / task sizes)."""
         d = to_dict(self)
-        for k in ("out", "workers", "backend", "address"):
+        for k in ("out", "workers", "backend", "address", "envs_per_worker"):
             d.pop(k)
         d["env"] = canonical_env_name(self.env)
         return d
@@ -123,15 +130,18 @@ def _scene_init(cfg_d: dict[str, Any]) -> CollectConfig:
     return from_dict(CollectConfig, cfg_d)
 
 
-def _scene_task(cfg: CollectConfig, i: int) -> Scene:
-    return collect_scene(cfg, i)
+def _scene_task(cfg: CollectConfig, chunk: list[int]) -> list[Scene]:
+    """One worker task: envs_per_worker scenes, simulated one after the other."""
+    return [collect_scene(cfg, i) for i in chunk]
 
 
 def _scenes(cfg: CollectConfig, progress: bool, stats: RunStats | None = None) -> Iterator[Scene]:
     """The scenes in index order, streamed from the workers (motionlm.parallel)."""
-    yield from iter_ordered(
+    n, E = int(cfg.scenes), int(cfg.envs_per_worker)
+    chunks = [list(range(i, min(i + E, n))) for i in range(0, n, E)]
+    for scenes in iter_ordered(
         _scene_task,
-        range(int(cfg.scenes)),
+        chunks,
         workers=cfg.workers,
         backend=cfg.backend,
         init=_scene_init,
@@ -140,7 +150,8 @@ def _scenes(cfg: CollectConfig, progress: bool, stats: RunStats | None = None) -
         progress=progress,
         desc=f"collect {canonical_env_name(cfg.env)}",
         stats=stats,
-    )
+    ):
+        yield from scenes
 
 
 def collect(cfg: CollectConfig, progress: bool = False, overwrite: bool = False) -> Path:

@@ -64,6 +64,13 @@ def add_cli(parser: argparse.ArgumentParser) -> None:
         help="rollout worker processes (default 1: in this process); the output is the same",
     )
     add_backend_args(parser, default=None)
+    parser.add_argument(
+        "--envs-per-worker",
+        type=int,
+        default=None,
+        help="episodes stepped in lockstep, their learner replans batched into one model call "
+        "(rollouts and round evaluations; the same results; default 1)",
+    )
     parser.add_argument("--config", default=None, help="JSON file of DaggerConfig fields")
     parser.add_argument("overrides", nargs="*", help="key=value DaggerConfig overrides")
 
@@ -79,6 +86,7 @@ def config_from_args(args: argparse.Namespace) -> DaggerConfig:
         "rollout_workers": args.rollout_workers,
         "backend": args.backend,
         "address": args.address,
+        "envs_per_worker": args.envs_per_worker,
     }
     ov = [f"{k}={json.dumps(v)}" for k, v in flags.items() if v is not None]
     if args.env is not None:

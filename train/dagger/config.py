@@ -44,6 +44,10 @@ class DaggerConfig:
     eval_episodes: int = 8
     eval_seed: int = 100000  # held-out evaluation seeds eval_seed + i
     eval_workers: int = 1
+    # Episodes stepped in lockstep per process (rollouts and round evaluations), their learner
+    # replans batched into one model call: the same episodes for any value (not a result key:
+    # a rerun may change it).
+    envs_per_worker: int = 1
     eval_init: bool = True  # also evaluate the --init checkpoint (row "init")
     num_rollouts: int = 8  # learner policy: sampled futures per replan
     # Learner plan choice in rollouts and round evaluation (motionlm.agent.policy.PLAN_CHOICES):
@@ -130,6 +134,10 @@ class DaggerConfig:
             raise DaggerError(
                 f"DaggerConfig: backend must be one of {', '.join(BACKENDS)}, got {self.backend!r}"
             )
+        if self.envs_per_worker < 1:
+            raise DaggerError(
+                f"DaggerConfig: envs_per_worker must be >= 1, got {self.envs_per_worker}"
+            )
         if self.eval_episodes < 0 or self.train_steps < 0:
             raise DaggerError("DaggerConfig: eval_episodes and train_steps must be >= 0")
         if self.env.strip().lower() == "replay":
@@ -157,7 +165,7 @@ class DaggerConfig:
 
 REPLAY_KEYS = ("data", "ego", "others", "ego_control")  # motionlm.sim.replay.make_replay_env
 # How the rollouts are spread over workers: not part of a run's identity (see DaggerConfig).
-RUNTIME_KEYS = ("rollout_workers", "backend", "address")
+RUNTIME_KEYS = ("rollout_workers", "backend", "address", "envs_per_worker")
 
 
 def saved_config(cfg: DaggerConfig) -> dict[str, Any]:
@@ -225,7 +233,8 @@ _LEGACY_CONFIG: dict[str, Any] = {
 
 
 def check_run_config(run: Path, cfg: DaggerConfig, init: str) -> None:
-    """A rerun of RUN must use the config in RUN/config.json (only `rounds` may grow)."""
+    """A rerun of RUN must use the config in RUN/config.json (only `rounds` may grow, and
+    the RUNTIME_KEYS may change)."""
     p = run / "config.json"
     if not p.exists():
         return

@@ -41,7 +41,7 @@ from motionlm.train.dagger.config import (
 )
 from motionlm.train.dagger.labels import LABELS_FILE, LabelledWindows, num_labels, save_labels
 from motionlm.train.dagger.report import round_row, write_report
-from motionlm.train.dagger.rollouts import RolloutLog, rollout_episode
+from motionlm.train.dagger.rollouts import RolloutLog, rollout_episodes
 
 log = logging.getLogger(__name__)
 
@@ -178,6 +178,7 @@ def closed_loop_evaluation(evaluate: Callable[..., dict[str, Any]]) -> Evaluate:
             workers=cfg.eval_workers,
             backend=cfg.backend,
             address=cfg.address,
+            **({"envs_per_worker": cfg.envs_per_worker} if cfg.envs_per_worker > 1 else {}),
             out_dir=out,
             policy_kwargs=learner_kwargs(cfg) if is_model(ckpt) else None,
             mix=mix_spec(cfg.mix),
@@ -272,19 +273,22 @@ def run_round(
     if cfg.backend == "local" and workers > 1:
         _check_picklable(setup)
     seeds = round_seeds(cfg, r)
+    # A task = envs_per_worker seeds stepped in lockstep in one worker (batched learner
+    # replans, `rollout_episodes`); tasks spread over the workers: the same episodes.
+    E = max(1, min(cfg.envs_per_worker, len(seeds)))
     rollouts = run_ordered(
         _rollout_task,
-        [(seed, beta, r) for seed in seeds],
+        [(seeds[i : i + E], beta, r) for i in range(0, len(seeds), E)],
         workers=workers,
         backend=cfg.backend,
         init=_rollout_init,
-        init_args=setup,
+        init_args=(*setup, E),
         close=_rollout_close,
         address=cfg.address,
         progress=True,
         desc=f"round {r} rollouts",
     )
-    episodes: list[RolloutLog] = rollouts.results
+    episodes: list[RolloutLog] = [ep for chunk in rollouts.results for ep in chunk]
     t_roll = time.perf_counter() - t_round
     dt = float(episodes[0].scene.dt)
     horizon = label_steps(cfg, dt)
@@ -349,27 +353,53 @@ RolloutSetup = tuple[
 ]  # cfg, ckpt, make_env, make_expert, make_learner
 
 
+@dataclass
+class _RolloutWorker:
+    """A rollout worker's state: E envs, the learner (loaded once) and one expert per env."""
+
+    cfg: DaggerConfig
+    envs: list[Any]
+    learner: Any
+    experts: dict[int, Any]
+
+    def learner_factory(self) -> Any:
+        return self.learner
+
+    def expert_for(self, env: Any) -> Any:
+        return self.experts[id(env)]
+
+
 def _rollout_init(
     cfg: DaggerConfig,
     ckpt: str,
     make_env: Callable[[DaggerConfig], Any] | None,
     make_expert: Callable[[Any], Any] | None,
     make_learner: Callable[[str, DaggerConfig], Any] | None,
-) -> tuple[DaggerConfig, Any, Any, Any]:
-    env = (make_env or _make_env)(cfg)
-    expert = _make_expert(make_expert, env)
+    envs_per_worker: int = 1,
+) -> _RolloutWorker:
+    envs = [(make_env or _make_env)(cfg) for _ in range(max(1, int(envs_per_worker)))]
+    experts = {id(env): _make_expert(make_expert, env) for env in envs}
     learner = load_policy(cfg.rollout_policy) if make_learner is None else make_learner(ckpt, cfg)
-    return cfg, env, expert, learner
+    return _RolloutWorker(cfg, envs, learner, experts)
 
 
-def _rollout_task(state: tuple[DaggerConfig, Any, Any, Any], item: tuple[int, float, int]) -> Any:
-    cfg, env, expert, learner = state
-    seed, beta, r = item
-    return rollout_episode(env, seed, learner, expert, cfg, beta, r)
+def _rollout_task(state: _RolloutWorker, item: tuple[list[int], float, int]) -> list[RolloutLog]:
+    """One task: a chunk of seeds, in lockstep over the worker's envs (`rollout_episodes`)."""
+    seeds, beta, r = item
+    return rollout_episodes(
+        state.envs[: len(seeds)],
+        seeds,
+        state.learner_factory,
+        state.expert_for,
+        state.cfg,
+        beta,
+        r,
+    )
 
 
-def _rollout_close(state: tuple[DaggerConfig, Any, Any, Any]) -> None:
-    state[1].close()
+def _rollout_close(state: _RolloutWorker) -> None:
+    for env in state.envs:
+        env.close()
 
 
 def _check_picklable(setup: RolloutSetup) -> None:
