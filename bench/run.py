@@ -31,6 +31,7 @@ BENCHMARKS = [
     "export",
     "dagger",
     "batched",
+    "ray",
 ]
 
 

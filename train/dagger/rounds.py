@@ -11,7 +11,6 @@ evaluation is a hook: this package never imports motionlm.eval.
 from __future__ import annotations
 
 import dataclasses
-import functools
 import json
 import logging
 import shutil
@@ -24,7 +23,8 @@ from typing import Any
 import numpy as np
 
 from motionlm.agent.policy import load_policy
-from motionlm.config import apply_overrides, read_json, read_json_object, save_json, to_dict
+from motionlm.config import apply_overrides, read_json, read_json_object, save_json
+from motionlm.parallel import run_ordered
 from motionlm.scenario import make_scenario, write_scenario
 from motionlm.train.dagger.config import (
     DaggerConfig,
@@ -37,6 +37,7 @@ from motionlm.train.dagger.config import (
     learner_kwargs,
     mix_spec,
     round_seeds,
+    saved_config,
 )
 from motionlm.train.dagger.labels import LABELS_FILE, LabelledWindows, num_labels, save_labels
 from motionlm.train.dagger.report import round_row, write_report
@@ -87,13 +88,10 @@ def default_hooks(
     (`finetune_round`), with the caller's round evaluation (the CLI passes
     `closed_loop_evaluation(motionlm.eval.closed_loop.evaluate)`)."""
 
-    def make_learner(ckpt: str, cfg: DaggerConfig) -> Any:
-        return load_policy(str(ckpt), **learner_kwargs(cfg))
-
     def finetune(rdir: Path, init: str, round_dirs: list[Path], cfg: DaggerConfig) -> str:
         return finetune_round(rdir, init, round_dirs, data_dir, cfg)
 
-    return RoundHooks(make_learner, finetune, evaluate)
+    return RoundHooks(load_learner, finetune, evaluate)
 
 
 def finetune_round(
@@ -178,6 +176,8 @@ def closed_loop_evaluation(evaluate: Callable[..., dict[str, Any]]) -> Evaluate:
             env=cfg.env,
             env_overrides=dict(cfg.env_overrides),
             workers=cfg.eval_workers,
+            backend=cfg.backend,
+            address=cfg.address,
             **({"envs_per_worker": cfg.envs_per_worker} if cfg.envs_per_worker > 1 else {}),
             out_dir=out,
             policy_kwargs=learner_kwargs(cfg) if is_model(ckpt) else None,
@@ -222,7 +222,7 @@ def run_dagger(
     run = Path(out_dir)
     run.mkdir(parents=True, exist_ok=True)
     check_run_config(run, cfg, str(init))
-    save_json({"init": str(init), **to_dict(cfg)}, run / "config.json")
+    save_json({"init": str(init), **saved_config(cfg)}, run / "config.json")
     # The run's own files first, so a damaged one is named before any evaluation runs.
     rows = _load_rows(run)
     done = _finished_rounds(run)
@@ -267,30 +267,28 @@ def run_round(
         0.0 if cfg.gate.kinds else beta_schedule(cfg.beta, cfg.beta0, r, cfg.rounds, cfg.beta_decay)
     )
     t_round = time.perf_counter()
+    make_learner = None if cfg.rollout_policy is not None else hooks.make_learner
+    setup = (cfg, ckpt, hooks.make_env, hooks.make_expert, make_learner)
+    workers = min(cfg.rollout_workers, cfg.episodes)
+    if cfg.backend == "local" and workers > 1:
+        _check_picklable(setup)
     seeds = round_seeds(cfg, r)
-    # envs_per_worker envs stepped in lockstep (batched learner replans): the same episodes.
-    envs = [(hooks.make_env or _make_env)(cfg) for _ in range(min(cfg.envs_per_worker, len(seeds)))]
-    if cfg.rollout_policy is not None:
-        learner_factory = functools.partial(load_policy, cfg.rollout_policy)
-    else:
-        learner_factory = functools.partial(hooks.make_learner, ckpt, cfg)
-    from tqdm import tqdm
-
-    try:
-        with tqdm(total=len(seeds), desc=f"round {r} rollouts", unit="ep") as bar:
-            episodes: list[RolloutLog] = rollout_episodes(
-                envs,
-                seeds,
-                learner_factory,
-                functools.partial(_make_expert, hooks),
-                cfg,
-                beta,
-                r,
-                progress=bar.update,
-            )
-    finally:
-        for env in envs:
-            env.close()
+    # A task = envs_per_worker seeds stepped in lockstep in one worker (batched learner
+    # replans, `rollout_episodes`); tasks spread over the workers: the same episodes.
+    E = max(1, min(cfg.envs_per_worker, len(seeds)))
+    rollouts = run_ordered(
+        _rollout_task,
+        [(seeds[i : i + E], beta, r) for i in range(0, len(seeds), E)],
+        workers=workers,
+        backend=cfg.backend,
+        init=_rollout_init,
+        init_args=(*setup, E),
+        close=_rollout_close,
+        address=cfg.address,
+        progress=True,
+        desc=f"round {r} rollouts",
+    )
+    episodes: list[RolloutLog] = [ep for chunk in rollouts.results for ep in chunk]
     t_roll = time.perf_counter() - t_round
     dt = float(episodes[0].scene.dt)
     horizon = label_steps(cfg, dt)
@@ -334,6 +332,7 @@ def run_round(
         "scenarios_added": n_scen,
         "label_time_s": sum(ep.label_time_s for ep in episodes),
         "rollout_s": t_roll,
+        "worker_restarts": rollouts.restarts,
         "train_s": t_train,
         "eval_s": t_eval,
     }
@@ -343,9 +342,89 @@ def run_round(
     return new_ckpt, row
 
 
-def _make_expert(hooks: RoundHooks, env: Any) -> Any:
-    if hooks.make_expert is not None:
-        return hooks.make_expert(env)
+# ------------------------------------------------------------------------ rollout workers
+# One rollout worker (this process, a pool process or a Ray actor, motionlm.parallel): its
+# env, expert and learner are built once from the config and the checkpoint; each item is
+# one seed. A rollout depends only on its seed (env.reset(seed), the learner reseeded, the
+# mixture coin from (seed, round)), so the round's files do not depend on the worker count.
+
+RolloutSetup = tuple[
+    DaggerConfig, str, Any, Any, Any
+]  # cfg, ckpt, make_env, make_expert, make_learner
+
+
+@dataclass
+class _RolloutWorker:
+    """A rollout worker's state: E envs, the learner (loaded once) and one expert per env."""
+
+    cfg: DaggerConfig
+    envs: list[Any]
+    learner: Any
+    experts: dict[int, Any]
+
+    def learner_factory(self) -> Any:
+        return self.learner
+
+    def expert_for(self, env: Any) -> Any:
+        return self.experts[id(env)]
+
+
+def _rollout_init(
+    cfg: DaggerConfig,
+    ckpt: str,
+    make_env: Callable[[DaggerConfig], Any] | None,
+    make_expert: Callable[[Any], Any] | None,
+    make_learner: Callable[[str, DaggerConfig], Any] | None,
+    envs_per_worker: int = 1,
+) -> _RolloutWorker:
+    envs = [(make_env or _make_env)(cfg) for _ in range(max(1, int(envs_per_worker)))]
+    experts = {id(env): _make_expert(make_expert, env) for env in envs}
+    learner = load_policy(cfg.rollout_policy) if make_learner is None else make_learner(ckpt, cfg)
+    return _RolloutWorker(cfg, envs, learner, experts)
+
+
+def _rollout_task(state: _RolloutWorker, item: tuple[list[int], float, int]) -> list[RolloutLog]:
+    """One task: a chunk of seeds, in lockstep over the worker's envs (`rollout_episodes`)."""
+    seeds, beta, r = item
+    return rollout_episodes(
+        state.envs[: len(seeds)],
+        seeds,
+        state.learner_factory,
+        state.expert_for,
+        state.cfg,
+        beta,
+        r,
+    )
+
+
+def _rollout_close(state: _RolloutWorker) -> None:
+    for env in state.envs:
+        env.close()
+
+
+def _check_picklable(setup: RolloutSetup) -> None:
+    """Local rollout workers are spawned processes: the hooks they build from must pickle."""
+    import pickle
+
+    try:
+        pickle.dumps(setup)
+    except Exception as e:
+        raise DaggerError(
+            "rollout_workers > 1 with backend 'local' sends the hooks make_env / make_expert / "
+            "make_learner to worker processes: they must be picklable (module-level functions, "
+            f"e.g. motionlm.train.dagger.load_learner), got: {e}"
+        ) from e
+
+
+def load_learner(ckpt: str, cfg: DaggerConfig) -> Any:
+    """The default learner: `load_policy(ckpt)` with the config's decoding (picklable, so
+    rollout worker processes can build it)."""
+    return load_policy(str(ckpt), **learner_kwargs(cfg))
+
+
+def _make_expert(make_expert: Callable[[Any], Any] | None, env: Any) -> Any:
+    if make_expert is not None:
+        return make_expert(env)
     own = getattr(env.unwrapped, "make_expert", None)
     if own is not None:  # the log replay: the logged continuation re-aligned to the state
         return own()
