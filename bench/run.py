@@ -21,7 +21,17 @@ import time
 import traceback
 from pathlib import Path
 
-BENCHMARKS = ["collect", "convert", "tokenizer", "model", "train", "eval", "export", "dagger"]
+BENCHMARKS = [
+    "collect",
+    "convert",
+    "tokenizer",
+    "model",
+    "train",
+    "eval",
+    "export",
+    "dagger",
+    "replay",
+]
 
 
 def machine() -> dict:
