@@ -183,7 +183,7 @@ def _replay_pool(workers: int, data: dict[str, Path], episodes: int) -> dict[str
 
 
 def bench_replay_sim(data: dict[str, Path], tmp: Path, quick: bool) -> list[dict]:
-    episodes = 4 if quick else 24
+    episodes = 4 if quick else 16
     out: list[dict] = []
     first = next(iter(data.values()))
     _evaluate("logged", first, 1, 1, "log", tmp / "eval-warm-up")  # imports, lazy caches
