@@ -32,6 +32,7 @@ BENCHMARKS = [
     "dagger",
     "batched",
     "ray",
+    "replay",
 ]
 
 
