@@ -85,6 +85,7 @@ def test_missing_ray_names_the_extra_and_the_packages_do_not_import_it():
     assert "pip install motionlm[ray]" in res.stderr
 
 
+@pytest.mark.slow  # a replacement worker starts (and imports torch) mid-run: about a minute
 def test_eval_on_ray_equals_local_and_survives_a_worker_crash(ckpt, tmp_path, monkeypatch):
     from motionlm.eval.closed_loop import evaluate
 
