@@ -21,9 +21,13 @@ product (`rows_exact`; smaller models plan window by window), so the tokens, and
 downstream of them, are the same. Windows of different shapes (map points per polyline) are never padded
 into one call: they go into separate calls.
 
-Threads, not processes: torch and onnxruntime release the GIL inside their kernels, and the
-point is fewer, bigger model calls (one thread per episode; the simulator steps serialise on
-the GIL, which costs nothing here since a core runs one of them at a time anyway).
+Threads, not processes: the point is fewer, bigger model calls, and one thread per episode
+keeps every episode's code as it is. The threads take turns (a baton lock, `PlanBatcher.turn`):
+exactly one episode runs Python at a time, until it waits for its plan or ends, and the
+others are blocked on the baton, not on the GIL. Without the baton, 8 episodes competing for
+the GIL made the simulator and window code 2.6x slower (every small torch op releases the
+GIL and then waits up to the 5 ms switch interval to get it back), more than the batching
+saved.
 """
 
 from __future__ import annotations
@@ -82,6 +86,7 @@ class PlanBatcher:
         if members < 1:
             raise ValueError(f"PlanBatcher: members must be >= 1, got {members}")
         self._cv = threading.Condition()
+        self.turn = threading.Lock()  # the baton: held by the one episode running Python
         self._live = int(members)
         self._pending: list[_Request] = []
         self._error: BaseException | None = None
@@ -90,19 +95,30 @@ class PlanBatcher:
     def plan(
         self, slot: int, planner: Any, batch: Mapping[str, np.ndarray], generator: Any
     ) -> Plan:
-        """Episode `slot`'s plan of one window; blocks until the batch it joins is planned."""
+        """Episode `slot`'s plan of one window; blocks until the batch it joins is planned.
+
+        The caller holds the baton (`turn`); while it waits for the others it hands the baton
+        on, and it holds it again when this returns or raises."""
         req = _Request(int(slot), planner, batch, generator)
-        with self._cv:
-            self._raise_if_aborted()
-            self._pending.append(req)
-            while not req.done:
-                if self._error is not None:
-                    self._pending = [r for r in self._pending if r is not req]
-                    self._raise_if_aborted()
-                if len(self._pending) >= self._live:
-                    self._flush()  # every live episode waits: plan them all (lock held)
-                else:
-                    self._cv.wait()
+        handed_on = False
+        try:
+            with self._cv:
+                self._raise_if_aborted()
+                self._pending.append(req)
+                while not req.done:
+                    if self._error is not None:
+                        self._pending = [r for r in self._pending if r is not req]
+                        self._raise_if_aborted()
+                    if len(self._pending) >= self._live:
+                        self._flush()  # every live episode waits: plan them all (lock held)
+                    else:
+                        if not handed_on:
+                            self.turn.release()  # the next episode runs until its plan
+                            handed_on = True
+                        self._cv.wait()
+        finally:
+            if handed_on:
+                self.turn.acquire()
         if req.error is not None:
             raise req.error
         assert req.result is not None
@@ -185,14 +201,17 @@ def run_lockstep(tasks: Sequence[Callable[[], T]], batcher: PlanBatcher | None) 
     if batcher is None:
         batcher = PlanBatcher(max(1, len(tasks)))
     if len(tasks) == 1:
+        batcher.turn.acquire()
         try:
             return [tasks[0]()]
         finally:
             batcher.leave()
+            batcher.turn.release()
     results: list[Any] = [None] * len(tasks)
     errors: list[BaseException | None] = [None] * len(tasks)
 
     def work(i: int) -> None:
+        batcher.turn.acquire()  # run only while holding the baton (module docstring)
         try:
             results[i] = tasks[i]()
         except BaseException as e:
@@ -200,6 +219,7 @@ def run_lockstep(tasks: Sequence[Callable[[], T]], batcher: PlanBatcher | None) 
             batcher.abort(e)
         finally:
             batcher.leave()
+            batcher.turn.release()
 
     threads = [
         threading.Thread(target=work, args=(i,), name=f"lockstep-{i}", daemon=True)
