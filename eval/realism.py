@@ -98,7 +98,9 @@ TIME_SERIES: tuple[str, ...] = tuple(k for k, v in WOSAC_2024.items() if not v.b
 # ----------------------------------------------------------------------------- estimators
 
 
-def histogram_log_likelihood(log_values: np.ndarray, sim_values: np.ndarray, spec: FeatureSpec):
+def histogram_log_likelihood(
+    log_values: np.ndarray, sim_values: np.ndarray, spec: FeatureSpec
+) -> np.ndarray:
     """(B, L) log-probabilities of each log value's bin under the smoothed histogram of the B
     rows of sim_values (B, M). NaN sim values are left out; a NaN log value gives NaN."""
     log_values = np.asarray(log_values, np.float64)
@@ -117,7 +119,7 @@ def histogram_log_likelihood(log_values: np.ndarray, sim_values: np.ndarray, spe
     counts += spec.pseudocount
     logp = np.log(counts / counts.sum(axis=1, keepdims=True))  # (B, bins)
     ll = np.take_along_axis(logp, bins(np.nan_to_num(log_values)), axis=1)
-    return np.where(np.isfinite(log_values), ll, np.nan)
+    return np.asarray(np.where(np.isfinite(log_values), ll, np.nan))
 
 
 # ------------------------------------------------------------------------------- features
@@ -347,7 +349,7 @@ def scene_features(scene: Scene, sim: SimRollouts, scored_only: bool = True) -> 
     width = tr.width[idx].astype(np.float64)
     seg_a, seg_b, rings = road_edge_segments(scene)
     n_edges = int(np.sum(scene.road.kind == MAP_KINDS.index("road_edge")))
-    rings = rings if rings and _all_closed(scene, rings, n_edges) else None
+    area_rings = rings if rings and _all_closed(scene, rings, n_edges) else None
     out: dict[str, list[np.ndarray]] = {name: [] for name in (*FEATURES, "collision", "offroad")}
     for k in range(K):
         x, y, h, v = traj["x"][k], traj["y"][k], traj["heading"][k], traj["valid"][k]
@@ -360,7 +362,7 @@ def scene_features(scene: Scene, sim: SimRollouts, scored_only: bool = True) -> 
         out["collision"].append(inter["collision"][:, 2:])
         xy = np.stack([x[scored], y[scored]], -1)
         corners = box_corners(xy, h[scored], length[scored, None], width[scored, None])
-        edge = road_edge_distance(corners[:, 2:], seg_a, seg_b, rings)
+        edge = road_edge_distance(corners[:, 2:], seg_a, seg_b, area_rings)
         out["distance_to_road_edge"].append(np.where(v[scored, 2:], edge, np.nan))
         out["offroad"].append(np.nan_to_num(edge, nan=-FAR) > 0)
     res = {k: np.stack(v) for k, v in out.items() if v}
@@ -414,7 +416,9 @@ def scene_realism(
         mask = _step_mask(valid, lags.get(name, 0)) & np.isfinite(ll)
         lik[name] = float(np.exp(ll[mask].mean())) if mask.any() else float("nan")
     for name, key in (("collision_indication", "collision"), ("offroad_indication", "offroad")):
-        ind = np.where(valid[None], feats[key], False).any(axis=2).astype(np.float64)  # (1+R, E)
+        ind = np.asarray(
+            np.where(valid[None], feats[key], False).any(axis=2), np.float64
+        )  # (1+R, E)
         ll = histogram_log_likelihood(ind[0][:, None], ind[1:].T, config[name])[:, 0]
         lik[name] = float(np.exp(ll.mean())) if len(ll) else float("nan")
     meta = float(sum(config[n].weight * lik[n] for n in FEATURES))

@@ -210,9 +210,7 @@ def find_lead(
 # log-replay simulator's collisions (`motionlm.sim.replay`) all call these.
 
 
-def box_corners(
-    xy: np.ndarray, heading: np.ndarray, length: np.ndarray, width: np.ndarray
-) -> np.ndarray:
+def box_corners(xy: np.ndarray, heading: Array, length: Array, width: Array) -> np.ndarray:
     """(..., 4, 2) corners, in order around the box, of rectangles centred at xy (..., 2)."""
     c, s = np.cos(heading)[..., None], np.sin(heading)[..., None]
     lx = np.array([0.5, 0.5, -0.5, -0.5]) * np.asarray(length)[..., None]

@@ -84,7 +84,7 @@ class SceneError(ValueError):
     """A scene (or a field of it) is invalid. The message names the scene and the field."""
 
 
-def wrap_angle(a: np.ndarray) -> np.ndarray:
+def wrap_angle(a: Any) -> np.ndarray:
     """Wrap angles to (-pi, pi]."""
     w = np.remainder(np.asarray(a) + np.pi, 2 * np.pi) - np.pi
     return np.where(w == -np.pi, np.pi, w).astype(np.asarray(a).dtype, copy=False)

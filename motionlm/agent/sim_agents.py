@@ -369,7 +369,8 @@ def simulate_agents(
     gen = torch.Generator(device=getattr(sampler, "device", "cpu")).manual_seed(int(seed))
     for j in range(n_tok):
         t0 = cs + j * k
-        windows, slots = [], []  # slots: (rollout, agent index, window row, slot)
+        windows: list[Any] = []
+        slots: list[tuple[int, int, int, int]] = []  # (rollout, agent index, window row, slot)
         # Only the steps a window reads (its history and the start delta's step): cutting
         # the rest keeps make_window's per-agent gathers small.
         lo = max(0, t0 - max(f.history_steps, k))
@@ -384,7 +385,7 @@ def simulate_agents(
             )
             scene_r = dataclasses.replace(scene, tracks=tracks_r)
             for g in groups:
-                w = make_window(scene_r, t0 - lo, int(g[0]), f, priority=g[1:])
+                w = make_window(scene_r, t0 - lo, int(g[0]), f, priority=[int(a) for a in g[1:]])
                 row = len(windows)
                 windows.append(w)
                 modeled = list(w.agent_index[:A])
@@ -583,7 +584,7 @@ def encode_scenario_rollouts(sim: SimRollouts) -> bytes:
     return _len_field(1, str(sim.scenario_id).encode()) + b"".join(scenes)
 
 
-def objects_to_score(scene: Scene, agents: Sequence[int] | None = None) -> np.ndarray:
+def objects_to_score(scene: Scene, agents: Sequence[int] | np.ndarray | None = None) -> np.ndarray:
     """(E,) scene agent indices WOSAC scores: the SDC and the agents to predict among the
     simulated ones (every simulated agent where the log marks none)."""
     sim = simulated_agents(scene) if agents is None else np.asarray(agents, np.int64)

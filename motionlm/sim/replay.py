@@ -443,7 +443,9 @@ class ReplayEnv:
             raise ReplayError(
                 f"replay: ego_control={ego_control!r}; expected one of {self.EGO_CONTROLS}"
             )
-        self.source = scenes if isinstance(scenes, SceneSource) else SceneSource(scenes=scenes)
+        self.source = (
+            scenes if isinstance(scenes, SceneSource) else SceneSource(scenes=list(scenes))
+        )
         if len(self.source) == 0:
             raise ReplayError("replay: no scenes given")
         self.ego_spec, self.others, self.ego_control = ego, others, ego_control
@@ -463,6 +465,13 @@ class ReplayEnv:
     @classmethod
     def from_dirs(cls, dirs: Sequence[str | os.PathLike], **kw: Any) -> ReplayEnv:
         return cls(SceneSource.from_dirs(dirs), **kw)
+
+    @property
+    def _sc(self) -> Scene:
+        """The scene of the current episode (ReplayError before the first reset)."""
+        if self.scene is None:
+            raise ReplayError("ReplayEnv: no scene yet (call reset() first)")
+        return self.scene
 
     @property
     def unwrapped(self) -> ReplayEnv:
@@ -539,7 +548,7 @@ class ReplayEnv:
     def _info(self) -> dict[str, Any]:
         v = self.vehicle
         return {
-            "scene": self.scene.scene_id,
+            "scene": self._sc.scene_id,
             "scene_step": self.t,
             "crashed": v.crashed,
             "on_road": v.on_road,
@@ -554,7 +563,7 @@ class ReplayEnv:
                 f"replay: {self.where} ended at step {self.t} (truncated); call reset()"
             )
         t, e = self.t, self.ego
-        tr = self.scene.tracks
+        tr = self._sc.tracks
         if self.ego_control == "log":
             if tr.valid[e, t + 1]:
                 nxt = VehicleState(tr.xy[e, t + 1].astype(np.float64), float(tr.heading[e, t + 1]),
@@ -581,7 +590,7 @@ class ReplayEnv:
 
     # ------------------------------------------------------------------ events
     def _events(self, t: int) -> None:
-        e, tr = self.ego, self.scene.tracks
+        e, tr = self.ego, self._sc.tracks
         if t < self.cs:
             return
         L, W = float(tr.length[e]), float(tr.width[e])
@@ -610,7 +619,7 @@ class ReplayEnv:
         self.vehicle.on_road = bool(self.on_road[e, t])
 
     def _ran_red(self, t: int) -> bool:
-        sig = self.scene.signals
+        sig = self._sc.signals
         if sig is None or sig.num_signals == 0:
             return False
         e = self.ego
@@ -638,7 +647,7 @@ class ReplayEnv:
     def _path(self, i: int) -> Path2D:
         p = self._paths.get(i)
         if p is None:
-            tr = self.scene.tracks
+            tr = self._sc.tracks
             ok = tr.valid[i]
             p = Path2D(tr.xy[i][ok], heading=float(tr.heading[i][ok][0]) if ok.any() else None)
             self._paths[i] = p
@@ -646,7 +655,7 @@ class ReplayEnv:
 
     def _ego_lead(self, i: int, t: int, s_i: float, ego_xy: np.ndarray) -> tuple[float, float]:
         """(bumper gap, ego's arc) along agent i's path when the ego is its lead, else inf."""
-        tr, e = self.scene.tracks, self.ego
+        tr, e = self._sc.tracks, self.ego
         path = self._path(i)
         s_e, lat = path.project(ego_xy)
         tol = 0.5 * (tr.width[i] + tr.width[e]) + 0.3
@@ -657,7 +666,7 @@ class ReplayEnv:
 
     def _idm_step(self, t: int) -> None:
         """Advance the IDM followers to t+1 (and switch new ones); see the module docstring."""
-        tr, e = self.scene.tracks, self.ego
+        tr, e = self._sc.tracks, self.ego
         dt = 1.0 / POLICY_HZ
         ego_xy, ego_v = self.xy[e, t], self.vehicle.velocity
         cand = (
@@ -667,8 +676,7 @@ class ReplayEnv:
             & (np.linalg.norm(self.xy[:, t] - ego_xy, axis=-1) < IDM_REACH_M + 10.0)
         )
         cand[e] = False
-        for i in np.flatnonzero(cand):
-            i = int(i)
+        for i in (int(k) for k in np.flatnonzero(cand)):
             if i in self._idm or self._path(i).length < 1.0:
                 continue
             path = self._path(i)
@@ -718,12 +726,12 @@ class ReplayEnv:
     def episode_extras(self) -> dict[str, Any]:
         """What the metrics need beyond the recorded scene: the logged ego route, red-light
         events per step and the source scene's id (steps 0..step_count)."""
-        tr, e, n = self.scene.tracks, self.ego, self.t + 1
+        tr, e, n = self._sc.tracks, self.ego, self.t + 1
         return {
             "route_xy": tr.xy[e, :n].astype(np.float64),
             "route_valid": tr.valid[e, :n].copy(),
             "red_light": self.red_light[:n].copy(),
-            "source_scene": str(self.scene.scene_id),
+            "source_scene": str(self._sc.scene_id),
         }
 
     def make_recorder(self, ego_label: str = "learner", **_: Any) -> ReplayRecorder:
