@@ -31,8 +31,17 @@ def test_quick_demo_runs_every_stage(tmp_path):
     assert labels["dagger"] > 0 and labels["finetuned (BC)"] == 0
     assert (out / "eval" / "finetuned.rrd").stat().st_size > 0
     assert json.loads((out / "export" / "export.json").read_text())
-    assert set(result["times"]) == {"collect", "pretrain", "finetune", "dagger", "eval", "export"}
+    assert set(result["times"]) == {
+        "collect", "pretrain", "finetune", "dagger", "eval", "export", "real"
+    }  # fmt: skip
+    # The real-log stage: the AV2 scenario in the log replay and as sim agents.
+    rows = [json.loads(x) for x in (out / "real" / "replay" / "episodes.jsonl").open()]
+    assert len(rows) == 1 and rows[0]["steps"] == 60 and rows[0]["scene"].startswith("0a1e6f0a")
+    assert (out / "real" / "replay.rrd").stat().st_size > 0
+    sim = json.loads((out / "real" / "sim" / "realism.json").read_text())
+    assert sim["scenes"][0]["num_simulated"] == 25 and 0 < sim["mean"]["metametric"] < 1
     summary = (out / "summary.md").read_text()
+    assert "real log, sim agents" in summary
     assert "| dagger |" in summary
     assert "| policy | collision rate | off-road rate | failure rate |" in summary
     # One report with every policy beside the others: a table column and a bar colour each.

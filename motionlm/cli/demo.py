@@ -7,7 +7,11 @@
 Stages (each is one `motionlm <command>` call, logged with its arguments):
 collect -> data info -> pretrain -> finetune -> dagger -> eval (expert, constant velocity,
 pretrained, fine-tuned, DAgger; a rerun recording) -> export (ONNX) -> eval of the exported
-model. Pre-training and fine-tuning run with the default recipe (`motionlm pretrain` /
+model -> real: the Argoverse 2 test scenario (tests/data/av2 of a source checkout) converted,
+driven closed loop in the log replay by the DAgger model beside the `logged` and `idm`
+baselines (a rerun recording), and as sim agents (every agent driven by the fine-tuned model,
+realism against the log and constant velocity). A highway-trained model on one real scene:
+this shows the commands, not quality. Pre-training and fine-tuning run with the default recipe (`motionlm pretrain` /
 `finetune` without recipe flags), at the preset's sizes.
 
 It ends with a table per policy (collision, off-road and failure rate, progress, speed,
@@ -31,7 +35,9 @@ from motionlm.config import atomic_write_text
 
 log = logging.getLogger(__name__)
 
-STAGES = ("collect", "pretrain", "finetune", "dagger", "eval", "export")
+STAGES = ("collect", "pretrain", "finetune", "dagger", "eval", "export", "real")
+# The real-log scenario the `real` stage drives (in the repository, with its licence NOTICE).
+AV2_FIXTURE = Path(__file__).resolve().parents[2] / "tests" / "data" / "av2"
 
 
 @dataclass(frozen=True)
@@ -252,6 +258,63 @@ def run_demo(out: Path, cfg: DemoConfig, start: str = "collect") -> dict:
     stage("export", run_export)
     policies["dagger (exported, onnxruntime)"] = str(export)
 
+    real = out / "real"
+    real_rrd = real / "replay.rrd"
+
+    def run_real() -> None:
+        if not AV2_FIXTURE.is_dir():
+            raise RuntimeError(
+                f"demo stage real: the Argoverse 2 scenario {AV2_FIXTURE} is missing (it ships "
+                "with a source checkout of motionlm); run the demo from one, or --from an "
+                "earlier stage is not enough"
+            )
+        av2 = real / "av2"
+        _cli(["data", "convert", "--format", "av2", str(AV2_FIXTURE), "--out", str(av2)])
+        _cli(
+            [
+                "eval",
+                "--env",
+                "replay",
+                "--data",
+                str(av2),
+                "--model",
+                dagger_ckpt,
+                "--episodes",
+                "1",
+                "--rollouts",
+                str(cfg.rollouts),
+                "--baselines",
+                "logged,idm",
+                "--rrd",
+                str(real_rrd),
+                "--out",
+                str(real / "replay"),
+            ]
+        )
+        _cli(
+            [
+                "eval",
+                "--env",
+                "replay",
+                "--agents",
+                "model",
+                "--data",
+                str(av2),
+                "--model",
+                str(ft),
+                "--episodes",
+                "1",
+                "--rollouts",
+                str(min(cfg.rollouts, 8)),
+                "--baselines",
+                "logged,constant-velocity",
+                "--out",
+                str(real / "sim"),
+            ]
+        )
+
+    stage("real", run_real)
+
     rows, eval_dirs = [], {}
     for name in policies:
         d = ev / ("exported" if "exported" in name else _slug(name))
@@ -304,6 +367,7 @@ def run_demo(out: Path, cfg: DemoConfig, start: str = "collect") -> dict:
         f"- rerun recording: {rrd} (open with `rerun {rrd}`)",
         f"- export: {export} (run with `motionlm.runtime.load_exported`)",
         f"- DAgger rounds: {dag / 'rounds.md'}",
+        *_real_lines(real, real_rrd),
         f"- stage wall times (s): {json.dumps(times)}",
     ]
     text = "\n".join(lines) + "\n"
@@ -315,6 +379,30 @@ def run_demo(out: Path, cfg: DemoConfig, start: str = "collect") -> dict:
         "summary": str(out / "summary.md"),
         "report": str(report) if report else None,
     }
+
+
+def _real_lines(real: Path, rrd: Path) -> list[str]:
+    """The real-log stage's results for the summary (empty when it did not run)."""
+    rep, sim = real / "replay" / "metrics.json", real / "sim" / "realism.json"
+    if not (rep.exists() and sim.exists()):
+        return []
+    r = json.loads(rep.read_text())
+    base = r.get("baselines", {})
+    cells = [f"{n} {m['collision_rate']:.2f} / {m['offroad_rate']:.2f} / {m['progress_m']:.1f} m"
+             for n, m in [("model", r), *base.items()]]  # fmt: skip
+    meta = {"model": json.loads(sim.read_text())["mean"]["metametric"]}
+    for b in ("logged", "constant-velocity"):
+        p = real / "sim" / b / "realism.json"
+        if p.exists():
+            meta[b] = json.loads(p.read_text())["mean"]["metametric"]
+    return [
+        "- real log (AV2 scenario, log replay; collision / off-road / route progress): "
+        + "; ".join(cells)
+        + f" ({real / 'replay' / 'report.md'}, rerun {rrd})",
+        "- real log, sim agents (realism meta-metric): "
+        + ", ".join(f"{n} {v:.3f}" for n, v in meta.items())
+        + f" ({real / 'sim' / 'realism.md'})",
+    ]
 
 
 def _slug(name: str) -> str:
