@@ -54,31 +54,16 @@ from typing import Any
 
 import torch
 
+from bench.bench_convert import _entry as _base_entry
+
 DATASETS = ("womd", "av2")
 GOAL_WORKER_SPEEDUP = 1.7
 
 
-def _entry(
-    name: str,
-    value: float,
-    unit: str,
-    goal: Any = None,
-    met: bool | None = None,
-    baseline: float | None = None,
-    ratio: float | None = None,
-    **config: Any,
-) -> dict:
-    config.setdefault("load_average_1min", os.getloadavg()[0])
-    return {
-        "name": name,
-        "value": float(value),
-        "unit": unit,
-        "goal": goal,
-        "met": met,
-        "baseline": baseline,
-        "ratio": ratio,
-        "config": config,
-    }
+def _entry(name: str, value: float, unit: str, **kw: Any) -> dict:
+    """bench_convert's entry, with the 1-minute load average in its config."""
+    kw.setdefault("load_average_1min", os.getloadavg()[0])
+    return _base_entry(name, value, unit, **kw)
 
 
 # ------------------------------------------------------------------ inputs

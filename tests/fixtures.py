@@ -301,3 +301,22 @@ def typed_scenes(num_scenes: int = 3, seed: int = 0, fast_speed: float = 48.0) -
         )
         out.append(sc.replace(current_step=10).validate())
     return out
+
+
+# The smallest training run the CLI accepts quickly: `motionlm pretrain ... *TINY_TRAIN`
+# (key=value overrides; 2-layer 32-wide model, no worker processes, small validation).
+TINY_TRAIN: tuple[str, ...] = (
+    "model.d_model=32",
+    "model.num_heads=2",
+    "model.enc_layers=1",
+    "model.dec_layers=1",
+    "model.num_latents=8",
+    "features.num_context=6",
+    "features.num_polylines=4",
+    "num_workers=0",
+    "progress=false",
+    "num_threads=1",
+    "val_windows=16",
+    "val_rollout_windows=2",
+    "val_rollouts=4",
+)

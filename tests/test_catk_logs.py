@@ -11,6 +11,7 @@ import pytest
 import torch
 
 from motionlm.cli import main as cli_main
+from tests.fixtures import TINY_TRAIN
 from tests.realdata_paths import WOMD_FILE
 
 
@@ -61,22 +62,7 @@ def test_catk_rollout_on_a_womd_window_stays_on_the_log():
     assert float(k8[:, -1].max()) < 20.0, k8[:, -1]
 
 
-TINY = [
-    "model.d_model=32",
-    "model.num_heads=2",
-    "model.enc_layers=1",
-    "model.dec_layers=1",
-    "model.num_latents=8",
-    "features.num_context=6",
-    "features.num_polylines=4",
-    "num_workers=0",
-    "progress=false",
-    "num_threads=1",
-    "val_windows=16",
-    "val_rollout_windows=2",
-    "val_rollouts=4",
-    "batch_size=4",
-]
+TINY = [*TINY_TRAIN, "batch_size=4"]
 
 
 @pytest.mark.slow

@@ -19,23 +19,10 @@ import shutil
 import pytest
 
 from motionlm.cli import main as cli_main
+from tests.fixtures import TINY_TRAIN
 from tests.realdata_paths import AV2_DIR, WOMD_FILE
 
-TINY = [
-    "model.d_model=32",
-    "model.num_heads=2",
-    "model.enc_layers=1",
-    "model.dec_layers=1",
-    "model.num_latents=8",
-    "features.num_context=6",
-    "features.num_polylines=4",
-    "num_workers=0",
-    "progress=false",
-    "num_threads=1",
-    "val_windows=16",
-    "val_rollout_windows=2",
-    "val_rollouts=4",
-]
+TINY = list(TINY_TRAIN)
 HORIZONS = ("3", "5", "8")
 METRICS = ("minADE", "minFDE", "miss_rate", "overlap_rate", "mAP", "soft_mAP")
 

@@ -23,24 +23,10 @@ from motionlm.train.loop import (
     token_loss,
     train,
 )
-from tests.fixtures import toy_scenes
+from tests.fixtures import TINY_TRAIN, toy_scenes
 
 VOCAB = build_tokenizer({"kind": "verlet"}).vocab_size
-TINY = [
-    "model.d_model=32",
-    "model.num_heads=2",
-    "model.enc_layers=1",
-    "model.dec_layers=1",
-    "model.num_latents=8",
-    "features.num_context=6",
-    "features.num_polylines=4",
-    "num_workers=0",
-    "progress=false",
-    "num_threads=1",
-    "val_windows=16",
-    "val_rollout_windows=2",
-    "val_rollouts=4",
-]
+TINY = list(TINY_TRAIN)
 
 
 def tiny_cfg(*extra: str, base: TrainConfig | None = None) -> TrainConfig:
