@@ -362,14 +362,6 @@ def _run(
     return rows, logs
 
 
-def _progress(it: Iterable, total: int, on: bool) -> Iterable:
-    if not on:
-        return it
-    from tqdm import tqdm
-
-    return tqdm(it, total=total, desc="episodes", unit="ep")
-
-
 def run_episodes(
     policy_factory: Callable[[], Any],
     env_name: str,

@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 
 from motionlm.agent.policy import load_policy
+from motionlm.agent.policy import make_expert as default_expert
 from motionlm.config import apply_overrides, read_json, read_json_object, save_json
 from motionlm.parallel import run_ordered
 from motionlm.scenario import make_scenario, write_scenario
@@ -423,14 +424,10 @@ def load_learner(ckpt: str, cfg: DaggerConfig) -> Any:
 
 
 def _make_expert(make_expert: Callable[[Any], Any] | None, env: Any) -> Any:
+    """The hook's expert, else the env's own (`motionlm.agent.policy.make_expert`)."""
     if make_expert is not None:
         return make_expert(env)
-    own = getattr(env.unwrapped, "make_expert", None)
-    if own is not None:  # the log replay: the logged continuation re-aligned to the state
-        return own()
-    from motionlm.sim import Expert
-
-    return Expert(env)
+    return default_expert(env)
 
 
 def _write_scenarios(
