@@ -28,6 +28,7 @@ from motionlm.config import from_dict, to_dict
 from motionlm.dataset import write_dataset
 from motionlm.parallel import RunStats, check_backend, iter_ordered
 from motionlm.scene import Scene
+from motionlm.sim.conditions import Condition, Suite, suite_from_dict
 from motionlm.sim.drivers import DriverMix, parse_mix
 from motionlm.sim.env import EGO_TARGET_SPEED, canonical_env_name, make_env
 from motionlm.sim.expert import Expert
@@ -58,6 +59,11 @@ class CollectConfig:
     mix: dict[str, float] | None = field(default_factory=lambda: DriverMix().to_dict())
     shard_size: int = 64  # scenes per shard file
     ego_target_speed: float = EGO_TARGET_SPEED  # m/s desired speed of the expert ego
+    # A covering collection (`motionlm.sim.conditions`, `motionlm collect --suite NAME`): the
+    # suite's content (`Suite.to_dict()`). Scene i draws its condition and sampled config
+    # keys from its reset seed; `env`, `env_config` and `mix` then come from the condition
+    # (`duration`, when set, still overrides the condition's). None: one configuration.
+    suite: dict[str, Any] | None = None
 
     def __post_init__(self) -> None:
         canonical_env_name(self.env)  # raises on unknown names
@@ -74,6 +80,24 @@ class CollectConfig:
             )
         if self.duration is not None and self.duration <= 0:
             raise ValueError(f"CollectConfig: duration must be > 0, got {self.duration}")
+        if self.suite is not None:
+            suite_from_dict(self.suite, "CollectConfig.suite")  # raises naming the key
+
+    def covering(self) -> Suite | None:
+        """The suite of a covering collection, or None."""
+        return None if self.suite is None else suite_from_dict(self.suite, "CollectConfig.suite")
+
+    def scene_condition(self, i: int) -> tuple[Condition | None, dict[str, Any]]:
+        """Scene i's condition (None without a suite) and its env config (duration included)."""
+        suite = self.covering()
+        if suite is None:
+            return None, self.env_overrides()
+        seed = int(self.seed) + int(i)
+        cond = suite.draw(seed)
+        ov = cond.overrides(seed)
+        if self.duration is not None:
+            ov["duration"] = float(self.duration)
+        return cond, ov
 
     def env_overrides(self) -> dict[str, Any]:
         ov = dict(self.env_config)
@@ -87,32 +111,55 @@ class CollectConfig:
         for k in ("out", "workers", "backend", "address", "envs_per_worker"):
             d.pop(k)
         d["env"] = canonical_env_name(self.env)
+        if self.suite is not None:  # the conditions say which env, config and mix
+            for k in ("env", "env_config", "mix"):
+                d.pop(k)
+        else:
+            d.pop("suite")
         return d
+
+    def scene_conditions(self) -> list[dict[str, Any]]:
+        """Per scene (index order) of a covering collection: its condition and config."""
+        rows = []
+        for i in range(int(self.scenes)):
+            cond, ov = self.scene_condition(i)
+            assert cond is not None
+            rows.append(
+                {"seed": int(self.seed) + i, "condition": cond.name, "env": cond.env,
+                 "env_config": ov, "mix": cond.mix}
+            )  # fmt: skip
+        return rows
 
 
 # ------------------------------------------------------------------ one scene (any process)
 
-_WORKER_ENV: dict[str, Any] = {}  # per process: the env built from one config
+_WORKER_ENV: dict[str, Any] = {}  # per process: env config key -> the env built from it
+_MAX_ENVS = 8  # a covering collection alternates between a few configurations
 
 
-def _env_for(cfg: CollectConfig) -> Any:
-    key = json.dumps(cfg.saved(), sort_keys=True)
+def _env_for(cfg: CollectConfig, i: int) -> tuple[Any, str]:
+    """The env of scene i (built once per configuration and process) and its env name."""
+    cond, overrides = cfg.scene_condition(i)
+    name = cfg.env if cond is None else cond.env
+    mix = cfg.mix if cond is None else cond.mix_dict()
+    key = json.dumps([canonical_env_name(name), overrides, mix], sort_keys=True)
     env = _WORKER_ENV.get(key)
     if env is None:
-        _WORKER_ENV.clear()
+        if len(_WORKER_ENV) >= _MAX_ENVS:
+            _WORKER_ENV.pop(next(iter(_WORKER_ENV))).close()
         env = make_env(
-            cfg.env,
-            cfg.env_overrides(),
-            mix=None if cfg.mix is None else parse_mix(cfg.mix),
+            name,
+            overrides,
+            mix=None if mix is None else parse_mix(mix),
             ego_target_speed=cfg.ego_target_speed,
         )
         _WORKER_ENV[key] = env
-    return env
+    return env, name
 
 
 def collect_scene(cfg: CollectConfig, i: int) -> Scene:
     """Simulate scene i of `cfg` (reset seed cfg.seed + i) with the expert driving the ego."""
-    env = _env_for(cfg)
+    env, env_name = _env_for(cfg, i)
     seed = int(cfg.seed) + int(i)
     env.reset(seed=seed)
     expert = Expert(env, target_speed=cfg.ego_target_speed)
@@ -122,7 +169,7 @@ def collect_scene(cfg: CollectConfig, i: int) -> Scene:
         _, _, terminated, truncated, _ = expert.step_env(env)
         rec.record()
         done = bool(terminated or truncated)
-    name = canonical_env_name(cfg.env)
+    name = canonical_env_name(env_name)
     return rec.scene(f"{name.removesuffix('-v0')}-{seed:08d}", seed=seed, env_name=name)
 
 
@@ -148,23 +195,33 @@ def _scenes(cfg: CollectConfig, progress: bool, stats: RunStats | None = None) -
         init_args=(to_dict(cfg),),
         address=cfg.address,
         progress=progress,
-        desc=f"collect {canonical_env_name(cfg.env)}",
+        desc="collect " + (cfg.covering().name if cfg.suite else canonical_env_name(cfg.env)),
         stats=stats,
     ):
         yield from scenes
+
+
+def _info_extra(cfg: CollectConfig) -> dict[str, Any]:
+    """info.json "extra": the collect config; a covering collection adds each scene's
+    condition and env config (`scene_conditions`, index order)."""
+    extra: dict[str, Any] = {"collect": cfg.saved()}
+    if cfg.suite is not None:
+        extra["scene_conditions"] = cfg.scene_conditions()
+    return extra
 
 
 def collect(cfg: CollectConfig, progress: bool = False, overwrite: bool = False) -> Path:
     """Simulate `cfg.scenes` scenes and write the dataset to `cfg.out`; returns the path."""
     log.info(
         "collecting %d %s scenes into %s (%d %s workers)",
-        cfg.scenes, cfg.env, cfg.out, cfg.workers, cfg.backend,
+        cfg.scenes, cfg.covering().name if cfg.suite else cfg.env, cfg.out, cfg.workers,
+        cfg.backend,
     )  # fmt: skip
     stats = RunStats()
     path = write_dataset(
         cfg.out,
         _scenes(cfg, progress, stats),
-        info_extra={"collect": cfg.saved()},
+        info_extra=_info_extra(cfg),
         shard_size=cfg.shard_size,
         overwrite=overwrite,
     )

@@ -2,6 +2,7 @@
 
     motionlm collect --env highway --scenes 200 --out data/highway --workers 2 --seed 0
     motionlm collect --scenes 100000 --out data/big --workers 64 --backend ray --address auto
+    motionlm collect --suite cover --scenes 400 --out data/cover --workers 2   # conditions
     motionlm collect --env merge --scenes 20 --out data/merge --duration 15 \\
         --env-config vehicles_count=10 --mix expert=0.5,reckless=0.5 --shard-size 32
 
@@ -36,6 +37,14 @@ def add_cli(parser: argparse.ArgumentParser) -> None:
         help="NPC driver mix, e.g. expert=0.5,noisy=0.5 (default: the labelled collection mix); "
         "none: highway-env's stock IDM cars, the traffic `motionlm eval` drives in",
     )
+    parser.add_argument(
+        "--suite",
+        default=None,
+        help="a covering collection: a condition suite (built-in name, e.g. cover, or a .toml "
+        "file; motionlm.sim.conditions); each scene draws a condition and its sampled config "
+        "from its seed, recorded in info.json (scene_conditions). --env, --env-config and --mix "
+        "then come from the conditions; --duration still overrides theirs",
+    )
     parser.add_argument("--shard-size", type=int, default=64, help="scenes per shard")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing dataset")
 
@@ -54,6 +63,14 @@ def run_cli(args: argparse.Namespace) -> int:
     from motionlm.sim.env import make_env
     from motionlm.train.collect import CollectConfig, collect
 
+    suite = None
+    if args.suite:
+        from motionlm.sim.conditions import load_suite
+
+        if args.env_config or args.mix is not None:
+            raise ValueError("--suite sets the env config and driver mix per scene: drop "
+                             "--env-config / --mix (edit the suite's conditions instead)")
+        suite = load_suite(args.suite).to_dict()
     cfg = CollectConfig(
         out=args.out,
         env=args.env,
@@ -67,9 +84,11 @@ def run_cli(args: argparse.Namespace) -> int:
         env_config=parse_env_config(args.env_config),
         mix=_cli_mix(args.mix),
         shard_size=args.shard_size,
+        suite=suite,
     )
     # Validate env config keys in the parent, before spawning workers.
-    make_env(cfg.env, cfg.env_overrides())
+    if suite is None:
+        make_env(cfg.env, cfg.env_overrides())
     path = collect(cfg, progress=True, overwrite=args.overwrite)
     s = summary(Dataset(path))
     print(
