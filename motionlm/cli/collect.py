@@ -68,8 +68,10 @@ def run_cli(args: argparse.Namespace) -> int:
         from motionlm.sim.conditions import load_suite
 
         if args.env_config or args.mix is not None:
-            raise ValueError("--suite sets the env config and driver mix per scene: drop "
-                             "--env-config / --mix (edit the suite's conditions instead)")
+            raise ValueError(
+                "--suite sets the env config and driver mix per scene: drop "
+                "--env-config / --mix (edit the suite's conditions instead)"
+            )
         suite = load_suite(args.suite).to_dict()
     cfg = CollectConfig(
         out=args.out,

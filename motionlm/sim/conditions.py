@@ -262,13 +262,15 @@ def _condition(c: Any, source: str, i: int) -> Condition:
         env = canonical_env_name(str(c.get("env", "highway")))
     except EnvConfigError as e:
         raise SuiteError(f"{source}: {where}env: {e}") from e
-    known = ENV_CLASSES[env].default_config()
+    known: dict[str, Any] = ENV_CLASSES[env].default_config()  # type: ignore[attr-defined]
     env_config = dict(c.get("env_config", {}))
     sample_raw = dict(c.get("sample", {}))
     for table, keys in (("env_config", env_config), ("sample", sample_raw)):
         for key in keys:
             if key in _FIXED_KEYS:
-                raise SuiteError(f"{source}: {where}{table}.{key} is fixed by motionlm.sim.make_env")
+                raise SuiteError(
+                    f"{source}: {where}{table}.{key} is fixed by motionlm.sim.make_env"
+                )
             if key not in known:
                 hint = difflib.get_close_matches(key, list(known), n=1)
                 extra = f" (did you mean {hint[0]!r}?)" if hint else ""
