@@ -7,6 +7,9 @@
     motionlm dagger --init runs/womd_ft --data data/womd --env replay --rounds 2 --episodes 16 \\
         --out runs/womd_dagger                     # real logs: rollouts in the log replay
     motionlm dagger ... --rollout-workers 16 --backend ray --address auto   # on a Ray cluster
+    motionlm dagger --init runs/ft --data data/highway --suite default --episodes 18 \
+        --out runs/dagger_suite                    # rollouts + evaluations in every condition
+    motionlm dagger ... --suite default --conditions train,merge,roundabout --episodes 6
 
 Flags and `key=value` overrides set DaggerConfig fields; the round evaluation is
 motionlm.eval.closed_loop.evaluate, wired in here (motionlm.train never imports motionlm.eval).
@@ -71,6 +74,19 @@ def add_cli(parser: argparse.ArgumentParser) -> None:
         help="episodes stepped in lockstep, their learner replans batched into one model call "
         "(rollouts and round evaluations; the same results; default 1)",
     )
+    parser.add_argument(
+        "--suite",
+        default=None,
+        help="drive in a condition suite (built-in name, e.g. default, or a .toml file; "
+        "motionlm.sim.conditions): episode i of a round drives condition i mod n, and each "
+        "round evaluation runs eval_episodes episodes in every condition; replaces --env and "
+        "env_overrides / mix",
+    )
+    parser.add_argument(
+        "--conditions",
+        default=None,
+        help="--suite: only these of its conditions, comma-separated (e.g. train,merge)",
+    )
     parser.add_argument("--config", default=None, help="JSON file of DaggerConfig fields")
     parser.add_argument("overrides", nargs="*", help="key=value DaggerConfig overrides")
 
@@ -98,11 +114,26 @@ def config_from_args(args: argparse.Namespace) -> DaggerConfig:
         ov.append(f"env_overrides={json.dumps(replay)}")
     elif args.replay_data or args.others:
         raise DaggerError("--replay-data / --others need --env replay")
+    if args.suite is not None:
+        ov.append(f"suite={json.dumps(_suite(args.suite, args.conditions))}")
+    elif args.conditions is not None:
+        raise DaggerError("--conditions selects conditions of a --suite: give --suite too")
     if args.gate is not None:
         ov.append(f"gate.kinds={json.dumps(list(parse_gate_kinds(args.gate)))}")
     return load_config(
         DaggerConfig, args.config, ov + [o.removeprefix("--") for o in args.overrides]
     )
+
+
+def _suite(name: str, conditions: str | None) -> dict[str, object]:
+    """--suite / --conditions -> DaggerConfig.suite (the selected conditions' content)."""
+    from motionlm.sim.conditions import SuiteError, load_suite
+
+    names = [n.strip() for n in (conditions or "").split(",") if n.strip()]
+    try:
+        return load_suite(name).select(names or None).to_dict()
+    except SuiteError as e:
+        raise DaggerError(f"--suite {name}: {e}") from e
 
 
 def run_cli(args: argparse.Namespace) -> int:

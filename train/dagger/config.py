@@ -2,10 +2,15 @@
 
 A rerun of a run directory checks its config against RUN/config.json (`check_run_config`):
 keys a run predates count with the value that run used (`_LEGACY_CONFIG`).
+
+With a condition suite (`DaggerConfig.suite`, `motionlm.sim.conditions`) the rollouts and
+round evaluations drive in the suite's conditions: `rollout_condition` assigns each rollout
+its condition by round robin, `condition_config` is the plain config of one condition.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -13,6 +18,7 @@ from typing import Any, Literal
 from motionlm.agent.policy import BUILTIN_POLICIES, DAGGER_ROLLOUT_TOP_P, PLAN_STARTS
 from motionlm.config import read_json_object, to_dict
 from motionlm.parallel import BACKENDS
+from motionlm.sim.conditions import Condition, Suite, SuiteError, suite_from_dict
 from motionlm.train.dagger.gates import GateConfig
 
 
@@ -41,6 +47,15 @@ class DaggerConfig:
     # NPC driver mix (motionlm.sim.parse_mix). None = highway-env's own NPCs, which is what
     # the closed-loop evaluator (motionlm.eval.closed_loop) drives in: rollouts match eval.
     mix: dict[str, float] | None = None
+    # A condition suite (`motionlm.sim.conditions.Suite.to_dict()`; CLI `--suite NAME|FILE
+    # [--conditions a,b]`), saved whole in RUN/config.json. Episode i of every round (seed
+    # seed + r * episodes + i) drives condition i mod n of the n conditions (round robin: each
+    # round with episodes >= n rolls out in every condition), in that condition's env, config
+    # (sampled keys drawn from the episode's seed) and NPC mix; each round evaluation runs
+    # eval_episodes episodes in each condition. It replaces env / env_overrides / mix (which
+    # must stay unset) and is not for env=replay. The suite's own seed / episodes (its
+    # held-out test seeds for `motionlm eval --suite`) are not used here.
+    suite: dict[str, Any] | None = None
     eval_episodes: int = 8
     eval_seed: int = 100000  # held-out evaluation seeds eval_seed + i
     eval_workers: int = 1
@@ -140,6 +155,8 @@ class DaggerConfig:
             )
         if self.eval_episodes < 0 or self.train_steps < 0:
             raise DaggerError("DaggerConfig: eval_episodes and train_steps must be >= 0")
+        if self.suite is not None:
+            self._check_suite()
         if self.env.strip().lower() == "replay":
             data = self.env_overrides.get("data")
             if not data:
@@ -162,6 +179,37 @@ class DaggerConfig:
                 f"{self.eval_seed}..{self.eval_seed + self.eval_episodes - 1}"
             )
 
+    def _check_suite(self) -> None:
+        if self.env.strip().lower() == "replay":
+            raise DaggerError(
+                "DaggerConfig: env=replay does not take a suite: the suite's conditions are "
+                "highway-env roads (drop suite, or env=replay)"
+            )
+        set_too = [
+            name
+            for name, is_set in (
+                ("env", self.env != "highway-v0"),
+                ("env_overrides", bool(self.env_overrides)),
+                ("mix", self.mix is not None),
+            )
+            if is_set
+        ]
+        if set_too:
+            raise DaggerError(
+                f"DaggerConfig: suite sets the env, env config and NPC mix per condition: drop "
+                f"{' / '.join(set_too)} (edit the suite's conditions instead)"
+            )
+        try:
+            suite = suite_from_dict(self.suite or {}, "DaggerConfig.suite")
+        except SuiteError as e:
+            raise DaggerError(str(e)) from e
+        if self.episodes < len(suite.conditions):
+            raise DaggerError(
+                f"DaggerConfig: episodes ({self.episodes}) < the {len(suite.conditions)} "
+                f"conditions of suite {suite.name!r}: the round robin would leave a condition "
+                "without rollouts every round (raise episodes or select fewer conditions)"
+            )
+
 
 REPLAY_KEYS = ("data", "ego", "others", "ego_control")  # motionlm.sim.replay.make_replay_env
 # How the rollouts are spread over workers: not part of a run's identity (see DaggerConfig).
@@ -169,13 +217,48 @@ RUNTIME_KEYS = ("rollout_workers", "backend", "address", "envs_per_worker")
 
 
 def saved_config(cfg: DaggerConfig) -> dict[str, Any]:
-    """The config as RUN/config.json stores it: every field but the RUNTIME_KEYS."""
-    return {k: v for k, v in to_dict(cfg).items() if k not in RUNTIME_KEYS}
+    """The config as RUN/config.json stores it: every field but the RUNTIME_KEYS (and no
+    "suite" key without a suite: a run's file reads as it did before suites existed)."""
+    d = {k: v for k, v in to_dict(cfg).items() if k not in RUNTIME_KEYS}
+    if d.get("suite") is None:
+        d.pop("suite", None)
+    return d
 
 
 def is_replay(cfg: DaggerConfig) -> bool:
     """The rollouts replay converted real scenes (env "replay")."""
     return cfg.env.strip().lower() == "replay"
+
+
+def rollout_suite(cfg: DaggerConfig) -> Suite | None:
+    """The config's condition suite (None: one env configuration)."""
+    if cfg.suite is None:
+        return None
+    return suite_from_dict(cfg.suite, "DaggerConfig.suite")
+
+
+def rollout_condition(cfg: DaggerConfig, seed: int) -> Condition:
+    """The condition of the rollout with seed `seed` (needs a suite): episode i of a round
+    (seed = cfg.seed + r * episodes + i) drives condition i mod n, in the suite's order."""
+    suite = rollout_suite(cfg)
+    if suite is None:
+        raise DaggerError("rollout_condition: the config has no suite")
+    i = (int(seed) - cfg.seed) % cfg.episodes
+    return suite.conditions[i % len(suite.conditions)]
+
+
+def condition_config(cfg: DaggerConfig, cond: Condition, seed: int | None) -> DaggerConfig:
+    """The plain (suite-less) config that drives in `cond` with its config drawn for `seed`:
+    what `make_env`, scenarios and the evaluate hook see for that condition."""
+    return dataclasses.replace(
+        cfg, suite=None, env=cond.env, env_overrides=cond.overrides(seed), mix=cond.mix_dict()
+    )
+
+
+def eval_condition_config(cfg: DaggerConfig, cond: Condition) -> DaggerConfig:
+    """The config of a round evaluation in `cond`: the evaluator takes one env config, so a
+    condition with sampled keys is evaluated at the configuration they draw for eval_seed."""
+    return condition_config(cfg, cond, cfg.eval_seed)
 
 
 def beta_schedule(kind: str, beta0: float, r: int, rounds: int, decay: float = 0.5) -> float:
@@ -229,6 +312,7 @@ _LEGACY_CONFIG: dict[str, Any] = {
     "plan_start": "trained",
     "top_p": 0.95,
     "rollout_policy": None,
+    "suite": None,
 }
 
 

@@ -4,7 +4,9 @@ RUN/rounds/NNN/labels.safetensors (`save_labels` / `load_labels`): per labelled 
 scene index into the round's dataset, the t0 step, the expert future xy / heading / speed at
 10 Hz in the world frame over the label horizon and its valid mask, with provenance (round,
 seed, step, reason index); the JSON metadata key "labels" holds format, version, horizon,
-reasons and seeds. `LabelledWindows` serves a round to the training data pipeline: each item
+reasons and seeds, and with a condition suite the condition of each scene ("conditions",
+parallel to "seeds") and a per-label "condition" index into "condition_names".
+`LabelledWindows` serves a round to the training data pipeline: each item
 is the labelled scene (`labelled_scene`) whose ego future is the expert's.
 """
 
@@ -27,8 +29,17 @@ LABELS_FORMAT = "motionlm-dagger-labels"
 LABELS_VERSION = 1
 
 
-def save_labels(path: Path, episodes: Sequence[RolloutLog], round_index: int, horizon: int) -> int:
-    """Write labels.safetensors for a round; returns the number of labelled states."""
+def save_labels(
+    path: Path,
+    episodes: Sequence[RolloutLog],
+    round_index: int,
+    horizon: int,
+    conditions: Sequence[str] | None = None,
+) -> int:
+    """Write labels.safetensors for a round; returns the number of labelled states.
+
+    `conditions`: the condition name of each episode (a suite run), recorded in the metadata
+    and as each label's "condition" index; None writes the file without them."""
     from safetensors.numpy import save_file
 
     rows = [(si, lab, ep.seed) for si, ep in enumerate(episodes) for lab in ep.labels]
@@ -67,6 +78,17 @@ def save_labels(path: Path, episodes: Sequence[RolloutLog], round_index: int, ho
         "reasons": reasons,
         "seeds": [int(ep.seed) for ep in episodes],
     }
+    if conditions is not None:
+        if len(conditions) != len(episodes):
+            raise DaggerError(
+                f"save_labels: {len(conditions)} conditions for {len(episodes)} episodes"
+            )
+        names = sorted(set(conditions))
+        meta["conditions"] = [str(c) for c in conditions]
+        meta["condition_names"] = names
+        tensors["condition"] = np.asarray(
+            [names.index(conditions[r[0]]) for r in rows], np.int32
+        ).reshape(L)
     tmp = path.with_name(f".{path.name}.tmp")
     # One metadata key: safetensors writes several keys in hash order (bytes would vary).
     save_file(tensors, str(tmp), metadata={"labels": json.dumps(meta, sort_keys=True)})

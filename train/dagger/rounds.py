@@ -13,10 +13,12 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
+import re
 import shutil
 import time
+from collections import Counter, OrderedDict
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -32,16 +34,20 @@ from motionlm.train.dagger.config import (
     DaggerError,
     beta_schedule,
     check_run_config,
+    condition_config,
+    eval_condition_config,
     is_model,
     is_replay,
     label_steps,
     learner_kwargs,
     mix_spec,
+    rollout_condition,
+    rollout_suite,
     round_seeds,
     saved_config,
 )
 from motionlm.train.dagger.labels import LABELS_FILE, LabelledWindows, num_labels, save_labels
-from motionlm.train.dagger.report import round_row, write_report
+from motionlm.train.dagger.report import CONDITION_KEYS, round_row, write_report
 from motionlm.train.dagger.rollouts import RolloutLog, rollout_episodes
 
 log = logging.getLogger(__name__)
@@ -170,6 +176,11 @@ def closed_loop_evaluation(evaluate: Callable[..., dict[str, Any]]) -> Evaluate:
     def evaluate_checkpoint(ckpt: str, out: Path, cfg: DaggerConfig) -> dict[str, Any]:
         if cfg.eval_episodes == 0:
             return {}
+        if cfg.suite is not None:
+            raise DaggerError(
+                "closed_loop_evaluation: a suite config is evaluated per condition through "
+                "rounds.evaluate_round (it passes each condition's plain config)"
+            )
         res = evaluate(
             str(ckpt),
             episodes=cfg.eval_episodes,
@@ -187,6 +198,36 @@ def closed_loop_evaluation(evaluate: Callable[..., dict[str, Any]]) -> Evaluate:
         return {k: v for k, v in res.items() if not k.startswith("_")}
 
     return evaluate_checkpoint
+
+
+def evaluate_round(hooks: RoundHooks, ckpt: str, out: Path, cfg: DaggerConfig) -> dict[str, Any]:
+    """A round (or the init) evaluation through `hooks.evaluate`. Without a suite: one call.
+    With one: one call per condition (eval_episodes episodes each, seeds eval_seed.., into
+    out/<condition>/) with that condition's plain config (`eval_condition_config`); the result
+    holds each condition's metrics under "conditions" and, for the round's headline columns,
+    their mean over the conditions (None where a condition lacks the metric)."""
+    suite = rollout_suite(cfg)
+    if suite is None:
+        return hooks.evaluate(ckpt, out, cfg)
+    if cfg.eval_episodes == 0:
+        return {}
+    per: dict[str, dict[str, Any]] = {}
+    for cond in suite.conditions:
+        per[cond.name] = hooks.evaluate(
+            ckpt, out / _dirname(cond.name), eval_condition_config(cfg, cond)
+        )
+    metrics: dict[str, Any] = {}
+    for key in CONDITION_KEYS:
+        vals = [m.get(key) for m in per.values()]
+        ok = [float(v) for v in vals if isinstance(v, (int, float))]
+        metrics[key] = sum(ok) / len(ok) if ok and len(ok) == len(vals) else None
+    metrics["conditions"] = per
+    return metrics
+
+
+def _dirname(name: str) -> str:
+    """A condition name as a directory name."""
+    return re.sub(r"[^A-Za-z0-9._-]+", "_", name).strip("._") or "condition"
 
 
 def _finished_rounds(run: Path) -> list[int]:
@@ -237,7 +278,7 @@ def run_dagger(
         log.info("%s: rounds 0..%d finished, continuing at round %d", run, done[-1], done[-1] + 1)
     if cfg.eval_init and not any(r.get("round") == "init" for r in rows):
         t0 = time.perf_counter()
-        m = hooks.evaluate(str(init), run / "eval_init", cfg)
+        m = evaluate_round(hooks, str(init), run / "eval_init", cfg)
         rows.insert(0, round_row("init", None, m, {}, time.perf_counter() - t0))
         write_report(run, rows)
     finished_now = 0
@@ -293,19 +334,20 @@ def run_round(
     t_roll = time.perf_counter() - t_round
     dt = float(episodes[0].scene.dt)
     horizon = label_steps(cfg, dt)
-    write_dataset(
-        rdir,
-        (ep.scene for ep in episodes),
-        info_extra={
-            "dagger": {
-                "round": r,
-                "beta": beta,
-                "seeds": round_seeds(cfg, r),
-                "gate": list(cfg.gate.kinds),
-            }
-        },
-    )
-    n_labels = save_labels(rdir / LABELS_FILE, episodes, r, horizon)
+    info: dict[str, Any] = {
+        "round": r,
+        "beta": beta,
+        "seeds": round_seeds(cfg, r),
+        "gate": list(cfg.gate.kinds),
+    }
+    # With a suite: each rollout's condition and the config it drove in (scene order).
+    conds = scene_conditions(cfg, seeds) if cfg.suite is not None else None
+    if conds is not None:
+        info["suite"] = str(cfg.suite["suite"]["name"])
+        info["scene_conditions"] = conds
+    write_dataset(rdir, (ep.scene for ep in episodes), info_extra={"dagger": info})
+    names = None if conds is None else [c["condition"] for c in conds]
+    n_labels = save_labels(rdir / LABELS_FILE, episodes, r, horizon, conditions=names)
     ivs = [iv for ep in episodes for iv in ep.interventions]
     (rdir / INTERVENTIONS_FILE).write_text("".join(json.dumps(iv) + "\n" for iv in ivs))
     n_scen = _write_scenarios(run, cfg, r, episodes, dt)
@@ -316,7 +358,7 @@ def run_round(
     new_ckpt = str(hooks.finetune(rdir, start, round_dirs, cfg)) if cfg.train_steps > 0 else ckpt
     t_train = time.perf_counter() - t1
     t2 = time.perf_counter()
-    metrics = hooks.evaluate(new_ckpt, rdir / "eval", cfg)
+    metrics = evaluate_round(hooks, new_ckpt, rdir / "eval", cfg)
     t_eval = time.perf_counter() - t2
     km = sum(max(ep.progress_m, 0.0) for ep in episodes) / 1000.0
     stats = {
@@ -337,6 +379,11 @@ def run_round(
         "train_s": t_train,
         "eval_s": t_eval,
     }
+    if names is not None:
+        stats["condition_episodes"] = dict(Counter(names))
+        stats["condition_labels"] = {n: 0 for n in stats["condition_episodes"]}
+        for name, ep in zip(names, episodes, strict=True):
+            stats["condition_labels"][name] += len(ep.labels)
     row = round_row(r, new_ckpt, metrics, stats, time.perf_counter() - t_round)
     save_json({"checkpoint": new_ckpt, **row}, rdir / DONE_FILE)  # last: the round is finished
     log.info("round %d: %s", r, {k: row[k] for k in ("labels", "interventions", "collision_rate")})
@@ -348,26 +395,69 @@ def run_round(
 # env, expert and learner are built once from the config and the checkpoint; each item is
 # one seed. A rollout depends only on its seed (env.reset(seed), the learner reseeded, the
 # mixture coin from (seed, round)), so the round's files do not depend on the worker count.
+# With a suite the envs are built per condition configuration on first use and cached (the
+# last MAX_CONDITION_ENVS configurations, each with as many envs as a task needed).
 
 RolloutSetup = tuple[
     DaggerConfig, str, Any, Any, Any
 ]  # cfg, ckpt, make_env, make_expert, make_learner
 
+MAX_CONDITION_ENVS = 4  # condition configurations a worker keeps envs for (least recent out)
+
 
 @dataclass
 class _RolloutWorker:
-    """A rollout worker's state: E envs, the learner (loaded once) and one expert per env."""
+    """A rollout worker's state: E envs, the learner (loaded once) and one expert per env.
+
+    With a suite `envs` is empty and `cached` maps a condition configuration (its JSON key)
+    to the envs built for it, most recently used last."""
 
     cfg: DaggerConfig
     envs: list[Any]
     learner: Any
     experts: dict[int, Any]
+    make_env: Callable[[DaggerConfig], Any] | None = None
+    make_expert: Callable[[Any], Any] | None = None
+    cached: OrderedDict[str, list[Any]] = field(default_factory=OrderedDict)
 
     def learner_factory(self) -> Any:
         return self.learner
 
     def expert_for(self, env: Any) -> Any:
         return self.experts[id(env)]
+
+    def envs_for(self, seeds: list[int]) -> list[Any]:
+        """One env per seed: the worker's envs, or (suite) each seed's condition's env."""
+        if self.cfg.suite is None:
+            return self.envs[: len(seeds)]
+        cfgs = [_episode_config(self.cfg, s) for s in seeds]
+        keys = [json.dumps([c.env, c.env_overrides, c.mix], sort_keys=True) for c in cfgs]
+        need = Counter(keys)
+        for key in need:
+            if key in self.cached:
+                self.cached.move_to_end(key)
+        # Make room: drop the least recently used configurations this task does not drive.
+        new = sum(1 for key in need if key not in self.cached)
+        for old in [k for k in self.cached if k not in need]:
+            if len(self.cached) + new <= MAX_CONDITION_ENVS:
+                break
+            for env in self.cached.pop(old):
+                self.experts.pop(id(env), None)
+                env.close()
+        used: Counter[str] = Counter()
+        out = []
+        for key, ccfg in zip(keys, cfgs, strict=True):
+            pool = self.cached.setdefault(key, [])
+            if used[key] == len(pool):
+                env = (self.make_env or _make_env)(ccfg)
+                self.experts[id(env)] = _make_expert(self.make_expert, env)
+                pool.append(env)
+            out.append(pool[used[key]])
+            used[key] += 1
+        return out
+
+    def all_envs(self) -> list[Any]:
+        return [*self.envs, *(env for pool in self.cached.values() for env in pool)]
 
 
 def _rollout_init(
@@ -378,17 +468,19 @@ def _rollout_init(
     make_learner: Callable[[str, DaggerConfig], Any] | None,
     envs_per_worker: int = 1,
 ) -> _RolloutWorker:
-    envs = [(make_env or _make_env)(cfg) for _ in range(max(1, int(envs_per_worker)))]
+    envs = []
+    if cfg.suite is None:
+        envs = [(make_env or _make_env)(cfg) for _ in range(max(1, int(envs_per_worker)))]
     experts = {id(env): _make_expert(make_expert, env) for env in envs}
     learner = load_policy(cfg.rollout_policy) if make_learner is None else make_learner(ckpt, cfg)
-    return _RolloutWorker(cfg, envs, learner, experts)
+    return _RolloutWorker(cfg, envs, learner, experts, make_env, make_expert)
 
 
 def _rollout_task(state: _RolloutWorker, item: tuple[list[int], float, int]) -> list[RolloutLog]:
     """One task: a chunk of seeds, in lockstep over the worker's envs (`rollout_episodes`)."""
     seeds, beta, r = item
     return rollout_episodes(
-        state.envs[: len(seeds)],
+        state.envs_for(seeds),
         seeds,
         state.learner_factory,
         state.expert_for,
@@ -399,7 +491,7 @@ def _rollout_task(state: _RolloutWorker, item: tuple[list[int], float, int]) -> 
 
 
 def _rollout_close(state: _RolloutWorker) -> None:
-    for env in state.envs:
+    for env in state.all_envs():
         env.close()
 
 
@@ -430,6 +522,26 @@ def _make_expert(make_expert: Callable[[Any], Any] | None, env: Any) -> Any:
     return default_expert(env)
 
 
+def scene_conditions(cfg: DaggerConfig, seeds: Sequence[int]) -> list[dict[str, Any]]:
+    """Per rollout seed (in order): its condition, env, env config and NPC mix (needs a
+    suite), as the round's info.json records them ("dagger" / "scene_conditions")."""
+    rows = []
+    for s in seeds:
+        cond = rollout_condition(cfg, int(s))
+        rows.append(
+            {"seed": int(s), "condition": cond.name, "env": cond.env,
+             "env_config": cond.overrides(int(s)), "mix": cond.mix}
+        )  # fmt: skip
+    return rows
+
+
+def _episode_config(cfg: DaggerConfig, seed: int) -> DaggerConfig:
+    """The plain config an episode drove in: cfg itself, or its condition's with a suite."""
+    if cfg.suite is None:
+        return cfg
+    return condition_config(cfg, rollout_condition(cfg, seed), seed)
+
+
 def _write_scenarios(
     run: Path, cfg: DaggerConfig, r: int, episodes: list[RolloutLog], dt: float
 ) -> int:
@@ -437,6 +549,7 @@ def _write_scenarios(
     out = run / "scenarios"
     added = 0
     for ep in episodes:
+        ecfg = _episode_config(cfg, ep.seed)  # with a suite: the episode's condition
         events = [
             (iv["step"], iv["reason"], cfg.scenario_lead_s, iv.get("ego"))
             for iv in ep.interventions
@@ -450,8 +563,8 @@ def _write_scenarios(
             start = max(0, int(step) - round(lead / dt))
             sc = make_scenario(
                 round_index=r,
-                env=cfg.env,
-                env_overrides=dict(cfg.env_overrides),
+                env=ecfg.env,
+                env_overrides=dict(ecfg.env_overrides),
                 seed=ep.seed,
                 actions=ep.actions,
                 event_step=int(step),
@@ -460,7 +573,7 @@ def _write_scenarios(
                 dt=dt,
                 horizon_s=cfg.scenario_horizon_s,
                 ego=ego,
-                mix=cfg.mix,
+                mix=ecfg.mix,
                 ego_at_start={"x": float(ego_xy[start, 0]), "y": float(ego_xy[start, 1])},
                 target_speed=ep.target_speed,
             )
