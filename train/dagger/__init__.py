@@ -42,6 +42,15 @@ Each round r (0-based) of R:
    RUN/rounds/NNN/DONE last. A round is finished when DONE exists; a rerun removes a
    half-written round and continues.
 
+Condition suites (``--suite NAME|FILE [--conditions a,b]``, `DaggerConfig.suite`,
+`motionlm.sim.conditions`): episode i of every round drives condition i mod n of the n
+(selected) conditions, in its env (highway / merge / roundabout), config (sampled keys drawn
+from the episode's seed) and NPC mix, labelled by the expert in that env; the round's
+info.json ("dagger" / "scene_conditions") and labels metadata ("conditions") name each
+scene's condition. Every round evaluation (and the init's) runs eval_episodes episodes in
+each condition (seeds eval_seed..) into eval/<condition>/; the row's "conditions" holds
+their metrics, its headline metrics their mean, and rounds.md a table per condition.
+
 Outputs: RUN/config.json, RUN/rounds.json + rounds.md (one row per round: beta, labels,
 interventions per km, collision rate, progress, hard brakes, wall times) and rounds.png
 (`report`).
@@ -67,8 +76,10 @@ from motionlm.train.dagger.config import (
     DaggerConfig,
     DaggerError,
     beta_schedule,
+    condition_config,
     label_steps,
     learner_kwargs,
+    rollout_condition,
     round_seeds,
 )
 from motionlm.train.dagger.gates import GateConfig, GateError, InterventionGate, parse_gate_kinds
@@ -87,6 +98,7 @@ from motionlm.train.dagger.rounds import (
     RoundHooks,
     closed_loop_evaluation,
     default_hooks,
+    evaluate_round,
     finetune_round,
     load_learner,
     run_dagger,
@@ -109,7 +121,9 @@ __all__ = [
     "RoundHooks",
     "beta_schedule",
     "closed_loop_evaluation",
+    "condition_config",
     "default_hooks",
+    "evaluate_round",
     "finetune_round",
     "label_steps",
     "labelled_scene",
@@ -117,6 +131,7 @@ __all__ = [
     "load_labels",
     "load_learner",
     "parse_gate_kinds",
+    "rollout_condition",
     "rollout_episode",
     "rollout_episodes",
     "round_seeds",

@@ -66,7 +66,9 @@ class RoundHooks:
 
     make_learner(checkpoint, cfg) -> Policy; finetune(round_dir, init, round_dirs, cfg) ->
     checkpoint path; evaluate(checkpoint, out_dir, cfg) -> metrics dict; make_env(cfg) and
-    make_expert(env) default to motionlm.sim's make_env and Expert.
+    make_expert(env) default to motionlm.sim's make_env and Expert. With a suite, make_env and
+    evaluate get one condition's plain config (`condition_config`: suite None, the
+    condition's env / env_overrides / mix), once per configuration and per condition.
     """
 
     make_learner: Callable[[str, DaggerConfig], Any]
