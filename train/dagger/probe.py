@@ -1,0 +1,640 @@
+"""Why a DAgger round does (not) beat behaviour cloning: three measurements of a run.
+
+    motionlm dagger-probe runs/dagger --data data/highway --out runs/dagger/probe
+    report = probe_run("runs/dagger", "data/highway", models=("init", "round"))
+
+Per round of RUN/rounds/NNN/ (and, for a condition-suite run, per condition of that round,
+beside the "all" group):
+
+1. Label content (`label_content`): what the expert continuations teach. Each labelled state
+   is classed from the ego's state at t0 (the round's scene) and its expert future:
+   braking = the speed drops by more than BRAKE_MPS below the t0 speed within
+   KIND_WINDOW_S; speeding = it rises by more than SPEEDUP_MPS within KIND_WINDOW_S;
+   lane change = the lateral displacement in the ego's t0 heading frame exceeds
+   LANE_CHANGE_M anywhere in the horizon; cruise = none of these (a label can be both
+   braking and a lane change). Also the mean |lateral displacement| at the horizon's last
+   valid step, and the share of each label reason ("dagger": every state of the beta
+   mixture; an HG-DAgger gate name: the states where that gate handed over to the expert).
+2. Visited states (`state_samples`, `compare_states`): the ego of every rollout scene,
+   every STATE_STRIDE steps (the replan interval), against the good agents
+   (`motionlm.scene.good_agents`) of the good-driving dataset at the same stride: speed,
+   lead gap (`motionlm.geometry.find_lead`: the nearest agent ahead within +-2 m of the
+   heading line; states with a lead only), |lateral offset| from the nearest lane centre
+   and |heading error| to it (`lane_offsets`, on the scene's RoadMap "centre" polylines).
+   For each: mean, p5, p50, p95 and the share of visited states outside the data's
+   [p1, p99]: how far the learner's states drift from what the data covers.
+3. Fit (`window_nll`): for each model, the mean token NLL of the ego on the round's labelled
+   windows (served by `LabelledWindows` through the training data pipeline, as
+   `rounds.finetune_round` feeds them) and on an equally large seeded sample of good-data
+   windows; the labelled NLL is split by label kind. The loss is the training loss
+   (`motionlm.train.step.token_loss` on the centre agent, no label smoothing, uniform token
+   weights) in eval mode without gradients.
+
+Reading it: labels that are mostly cruise teach little the BC data did not; visited states
+far outside the data's range mean the labels sit where BC has no support; a labelled NLL far
+above the data NLL after the round's fine-tuning means the model did not fit the labels
+(capacity, label share, steps), one that falls on labels while rising on data means the
+labels pulled the model away from good driving.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from motionlm.scene import GOOD_DRIVERS, MAP_KINDS, Scene, good_agents, wrap_angle
+from motionlm.train.dagger.config import DaggerError
+from motionlm.train.dagger.labels import LABELS_FILE, LabelledWindows, load_labels
+
+PROBE_JSON = "probe.json"
+PROBE_MD = "probe.md"
+BRAKE_MPS = 2.0  # a label brakes when its speed drops by more than this ...
+SPEEDUP_MPS = 2.0  # ... speeds up when it rises by more than this ...
+KIND_WINDOW_S = 2.0  # ... within this many seconds of t0
+LANE_CHANGE_M = 2.0  # lateral displacement (t0 heading frame) that makes a lane change
+STATE_STRIDE = 5  # steps between sampled states (0.5 s at 10 Hz: the replan interval)
+LABEL_KINDS: tuple[str, ...] = ("braking", "speeding", "lane_change", "cruise")
+STATE_KEYS: tuple[str, ...] = ("speed", "lead_gap", "lane_offset", "heading_error")
+STATE_UNITS = {"speed": "m/s", "lead_gap": "m", "lane_offset": "m", "heading_error": "rad"}
+ALL = "all"
+
+
+class ProbeError(DaggerError):
+    """A run, dataset or checkpoint the probe cannot read; the message names it."""
+
+
+@dataclass(frozen=True)
+class ProbeConfig:
+    """How much the probe reads (see the module docstring for what it measures)."""
+
+    max_windows: int = 512  # labelled windows per round and model (a seeded sample beyond)
+    batch_size: int = 32
+    seed: int = 0
+    max_data_scenes: int = 200  # good-data scenes read for the state distributions
+    state_stride: int = STATE_STRIDE
+
+
+# ----------------------------------------------------------------------------- 1. labels
+
+
+@dataclass(frozen=True)
+class LabelKinds:
+    """Per label (L,): what its expert future does from the ego's state at t0."""
+
+    braking: np.ndarray  # (L,) bool
+    speeding: np.ndarray  # (L,) bool
+    lane_change: np.ndarray  # (L,) bool
+    lateral_end: np.ndarray  # (L,) float: |lateral displacement| at the last valid step, m
+
+    @property
+    def cruise(self) -> np.ndarray:
+        return ~(self.braking | self.speeding | self.lane_change)
+
+    def mask(self, kind: str) -> np.ndarray:
+        return getattr(self, kind)
+
+
+def classify_labels(
+    v0: np.ndarray,  # (L,) ego speed at t0
+    xy0: np.ndarray,  # (L, 2) ego position at t0, world
+    h0: np.ndarray,  # (L,) ego heading at t0
+    speed: np.ndarray,  # (L, S) expert speed, steps t0+1..t0+S
+    xy: np.ndarray,  # (L, S, 2) expert positions, world
+    valid: np.ndarray,  # (L, S) bool
+    dt: float,
+) -> LabelKinds:
+    """The kinds of labels (module docstring, item 1) from their t0 state and future."""
+    L, S = speed.shape
+    n = min(S, round(KIND_WINDOW_S / dt))
+    early = valid[:, :n]
+    dv = speed[:, :n] - v0[:, None]
+    braking = np.where(early, dv, np.inf).min(axis=1, initial=np.inf) < -BRAKE_MPS
+    speeding = np.where(early, dv, -np.inf).max(axis=1, initial=-np.inf) > SPEEDUP_MPS
+    d = xy - xy0[:, None, :]
+    c, s = np.cos(h0)[:, None], np.sin(h0)[:, None]
+    lat = -s * d[..., 0] + c * d[..., 1]  # (L, S)
+    alat = np.where(valid, np.abs(lat), 0.0)
+    lane_change = alat.max(axis=1, initial=0.0) > LANE_CHANGE_M
+    last = np.where(valid.any(axis=1), S - 1 - np.argmax(valid[:, ::-1], axis=1), 0)
+    lateral_end = np.where(valid.any(axis=1), alat[np.arange(L), last], 0.0)
+    return LabelKinds(braking, speeding, lane_change, lateral_end)
+
+
+def round_label_kinds(round_dir: Path) -> tuple[LabelKinds, dict[str, np.ndarray], dict]:
+    """(kinds, label arrays, labels metadata) of a round: t0 states read from its scenes."""
+    from motionlm.dataset import Dataset, DatasetError
+
+    try:
+        arrays, meta = load_labels(round_dir / LABELS_FILE)
+        ds = Dataset(round_dir)
+    except (DatasetError, OSError) as e:
+        raise ProbeError(f"round {round_dir}: {e}") from None
+    L = int(arrays["scene"].shape[0])
+    v0, xy0, h0 = np.zeros(L), np.zeros((L, 2)), np.zeros(L)
+    dt = float(ds.info.get("dt", 0.1))
+    cache: dict[int, Scene] = {}
+    for j in range(L):
+        si, t0 = int(arrays["scene"][j]), int(arrays["t0"][j])
+        sc = cache.get(si)
+        if sc is None:
+            sc = cache[si] = ds[si]
+        e = sc.ego
+        v0[j], xy0[j], h0[j] = sc.tracks.speed[e, t0], sc.tracks.xy[e, t0], sc.tracks.heading[e, t0]
+    kinds = classify_labels(
+        v0, xy0, h0, arrays["speed"], arrays["xy"], arrays["valid"].astype(bool), dt
+    )
+    return kinds, arrays, meta
+
+
+def label_content(kinds: LabelKinds, reasons: Sequence[str], mask: np.ndarray) -> dict[str, Any]:
+    """Item 1 of the module docstring for the labels selected by `mask` (L,) bool; `reasons`
+    is each label's reason name (L,)."""
+    n = int(mask.sum())
+    out: dict[str, Any] = {"labels": n}
+    for k in LABEL_KINDS:
+        out[f"{k}_share"] = float(kinds.mask(k)[mask].mean()) if n else None
+    out["mean_abs_lateral_m"] = float(kinds.lateral_end[mask].mean()) if n else None
+    sel = [r for r, m in zip(reasons, mask.tolist()) if m]
+    out["reasons"] = {r: sel.count(r) / n for r in sorted(set(sel))} if n else {}
+    return out
+
+
+# ----------------------------------------------------------------------------- 2. states
+
+
+def lane_offsets(
+    scene: Scene, agent: int, steps: np.ndarray, chunk: int = 256
+) -> tuple[np.ndarray, np.ndarray]:
+    """(|lateral offset| m, |heading error| rad), each (len(steps),): the agent's distance to
+    the nearest lane-centre segment of the scene's map whose direction is within 90 degrees
+    of its heading (any centre segment where none is), and the angle between its heading and
+    that segment. NaN where the map has no lane centres."""
+    road = scene.road
+    lane = road.kind == MAP_KINDS.index("centre")
+    steps = np.asarray(steps, np.int64)
+    if not lane.any() or steps.size == 0:
+        return np.full(steps.size, np.nan), np.full(steps.size, np.nan)
+    pts = road.points[lane].astype(np.float64)
+    ok = road.valid[lane][:, :-1] & road.valid[lane][:, 1:]
+    a, b = pts[:, :-1][ok], pts[:, 1:][ok]  # (G, 2) segments
+    d = b - a
+    seg_len2 = np.maximum((d * d).sum(-1), 1e-12)
+    u = d / np.sqrt(seg_len2)[:, None]
+    pos = scene.tracks.xy[agent, steps].astype(np.float64)  # (S, 2)
+    hd = scene.tracks.heading[agent, steps].astype(np.float64)
+    off, err = np.zeros(steps.size), np.zeros(steps.size)
+    for lo in range(0, steps.size, chunk):
+        p, h = pos[lo : lo + chunk], hd[lo : lo + chunk]
+        rel = p[:, None] - a[None]  # (s, G, 2)
+        t = np.clip((rel * d[None]).sum(-1) / seg_len2[None], 0.0, 1.0)
+        dist = np.linalg.norm(rel - t[..., None] * d[None], axis=-1)  # (s, G)
+        seg_h = np.arctan2(u[:, 1], u[:, 0])  # (G,)
+        e = np.abs(wrap_angle(h[:, None] - seg_h[None]))  # (s, G)
+        score = np.where(e < np.pi / 2, dist, np.inf)
+        score = np.where(np.isfinite(score).any(1, keepdims=True), score, dist)
+        best = np.argmin(score, axis=1)
+        r = np.arange(len(p))
+        off[lo : lo + chunk], err[lo : lo + chunk] = dist[r, best], e[r, best]
+    return off, err
+
+
+def agent_states(scene: Scene, agent: int, stride: int) -> dict[str, np.ndarray]:
+    """Speed, lead gap (inf without a lead), |lane offset|, |heading error| of one agent at
+    its valid steps 0, stride, 2 * stride, ..."""
+    from motionlm.geometry import find_lead, velocity
+
+    tr = scene.tracks
+    ts = np.arange(0, tr.num_steps, max(1, int(stride)))
+    ts = ts[tr.valid[agent, ts]]
+    vel = velocity(tr.speed, tr.heading)  # (A, T, 2)
+    others = np.ones(tr.num_agents, bool)
+    others[agent] = False
+    lead = find_lead(
+        tr.xy[agent, ts].astype(np.float64),
+        tr.heading[agent, ts].astype(np.float64),
+        float(tr.length[agent]),
+        np.swapaxes(tr.xy[:, ts], 0, 1).astype(np.float64),  # (S, A, 2)
+        np.broadcast_to(tr.length, (ts.size, tr.num_agents)),
+        np.swapaxes(tr.valid[:, ts], 0, 1) & others[None],
+        vel[agent, ts],
+        np.swapaxes(vel[:, ts], 0, 1),
+    )
+    off, err = lane_offsets(scene, agent, ts)
+    return {
+        "speed": tr.speed[agent, ts].astype(np.float64),
+        "lead_gap": np.asarray(lead.gap, np.float64),
+        "lane_offset": off,
+        "heading_error": err,
+    }
+
+
+def _concat(parts: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
+    return {k: np.concatenate([p[k] for p in parts]) if parts else np.zeros(0) for k in STATE_KEYS}
+
+
+def data_states(data: Any, cfg: ProbeConfig, good_labels=GOOD_DRIVERS) -> dict[str, np.ndarray]:
+    """The good agents' states of the first `cfg.max_data_scenes` scenes of a dataset."""
+    parts = []
+    for i in range(min(len(data), cfg.max_data_scenes)):
+        sc = data[i]
+        for a in np.flatnonzero(good_agents(sc, good_labels)):
+            parts.append(agent_states(sc, int(a), cfg.state_stride))
+    return _concat(parts)
+
+
+def _finite(x: np.ndarray) -> np.ndarray:
+    return x[np.isfinite(x)]
+
+
+def summarize(x: np.ndarray) -> dict[str, Any]:
+    """n, mean, p5, p50, p95 of the finite values of x (None when there are none)."""
+    x = _finite(np.asarray(x, np.float64))
+    if x.size == 0:
+        return {"n": 0, "mean": None, "p5": None, "p50": None, "p95": None}
+    p5, p50, p95 = (float(v) for v in np.percentile(x, [5, 50, 95]))
+    return {"n": int(x.size), "mean": float(x.mean()), "p5": p5, "p50": p50, "p95": p95}
+
+
+def compare_states(
+    visited: dict[str, np.ndarray], reference: dict[str, np.ndarray]
+) -> dict[str, Any]:
+    """Per quantity: the visited states' summary, the reference's [p1, p99] and the share of
+    visited states outside it (finite values only: lead gap over states with a lead)."""
+    out: dict[str, Any] = {}
+    for k in STATE_KEYS:
+        v, r = _finite(visited[k]), _finite(reference[k])
+        row = summarize(v)
+        if r.size and v.size:
+            p1, p99 = np.percentile(r, [1, 99])
+            row["data_p1"], row["data_p99"] = float(p1), float(p99)
+            row["outside_share"] = float(((v < p1) | (v > p99)).mean())
+        else:
+            row["data_p1"] = row["data_p99"] = row["outside_share"] = None
+        if k == "lead_gap":
+            row["with_lead_share"] = float(v.size / visited[k].size) if visited[k].size else None
+        out[k] = row
+    return out
+
+
+# ----------------------------------------------------------------------------- 3. fit
+
+
+def window_nll(
+    pre: Any, batch: dict[str, Any], device: Any = "cpu"
+) -> tuple[np.ndarray, np.ndarray]:
+    """(summed token NLL, target tokens), each (B,), of the centre agent (slot 0) of each
+    window of a training batch (WindowData output with "tokens"), through the training
+    forward pass and `token_loss` in eval mode without gradients. The batch's mean NLL is
+    sum / sum, exactly TrainStep.loss with loss_agents="centre"."""
+    import torch
+
+    from motionlm.device import autocast
+    from motionlm.train.data import encode_batch
+    from motionlm.train.step import centre_weight, model_inputs, to_device, token_loss
+
+    dev = torch.device(device)
+    model = pre.model
+    model.eval()
+    A = pre.features.num_modeled
+    with torch.no_grad():
+        b = to_device(batch, dev)
+        if "tokens" not in b:
+            encode_batch(pre.tokenizer, b, A)
+        inputs = model_inputs(b, dev)
+        tok, valid = b["tokens"], b["token_valid"]
+        with autocast(dev):
+            logits, _ = model(inputs, tok, valid)
+        B = tok.shape[0]
+        w = centre_weight(B, tok.shape[1], dev)
+        sums, counts = np.zeros(B), np.zeros(B)
+        for i in range(B):
+            wi = torch.zeros_like(w)
+            wi[i] = w[i]
+            s, c, _ = token_loss(logits, tok, valid, wi)
+            sums[i], counts[i] = float(s), float(c)
+    return sums, counts
+
+
+def index_nll(pre: Any, index: Any, cfg: ProbeConfig) -> tuple[np.ndarray, np.ndarray]:
+    """`window_nll` over every row of a WindowIndex, in batches of cfg.batch_size."""
+    from motionlm.train.data import WindowData
+
+    data = WindowData(index, pre.features, pre.tokenizer)
+    sums, counts = [], []
+    for lo in range(0, len(index), cfg.batch_size):
+        s, c = window_nll(pre, data[list(range(lo, min(lo + cfg.batch_size, len(index))))])
+        sums.append(s)
+        counts.append(c)
+    if not sums:
+        return np.zeros(0), np.zeros(0)
+    return np.concatenate(sums), np.concatenate(counts)
+
+
+def labelled_index(round_dir: Path, pre: Any, horizon_steps: int, cfg: ProbeConfig) -> Any:
+    """The WindowIndex of a round's labelled windows as fine-tuning builds it (one window per
+    label at the labelled state), capped at cfg.max_windows by a seeded sample."""
+    from motionlm.train.data import Source, WindowError, WindowIndex
+
+    f = pre.features
+    H = f.history_steps
+    label_tokens = max(1, min(f.future_tokens, horizon_steps // f.steps_per_token))
+    src = Source(LabelledWindows(round_dir, H), centre="ego", name=round_dir.name, window_t0=H)
+    try:
+        ix = WindowIndex.build([src], f, 1, label_tokens)
+    except WindowError as e:
+        raise ProbeError(f"round {round_dir}: {e}") from None
+    return _sample(ix, cfg.max_windows, cfg.seed)
+
+
+def _sample(ix: Any, n: int, seed: int) -> Any:
+    if len(ix) <= n:
+        return ix
+    rows = np.sort(np.random.default_rng(seed).choice(len(ix), n, replace=False))
+    return ix.subset(rows)
+
+
+def data_index(data_dir: Path, pre: Any, n: int, cfg: ProbeConfig) -> Any:
+    """A seeded sample of n good-driving windows of the dataset, enumerated as fine-tuning
+    does (`TrainConfig.finetune_defaults`: stride, first step, min future tokens)."""
+    from motionlm.train.data import WindowError, WindowIndex, open_sources
+    from motionlm.train.loop import TrainConfig
+
+    t = TrainConfig.finetune_defaults()
+    try:
+        src = open_sources([data_dir], "good", tuple(t.good_labels), None)
+        ix = WindowIndex.build(
+            src, pre.features, t.window_stride, t.min_future_tokens, t.window_start_step
+        )
+    except WindowError as e:
+        raise ProbeError(f"--data {data_dir}: {e}") from None
+    return _sample(ix, n, cfg.seed)
+
+
+def _nll_row(sums: np.ndarray, counts: np.ndarray, mask: np.ndarray | None = None) -> dict:
+    m = np.ones(len(sums), bool) if mask is None else mask
+    tok = float(counts[m].sum())
+    return {
+        "nll": float(sums[m].sum() / tok) if tok > 0 else None,
+        "windows": int(m.sum()),
+        "tokens": tok,
+    }
+
+
+# ----------------------------------------------------------------------------- the run
+
+
+def round_dirs(run: Path) -> list[Path]:
+    """RUN/rounds/NNN directories that hold a labels file, in round order."""
+    root = run / "rounds"
+    if not root.is_dir():
+        raise ProbeError(f"{run} is not a DAgger run: no rounds/ directory")
+    dirs = sorted(p for p in root.iterdir() if p.is_dir() and (p / LABELS_FILE).is_file())
+    if not dirs:
+        raise ProbeError(f"{root}: no round with a {LABELS_FILE}")
+    return dirs
+
+
+def resolve_model(spec: str, run: Path, round_dir: Path) -> str | None:
+    """A --model entry: "init" (the run's config.json init), "round" (the round's DONE
+    checkpoint; None when the round is unfinished) or a checkpoint path."""
+    if spec == "init":
+        try:
+            init = json.loads((run / "config.json").read_text())["init"]
+        except (OSError, json.JSONDecodeError, KeyError) as e:
+            raise ProbeError(f"{run / 'config.json'}: no readable 'init' ({e})") from None
+        return _existing(str(init), run)
+    if spec == "round":
+        done = round_dir / "DONE"
+        if not done.is_file():
+            return None
+        try:
+            return _existing(str(json.loads(done.read_text())["checkpoint"]), run)
+        except (json.JSONDecodeError, KeyError) as e:
+            raise ProbeError(f"{done}: no readable 'checkpoint' ({e})") from None
+    return spec
+
+
+def _existing(path: str, run: Path) -> str:
+    """A checkpoint path as written (absolute, or relative to where the run was started):
+    tried as given, then relative to the run's parent."""
+    if Path(path).exists() or Path(path).is_absolute():
+        return path
+    alt = run.parent / path
+    return str(alt) if alt.exists() else path
+
+
+def probe_run(
+    run: str | Path,
+    data: str | Path | None = None,
+    models: Sequence[str] = ("init", "round"),
+    cfg: ProbeConfig = ProbeConfig(),
+) -> dict[str, Any]:
+    """The three measurements of the module docstring for every round of a run (JSON-ready).
+    `models`: checkpoint paths or "init" / "round" (`resolve_model`); `data`: the good-driving
+    dataset (None: items 2 and 3b are left out)."""
+    from motionlm.checkpoint import CheckpointError, load_pretrained
+    from motionlm.dataset import Dataset, DatasetError
+
+    run = Path(run)
+    dirs = round_dirs(run)
+    ref = None
+    data_ds = None
+    if data is not None:
+        try:
+            data_ds = Dataset(Path(data))
+        except (DatasetError, OSError) as e:
+            raise ProbeError(f"--data {data}: {e}") from None
+        ref = data_states(data_ds, cfg)
+    loaded: dict[str, Any] = {}
+
+    def load(path: str) -> Any:
+        if path not in loaded:
+            try:
+                loaded[path] = load_pretrained(path)
+            except (CheckpointError, OSError) as e:
+                raise ProbeError(f"--model {path}: {e}") from None
+        return loaded[path]
+
+    report: dict[str, Any] = {
+        "run": str(run),
+        "data": None if data is None else str(data),
+        "config": dataclasses.asdict(cfg),
+        "thresholds": {
+            "brake_mps": BRAKE_MPS,
+            "speedup_mps": SPEEDUP_MPS,
+            "kind_window_s": KIND_WINDOW_S,
+            "lane_change_m": LANE_CHANGE_M,
+        },
+        "data_states": None if ref is None else {k: summarize(ref[k]) for k in STATE_KEYS},
+        "rounds": [],
+    }
+    for rdir in dirs:
+        kinds, arrays, meta = round_label_kinds(rdir)
+        L = int(arrays["scene"].shape[0])
+        names = list(meta.get("reasons", []))
+        reasons = [names[int(i)] if 0 <= int(i) < len(names) else "?" for i in arrays["reason"]]
+        cond_names = list(meta.get("condition_names", []))
+        label_cond = (
+            np.asarray(arrays["condition"], np.int64)
+            if "condition" in arrays
+            else np.full(L, -1, np.int64)
+        )
+        groups = [ALL, *cond_names]
+
+        def label_mask(g: str, cond=label_cond, names=cond_names, n=L) -> np.ndarray:
+            return np.ones(n, bool) if g == ALL else cond == names.index(g)
+
+        entry: dict[str, Any] = {"round": int(rdir.name), "dir": str(rdir), "groups": {}}
+        for g in groups:
+            entry["groups"][g] = {"labels": label_content(kinds, reasons, label_mask(g))}
+        if ref is not None:
+            scenes = Dataset(rdir)
+            scene_cond = list(meta.get("conditions", []))
+            per: dict[str, list[dict[str, np.ndarray]]] = {g: [] for g in groups}
+            for i in range(len(scenes)):
+                sc = scenes[i]
+                st = agent_states(sc, sc.ego, cfg.state_stride)
+                per[ALL].append(st)
+                if i < len(scene_cond) and scene_cond[i] in per:
+                    per[scene_cond[i]].append(st)
+            for g in groups:
+                entry["groups"][g]["states"] = compare_states(_concat(per[g]), ref)
+        entry["models"] = {}
+        for spec in models:
+            path = resolve_model(spec, run, rdir)
+            if path is None:
+                entry["models"][spec] = {"path": None, "skipped": "round not finished"}
+                continue
+            pre = load(path)
+            lix = labelled_index(rdir, pre, int(meta.get("horizon_steps", 0)), cfg)
+            sums, counts = index_nll(pre, lix, cfg)
+            lab_rows = lix.scene  # item j of LabelledWindows is label j
+            m_entry: dict[str, Any] = {"path": path, "groups": {}}
+            for g in groups:
+                gm = label_mask(g)[lab_rows]
+                row = {"labelled": _nll_row(sums, counts, gm), "by_kind": {}}
+                for k in LABEL_KINDS:
+                    row["by_kind"][k] = _nll_row(sums, counts, gm & kinds.mask(k)[lab_rows])
+                m_entry["groups"][g] = row
+            if data_ds is not None:
+                dix = data_index(Path(data), pre, max(1, len(lix)), cfg)
+                ds_sums, ds_counts = index_nll(pre, dix, cfg)
+                m_entry["data"] = _nll_row(ds_sums, ds_counts)
+            entry["models"][spec] = m_entry
+        report["rounds"].append(entry)
+    return report
+
+
+# ----------------------------------------------------------------------------- output
+
+
+def _f(x: Any, nd: int = 2) -> str:
+    if x is None:
+        return "-"
+    if isinstance(x, float):
+        return f"{x:.{nd}f}"
+    return str(x)
+
+
+def render_markdown(report: dict[str, Any]) -> str:
+    """probe.md: one section per round, a table per measurement (rows: groups)."""
+    lines = [
+        f"# DAgger probe: {report['run']}",
+        "",
+        f"good-driving data: {report['data'] or '(none: states and data NLL left out)'}",
+        "",
+        "Label kinds: braking / speeding = expert speed "
+        f"{report['thresholds']['brake_mps']:g} m/s below / above the t0 speed within "
+        f"{report['thresholds']['kind_window_s']:g} s; lane change = lateral displacement "
+        f"> {report['thresholds']['lane_change_m']:g} m (t0 heading frame); cruise = none.",
+        "",
+    ]
+    if report["data_states"]:
+        lines += ["## Good-driving data states", "", "| quantity | n | mean | p5 | p50 | p95 |"]
+        lines += ["|---|---|---|---|---|---|"]
+        for k, s in report["data_states"].items():
+            lines.append(
+                f"| {k} ({STATE_UNITS[k]}) | {s['n']} | {_f(s['mean'])} | {_f(s['p5'])} | "
+                f"{_f(s['p50'])} | {_f(s['p95'])} |"
+            )
+        lines.append("")
+    for r in report["rounds"]:
+        lines += [f"## Round {r['round']:03d}", "", "### Label content", ""]
+        lines += [
+            "| group | labels | braking | speeding | lane change | cruise | mean abs lateral m "
+            "| reasons |",
+            "|---|---|---|---|---|---|---|---|",
+        ]
+        for g, gr in r["groups"].items():
+            lc = gr["labels"]
+            reasons = ", ".join(f"{k} {v:.2f}" for k, v in lc["reasons"].items()) or "-"
+            lines.append(
+                f"| {g} | {lc['labels']} | {_f(lc['braking_share'])} | "
+                f"{_f(lc['speeding_share'])} | {_f(lc['lane_change_share'])} | "
+                f"{_f(lc['cruise_share'])} | {_f(lc['mean_abs_lateral_m'])} | {reasons} |"
+            )
+        lines.append("")
+        if any("states" in gr for gr in r["groups"].values()):
+            lines += [
+                "### Visited states vs the data",
+                "",
+                "| group | quantity | n | mean | p5 | p50 | p95 | data [p1, p99] | outside |",
+                "|---|---|---|---|---|---|---|---|---|",
+            ]
+            for g, gr in r["groups"].items():
+                for k, s in gr["states"].items():
+                    rng = (
+                        "-"
+                        if s["data_p1"] is None
+                        else f"[{_f(s['data_p1'])}, {_f(s['data_p99'])}]"
+                    )
+                    extra = f" (lead in {_f(s['with_lead_share'])})" if k == "lead_gap" else ""
+                    lines.append(
+                        f"| {g} | {k} ({STATE_UNITS[k]}){extra} | {s['n']} | {_f(s['mean'])} | "
+                        f"{_f(s['p5'])} | {_f(s['p50'])} | {_f(s['p95'])} | {rng} | "
+                        f"{_f(s['outside_share'])} |"
+                    )
+            lines.append("")
+        if r["models"]:
+            lines += [
+                "### Fit: mean ego token NLL",
+                "",
+                "| model | group | labelled (windows) | braking | speeding | lane change | "
+                "cruise | good data (windows) |",
+                "|---|---|---|---|---|---|---|---|",
+            ]
+            for name, me in r["models"].items():
+                if me.get("path") is None:
+                    lines.append(f"| {name} | - | {me.get('skipped', '-')} | | | | | |")
+                    continue
+                for g, row in me["groups"].items():
+                    kinds = " | ".join(
+                        f"{_f(row['by_kind'][k]['nll'], 3)} ({row['by_kind'][k]['windows']})"
+                        for k in LABEL_KINDS
+                    )
+                    d = me.get("data") if g == ALL else None
+                    dtxt = "-" if d is None else f"{_f(d['nll'], 3)} ({d['windows']})"
+                    lab = row["labelled"]
+                    lines.append(
+                        f"| {name} | {g} | {_f(lab['nll'], 3)} ({lab['windows']}) | {kinds} | "
+                        f"{dtxt} |"
+                    )
+            lines.append("")
+            paths = {n: me.get("path") for n, me in r["models"].items()}
+            lines += [", ".join(f"{n}: {p}" for n, p in paths.items()), ""]
+    return "\n".join(lines)
+
+
+def write_probe(report: dict[str, Any], out: str | Path) -> Path:
+    """Write OUT/probe.json and OUT/probe.md; returns OUT."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / PROBE_JSON).write_text(json.dumps(report, indent=2, sort_keys=False) + "\n")
+    (out / PROBE_MD).write_text(render_markdown(report))
+    return out
