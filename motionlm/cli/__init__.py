@@ -7,6 +7,7 @@
     motionlm pretrain --data data/highway --out runs/pre
     motionlm finetune --init runs/pre --data data/highway --out runs/ft
     motionlm dagger --init runs/ft --data data/highway --rounds 2 --episodes 8 --out runs/dagger
+    motionlm dagger-probe runs/dagger --data data/highway --out runs/dagger/probe
     motionlm eval --model runs/ft --episodes 20 --seed 1000 --out runs/eval
     motionlm probe gap --model runs/ft --data data/highway
     motionlm export --model runs/ft --format onnx --out runs/export
@@ -32,6 +33,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "pretrain": ("motionlm.cli.pretrain", "pre-train encoder + decoder on all actors"),
     "finetune": ("motionlm.cli.finetune", "fine-tune on good driving (optionally CAT-K)"),
     "dagger": ("motionlm.cli.dagger", "DAgger / HG-DAgger rounds in closed loop"),
+    "dagger-probe": (
+        "motionlm.cli.dagger_probe",
+        "why a DAgger run does (not) beat BC: labels, visited states, fit",
+    ),
     "eval": ("motionlm.cli.eval", "closed-loop / open-loop evaluation, scenario replay"),
     "probe": ("motionlm.cli.probe", "open-loop probes: gap, lane, brake"),
     "viz": ("motionlm.cli.viz", "record a dataset scene to a rerun file"),

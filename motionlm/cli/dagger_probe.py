@@ -1,0 +1,54 @@
+"""`motionlm dagger-probe`: why a DAgger run does (not) beat its BC init (train.dagger.probe).
+
+    motionlm dagger-probe runs/dagger --data data/highway --out runs/dagger/probe
+    motionlm dagger-probe runs/dagger --data data/highway --model init round runs/other/ft \\
+        --max-windows 256 --out runs/dagger/probe
+
+Writes OUT/probe.json and OUT/probe.md: per round (and per condition of a suite run) the
+label content, the visited states against the good-driving data and each model's ego token
+NLL on the labelled windows and on good-data windows. --model entries: "init" (the run's
+init checkpoint), "round" (each round's own fine-tuned checkpoint) or a checkpoint path.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+
+def add_cli(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("run", help="a DAgger run directory (motionlm dagger --out)")
+    parser.add_argument(
+        "--data",
+        default=None,
+        help="the good-driving dataset (e.g. the one BC was fine-tuned on); without it the "
+        "visited-state comparison and the good-data NLL are left out",
+    )
+    parser.add_argument(
+        "--model",
+        nargs="*",
+        default=["init", "round"],
+        help="checkpoints to measure: 'init', 'round' or paths (default: init round)",
+    )
+    parser.add_argument("--out", required=True, help="output directory (probe.json, probe.md)")
+    parser.add_argument(
+        "--max-windows",
+        type=int,
+        default=512,
+        help="labelled windows per round and model (a seeded sample beyond; default 512)",
+    )
+    parser.add_argument("--max-data-scenes", type=int, default=200, help="good-data scenes read")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the window samples")
+
+
+def run_cli(args: argparse.Namespace) -> int:
+    from motionlm.train.dagger.probe import ProbeConfig, ProbeError, probe_run, write_probe
+
+    if args.max_windows < 1:
+        raise ProbeError(f"--max-windows must be >= 1, got {args.max_windows}")
+    cfg = ProbeConfig(
+        max_windows=args.max_windows, seed=args.seed, max_data_scenes=args.max_data_scenes
+    )
+    report = probe_run(args.run, args.data, tuple(args.model), cfg)
+    out = write_probe(report, args.out)
+    print((out / "probe.md").read_text())
+    return 0
