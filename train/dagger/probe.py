@@ -144,8 +144,9 @@ def round_label_kinds(round_dir: Path) -> tuple[LabelKinds, dict[str, np.ndarray
         sc = cache.get(si)
         if sc is None:
             sc = cache[si] = ds[si]
-        e = sc.ego
-        v0[j], xy0[j], h0[j] = sc.tracks.speed[e, t0], sc.tracks.xy[e, t0], sc.tracks.heading[e, t0]
+        ego = sc.ego
+        v0[j], xy0[j] = sc.tracks.speed[ego, t0], sc.tracks.xy[ego, t0]
+        h0[j] = sc.tracks.heading[ego, t0]
     kinds = classify_labels(
         v0, xy0, h0, arrays["speed"], arrays["xy"], arrays["valid"].astype(bool), dt
     )
@@ -522,7 +523,7 @@ def probe_run(
                 for k in LABEL_KINDS:
                     row["by_kind"][k] = _nll_row(sums, counts, gm & kinds.mask(k)[lab_rows])
                 m_entry["groups"][g] = row
-            if data_ds is not None:
+            if data is not None:
                 dix = data_index(Path(data), pre, max(1, len(lix)), cfg)
                 ds_sums, ds_counts = index_nll(pre, dix, cfg)
                 m_entry["data"] = _nll_row(ds_sums, ds_counts)
