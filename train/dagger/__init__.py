@@ -66,7 +66,9 @@ From Python::
 Modules: `config` (DaggerConfig, beta schedule, seeds), `gates` (HG-DAgger gates),
 `rollouts` (`rollout_episode`, `rollout_episodes` in lockstep, `RolloutLog`), `labels`
 (labels file, `LabelledWindows`),
-`rounds` (`run_dagger`, `run_round`, `finetune_round`, hooks), `report` (rounds.md / .png).
+`rounds` (`run_dagger`, `run_round`, `finetune_round`, hooks), `report` (rounds.md / .png),
+`probe` (`probe_run`: a finished run's label content, where its visited states go against the
+good data and how well each model fits labels vs data; `motionlm dagger-probe`).
 The command line is `motionlm.cli.dagger`.
 """
 
