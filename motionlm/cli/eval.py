@@ -12,6 +12,17 @@
     motionlm eval --model runs/ft --scenarios runs/dagger/scenarios --out /tmp/s
     motionlm eval --env replay --data data/womd-val data/av2-val --model runs/ft \
         --episodes 20 --baselines logged,constant-velocity,idm --out /tmp/r   # log replay
+    motionlm eval --suite default --model runs/ft --baselines constant-velocity \
+        --out runs/suite --workers 2                # every condition of a suite: one table
+    motionlm eval --suite my_suite.toml --model runs/ft --conditions merge,roundabout \
+        --episodes 20 --out runs/suite-road
+
+--suite NAME|FILE runs the model, the baselines and the expert (always: progress is reported as
+a percentage of the expert's) on every condition of a condition suite (`motionlm.sim.
+conditions`: built-in names or a .toml file), --conditions a subset, seeds and episodes the
+suite's unless --seed / --episodes; OUT/<condition>/<policy>/ per cell, OUT/suite.json,
+suite.md (the table printed) and suite.png (`motionlm.eval.suite`). A rerun reuses the cells
+already evaluated with the same config; --overwrite re-runs cells that differ.
 
 --env replay drives the ego of converted real scenes (`motionlm.sim.replay`): the scenes of
 all --data dirs in order (dirs as given, each dataset in its index order); episode i replays
@@ -43,15 +54,27 @@ def add_cli(parser: argparse.ArgumentParser) -> None:
         "run/checkpoint dir | export dir",
     )
     parser.add_argument("--out", required=True, help="output directory")
-    parser.add_argument("--episodes", type=int, default=10, help="closed-loop episodes")
-    parser.add_argument("--seed", type=int, default=EVAL_SEED, help="episode i uses seed SEED+i")
     parser.add_argument(
-        "--env", default="highway-v0", help="highway | merge | roundabout | replay (real logs)"
+        "--episodes",
+        type=int,
+        default=None,
+        help="closed-loop episodes (default 10; with --suite: the suite's episodes)",
+    )
+    parser.add_argument(
+        "--seed",
+        type=int,
+        default=None,
+        help=f"episode i uses seed SEED+i (default {EVAL_SEED}; with --suite: the suite's seed)",
+    )
+    parser.add_argument(
+        "--env",
+        default=None,
+        help="highway (default) | merge | roundabout | replay (real logs)",
     )
     add_env_config_arg(parser)
     parser.add_argument(
         "--mix",
-        default=DEFAULT_MIX,
+        default=None,
         help="NPC drivers: none (highway-env's stock IDM, default) | default (the collection "
         "mix, with reckless and noisy drivers) | label=p,...",
     )
@@ -148,10 +171,49 @@ def add_cli(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--max-windows", type=int, default=500, help="open-loop windows")
     parser.add_argument("--scenarios", default=None, help="replay a scenario directory")
+    parser.add_argument(
+        "--suite",
+        default=None,
+        metavar="NAME|FILE",
+        help="a condition suite (built-in name, e.g. default, or a .toml file): the model, "
+        "--baselines and the expert on each condition; OUT/suite.json, suite.md, suite.png",
+    )
+    parser.add_argument(
+        "--conditions",
+        default=None,
+        help="--suite: comma list of the conditions to run (default: all)",
+    )
+    parser.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="--suite: re-run cells whose OUT/<condition>/<policy>/metrics.json holds another "
+        "config (default: an error; cells with the same config are reused)",
+    )
+
+
+# Options that --suite sets per condition, or that are other evaluation modes.
+_SUITE_CONFLICTS = (
+    ("env", "--env"),
+    ("env_config", "--env-config"),
+    ("mix", "--mix"),
+    ("data", "--data"),
+    ("open_loop", "--open-loop"),
+    ("scenarios", "--scenarios"),
+    ("rrd", "--rrd"),
+)
 
 
 def run_cli(args: argparse.Namespace) -> int:
     out = args.out
+    if args.suite is not None:
+        return _suite(args)
+    for flag, value in (("--conditions", args.conditions), ("--overwrite", args.overwrite)):
+        if value:
+            raise ValueError(f"{flag} is for --suite")
+    args.episodes = 10 if args.episodes is None else args.episodes
+    args.seed = EVAL_SEED if args.seed is None else args.seed
+    args.env = "highway-v0" if args.env is None else args.env
+    args.mix = DEFAULT_MIX if args.mix is None else args.mix
     replay = str(args.env).strip().lower() == "replay"
     if args.agents == "model":
         if not replay:
@@ -185,16 +247,7 @@ def run_cli(args: argparse.Namespace) -> int:
             print("\n" + metrics_markdown(m, title=f"{name} decoding"))
         print(f"\nwrote {out}/open_loop.json, motion_metrics.json, motion_metrics.md")
         return 0
-    model_kw = {
-        "num_rollouts": args.rollouts,
-        "plan_choice": args.plan_choice,
-        "temperature": args.temperature,
-        "top_p": CLOSED_LOOP_TOP_P if args.top_p is None else args.top_p,
-        "replan_every_s": args.replan_every,
-        "plan_start": args.plan_start,
-    }
-    if args.plan_tokens is not None:
-        model_kw["plan_tokens"] = args.plan_tokens
+    model_kw = _model_kwargs(args)
     from motionlm.agent.policy import BUILTIN_POLICIES
 
     builtin = BUILTIN_POLICIES.get(args.model.strip().lower())
@@ -248,6 +301,63 @@ def run_cli(args: argparse.Namespace) -> int:
     print(
         f"\nwrote {out}/metrics.json, episodes.jsonl, report.md"
         + (f", {args.rrd}" if args.rrd else "")
+    )
+    return 0
+
+
+def _model_kwargs(args: argparse.Namespace) -> dict:
+    """The closed-loop policy kwargs of a checkpoint / export --model."""
+    kw = {
+        "num_rollouts": args.rollouts,
+        "plan_choice": args.plan_choice,
+        "temperature": args.temperature,
+        "top_p": CLOSED_LOOP_TOP_P if args.top_p is None else args.top_p,
+        "replan_every_s": args.replan_every,
+        "plan_start": args.plan_start,
+    }
+    if args.plan_tokens is not None:
+        kw["plan_tokens"] = args.plan_tokens
+    return kw
+
+
+def _suite(args: argparse.Namespace) -> int:
+    """`--suite`: the model, the baselines and the expert on each condition (motionlm.eval.suite)."""
+    given = [flag for attr, flag in _SUITE_CONFLICTS if getattr(args, attr)]
+    if args.agents != "log":
+        given.append("--agents")
+    if given:
+        raise ValueError(
+            f"--suite sets the env, its config and the driver mix per condition: drop "
+            f"{' / '.join(given)} (edit the suite's conditions, or pick some with --conditions)"
+        )
+    from motionlm.eval.suite import evaluate_suite, suite_table
+    from motionlm.sim.conditions import load_suite
+
+    suite = load_suite(args.suite)
+    names = [c.strip() for c in (args.conditions or "").split(",") if c.strip()]
+    suite = suite.select(names or None)
+    if args.rollouts is None:
+        args.rollouts = 16
+    baselines = [b.strip() for b in args.baselines.split(",") if b.strip()]
+    res = evaluate_suite(
+        [args.model, *baselines],
+        suite,
+        args.out,
+        episodes=args.episodes,
+        seed=args.seed,
+        workers=args.workers,
+        envs_per_worker=args.envs_per_worker,
+        policy_kwargs=_model_kwargs(args),
+        progress=True,
+        backend=args.backend,
+        address=args.address,
+        overwrite=args.overwrite,
+    )
+    print(suite_table(res))
+    reused = sum(c["reused"] for row in res["cells"].values() for c in row.values())
+    print(
+        f"\nwrote {args.out}/suite.json, suite.md, suite.png"
+        + (f" ({reused} cells reused from an earlier run)" if reused else "")
     )
     return 0
 
