@@ -18,11 +18,11 @@
         --episodes 20 --out runs/suite-road
 
 --suite NAME|FILE runs the model, the baselines and the expert (always: progress is reported as
-a percentage of the expert's) on every condition of a condition suite (`motionlm.sim.
-conditions`: built-in names or a .toml file), --conditions a subset, seeds and episodes the
-suite's unless --seed / --episodes; OUT/<condition>/<policy>/ per cell, OUT/suite.json,
-suite.md (the table printed) and suite.png (`motionlm.eval.suite`). A rerun reuses the cells
-already evaluated with the same config; --overwrite re-runs cells that differ.
+a percentage of the expert's) on every condition of a condition suite (a built-in name or a
+.toml file, `motionlm.sim.conditions`); --conditions picks a subset; seeds and episodes are the
+suite's unless --seed / --episodes say otherwise. Output: OUT/<condition>/<policy>/ per cell,
+OUT/suite.json, suite.md (the table printed) and suite.png (`motionlm.eval.suite`). A rerun
+reuses the cells already evaluated with the same config; --overwrite re-runs cells that differ.
 
 --env replay drives the ego of converted real scenes (`motionlm.sim.replay`): the scenes of
 all --data dirs in order (dirs as given, each dataset in its index order); episode i replays
