@@ -477,9 +477,10 @@ def plot_suite(result: Mapping[str, Any], path: str | Path) -> Path:
         ax.set_title(title, fontsize=9)
         ax.grid(axis="y", alpha=0.3)
         if metric.endswith("_rate"):
-            ax.set_ylim(0.0, 1.05)
-    axes[0].legend(fontsize=8, ncol=min(len(keys), 6), loc="upper right", frameon=False)
-    fig.tight_layout()
+            ax.set_ylim(0.0, 1.15)  # room for a p = 0.5 bar's error bar
+    handles, labels = axes[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="upper center", ncol=min(len(keys), 6), fontsize=8)
+    fig.tight_layout(rect=(0, 0, 1, 0.97))  # the legend above the panels, not over a bar
     path = Path(path)
     fig.savefig(path, dpi=100)
     plt.close(fig)
