@@ -32,7 +32,7 @@ def test_quick_demo_runs_every_stage(tmp_path):
     assert (out / "eval" / "finetuned.rrd").stat().st_size > 0
     assert json.loads((out / "export" / "export.json").read_text())
     assert set(result["times"]) == {
-        "collect", "pretrain", "finetune", "dagger", "eval", "export", "real"
+        "collect", "pretrain", "finetune", "dagger", "eval", "export", "real", "conditions"
     }  # fmt: skip
     # The real-log stage: the AV2 scenario in the log replay and as sim agents.
     rows = [json.loads(x) for x in (out / "real" / "replay" / "episodes.jsonl").open()]
@@ -40,7 +40,29 @@ def test_quick_demo_runs_every_stage(tmp_path):
     assert (out / "real" / "replay.rrd").stat().st_size > 0
     sim = json.loads((out / "real" / "sim" / "realism.json").read_text())
     assert sim["scenes"][0]["num_simulated"] == 25 and 0 < sim["mean"]["metametric"] < 1
+    # The conditions stage: the smoke suite (3 conditions x the fine-tuned model, constant
+    # velocity and the expert, progress as % of the expert's) and the DAgger probe.
+    suite = json.loads((out / "conditions" / "suite" / "suite.json").read_text())
+    assert suite["suite"]["suite"]["name"] == "smoke" and suite["seed"] == 920000
+    assert suite["episodes"] == QUICK.suite_episodes == 1
+    assert list(suite["cells"]) == ["highway-2-lanes", "merge", "roundabout"]
+    assert set(suite["policies"]) == {"finetune", "constant-velocity", "expert"}
+    for row in suite["cells"].values():
+        assert set(row) == {"finetune", "constant-velocity", "expert"}
+        assert row["expert"]["progress_pct"] == pytest.approx(100.0)
+        assert row["expert"]["progress_m"] > 0
+        assert all(c["episodes"] == 1 for c in row.values())
+    probe = json.loads((out / "conditions" / "probe" / "probe.json").read_text())
+    assert len(probe["rounds"]) == QUICK.dagger_rounds
+    assert probe["rounds"][0]["groups"]["all"]["labels"]["labels"] == labels["dagger"]
+    assert set(probe["rounds"][0]["models"]) == {"init", "round"}
     summary = (out / "summary.md").read_text()
+    assert "## Condition suite `smoke`" in summary
+    rows = summary.splitlines()
+    for cond in suite["cells"]:
+        assert any(r.startswith(f"| {cond} | expert |") and "| 100.0 |" in r for r in rows)
+        assert any(r.startswith(f"| {cond} | finetuned (BC) |") for r in rows)
+    assert str(out / "conditions" / "probe" / "probe.md") in summary
     assert "real log, sim agents" in summary
     assert "| dagger |" in summary
     assert "| policy | collision rate | off-road rate | failure rate |" in summary

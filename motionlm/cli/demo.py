@@ -11,14 +11,20 @@ model -> real: the Argoverse 2 test scenario (tests/data/av2 of a source checkou
 driven closed loop in the log replay by the DAgger model beside the `logged` and `idm`
 baselines (a rerun recording), and as sim agents (every agent driven by the fine-tuned model,
 realism against the log and constant velocity). A highway-trained model on one real scene:
-this shows the commands, not quality. Pre-training and fine-tuning run with the default recipe (`motionlm pretrain` /
-`finetune` without recipe flags), at the preset's sizes.
+this shows the commands, not quality -> conditions: the fine-tuned model beside constant
+velocity and the expert on the built-in `smoke` condition suite (a 2-lane highway, the merge
+road and the roundabout, 10 s each: `motionlm eval --suite smoke`), and the DAgger run probed
+(`motionlm dagger-probe`: what its labels teach, where its rollouts went against the data,
+how well each model fits the labels). Pre-training and fine-tuning run with the default recipe
+(`motionlm pretrain` / `finetune` without recipe flags), at the preset's sizes.
 
 It ends with a table per policy (collision, off-road and failure rate, progress, speed,
 hard-brake rate, expert labels used) written to OUT/summary.md and printed, and one report
 in which every policy stands beside the others, OUT/report.md with OUT/comparison.png
-(`motionlm.eval.report.compare_report` over the evaluations in OUT/eval/), and the paths of
-the .rrd file and the export.
+(`motionlm.eval.report.compare_report` over the evaluations in OUT/eval/), the paths of
+the .rrd file and the export, the real-log results, and the condition suite's table
+(collision, off-road, progress as % of the expert's, jerk per condition and policy; the full
+table in OUT/conditions/suite/suite.md) with the probe's OUT/conditions/probe/probe.md.
 """
 
 from __future__ import annotations
@@ -26,6 +32,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -35,9 +42,11 @@ from motionlm.config import atomic_write_text
 
 log = logging.getLogger(__name__)
 
-STAGES = ("collect", "pretrain", "finetune", "dagger", "eval", "export", "real")
+STAGES = ("collect", "pretrain", "finetune", "dagger", "eval", "export", "real", "conditions")
 # The real-log scenario the `real` stage drives (in the repository, with its licence NOTICE).
 AV2_FIXTURE = Path(__file__).resolve().parents[2] / "tests" / "data" / "av2"
+# The condition suite the `conditions` stage drives (motionlm/sim/suites/smoke.toml).
+DEMO_SUITE = "smoke"
 
 
 @dataclass(frozen=True)
@@ -58,6 +67,7 @@ class DemoConfig:
     eval_duration: float = 40.0
     eval_seed: int = 100000
     rollouts: int = 16
+    suite_episodes: int = 4  # episodes per condition of the `conditions` stage's suite
 
 
 FULL = DemoConfig()
@@ -72,6 +82,7 @@ QUICK = DemoConfig(
     eval_episodes=2,
     eval_duration=8.0,
     rollouts=4,
+    suite_episodes=1,
 )
 
 
@@ -315,6 +326,38 @@ def run_demo(out: Path, cfg: DemoConfig, start: str = "collect") -> dict:
 
     stage("real", run_real)
 
+    conditions = out / "conditions"
+    suite_dir, probe_dir = conditions / "suite", conditions / "probe"
+
+    def run_conditions() -> None:
+        # A suite reuses cells whose config matches, and a cell's config names the model by
+        # its path: after `--from finetune` the same path holds another model, so the stage
+        # starts from an empty directory rather than reading back stale cells.
+        if suite_dir.exists():
+            shutil.rmtree(suite_dir)
+        _cli(
+            [
+                "eval",
+                "--suite",
+                DEMO_SUITE,
+                "--model",
+                str(ft),
+                "--baselines",
+                "constant-velocity",
+                "--episodes",
+                str(cfg.suite_episodes),
+                "--out",
+                str(suite_dir),
+                "--workers",
+                str(cfg.workers),
+                "--rollouts",
+                str(cfg.rollouts),
+            ]
+        )
+        _cli(["dagger-probe", str(dag), "--data", str(data), "--out", str(probe_dir)])
+
+    stage("conditions", run_conditions)
+
     rows, eval_dirs = [], {}
     for name in policies:
         d = ev / ("exported" if "exported" in name else _slug(name))
@@ -368,7 +411,9 @@ def run_demo(out: Path, cfg: DemoConfig, start: str = "collect") -> dict:
         f"- export: {export} (run with `motionlm.runtime.load_exported`)",
         f"- DAgger rounds: {dag / 'rounds.md'}",
         *_real_lines(real, real_rrd),
+        *_probe_lines(probe_dir),
         f"- stage wall times (s): {json.dumps(times)}",
+        *_suite_lines(suite_dir, {str(ft): "finetuned (BC)"}),
     ]
     text = "\n".join(lines) + "\n"
     atomic_write_text(out / "summary.md", text)
@@ -403,6 +448,70 @@ def _real_lines(real: Path, rrd: Path) -> list[str]:
         + ", ".join(f"{n} {v:.3f}" for n, v in meta.items())
         + f" ({real / 'sim' / 'realism.md'})",
     ]
+
+
+def _suite_lines(suite_dir: Path, names: dict[str, str]) -> list[str]:
+    """The condition suite's compact table for the summary (empty when the stage did not run):
+    collision and off-road rate, progress as % of the expert's in the same condition, jerk.
+    `names`: policy spec -> the name the summary's other tables give it (else the cell key)."""
+    path = suite_dir / "suite.json"
+    if not path.exists():
+        return []
+    res = json.loads(path.read_text())
+    head = res["suite"]["suite"]
+
+    def num(v: float | None, digits: int) -> str:
+        return "n/a" if v is None else f"{v:.{digits}f}"
+
+    lines = [
+        "",
+        f"## Condition suite `{head['name']}`",
+        "",
+        f"{len(res['cells'])} conditions, {res['episodes']} episode(s) each from seed "
+        f"{res['seed']}; progress as % of the expert's in the same condition "
+        f"(full table with standard errors and goals: {suite_dir / 'suite.md'}, plot "
+        f"{suite_dir / 'suite.png'}).",
+        "",
+        "| condition | policy | collision rate | off-road rate | progress (% expert) "
+        "| jerk (m/s³) |",
+        "|---|---|---|---|---|---|",
+    ]
+    for cond, row in res["cells"].items():
+        for key, c in row.items():
+            name = names.get(res["policies"].get(key, {}).get("spec", ""), key)
+            lines.append(
+                f"| {cond} | {name} | {num(c['collision_rate'], 2)} | {num(c['offroad_rate'], 2)} "
+                f"| {num(c['progress_pct'], 1)} | {num(c['mean_abs_jerk'], 2)} |"
+            )
+    return lines
+
+
+def _probe_lines(probe_dir: Path) -> list[str]:
+    """The DAgger probe's headline for the summary: per round the label count and kinds, and
+    each model's ego NLL on the labels (empty when the stage did not run)."""
+    path = probe_dir / "probe.json"
+    if not path.exists():
+        return []
+    rep = json.loads(path.read_text())
+    parts = []
+    for r in rep["rounds"]:
+        lab = r["groups"]["all"]["labels"]
+        kinds = ", ".join(
+            f"{k.replace('_', ' ')} {100 * lab[f'{k}_share']:.0f} %"
+            for k in ("braking", "speeding", "lane_change", "cruise")
+            if lab.get(f"{k}_share") is not None
+        )
+        nll = [
+            f"{name} {m['groups']['all']['labelled']['nll']:.2f}"
+            for name, m in r["models"].items()
+            if m.get("groups") and m["groups"]["all"]["labelled"]["nll"] is not None
+        ]
+        parts.append(
+            f"round {r['round']}: {lab['labels']} labels"
+            + (f" ({kinds})" if kinds else "")
+            + (f", ego NLL on them {' / '.join(nll)}" if nll else "")
+        )
+    return ["- DAgger probe: " + "; ".join(parts) + f" ({probe_dir / 'probe.md'})"]
 
 
 def _slug(name: str) -> str:
