@@ -1,7 +1,7 @@
 """`motionlm demo`: the whole pipeline end to end, through the same CLI a user types.
 
     motionlm demo --out runs/demo            # the default: about 15 min on a 2-core CPU
-    motionlm demo --out runs/demo --quick    # a one-minute smoke run (CI)
+    motionlm demo --out runs/demo --quick    # a smoke run of every stage (CI; ~12 min here)
     motionlm demo --out runs/demo --from eval   # rerun from a stage, keeping earlier outputs
 
 Stages (each is one `motionlm <command>` call, logged with its arguments):
