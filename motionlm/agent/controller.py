@@ -54,6 +54,13 @@ class ControllerConfig:
     acc_range: tuple[float, float] = ACC_RANGE
     steer_range: tuple[float, float] = STEER_RANGE
     min_plan_speed: float = 0.3  # m/s: below it the plan is "stop" and steering is held at 0
+    # Jerk limit (None: off, the deadbeat tracker): the acceleration command moves at most
+    # max_jerk * dt from the previous frame's command (`limit_jerk`), so a replan's new
+    # start acceleration is reached over several frames instead of one. Braking is never
+    # delayed where it is needed: a command at or below jerk_bypass_acc (m/s^2) is passed at
+    # once whatever the previous one (0.0: any increase of braking passes).
+    max_jerk: float | None = None  # m/s^3
+    jerk_bypass_acc: float = -3.0  # m/s^2
 
     def __post_init__(self) -> None:
         if self.dt <= 0 or self.vehicle_length <= 0:
@@ -62,6 +69,13 @@ class ControllerConfig:
             raise ValueError(
                 f"ControllerConfig: lookahead_s={self.lookahead_s} and speed_time_constant_s="
                 f"{self.speed_time_constant_s} must be >= dt={self.dt}"
+            )
+        if self.max_jerk is not None and not self.max_jerk > 0:
+            raise ValueError(f"ControllerConfig: max_jerk={self.max_jerk} must be > 0 or None")
+        if not self.jerk_bypass_acc <= 0:
+            raise ValueError(
+                f"ControllerConfig: jerk_bypass_acc={self.jerk_bypass_acc} must be <= 0 (a "
+                "braking command)"
             )
 
 
@@ -149,15 +163,38 @@ def interpolate_plan(
     return np.concatenate([pts[:1], seg.reshape(-1, 2)])  # (T * k + 1, 2)
 
 
+def limit_jerk(acc: float, prev_acc: float | None, cfg: ControllerConfig) -> float:
+    """The acceleration command `acc` rate-limited to |acc - prev_acc| <= cfg.max_jerk * dt.
+
+    Unchanged when the limit is off (cfg.max_jerk None) or there is no previous command
+    (prev_acc None: the first frame, or after a stretch the policy did not drive). Braking
+    harder than the previous command is passed at once when `acc` <= cfg.jerk_bypass_acc:
+    the limit smooths plan switches but never holds back a brake the plan needs.
+    """
+    if cfg.max_jerk is None or prev_acc is None:
+        return float(acc)
+    step = cfg.max_jerk * cfg.dt
+    if acc > prev_acc + step:
+        return float(prev_acc + step)
+    if acc < prev_acc - step and acc > cfg.jerk_bypass_acc:
+        return float(prev_acc - step)
+    return float(acc)
+
+
 def track(
-    state: VehicleState, dense_plan: np.ndarray, step: int, cfg: ControllerConfig | None = None
+    state: VehicleState,
+    dense_plan: np.ndarray,
+    step: int,
+    cfg: ControllerConfig | None = None,
+    prev_acc: float | None = None,
 ) -> tuple[float, float]:
     """(acceleration m/s^2, steering rad) that keep the vehicle on `dense_plan`.
 
     dense_plan: (S, 2) positions at the simulation rate, index 0 = the replan time (from
     `interpolate_plan`); step: frames elapsed since the replan (the vehicle should now be
     near dense_plan[step]). Past the plan's end the last segment is extrapolated.
-    Outputs are clipped to cfg.acc_range / cfg.steer_range.
+    Outputs are clipped to cfg.acc_range / cfg.steer_range. prev_acc: the previous frame's
+    acceleration command, read only with cfg.max_jerk set (`limit_jerk`).
     """
     cfg = cfg or ControllerConfig()
     q = np.asarray(dense_plan, np.float64)
@@ -195,6 +232,7 @@ def track(
     v1 = max(n2 / dt - along_err / cfg.speed_time_constant_s, 0.0)  # plans never reverse
     acc = (v1 - v) / dt
     acc = min(max(acc, cfg.acc_range[0]), cfg.acc_range[1])
+    acc = limit_jerk(acc, prev_acc, cfg)
     steer = min(max(steer, cfg.steer_range[0]), cfg.steer_range[1])
     return float(acc), float(steer)
 

@@ -196,6 +196,7 @@ class PlanFollower:
         token_dt: float = 0.5,
         controller: ControllerConfig | None = None,
         update_target_speed: bool = True,
+        plan_blend_steps: int = 0,
     ) -> None:
         self.name = name
         self.controller = controller or ControllerConfig()
@@ -210,15 +211,22 @@ class PlanFollower:
             )
         self.token_dt = token_dt
         self.update_target_speed = update_target_speed
+        # Frames over which a new plan's path is blended from the previous plan's (0: off):
+        # see `blend_plans`.
+        if int(plan_blend_steps) < 0:
+            raise PolicyError(f"{name}: plan_blend_steps={plan_blend_steps} must be >= 0")
+        self.plan_blend_steps = int(plan_blend_steps)
         self.last_plan: dict[str, Any] | None = None
         self.replanned = False
         self._dense: np.ndarray | None = None
         self._since = 0
+        self._prev_acc: float | None = None  # the last acceleration command (jerk limit)
         self.recorder: Any = None
         self._own_recorder = False
 
     def reset(self, env: Any, seed: int, recorder: Any = None) -> None:
         self.last_plan, self._dense, self._since, self.replanned = None, None, 0, False
+        self._prev_acc = None
         self.seed = int(seed)
         if recorder is None and self.needs_history:
             from motionlm.sim import make_recorder
@@ -234,6 +242,7 @@ class PlanFollower:
         if self._own_recorder and self.recorder.num_steps <= env.unwrapped.step_count:
             self.recorder.record()
         self._dense = None  # the next act() replans from the state it is handed
+        self._prev_acc = None  # and the jerk limit starts from whatever it is doing
 
     def make_plan(self, env: Any, state: VehicleState) -> dict[str, Any]:
         """{"chosen": (T, 2) world waypoints at token_dt, ...viz extras}. Subclasses."""
@@ -247,9 +256,12 @@ class PlanFollower:
         if self.replanned:
             plan = self.make_plan(env, state)
             vel = state.speed * np.array([math.cos(state.heading), math.sin(state.heading)])
-            self._dense = interpolate_plan(
+            dense = interpolate_plan(
                 plan["chosen"], state.xy, vel, token_dt=self.token_dt, dt=self.controller.dt
             )
+            if self.plan_blend_steps and self._dense is not None:
+                dense = blend_plans(self._dense, self._since, dense, self.plan_blend_steps)
+            self._dense = dense
             self._since = 0
             self.last_plan = plan
             if self.update_target_speed:
@@ -257,9 +269,56 @@ class PlanFollower:
                 d = np.diff(self._dense[: round(2.0 / self.controller.dt) + 1], axis=0)
                 v_plan = float(np.linalg.norm(d, axis=-1).mean() / self.controller.dt)
                 env.unwrapped.vehicle.target_speed = float(np.clip(v_plan, 0.0, 40.0))
-        acc, steer = track(state, self._dense, self._since, self.controller)
+        acc, steer = track(state, self._dense, self._since, self.controller, self._prev_acc)
+        self._prev_acc = acc
         self._since += 1
         return np.array([acc, steer])
+
+
+def blend_plans(old: np.ndarray, since: int, new: np.ndarray, steps: int) -> np.ndarray:
+    """`new` (S, 2) dense plan whose first `steps` frames move like the previous plan `old`
+    (dense, `since` frames after its own replan) and hand over to `new` linearly.
+
+    Displacements from the replan point are blended: frame j of the result is new[0] +
+    w_j (old[since + j] - old[since]) + (1 - w_j) (new[j] - new[0]), w_j = 1 - j / (steps + 1)
+    for j <= steps, 0 after (the old plan extrapolated linearly past its end). The start
+    stays at the vehicle (new[0]) and a replan no longer switches the path in one frame.
+    """
+    old = np.asarray(old, np.float64)
+    new = np.asarray(new, np.float64)
+    n = min(int(steps), len(new) - 1)
+    if n < 1 or len(old) < 2:
+        return new
+    idx = since + np.arange(n + 1)
+    over = np.maximum(idx - (len(old) - 1), 0)[:, None]
+    o = old[np.minimum(idx, len(old) - 1)] + over * (old[-1] - old[-2])  # (n+1, 2)
+    w = (1.0 - np.arange(n + 1) / (n + 1))[:, None]
+    out = new.copy()
+    out[: n + 1] = new[0] + w * (o - o[0]) + (1 - w) * (new[: n + 1] - new[0])
+    return out
+
+
+def hysteresis_choice(
+    modes: np.ndarray, prob: np.ndarray, previous: np.ndarray, ratio: float
+) -> int:
+    """Index of the mode to follow: of the modes at least 1 / `ratio` times as likely as the
+    most likely one, the one closest to the previous plan's remaining path (so a mode much
+    less likely than the best is never kept, and the best wins when nothing else is close).
+
+    modes: (K, T, 2) candidate waypoints; prob: (K,) their probabilities; previous: (T, 2) the
+    previous plan at the same times (NaN rows where it has no waypoint). Closeness is the mean
+    distance over the rows the previous plan covers. ratio <= 1 or no previous row: the most
+    likely mode (argmax prob, first on ties).
+    """
+    prob = np.asarray(prob, np.float64)
+    best = int(np.argmax(prob))
+    prev = np.asarray(previous, np.float64)
+    ok = np.all(np.isfinite(prev), axis=-1)
+    if ratio <= 1.0 or not ok.any() or len(prob) < 2:
+        return best
+    dist = np.linalg.norm(np.asarray(modes, np.float64)[:, ok] - prev[ok], axis=-1).mean(-1)
+    dist[prob * ratio < prob[best]] = np.inf
+    return int(np.argmin(dist))
 
 
 class ConstantVelocityPolicy(PlanFollower):
@@ -381,6 +440,10 @@ class ModelPolicy(PlanFollower):
         plan_tokens: int | None = None,
         plan_start: PlanStart = "trained",
         planner: Any = None,
+        controller: ControllerConfig | None = None,
+        mode_hysteresis: float = 1.0,
+        hysteresis_tokens: int = 6,
+        plan_blend_steps: int = 0,
     ) -> None:
         if plan_choice not in PLAN_CHOICES:
             raise PolicyError(f"plan_choice={plan_choice!r}: expected one of {PLAN_CHOICES}")
@@ -397,6 +460,17 @@ class ModelPolicy(PlanFollower):
         self.top_p = float(top_p)
         self.base_seed = int(seed)
         self.num_modes = int(num_modes)
+        # Mode choice with hysteresis ("mode" / "checked"): keep following the mode closest
+        # to the previous plan's remaining first `hysteresis_tokens` waypoints unless the most
+        # likely mode is more than `mode_hysteresis` times as likely (1.0: off, always the most
+        # likely mode). See `hysteresis_choice`.
+        if not float(mode_hysteresis) >= 1.0 or int(hysteresis_tokens) < 1:
+            raise PolicyError(
+                f"mode_hysteresis={mode_hysteresis} must be >= 1 and hysteresis_tokens="
+                f"{hysteresis_tokens} >= 1"
+            )
+        self.mode_hysteresis = float(mode_hysteresis)
+        self.hysteresis_tokens = int(hysteresis_tokens)
         self.pretrained: Any = None  # set for eager checkpoints
         # Tokens sampled per replan (None: the model's full horizon, 16 = 8 s). Fewer tokens
         # cost proportionally less; the ego only follows the first replan_every_s of a plan.
@@ -422,6 +496,8 @@ class ModelPolicy(PlanFollower):
             name or (Path(checkpoint_path).name if checkpoint_path else "model"),
             replan_every_s=replan_every_s,
             token_dt=features.token_dt,
+            controller=controller,
+            plan_blend_steps=plan_blend_steps,
         )
 
     def _eager(self, path: str | Path, device: str) -> tuple[EagerPlanner, Any]:
@@ -464,6 +540,7 @@ class ModelPolicy(PlanFollower):
 
         rep = copy.copy(self)
         rep.last_plan, rep._dense, rep._since, rep.replanned = None, None, 0, False
+        rep._prev_acc = None
         rep.recorder, rep._own_recorder = None, False
         rep._plan_fn, rep._gen, rep.batcher, rep.batch_slot = None, None, None, 0
         return rep
@@ -506,7 +583,17 @@ class ModelPolicy(PlanFollower):
         ego_modes = aggregate_modes(kept[:, :1].astype(np.float32), w.start_valid[:1], num_modes=K)
         ego_world = from_frame(xy[:, 0], w.origin)  # (R, T, 2)
         modes_world = from_frame(ego_modes.xy[:, 0].astype(np.float64), w.origin)  # (K, T, 2)
-        chosen = modes_world[0] if self.plan_choice in ("mode", "checked") else ego_world[0]
+        chosen_mode = 0
+        if self.plan_choice in ("mode", "checked") and self.mode_hysteresis > 1.0:
+            chosen_mode = hysteresis_choice(
+                modes_world[:, : self.hysteresis_tokens],
+                ego_modes.prob,
+                self._previous_path(modes_world.shape[1])[: self.hysteresis_tokens],
+                self.mode_hysteresis,
+            )
+        chosen = (
+            modes_world[chosen_mode] if self.plan_choice in ("mode", "checked") else ego_world[0]
+        )
         assignment = np.full(len(xy), -1, np.int64)  # -1: dropped by the check
         assignment[keep] = np.asarray(ego_modes.assignment, np.int64)
         return {
@@ -515,8 +602,21 @@ class ModelPolicy(PlanFollower):
             "kept": keep,
             "mode_prob": np.asarray(ego_modes.prob, np.float32),
             "modes": modes_world.astype(np.float32),
+            "chosen_mode": chosen_mode,
             "chosen": chosen,
         }
+
+    def _previous_path(self, T: int) -> np.ndarray:
+        """(T, 2) the plan being followed at this replan's token times token_dt * (1..T)
+        from now (NaN rows past its end, all NaN without one): what hysteresis compares."""
+        out = np.full((T, 2), np.nan)
+        if self._dense is None:
+            return out
+        k = round(self.token_dt / self.controller.dt)
+        idx = self._since + k * np.arange(1, T + 1)
+        ok = idx < len(self._dense)
+        out[ok] = self._dense[idx[ok]]
+        return out
 
 
 class EagerPlanner:
@@ -668,8 +768,13 @@ def reset_policy(policy: Any, env: Any, seed: int, recorder: Any) -> None:
 def load_policy(spec: str | Path, **kwargs: Any) -> Any:
     """Resolve a policy spec: "expert", "constant-velocity", a run / checkpoint /
     pretrained_model dir (ModelPolicy) or an export dir with export.json (ExportedPolicy).
-    `kwargs` go to model policies (num_rollouts, plan_choice, temperature, top_p, seed)."""
+    `kwargs` go to model policies (num_rollouts, plan_choice, temperature, top_p, seed,
+    mode_hysteresis, plan_blend_steps, ...); `max_jerk` / `jerk_bypass_acc` set the tracking
+    controller's jerk limit (ControllerConfig) of model and expert-plan policies."""
     kind = policy_kind(spec)
+    limit = {k: kwargs.pop(k) for k in ("max_jerk", "jerk_bypass_acc") if k in kwargs}
+    if limit:
+        kwargs["controller"] = ControllerConfig(**limit)
     if kind == "expert":
         return ExpertPolicy()
     if kind == "constant-velocity":
@@ -684,7 +789,13 @@ def load_policy(spec: str | Path, **kwargs: Any) -> Any:
         return cls(replan_every_s=every)
     if kind in ("expert-plan", "expert-tokens"):
         every = kwargs.get("replan_every_s", 0.5)
-        return ExpertPlanPolicy(kind, tokenize=kind == "expert-tokens", replan_every_s=every)
+        return ExpertPlanPolicy(
+            kind,
+            tokenize=kind == "expert-tokens",
+            replan_every_s=every,
+            controller=kwargs.get("controller"),
+            plan_blend_steps=kwargs.get("plan_blend_steps", 0),
+        )
     if kind == "export":
         return ExportedPolicy(Path(str(spec).strip()), **kwargs)
     return ModelPolicy(Path(str(spec).strip()), **kwargs)

@@ -115,6 +115,39 @@ def add_cli(parser: argparse.ArgumentParser) -> None:
         help="seconds between replans (a multiple of the 0.1 s simulation step; default: the "
         "0.5 s token rate)",
     )
+    parser.add_argument(
+        "--max-jerk",
+        type=float,
+        default=None,
+        metavar="J",
+        help="plan followers: rate-limit the tracker's acceleration command to J m/s^3 "
+        "(default: off, the deadbeat tracker); braking at or below --jerk-bypass-acc passes "
+        "at once",
+    )
+    parser.add_argument(
+        "--jerk-bypass-acc",
+        type=float,
+        default=None,
+        metavar="A",
+        help="with --max-jerk: a command at or below A m/s^2 is never rate limited (default "
+        "-3.0; 0 lets any increase of braking through)",
+    )
+    parser.add_argument(
+        "--mode-hysteresis",
+        type=float,
+        default=1.0,
+        metavar="R",
+        help="--plan-choice mode/checked: keep the mode closest to the previous plan unless the "
+        "most likely one is more than R times as likely (default 1.0: off)",
+    )
+    parser.add_argument(
+        "--plan-blend-steps",
+        type=int,
+        default=0,
+        metavar="N",
+        help="plan followers: blend a new plan's path from the previous plan's over its first "
+        "N frames (default 0: off)",
+    )
     parser.add_argument("--temperature", type=float, default=1.0, help="sampling temperature")
     parser.add_argument(
         "--top-p",
@@ -195,11 +228,23 @@ def run_cli(args: argparse.Namespace) -> int:
     }
     if args.plan_tokens is not None:
         model_kw["plan_tokens"] = args.plan_tokens
+    follow_kw: dict = {}  # plan followers' smoothing options, only when set
+    if args.max_jerk is not None:
+        follow_kw["max_jerk"] = args.max_jerk
+    if args.jerk_bypass_acc is not None:
+        if args.max_jerk is None:
+            raise ValueError("--jerk-bypass-acc needs --max-jerk")
+        follow_kw["jerk_bypass_acc"] = args.jerk_bypass_acc
+    if args.plan_blend_steps:
+        follow_kw["plan_blend_steps"] = args.plan_blend_steps
+    model_kw.update(follow_kw)
+    if args.mode_hysteresis != 1.0:
+        model_kw["mode_hysteresis"] = args.mode_hysteresis
     from motionlm.agent.policy import BUILTIN_POLICIES
 
     builtin = BUILTIN_POLICIES.get(args.model.strip().lower())
     if builtin in ("expert-plan", "expert-tokens"):
-        policy_kwargs: dict = {"replan_every_s": args.replan_every}
+        policy_kwargs: dict = {"replan_every_s": args.replan_every, **follow_kw}
     else:
         policy_kwargs = {} if builtin else model_kw
     if args.scenarios:

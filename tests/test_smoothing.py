@@ -1,0 +1,176 @@
+"""Smoothing options of plan following: the tracker's jerk limit, mode choice with hysteresis
+and plan blending. Each is off by default; on, it bounds what it promises and leaves braking
+the plan needs untouched."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from motionlm.agent.controller import (
+    ControllerConfig,
+    VehicleState,
+    bicycle_step,
+    interpolate_plan,
+    limit_jerk,
+    track,
+)
+from motionlm.agent.policy import (
+    ModelPolicy,
+    PolicyError,
+    blend_plans,
+    hysteresis_choice,
+    load_policy,
+)
+
+LIMITED = ControllerConfig(max_jerk=2.0)  # 0.2 m/s^2 per 0.1 s frame
+
+
+def straight_plan(v0: float, v_plan: float) -> tuple[VehicleState, np.ndarray]:
+    """A vehicle at v0 on the x axis and a dense straight plan at v_plan from it."""
+    s = VehicleState(np.zeros(2), 0.0, v0)
+    plan = np.stack([v_plan * 0.5 * np.arange(1, 17), np.zeros(16)], -1)  # (16, 2) at 2 Hz
+    return s, interpolate_plan(plan, s.xy, np.array([v0, 0.0]))
+
+
+def run(s: VehicleState, dense: np.ndarray, cfg: ControllerConfig, n: int) -> np.ndarray:
+    acc, out = 0.0, []
+    for i in range(n):
+        acc, steer = track(s, dense, i, cfg, prev_acc=acc)
+        out.append(acc)
+        s = bicycle_step(s, acc, steer)
+    return np.array(out)
+
+
+def test_jerk_limit_bounds_the_acceleration_change_on_a_step_of_plan_speed():
+    s, dense = straight_plan(15.0, 20.0)  # the plan asks for +5 m/s at once
+    free = run(s, dense, ControllerConfig(), 10)
+    limited = run(s, dense, LIMITED, 30)
+    assert free[0] == pytest.approx(6.0)  # deadbeat: the full range in the first frame
+    steps = np.abs(np.diff(np.concatenate([[0.0], limited])))
+    assert steps.max() <= 0.2 + 1e-9
+    np.testing.assert_allclose(limited[:5], [0.2, 0.4, 0.6, 0.8, 1.0], atol=1e-9)
+    assert limited.max() > 2.0  # it still speeds up towards the plan
+
+
+def test_an_emergency_brake_reaches_full_deceleration_in_the_first_frame():
+    s, dense = straight_plan(20.0, 0.0)  # stop now
+    acc, _ = track(s, dense, 0, LIMITED, prev_acc=1.0)
+    assert acc == pytest.approx(-6.0)
+    # A mild slow-down above the bypass is smoothed; with bypass 0 any harder braking passes.
+    assert limit_jerk(-1.0, 0.0, LIMITED) == pytest.approx(-0.2)
+    assert limit_jerk(-1.0, 0.0, ControllerConfig(max_jerk=2.0, jerk_bypass_acc=0.0)) == -1.0
+    assert limit_jerk(-3.5, -0.5, LIMITED) == -3.5
+    # Releasing a brake is rate limited too (no lurch after an emergency stop).
+    assert limit_jerk(0.0, -6.0, LIMITED) == pytest.approx(-5.8)
+
+
+def test_limit_off_or_no_previous_command_is_the_old_tracker():
+    s, dense = straight_plan(15.0, 20.0)
+    old = track(s, dense, 0, ControllerConfig())
+    assert track(s, dense, 0, ControllerConfig(), prev_acc=0.0) == old
+    assert track(s, dense, 0, LIMITED, prev_acc=None) == old
+    assert limit_jerk(3.0, 0.0, ControllerConfig()) == 3.0
+    with pytest.raises(ValueError, match="max_jerk"):
+        ControllerConfig(max_jerk=0.0)
+    with pytest.raises(ValueError, match="jerk_bypass_acc"):
+        ControllerConfig(max_jerk=1.0, jerk_bypass_acc=1.0)
+
+
+def modes_and_previous() -> tuple[np.ndarray, np.ndarray]:
+    """Two hand-built modes 6 tokens long: 0 keeps 20 m/s in lane, 1 drifts 3.5 m left;
+    the previous plan was the drifting one."""
+    t = 0.5 * np.arange(1, 7)
+    keep = np.stack([20 * t, np.zeros(6)], -1)
+    left = np.stack([20 * t, 3.5 * t / 3.0], -1)
+    return np.stack([keep, left]), left + 0.1
+
+
+def test_hysteresis_keeps_the_previous_mode_unless_the_new_one_is_much_more_likely():
+    modes, prev = modes_and_previous()
+    assert hysteresis_choice(modes, [0.55, 0.45], prev, 1.5) == 1  # slightly more likely: keep
+    assert hysteresis_choice(modes, [0.80, 0.20], prev, 1.5) == 0  # 4x as likely: switch
+    assert hysteresis_choice(modes, [0.55, 0.45], prev, 1.0) == 0  # off: the most likely
+    none = np.full_like(prev, np.nan)
+    assert hysteresis_choice(modes, [0.45, 0.55], none, 3.0) == 1  # no previous: most likely
+    # Only the rows the previous plan covers count.
+    part = prev.copy()
+    part[3:] = np.nan
+    assert hysteresis_choice(modes, [0.55, 0.45], part, 1.5) == 1
+
+
+class TwoModeRuntime:
+    """A plan_fn whose 16 ego rollouts form two modes: 9 in lane, 7 drifting left (A=1)."""
+
+    def __init__(self, left_first: bool):
+        self.calls = 0
+        self.left_first = left_first
+
+    def __call__(self, batch):
+        self.calls += 1
+        t = 0.5 * np.arange(1, 17)
+        keep = np.stack([20 * t, np.zeros(16)], -1)
+        left = np.stack([20 * t, np.minimum(t, 3.0) * 1.2], -1)
+        # First call: the left mode is the likely one; then the lane mode is, narrowly.
+        n_left = 12 if (self.calls == 1 and self.left_first) else 7
+        xy = np.stack([left] * n_left + [keep] * (16 - n_left))[:, None]  # (16, 1, 16, 2)
+        return xy.astype(np.float32), np.zeros((16, 1, 16), np.int64)
+
+
+def test_model_policy_hysteresis_follows_the_previous_mode_through_replans():
+    from motionlm.sim.env import make_env
+
+    feats = _features()
+    chosen = {}
+    for h in (1.0, 2.0):
+        pol = ModelPolicy(
+            plan_fn_factory=lambda seed: TwoModeRuntime(True), features=feats, mode_hysteresis=h
+        )
+        env = make_env("highway", {"vehicles_count": 4, "duration": 2})
+        env.reset(seed=3)
+        pol.reset(env, 3)
+        modes = []
+        for _ in range(11):  # replans at frames 0, 5, 10
+            pol.act(env)
+            if pol.replanned:
+                modes.append((pol.last_plan["chosen_mode"], pol.last_plan["mode_prob"].tolist()))
+            env.step(np.zeros(2, np.float32))
+        chosen[h] = modes
+    # Off: the most likely mode at every replan (left first, then lane at 9/16 vs 7/16).
+    assert [m for m, _ in chosen[1.0]] == [0, 0, 0]
+    assert chosen[1.0][1][1][:2] == pytest.approx([9 / 16, 7 / 16])
+    # Ratio 2: 9/16 is not twice 7/16, so the drifting plan begun at the first replan is kept.
+    assert [m for m, _ in chosen[2.0]] == [0, 1, 1]
+    with pytest.raises(PolicyError, match="mode_hysteresis"):
+        ModelPolicy(
+            plan_fn_factory=lambda seed: TwoModeRuntime(True), features=feats, mode_hysteresis=0.5
+        )
+
+
+def _features():
+    from motionlm.features import FeatureConfig
+
+    return FeatureConfig()
+
+
+def test_blend_plans_hands_over_from_the_old_path_to_the_new():
+    old = np.stack([np.arange(41) * 2.0, np.zeros(41)], -1)  # 20 m/s along x
+    new = np.stack([4.0 + np.arange(41) * 2.0, 0.1 * np.arange(41)], -1)  # drifts in y
+    out = blend_plans(old, 5, new, 4)
+    np.testing.assert_allclose(out[0], new[0])
+    np.testing.assert_allclose(out[5:], new[5:])
+    # y displacement: weights 1 - j/5 on the old (0) plan for j = 1..4.
+    np.testing.assert_allclose(out[1:5, 1], [0.1 * j * j / 5 for j in range(1, 5)], atol=1e-12)
+    np.testing.assert_allclose(blend_plans(old, 5, new, 0), new)
+
+
+def test_load_policy_passes_the_jerk_limit_and_the_expert_plan_stays_bounded():
+    from motionlm.eval.closed_loop import run_episode
+
+    pol = load_policy("expert-plan", max_jerk=2.0, jerk_bypass_acc=-3.0, plan_blend_steps=3)
+    assert pol.controller.max_jerk == 2.0 and pol.plan_blend_steps == 3
+    row, ep = run_episode(pol, "highway", 5, {"vehicles_count": 10, "duration": 4})
+    acc = ep.controls[:, 0][np.isfinite(ep.controls[:, 0])]
+    d = np.diff(acc)
+    assert np.all((np.abs(d) <= 0.2 + 1e-9) | (acc[1:] <= -3.0)), d
+    assert row["collision"] == 0.0
