@@ -4,6 +4,8 @@ the plan needs untouched."""
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
@@ -13,6 +15,7 @@ from motionlm.agent.controller import (
     bicycle_step,
     interpolate_plan,
     limit_jerk,
+    start_velocity,
     track,
 )
 from motionlm.agent.policy import (
@@ -174,3 +177,63 @@ def test_load_policy_passes_the_jerk_limit_and_the_expert_plan_stays_bounded():
     d = np.diff(acc)
     assert np.all((np.abs(d) <= 0.2 + 1e-9) | (acc[1:] <= -3.0)), d
     assert row["collision"] == 0.0
+
+
+def replan_loop(cfg: ControllerConfig, frames: int = 150) -> np.ndarray:
+    """Follow a straight bicycle path whose acceleration is sin(t / 15) m/s^2 (true mean abs
+    jerk 0.435 m/s^3), replanning every 0.5 s with its next 16 waypoints; the commands."""
+    s = VehicleState(np.zeros(2), 0.0, 20.0)
+    truth = [s]
+    for t in range(frames + 90):
+        truth.append(bicycle_step(truth[-1], math.sin(t / 15), 0.0))
+    s, prev, accs, t = truth[0], None, [], 0
+    while t < frames:
+        plan = np.array([truth[t + 5 * k].xy for k in range(1, 17)])
+        dense = interpolate_plan(plan, s.xy, start_velocity(s, prev, cfg), method=cfg.interpolation)
+        for i in range(5):
+            prev, steer = track(s, dense, i, cfg, prev)
+            accs.append(prev)
+            s = bicycle_step(s, prev, steer)
+            t += 1
+    assert np.linalg.norm(s.xy - truth[t].xy) < 0.01  # every variant stays on the path
+    return np.array(accs)
+
+
+def test_c2_spline_with_the_discrete_start_tracks_a_smooth_plan_at_its_own_jerk():
+    true_jerk = np.abs(np.diff(np.sin(np.arange(150) / 15))).mean() / 0.1
+    assert true_jerk == pytest.approx(0.435, abs=1e-3)
+    jerk = {
+        (i, v): np.abs(
+            np.diff(replan_loop(ControllerConfig(interpolation=i, start_velocity=v)))
+        ).mean()
+        / 0.1
+        for i in ("hermite", "c2")
+        for v in ("speed", "discrete")
+    }
+    # Catmull-Rom saws inside each 0.5 s plan; the replan resets the a dt^2 / 2 lag at once.
+    assert jerk["hermite", "speed"] > 3 * true_jerk
+    assert jerk["hermite", "discrete"] > 2.5 * true_jerk
+    assert jerk["c2", "speed"] > 2.5 * true_jerk
+    assert jerk["c2", "discrete"] == pytest.approx(true_jerk, rel=0.02)
+
+
+def test_c2_spline_passes_through_the_waypoints_with_the_start_velocity():
+    k = np.arange(1, 9)
+    plan = np.stack([10 * k + 0.25 * k**2, 0.3 * np.sin(k)], -1)  # 20 m/s, +2 m/s^2, weaving
+    dense = interpolate_plan(plan, np.zeros(2), np.array([20.0, 0.0]), method="c2")
+    np.testing.assert_allclose(dense[5::5], plan, atol=1e-9)
+    v0 = (-3 * dense[0] + 4 * dense[1] - dense[2]) / 0.2  # second-order derivative at 0
+    np.testing.assert_allclose(v0, [20.0, 0.0], atol=0.1)
+
+    def acc_jump(d: np.ndarray) -> float:  # largest change of the 10 Hz acceleration
+        return float(np.abs(np.diff(np.diff(d, 2, axis=0) / 0.01, axis=0)).max())
+
+    cr = interpolate_plan(plan, np.zeros(2), np.array([20.0, 0.0]))
+    assert acc_jump(dense) < 0.75 * acc_jump(cr)  # 1.27 vs 1.77 m/s^2 per frame
+    with pytest.raises(ValueError, match="method"):
+        interpolate_plan(plan, np.zeros(2), method="linear")
+    s = VehicleState(np.zeros(2), 0.0, 20.0)
+    cfg = ControllerConfig(start_velocity="discrete")
+    np.testing.assert_allclose(start_velocity(s, 2.0, cfg), [19.9, 0.0])
+    np.testing.assert_allclose(start_velocity(s, None, cfg), [20.0, 0.0])
+    np.testing.assert_allclose(start_velocity(s, 2.0, ControllerConfig()), [20.0, 0.0])

@@ -39,6 +39,8 @@ from typing import Any
 
 import numpy as np
 
+INTERPOLATIONS: tuple[str, ...] = ("hermite", "c2")  # interpolate_plan's methods
+START_VELOCITIES: tuple[str, ...] = ("speed", "discrete")  # ControllerConfig.start_velocity
 ACC_RANGE: tuple[float, float] = (-6.0, 6.0)  # m/s^2, as motionlm.sim.make_env sets it
 STEER_RANGE: tuple[float, float] = (-math.pi / 3, math.pi / 3)  # rad, as make_env sets it
 
@@ -60,6 +62,15 @@ class ControllerConfig:
     # delayed where it is needed: a command at or below jerk_bypass_acc (m/s^2) is passed at
     # once whatever the previous one (0.0: any increase of braking passes).
     max_jerk: float | None = None  # m/s^3
+    # How plans are resampled to dt (`interpolate_plan` method): "hermite" or "c2".
+    interpolation: str = "hermite"
+    # The spline's start velocity at a replan: "speed" (the vehicle's speed along its
+    # heading) or "discrete" (speed - a_prev * dt / 2, a_prev the last acceleration command).
+    # The bicycle moves a frame at the speed *before* the update, so its positions follow the
+    # speeds of the frame midpoints; "discrete" makes the new spline's first frame cover
+    # speed * dt, as the vehicle will, instead of leaving an a_prev dt^2 / 2 along-track
+    # error the tracker corrects at once (with "c2": a smooth plan's own jerk, not a saw).
+    start_velocity: str = "speed"
     jerk_bypass_acc: float = -3.0  # m/s^2
 
     def __post_init__(self) -> None:
@@ -69,6 +80,16 @@ class ControllerConfig:
             raise ValueError(
                 f"ControllerConfig: lookahead_s={self.lookahead_s} and speed_time_constant_s="
                 f"{self.speed_time_constant_s} must be >= dt={self.dt}"
+            )
+        if self.interpolation not in INTERPOLATIONS:
+            raise ValueError(
+                f"ControllerConfig: interpolation={self.interpolation!r}, expected one of "
+                f"{INTERPOLATIONS}"
+            )
+        if self.start_velocity not in START_VELOCITIES:
+            raise ValueError(
+                f"ControllerConfig: start_velocity={self.start_velocity!r}, expected one of "
+                f"{START_VELOCITIES}"
             )
         if self.max_jerk is not None and not self.max_jerk > 0:
             raise ValueError(f"ControllerConfig: max_jerk={self.max_jerk} must be > 0 or None")
@@ -128,6 +149,7 @@ def interpolate_plan(
     start_velocity: np.ndarray | None = None,
     token_dt: float = 0.5,
     dt: float = 0.1,
+    method: str = "hermite",
 ) -> np.ndarray:
     """Resample a plan to the simulation rate with a cubic Hermite (Catmull-Rom) spline.
 
@@ -135,7 +157,16 @@ def interpolate_plan(
     start_xy: (2,) the position at time 0; start_velocity: (2,) the velocity there (m/s),
     used as the spline's first tangent (None: a finite difference).
     Returns (T * k + 1, 2) positions at times 0, dt, 2 dt, ... with k = token_dt / dt.
+
+    method: "hermite" (Catmull-Rom tangents: central differences, local, C1) or "c2" (the
+    cubic spline with continuous acceleration: tangents solved from all waypoints, the start
+    clamped to start_velocity, a natural end). Catmull-Rom's tangents are off by jerk *
+    token_dt^2 / 6, so on a plan whose acceleration changes the acceleration inside the
+    first segment, the only one a 0.5 s replan follows, saws by about jerk * token_dt and
+    jumps at every replan; the C2 spline follows a smooth plan's acceleration.
     """
+    if method not in INTERPOLATIONS:
+        raise ValueError(f"interpolate_plan: method={method!r}, expected one of {INTERPOLATIONS}")
     plan_xy = np.asarray(plan_xy, np.float64)
     if plan_xy.ndim != 2 or plan_xy.shape[1] != 2 or len(plan_xy) < 1:
         raise ValueError(f"interpolate_plan: plan_xy must be (T, 2), got {plan_xy.shape}")
@@ -153,6 +184,8 @@ def interpolate_plan(
         if start_velocity is not None
         else pts[1] - pts[0]
     )
+    if method == "c2" and len(pts) > 2:
+        tan = _c2_tangents(pts, tan[0])
     s = np.arange(1, k + 1) / k  # (k,) fractions of a segment, the segment end included
     h00 = 2 * s**3 - 3 * s**2 + 1
     h10 = s**3 - 2 * s**2 + s
@@ -161,6 +194,38 @@ def interpolate_plan(
     p0, p1, m0, m1 = pts[:-1, None], pts[1:, None], tan[:-1, None], tan[1:, None]  # (T, 1, 2)
     seg = h00[:, None] * p0 + h10[:, None] * m0 + h01[:, None] * p1 + h11[:, None] * m1
     return np.concatenate([pts[:1], seg.reshape(-1, 2)])  # (T * k + 1, 2)
+
+
+def _c2_tangents(pts: np.ndarray, m0: np.ndarray) -> np.ndarray:
+    """(N, 2) tangents (per knot step) of the C2 cubic spline through uniform knots `pts`
+    (N, 2) with the first tangent m0 and zero second derivative at the last knot."""
+    n = len(pts) - 1
+    a = np.zeros((n, n))
+    b = np.zeros((n, 2))
+    for r, i in enumerate(range(1, n + 1)):  # unknown tangents m_1 .. m_n
+        if i < n:  # continuous second derivative at knot i
+            a[r, r] = 4.0
+            if r > 0:
+                a[r, r - 1] = 1.0
+            a[r, r + 1] = 1.0
+            b[r] = 3.0 * (pts[i + 1] - pts[i - 1]) - (m0 if i == 1 else 0.0)
+        else:  # natural end: m_{n-1} + 2 m_n = 3 (p_n - p_{n-1})
+            a[r, r] = 2.0
+            if r > 0:
+                a[r, r - 1] = 1.0
+            b[r] = 3.0 * (pts[n] - pts[n - 1]) - (m0 if n == 1 else 0.0)
+    return np.concatenate([np.asarray(m0, np.float64)[None], np.linalg.solve(a, b)])
+
+
+def start_velocity(
+    state: VehicleState, prev_acc: float | None, cfg: ControllerConfig
+) -> np.ndarray:
+    """(2,) the velocity a replan's spline starts with (cfg.start_velocity): the speed along
+    the heading, less prev_acc * dt / 2 with "discrete" and a previous command."""
+    v = float(state.speed)
+    if cfg.start_velocity == "discrete" and prev_acc is not None:
+        v -= float(prev_acc) * cfg.dt / 2
+    return v * np.array([math.cos(state.heading), math.sin(state.heading)])
 
 
 def limit_jerk(acc: float, prev_acc: float | None, cfg: ControllerConfig) -> float:

@@ -38,6 +38,7 @@ from motionlm.agent.controller import (
     VehicleState,
     ego_state,
     interpolate_plan,
+    start_velocity,
     track,
 )
 
@@ -255,9 +256,14 @@ class PlanFollower:
         self.replanned = self._dense is None or self._since >= self.replan_steps
         if self.replanned:
             plan = self.make_plan(env, state)
-            vel = state.speed * np.array([math.cos(state.heading), math.sin(state.heading)])
+            vel = start_velocity(state, self._prev_acc, self.controller)
             dense = interpolate_plan(
-                plan["chosen"], state.xy, vel, token_dt=self.token_dt, dt=self.controller.dt
+                plan["chosen"],
+                state.xy,
+                vel,
+                token_dt=self.token_dt,
+                dt=self.controller.dt,
+                method=self.controller.interpolation,
             )
             if self.plan_blend_steps and self._dense is not None:
                 dense = blend_plans(self._dense, self._since, dense, self.plan_blend_steps)
@@ -769,10 +775,11 @@ def load_policy(spec: str | Path, **kwargs: Any) -> Any:
     """Resolve a policy spec: "expert", "constant-velocity", a run / checkpoint /
     pretrained_model dir (ModelPolicy) or an export dir with export.json (ExportedPolicy).
     `kwargs` go to model policies (num_rollouts, plan_choice, temperature, top_p, seed,
-    mode_hysteresis, plan_blend_steps, ...); `max_jerk` / `jerk_bypass_acc` set the tracking
-    controller's jerk limit (ControllerConfig) of model and expert-plan policies."""
+    mode_hysteresis, plan_blend_steps, ...); `max_jerk`, `jerk_bypass_acc`, `interpolation`
+    and `start_velocity` set the tracking ControllerConfig of model and expert-plan policies."""
     kind = policy_kind(spec)
-    limit = {k: kwargs.pop(k) for k in ("max_jerk", "jerk_bypass_acc") if k in kwargs}
+    keys = ("max_jerk", "jerk_bypass_acc", "interpolation", "start_velocity")
+    limit = {k: kwargs.pop(k) for k in keys if k in kwargs}
     if limit:
         kwargs["controller"] = ControllerConfig(**limit)
     if kind == "expert":

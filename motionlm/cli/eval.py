@@ -133,6 +133,21 @@ def add_cli(parser: argparse.ArgumentParser) -> None:
         "-3.0; 0 lets any increase of braking through)",
     )
     parser.add_argument(
+        "--interpolation",
+        default=None,
+        choices=("hermite", "c2"),
+        help="plan followers: how plans are resampled to 10 Hz: hermite (Catmull-Rom, the "
+        "default) or c2 (the cubic spline with continuous acceleration)",
+    )
+    parser.add_argument(
+        "--start-velocity",
+        default=None,
+        choices=("speed", "discrete"),
+        help="plan followers: a replan's spline starts at the speed (default) or at the "
+        "discrete bicycle's midpoint speed, speed - last acceleration * dt / 2 (with --interpolation "
+        "c2 a smooth plan is then tracked at its own jerk)",
+    )
+    parser.add_argument(
         "--mode-hysteresis",
         type=float,
         default=1.0,
@@ -235,6 +250,10 @@ def run_cli(args: argparse.Namespace) -> int:
         if args.max_jerk is None:
             raise ValueError("--jerk-bypass-acc needs --max-jerk")
         follow_kw["jerk_bypass_acc"] = args.jerk_bypass_acc
+    if args.interpolation is not None:
+        follow_kw["interpolation"] = args.interpolation
+    if args.start_velocity is not None:
+        follow_kw["start_velocity"] = args.start_velocity
     if args.plan_blend_steps:
         follow_kw["plan_blend_steps"] = args.plan_blend_steps
     model_kw.update(follow_kw)
