@@ -17,6 +17,14 @@ mode ("mode"), the first sampled rollout ("sample"), or one greedy rollout ("gre
 moved to the world frame and tracked by the inverse-bicycle controller
 (`motionlm.agent.controller`) at every 0.1 s step until the next replan.
 
+Smoothing across replans (all off by default; `motionlm eval` flags of the same names):
+the tracker's `ControllerConfig` can resample plans with the C2 spline and start it at the
+discrete bicycle's velocity (interpolation="c2", start_velocity="discrete": a smooth plan is
+then tracked at its own jerk) and rate-limit the acceleration command (max_jerk, braking at
+or below jerk_bypass_acc passes at once); a PlanFollower can blend a new plan's path from
+the previous one (plan_blend_steps); a ModelPolicy can keep the mode closest to the plan it
+follows unless the most likely mode is much more likely (mode_hysteresis).
+
 The recorder: only one `SceneRecorder` may log an env (they tag vehicles with track ids).
 `reset(env, seed, recorder=rec)` shares the caller's recorder (the caller records after each
 env.step); without it the policy makes and feeds its own.
