@@ -237,3 +237,28 @@ def test_c2_spline_passes_through_the_waypoints_with_the_start_velocity():
     np.testing.assert_allclose(start_velocity(s, 2.0, cfg), [19.9, 0.0])
     np.testing.assert_allclose(start_velocity(s, None, cfg), [20.0, 0.0])
     np.testing.assert_allclose(start_velocity(s, 2.0, ControllerConfig()), [20.0, 0.0])
+
+
+def test_cli_flags_reach_the_plan_follower(tmp_path, capsys):
+    import json
+
+    from motionlm.cli import main
+
+    out = tmp_path / "s"
+    rc = main(
+        ["eval", "--model", "expert-plan", "--episodes", "1", "--seed", "100000", "--out",
+         str(out), "--env-config", "vehicles_count=5", "duration=1", "--max-jerk", "2",
+         "--jerk-bypass-acc", "-4", "--interpolation", "c2", "--start-velocity", "discrete"]
+    )  # fmt: skip
+    assert rc == 0
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["config"]["policy_kwargs"] == {
+        "replan_every_s": 0.5,
+        "max_jerk": 2.0,
+        "jerk_bypass_acc": -4.0,
+        "interpolation": "c2",
+        "start_velocity": "discrete",
+    }
+    rc = main(["eval", "--model", "expert", "--out", str(out), "--jerk-bypass-acc", "-1"])
+    assert rc == 2
+    assert "--jerk-bypass-acc needs --max-jerk" in capsys.readouterr().err
