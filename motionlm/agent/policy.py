@@ -783,10 +783,17 @@ def load_policy(spec: str | Path, **kwargs: Any) -> Any:
     """Resolve a policy spec: "expert", "constant-velocity", a run / checkpoint /
     pretrained_model dir (ModelPolicy) or an export dir with export.json (ExportedPolicy).
     `kwargs` go to model policies (num_rollouts, plan_choice, temperature, top_p, seed,
-    mode_hysteresis, plan_blend_steps, ...); `max_jerk`, `jerk_bypass_acc`, `interpolation`
-    and `start_velocity` set the tracking ControllerConfig of model and expert-plan policies."""
+    mode_hysteresis, plan_blend_steps, ...); `max_jerk`, `jerk_bypass_acc`, `interpolation`,
+    `start_velocity` and `speed_time_constant_s` set the tracking ControllerConfig of model and
+    expert-plan policies."""
     kind = policy_kind(spec)
-    keys = ("max_jerk", "jerk_bypass_acc", "interpolation", "start_velocity")
+    keys = (
+        "max_jerk",
+        "jerk_bypass_acc",
+        "interpolation",
+        "start_velocity",
+        "speed_time_constant_s",
+    )
     limit = {k: kwargs.pop(k) for k in keys if k in kwargs}
     if limit:
         kwargs["controller"] = ControllerConfig(**limit)
