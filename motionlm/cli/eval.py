@@ -138,6 +138,54 @@ def add_cli(parser: argparse.ArgumentParser) -> None:
         help="seconds between replans (a multiple of the 0.1 s simulation step; default: the "
         "0.5 s token rate)",
     )
+    parser.add_argument(
+        "--max-jerk",
+        type=float,
+        default=None,
+        metavar="J",
+        help="plan followers: rate-limit the tracker's acceleration command to J m/s^3 "
+        "(default: off, the deadbeat tracker); braking at or below --jerk-bypass-acc passes "
+        "at once",
+    )
+    parser.add_argument(
+        "--jerk-bypass-acc",
+        type=float,
+        default=None,
+        metavar="A",
+        help="with --max-jerk: a command at or below A m/s^2 is never rate limited (default "
+        "-3.0; 0 lets any increase of braking through)",
+    )
+    parser.add_argument(
+        "--interpolation",
+        default=None,
+        choices=("hermite", "c2"),
+        help="plan followers: how plans are resampled to 10 Hz: hermite (Catmull-Rom, the "
+        "default) or c2 (the cubic spline with continuous acceleration)",
+    )
+    parser.add_argument(
+        "--start-velocity",
+        default=None,
+        choices=("speed", "discrete"),
+        help="plan followers: a replan's spline starts at the speed (default) or at the "
+        "discrete bicycle's midpoint speed, speed - last acceleration * dt / 2 (with --interpolation "
+        "c2 a smooth plan is then tracked at its own jerk)",
+    )
+    parser.add_argument(
+        "--mode-hysteresis",
+        type=float,
+        default=1.0,
+        metavar="R",
+        help="--plan-choice mode/checked: keep the mode closest to the previous plan unless the "
+        "most likely one is more than R times as likely (default 1.0: off)",
+    )
+    parser.add_argument(
+        "--plan-blend-steps",
+        type=int,
+        default=0,
+        metavar="N",
+        help="plan followers: blend a new plan's path from the previous plan's over its first "
+        "N frames (default 0: off)",
+    )
     parser.add_argument("--temperature", type=float, default=1.0, help="sampling temperature")
     parser.add_argument(
         "--top-p",
@@ -247,12 +295,13 @@ def run_cli(args: argparse.Namespace) -> int:
             print("\n" + metrics_markdown(m, title=f"{name} decoding"))
         print(f"\nwrote {out}/open_loop.json, motion_metrics.json, motion_metrics.md")
         return 0
-    model_kw = _model_kwargs(args)
+    follow_kw = _follow_kwargs(args)
+    model_kw = {**_model_kwargs(args), **follow_kw}
     from motionlm.agent.policy import BUILTIN_POLICIES
 
     builtin = BUILTIN_POLICIES.get(args.model.strip().lower())
     if builtin in ("expert-plan", "expert-tokens"):
-        policy_kwargs: dict = {"replan_every_s": args.replan_every}
+        policy_kwargs: dict = {"replan_every_s": args.replan_every, **follow_kw}
     else:
         policy_kwargs = {} if builtin else model_kw
     if args.scenarios:
@@ -317,6 +366,26 @@ def _model_kwargs(args: argparse.Namespace) -> dict:
     }
     if args.plan_tokens is not None:
         kw["plan_tokens"] = args.plan_tokens
+    if args.mode_hysteresis != 1.0:
+        kw["mode_hysteresis"] = args.mode_hysteresis
+    return kw
+
+
+def _follow_kwargs(args: argparse.Namespace) -> dict:
+    """Plan followers' smoothing options (models and expert-plan), only those given."""
+    kw: dict = {}
+    if args.max_jerk is not None:
+        kw["max_jerk"] = args.max_jerk
+    if args.jerk_bypass_acc is not None:
+        if args.max_jerk is None:
+            raise ValueError("--jerk-bypass-acc needs --max-jerk")
+        kw["jerk_bypass_acc"] = args.jerk_bypass_acc
+    if args.interpolation is not None:
+        kw["interpolation"] = args.interpolation
+    if args.start_velocity is not None:
+        kw["start_velocity"] = args.start_velocity
+    if args.plan_blend_steps:
+        kw["plan_blend_steps"] = args.plan_blend_steps
     return kw
 
 
@@ -347,7 +416,7 @@ def _suite(args: argparse.Namespace) -> int:
         seed=args.seed,
         workers=args.workers,
         envs_per_worker=args.envs_per_worker,
-        policy_kwargs=_model_kwargs(args),
+        policy_kwargs={**_model_kwargs(args), **_follow_kwargs(args)},
         progress=True,
         backend=args.backend,
         address=args.address,
