@@ -1,13 +1,17 @@
 #!/usr/bin/env bash
-# The condition suite table: BC on the stock recipe, BC on a covering collection, a DAgger
-# round driven on the suite's conditions, each scored on the default suite with the expert and
-# constant velocity beside them.
-#   bash experiments/conditions.sh [EPISODES]   (held-out seeds per condition; default 100)
+# The condition-suite table: BC on the stock recipe, BC continued on a covering collection, and
+# one DAgger round driven on the suite's conditions, each scored on the default suite with the
+# expert and constant velocity beside them.
+#   bash experiments/conditions.sh [EPISODES] [CONDITIONS]
+#     EPISODES: held-out seeds per condition (default 100; the suite's seeds start at 910000)
+#     CONDITIONS: comma list of the default suite's conditions to score (default: all nine)
 # Needs the stock recipe's data/highway500 and runs/pre, runs/ft (experiments/reproduce.sh).
-# Steps already done (their output exists) are skipped, so a rerun continues where it stopped
-# (an interrupted suite evaluation keeps its finished cells).
+# Steps already done (their output exists) are skipped and a suite evaluation keeps its
+# finished cells, so a rerun continues where it stopped. Wall times on the 2-core CPU, shared
+# with other jobs: collection 45 min, fine-tuning 11 min, the DAgger round 28 min.
 set -euo pipefail
 EP=${1:-100}
+COND=${2:-}
 M=${MOTIONLM:-.venv/bin/motionlm}
 export OMP_NUM_THREADS=1
 D=data/highway500
@@ -18,11 +22,16 @@ log() { echo "[$(date +%T)] $*"; }
 [ -d runs/ft/checkpoints ] || { echo "run experiments/reproduce.sh first (runs/ft)"; exit 1; }
 [ -d $C/shards ] || { log collect; $M collect --suite cover --scenes 240 --out $C --workers 2 --seed 0; }
 $M data verify $C
-[ -d runs/ft-cover/checkpoints ] || { log finetune; $M finetune --init runs/pre --data $D --data $C --out runs/ft-cover max_steps=800; }
-[ -f runs/dagger-suite/rounds/000/DONE ] || { log dagger; $M dagger --init runs/ft-cover --data $D --data $C --suite default --out runs/dagger-suite --rounds 1 --episodes 36 --beta0 0 seed=350000 top_p=0.5 train_steps=600 eval_episodes=0 --rollout-workers 2; }
+# BC on the covering data: the stock BC fine-tuned on the stock data plus the covering scenes.
+[ -d runs/ft-cover/checkpoints ] || { log finetune; $M finetune --init runs/ft --data $D --data $C --out runs/ft-cover max_steps=300 warmup_steps=20 eval_every=150 save_every=150; }
+# One DAgger round from BC, the learner driving (beta 0), on the conditions BC fell short in.
+[ -f runs/dagger-suite/rounds/000/DONE ] || { log dagger; $M dagger --init runs/ft --data $D --suite default --conditions merge,roundabout,reckless-mix --out runs/dagger-suite --rounds 1 --episodes 9 --beta0 0 seed=350000 top_p=0.5 train_steps=400 eval_episodes=0 --rollout-workers 2; }
 DG=$(python3 -c "import json,sys; print(json.load(open(sys.argv[1]))['checkpoint'])" runs/dagger-suite/rounds/000/DONE)
+ln -sfn "$(cd "$(dirname "$DG")" && pwd)/$(basename "$DG")" runs/dagger-suite-r0
+$M dagger-probe runs/dagger-suite --data $D --out runs/dagger-suite/probe
 
-for m in runs/ft runs/ft-cover "$DG"; do
-  log "suite $m"
-  $M eval --suite default --model "$m" --baselines expert,constant-velocity --episodes "$EP" --out "$S/$(basename "$(dirname "$(dirname "$m")")")-$(basename "$m")" --workers 2 > /dev/null
-done
+CF=()
+[ -n "$COND" ] && CF=(--conditions "$COND")
+log suite
+$M eval --suite default "${CF[@]}" --model runs/dagger-suite-r0 \
+    --baselines constant-velocity,runs/ft,runs/ft-cover --episodes "$EP" --out "$S" --workers 2
