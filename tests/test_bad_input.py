@@ -109,6 +109,7 @@ DAGGER = "dagger --init {run} --data {ds} --out {out} --rounds 1 --episodes 1"
 EVAL_CKPT = "eval --model {run} --episodes 1 --out {out}"
 PROBE = "probe brake --model {run} --data {ds} --scenes all --rollouts 2"
 CONVERT = "data convert --format womd {womd.tfrecord} --out {out}"
+DG_PROBE = "dagger-probe {dg_probe} --data {ds} --out {out} --model init --max-windows 2"
 
 TABLE: list[Row] = [
     # --- dataset files
@@ -124,6 +125,7 @@ TABLE: list[Row] = [
     *(Row("eval --model {run} --open-loop --data {ds} --out {out}", f) for f in DATASET),
     *(Row("viz --data {ds} --scene 0 --rrd {out}/scene.rrd", f) for f in DATASET),
     *(Row(PROBE, f) for f in DATASET),
+    *(Row(DG_PROBE, f) for f in DATASET),
     # --- checkpoint files (model dir) and training state (--resume)
     *(Row("finetune --init {run} --data {ds} --out {out} " + " ".join(FT), f) for f in CHECKPOINT),
     *(Row(DAGGER, f) for f in CHECKPOINT),
@@ -160,6 +162,7 @@ TABLE: list[Row] = [
         "dg_done/rounds/000/DONE",
         kinds=("empty", "truncated", "garbage", "json", "unreadable"),
     ),
+    Row(DG_PROBE, "dg_probe/rounds/000/labels.safetensors"),
     # --- misspelt keys
     Row(PRETRAIN + " lrr=0.001", "lrr", kinds=("typo",)),
     Row("finetune --init {run} --data {ds} --out {out} max_stepz=2", "max_stepz", kinds=("typo",)),
@@ -285,7 +288,35 @@ def good(tmp_path_factory) -> Path:
     save_json({"init": str(root / "run"), **to_dict(dcfg)}, root / "dg_cfg" / "config.json")
     save_json([{"round": "init", "collision_rate": 0.0}], root / "dg_rows" / "rounds.json")
     save_json({"checkpoint": str(root / "run")}, root / "dg_done" / "rounds" / "000" / "DONE")
+    _probe_run(root)
     return root
+
+
+def _probe_run(root: Path) -> None:
+    """root/dg_probe: a finished DAgger round (scenes, one expert label, DONE) to probe."""
+    from types import SimpleNamespace
+
+    from motionlm.config import save_json
+    from motionlm.dataset import write_dataset
+    from motionlm.train.dagger.labels import LABELS_FILE, save_labels
+    from motionlm.train.dagger.rollouts import Label
+    from tests.fixtures import toy_scenes
+
+    rdir = root / "dg_probe" / "rounds" / "000"
+    scenes = toy_scenes(1, num_agents=5, num_steps=120, seed=12)
+    write_dataset(rdir, scenes)
+    sc, t0, S = scenes[0], 20, 20
+    e = sc.ego
+    label = Label(
+        step=t0,
+        xy=sc.tracks.xy[e, t0 + 1 : t0 + 1 + S].astype(np.float64),
+        heading=sc.tracks.heading[e, t0 + 1 : t0 + 1 + S].astype(np.float64),
+        speed=sc.tracks.speed[e, t0 + 1 : t0 + 1 + S].astype(np.float64),
+        reason="dagger",
+    )
+    assert save_labels(rdir / LABELS_FILE, [SimpleNamespace(seed=1, labels=[label])], 0, S) == 1
+    save_json({"init": str(root / "run")}, root / "dg_probe" / "config.json")
+    save_json({"checkpoint": str(root / "run")}, rdir / "DONE")
 
 
 def _spoil(path: Path, kind: str) -> None:

@@ -103,17 +103,24 @@ def load_labels(path: str | Path) -> tuple[dict[str, np.ndarray], dict[str, Any]
     p = Path(path)
     if not p.is_file():
         raise DaggerError(f"labels file {p} does not exist")
-    with safe_open(str(p), framework="numpy") as f:
-        try:
-            meta = json.loads((f.metadata() or {})["labels"])
-        except (KeyError, json.JSONDecodeError):
-            meta = {}
-        if meta.get("format") != LABELS_FORMAT or meta.get("version") != LABELS_VERSION:
-            raise DaggerError(
-                f"labels file {p}: format {meta.get('format')!r} v{meta.get('version')}, "
-                f"expected {LABELS_FORMAT!r} v{LABELS_VERSION}"
-            )
-        arrays = {k: f.get_tensor(k) for k in f.keys()}
+    try:
+        with safe_open(str(p), framework="numpy") as f:
+            try:
+                meta = json.loads((f.metadata() or {})["labels"])
+            except (KeyError, json.JSONDecodeError):
+                meta = {}
+            if not isinstance(meta, dict):
+                meta = {}
+            if meta.get("format") != LABELS_FORMAT or meta.get("version") != LABELS_VERSION:
+                raise DaggerError(
+                    f"labels file {p}: format {meta.get('format')!r} v{meta.get('version')}, "
+                    f"expected {LABELS_FORMAT!r} v{LABELS_VERSION}"
+                )
+            arrays = {k: f.get_tensor(k) for k in f.keys()}
+    except DaggerError:
+        raise
+    except Exception as e:  # safetensors raises its own error type for a damaged file
+        raise DaggerError(f"labels file {p} is not a readable safetensors file: {e}") from e
     return arrays, meta
 
 
