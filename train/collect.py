@@ -17,6 +17,7 @@ worker count is not stored; info.json holds no timing fields).
 
 from __future__ import annotations
 
+import functools
 import json
 import logging
 from collections.abc import Iterator
@@ -83,9 +84,14 @@ class CollectConfig:
         if self.suite is not None:
             suite_from_dict(self.suite, "CollectConfig.suite")  # raises naming the key
 
+    @functools.cached_property
+    def _suite(self) -> Suite | None:
+        # parsed once per config (scene_condition runs per scene)
+        return None if self.suite is None else suite_from_dict(self.suite, "CollectConfig.suite")
+
     def covering(self) -> Suite | None:
         """The suite of a covering collection, or None."""
-        return None if self.suite is None else suite_from_dict(self.suite, "CollectConfig.suite")
+        return self._suite
 
     def scene_condition(self, i: int) -> tuple[Condition | None, dict[str, Any]]:
         """Scene i's condition (None without a suite) and its env config (duration included)."""
