@@ -12,6 +12,7 @@ import pytest
 from motionlm.agent.controller import (
     ControllerConfig,
     VehicleState,
+    acceleration_profile,
     bicycle_step,
     interpolate_plan,
     limit_jerk,
@@ -262,3 +263,129 @@ def test_cli_flags_reach_the_plan_follower(tmp_path, capsys):
     rc = main(["eval", "--model", "expert", "--out", str(out), "--jerk-bypass-acc", "-1"])
     assert rc == 2
     assert "--jerk-bypass-acc needs --max-jerk" in capsys.readouterr().err
+
+
+PROFILE = ControllerConfig(longitudinal="profile")
+
+
+def test_profile_fits_a_constant_acceleration_plan_exactly():
+    k = np.arange(1, 17) * 0.5
+    plan = np.stack([20 * k + 0.5 * 1.5 * k**2, np.zeros(16)], -1)  # 20 m/s, +1.5 m/s^2
+    dense = interpolate_plan(plan, np.zeros(2), np.array([20.0, 0.0]), method="c2")
+    free = acceleration_profile(dense, 20.0, None, PROFILE)  # a0 fitted
+    np.testing.assert_allclose(free[:20], 1.5, atol=0.02)
+    cont = acceleration_profile(dense, 20.0, 1.5, PROFILE)  # a0 given: nothing to change
+    np.testing.assert_allclose(cont[:20], 1.5, atol=0.02)
+    assert len(free) == len(dense) - 1
+
+
+def test_profile_continues_the_current_acceleration_instead_of_stepping():
+    s, dense = straight_plan(20.0, 20.0)  # the plan holds 20 m/s; the vehicle is at +2 m/s^2
+    deadbeat, _ = track(s, dense, 0, ControllerConfig(), prev_acc=2.0)
+    prof = acceleration_profile(dense, 20.0, 2.0, PROFILE)
+    acc, _ = track(s, dense, 0, PROFILE, prev_acc=2.0, acc_target=float(prof[0]))
+    assert abs(deadbeat - 2.0) > 1.9  # the tracker drops the acceleration in one frame
+    assert abs(acc - 2.0) < 1.0  # the profile bends it down: j dt, not a step
+    assert np.all(np.diff(prof[:20]) < 0)  # monotonically towards the plan's 0 m/s^2
+    np.testing.assert_allclose(prof[:20], 2.0 * np.exp(-0.1 * np.arange(1, 21) / 0.5), atol=0.02)
+
+
+def test_profile_passes_a_hard_brake_at_once_and_eases_into_a_mild_one():
+    s, dense = straight_plan(20.0, 0.0)  # stop now
+    prof = acceleration_profile(dense, 20.0, 0.0, PROFILE)
+    acc, _ = track(s, dense, 0, PROFILE, prev_acc=0.0, acc_target=float(prof[0]))
+    assert acc == pytest.approx(-6.0) and prof[0] == pytest.approx(-6.0)
+    k = 0.5 * np.arange(1, 17)
+    mild = np.stack([20 * k - 0.5 * k**2, np.zeros(16)], -1)  # -1 m/s^2
+    dense = interpolate_plan(mild, np.zeros(2), np.array([20.0, 0.0]), method="c2")
+    prof = acceleration_profile(dense, 20.0, 0.0, PROFILE)
+    assert -0.25 < prof[0] < 0 and prof[19] == pytest.approx(-1.0, abs=0.05)
+    # A stopped vehicle under a stopped plan stays put (the profile never reverses it).
+    s0 = VehicleState(np.zeros(2), 0.0, 0.05)
+    acc, _ = track(s0, np.zeros((20, 2)), 0, PROFILE, prev_acc=-6.0, acc_target=-6.0)
+    assert acc == pytest.approx(-0.5)
+
+
+def noisy_replan_loop(cfg: ControllerConfig, frames: int = 300, seed: int = 0) -> np.ndarray:
+    """A vehicle at 20 m/s replanning every 0.5 s with a sampled plan: 20 m/s plus waypoint
+    noise of 0.3 m (as a sampled rollout's); the acceleration commands."""
+    rng = np.random.default_rng(seed)
+    s, prev, accs = VehicleState(np.zeros(2), 0.0, 20.0), None, []
+    k = 0.5 * np.arange(1, 17)
+    while len(accs) < frames:
+        plan = np.stack([s.xy[0] + 20 * k + rng.normal(0, 0.3, 16), rng.normal(0, 0.05, 16)], -1)
+        dense = interpolate_plan(plan, s.xy, start_velocity(s, prev, cfg))
+        prof = acceleration_profile(dense, s.speed, prev, cfg)
+        for i in range(5):
+            prev, steer = track(s, dense, i, cfg, prev, acc_target=float(prof[i]))
+            accs.append(prev)
+            s = bicycle_step(s, prev, steer)
+    assert abs(s.speed - 20.0) < 1.5 and abs(s.xy[1]) < 0.5  # both keep the plan's mean
+    return np.array(accs)
+
+
+def test_profile_averages_sampling_noise_away_where_the_tracker_follows_it():
+    jerk = {
+        m: np.abs(np.diff(noisy_replan_loop(ControllerConfig(longitudinal=m)))).mean() / 0.1
+        for m in ("track", "profile")
+    }
+    assert jerk["profile"] < 0.15 * jerk["track"], jerk
+    longer = ControllerConfig(longitudinal="profile", profile_horizon_s=3.0)
+    assert np.abs(np.diff(noisy_replan_loop(longer))).mean() / 0.1 < jerk["profile"]
+
+
+def test_profile_steers_from_the_nearest_point_of_the_path():
+    # A lane change 4 m left over 3 s; the vehicle is 4 m ahead of the plan's clock.
+    k = 0.5 * np.arange(1, 17)
+    plan = np.stack([20 * k, 4.0 * np.clip(k / 3.0, 0, 1)], -1)
+    dense = interpolate_plan(plan, np.zeros(2), np.array([20.0, 0.0]))
+    near = int(np.argmin(np.sum((dense - [24.0, 0.0]) ** 2, axis=-1)))
+    s = VehicleState(dense[near].copy(), 0.0, 20.0)
+    _, steer_clock = track(s, dense, 0, ControllerConfig())
+    _, steer_path = track(s, dense, 0, PROFILE, acc_target=0.0)
+    chord = dense[near + 1] - dense[near]
+    beta = math.atan(0.5 * math.tan(steer_path))
+    assert beta == pytest.approx(math.atan2(chord[1], chord[0]), abs=1e-6)  # the path's own
+    assert steer_path != pytest.approx(steer_clock, abs=1e-3)
+
+
+def test_profile_config_is_checked_and_reaches_the_policy():
+    with pytest.raises(ValueError, match="longitudinal"):
+        ControllerConfig(longitudinal="pid")
+    with pytest.raises(ValueError, match="profile_horizon_s"):
+        ControllerConfig(longitudinal="profile", profile_horizon_s=0.1)
+    with pytest.raises(ValueError, match="profile_time_constant_s"):
+        ControllerConfig(longitudinal="profile", profile_time_constant_s=0.0)
+    pol = load_policy("expert-plan", longitudinal="profile", profile_horizon_s=3.0)
+    assert pol.controller.longitudinal == "profile" and pol.controller.profile_horizon_s == 3.0
+
+
+def test_expert_plan_under_profile_control_keeps_the_acceleration_continuous():
+    from motionlm.eval.closed_loop import run_episode
+
+    rows = {}
+    for m in ("track", "profile"):
+        pol = load_policy("expert-plan", longitudinal=m)
+        row, _ = run_episode(pol, "highway", 7, {"vehicles_count": 10, "duration": 6})
+        rows[m] = row
+    assert rows["profile"]["collision"] == 0.0 and rows["profile"]["offroad"] == 0.0
+    assert rows["profile"]["mean_abs_jerk"] < 0.5 * rows["track"]["mean_abs_jerk"], rows
+
+
+def test_cli_profile_flags_reach_the_plan_follower(tmp_path, capsys):
+    import json
+
+    from motionlm.cli import main
+
+    out = tmp_path / "p"
+    rc = main(
+        ["eval", "--model", "expert-plan", "--episodes", "1", "--seed", "100000", "--out",
+         str(out), "--env-config", "vehicles_count=5", "duration=1", "--longitudinal",
+         "profile", "--profile-horizon", "3"]
+    )  # fmt: skip
+    assert rc == 0
+    kw = json.loads((out / "metrics.json").read_text())["config"]["policy_kwargs"]
+    assert kw["longitudinal"] == "profile" and kw["profile_horizon_s"] == 3.0
+    rc = main(["eval", "--model", "expert", "--out", str(out), "--profile-horizon", "3"])
+    assert rc == 2
+    assert "--profile-horizon needs --longitudinal profile" in capsys.readouterr().err

@@ -41,6 +41,8 @@ import numpy as np
 
 INTERPOLATIONS: tuple[str, ...] = ("hermite", "c2")  # interpolate_plan's methods
 START_VELOCITIES: tuple[str, ...] = ("speed", "discrete")  # ControllerConfig.start_velocity
+LONGITUDINALS: tuple[str, ...] = ("track", "profile")  # ControllerConfig.longitudinal
+PROFILE_BRAKE_HORIZON_S = 1.0  # s: a plan braking this soon is not averaged (acceleration_profile)
 ACC_RANGE: tuple[float, float] = (-6.0, 6.0)  # m/s^2, as motionlm.sim.make_env sets it
 STEER_RANGE: tuple[float, float] = (-math.pi / 3, math.pi / 3)  # rad, as make_env sets it
 
@@ -72,6 +74,17 @@ class ControllerConfig:
     # error the tracker corrects at once (with "c2": a smooth plan's own jerk, not a saw).
     start_velocity: str = "speed"
     jerk_bypass_acc: float = -3.0  # m/s^2
+    # Longitudinal control: "track" (the deadbeat position tracker above) or "profile": at a
+    # replan, fit the plan's acceleration over its first `profile_horizon_s` and approach it
+    # from the current command with time constant `profile_time_constant_s`
+    # (`acceleration_profile`), open loop until the next replan. The acceleration is then
+    # continuous across replans, a sampled plan's noise is averaged over the horizon, and a
+    # position error is forgotten at the next replan instead of corrected within one frame.
+    # A plan braking at or below jerk_bypass_acc within its first second is followed at once.
+    # Steering follows the path from the vehicle's nearest point (not the plan's clock).
+    longitudinal: str = "track"
+    profile_horizon_s: float = 2.0  # seconds of the plan the acceleration is fitted on
+    profile_time_constant_s: float = 0.5  # seconds to approach a new plan's acceleration
 
     def __post_init__(self) -> None:
         if self.dt <= 0 or self.vehicle_length <= 0:
@@ -90,6 +103,16 @@ class ControllerConfig:
             raise ValueError(
                 f"ControllerConfig: start_velocity={self.start_velocity!r}, expected one of "
                 f"{START_VELOCITIES}"
+            )
+        if self.longitudinal not in LONGITUDINALS:
+            raise ValueError(
+                f"ControllerConfig: longitudinal={self.longitudinal!r}, expected one of "
+                f"{LONGITUDINALS}"
+            )
+        if not self.profile_horizon_s >= 2 * self.dt or not self.profile_time_constant_s > 0:
+            raise ValueError(
+                f"ControllerConfig: profile_horizon_s={self.profile_horizon_s} must be >= 2 dt "
+                f"and profile_time_constant_s={self.profile_time_constant_s} > 0"
             )
         if self.max_jerk is not None and not self.max_jerk > 0:
             raise ValueError(f"ControllerConfig: max_jerk={self.max_jerk} must be > 0 or None")
@@ -228,6 +251,49 @@ def start_velocity(
     return v * np.array([math.cos(state.heading), math.sin(state.heading)])
 
 
+def acceleration_profile(
+    dense_plan: np.ndarray,
+    speed: float,
+    prev_acc: float | None,
+    cfg: ControllerConfig,
+) -> np.ndarray:
+    """(S - 1,) acceleration commands for frames 0, 1, ... of `dense_plan` (S, 2), the plan
+    resampled to dt with index 0 at the vehicle (`interpolate_plan`), for "profile" control.
+
+    The plan's target acceleration a_p is the least-squares fit of its distance travelled
+    (arc length along the dense path) over the first cfg.profile_horizon_s by
+    s(t) = v t + a_p t^2 / 2, v = `speed`: one number from every frame of the horizon, so a
+    sampled plan's waypoint noise averages out, and a plan faster or slower than the vehicle
+    asks for the acceleration that makes up the difference. The commands approach it from the
+    acceleration the vehicle is under, a(t) = a_p + (prev_acc - a_p) exp(-t / tau) with tau =
+    cfg.profile_time_constant_s, at the end of each frame t = (f + 1) dt (prev_acc None: a_p
+    at once). The acceleration is continuous across replans: the jerk at a replan is
+    (a_p - prev_acc) / tau, not a step of the tracker's one-frame correction. A plan whose
+    first second alone fits a brake at or below cfg.jerk_bypass_acc is a brake the profile
+    passes at once: the commands are then the harder of the two fits from the first frame.
+    Clipped to cfg.acc_range.
+    """
+    q_plan = np.asarray(dense_plan, np.float64)
+    if q_plan.ndim != 2 or q_plan.shape[1] != 2 or len(q_plan) < 3:
+        raise ValueError(
+            f"acceleration_profile: dense_plan must be (S >= 3, 2), got {q_plan.shape}"
+        )
+    dt = cfg.dt
+    dist = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(q_plan, axis=0), axis=-1))])
+    n = min(len(dist) - 1, max(round(cfg.profile_horizon_s / dt), 2))
+    t = dt * np.arange(1, n + 1)  # (n,) the fitted frames
+    x, r = t**2 / 2, dist[1 : n + 1] - float(speed) * t
+    a_p = float(x @ r / (x @ x))
+    m = min(n, max(round(PROFILE_BRAKE_HORIZON_S / dt), 2))  # the plan's first second alone
+    a_brake = float(x[:m] @ r[:m] / (x[:m] @ x[:m]))
+    tf = dt * np.arange(1, len(q_plan))  # (S - 1,) the end of each frame
+    if a_brake <= cfg.jerk_bypass_acc:  # the plan brakes hard now: at once, no averaging
+        return np.full(len(tf), max(min(a_brake, a_p), cfg.acc_range[0]))
+    a0 = a_p if prev_acc is None else float(prev_acc)
+    acc = a_p + (a0 - a_p) * np.exp(-tf / cfg.profile_time_constant_s)
+    return np.clip(acc, cfg.acc_range[0], cfg.acc_range[1])
+
+
 def limit_jerk(acc: float, prev_acc: float | None, cfg: ControllerConfig) -> float:
     """The acceleration command `acc` rate-limited to |acc - prev_acc| <= cfg.max_jerk * dt.
 
@@ -252,6 +318,7 @@ def track(
     step: int,
     cfg: ControllerConfig | None = None,
     prev_acc: float | None = None,
+    acc_target: float | None = None,
 ) -> tuple[float, float]:
     """(acceleration m/s^2, steering rad) that keep the vehicle on `dense_plan`.
 
@@ -260,6 +327,9 @@ def track(
     near dense_plan[step]). Past the plan's end the last segment is extrapolated.
     Outputs are clipped to cfg.acc_range / cfg.steer_range. prev_acc: the previous frame's
     acceleration command, read only with cfg.max_jerk set (`limit_jerk`).
+    acc_target: with cfg.longitudinal "profile", this frame's profile command
+    (`acceleration_profile`), which is then the acceleration command; steering then follows
+    the path from the plan point nearest the vehicle.
     """
     cfg = cfg or ControllerConfig()
     q = np.asarray(dense_plan, np.float64)
@@ -273,29 +343,37 @@ def track(
     dt = cfg.dt
     p, h, v = np.asarray(state.xy, np.float64), float(state.heading), float(state.speed)
 
-    chord = q[i + 1] - q[i]  # plan displacement over the next frame
-    chord2 = q[i + 2] - q[i + 1]  # and the one after
-    n1, n2 = float(np.hypot(*chord)), float(np.hypot(*chord2))
+    profile = acc_target is not None and cfg.longitudinal == "profile"
+    # Steering follows the plan from frame il: the plan's clock (il = i), or with a profile,
+    # which lets the vehicle run ahead of or behind that clock, the dense point nearest it.
+    il = int(np.argmin(np.sum((q[: len(q) - 2] - p) ** 2, axis=-1))) if profile else i
+    chord = q[il + 1] - q[il]  # plan displacement over the next frame
+    n1 = float(np.hypot(*chord))
     beta_max = math.atan(0.5 * math.tan(cfg.steer_range[1]))
     if n1 < cfg.min_plan_speed * dt or v <= 0:
         beta = 0.0
         u = np.array([math.cos(h), math.sin(h)])
     else:
         u = chord / n1
-        e = p - q[i]
+        e = p - q[il]
         e_perp = e - (e @ u) * u
         d = chord - (dt / cfg.lookahead_s) * e_perp
         beta = _wrap(math.atan2(d[1], d[0]) - h)
         beta = min(max(beta, -beta_max), beta_max)
     steer = math.atan(2.0 * math.tan(beta))
 
-    # Where the vehicle will be after this frame (speed is fixed for it), then the speed that
-    # reaches the plan one frame later along the track.
-    p1 = p + v * dt * np.array([math.cos(h + beta), math.sin(h + beta)])
-    u2 = chord2 / n2 if n2 > 1e-9 else u
-    along_err = float((p1 - q[i + 1]) @ u2)  # > 0: ahead of the plan
-    v1 = max(n2 / dt - along_err / cfg.speed_time_constant_s, 0.0)  # plans never reverse
-    acc = (v1 - v) / dt
+    if acc_target is not None and profile:  # the profile's command, never reversing
+        acc = max(float(acc_target), -max(v, 0.0) / dt)  # (highway-env's cars can reverse)
+    else:
+        # Where the vehicle will be after this frame (speed is fixed for it), then the speed
+        # that reaches the plan one frame later along the track.
+        p1 = p + v * dt * np.array([math.cos(h + beta), math.sin(h + beta)])
+        chord2 = q[i + 2] - q[i + 1]  # the plan's displacement over the frame after this one
+        n2 = float(np.hypot(*chord2))
+        u2 = chord2 / n2 if n2 > 1e-9 else u
+        along_err = float((p1 - q[i + 1]) @ u2)  # > 0: ahead of the plan
+        v1 = max(n2 / dt - along_err / cfg.speed_time_constant_s, 0.0)  # plans never reverse
+        acc = (v1 - v) / dt
     acc = min(max(acc, cfg.acc_range[0]), cfg.acc_range[1])
     acc = limit_jerk(acc, prev_acc, cfg)
     steer = min(max(steer, cfg.steer_range[0]), cfg.steer_range[1])

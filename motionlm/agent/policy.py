@@ -18,7 +18,10 @@ moved to the world frame and tracked by the inverse-bicycle controller
 (`motionlm.agent.controller`) at every 0.1 s step until the next replan.
 
 Smoothing across replans (all off by default; `motionlm eval` flags of the same names):
-the tracker's `ControllerConfig` can resample plans with the C2 spline and start it at the
+the tracker's `ControllerConfig` can drive the speed by an acceleration profile fitted to each
+plan instead of tracking its positions (longitudinal="profile": the acceleration is continuous
+across replans and a sampled plan's noise is averaged; the option that meets the smoothness
+goal, see docs/results.md), resample plans with the C2 spline and start it at the
 discrete bicycle's velocity (interpolation="c2", start_velocity="discrete": a smooth plan is
 then tracked at its own jerk) and rate-limit the acceleration command (max_jerk, braking at
 or below jerk_bypass_acc passes at once); a PlanFollower can blend a new plan's path from
@@ -44,6 +47,7 @@ from motionlm.agent.controller import (
     ACC_RANGE,
     ControllerConfig,
     VehicleState,
+    acceleration_profile,
     ego_state,
     interpolate_plan,
     start_velocity,
@@ -230,12 +234,13 @@ class PlanFollower:
         self._dense: np.ndarray | None = None
         self._since = 0
         self._prev_acc: float | None = None  # the last acceleration command (jerk limit)
+        self._profile: np.ndarray | None = None  # "profile" control: this plan's commands
         self.recorder: Any = None
         self._own_recorder = False
 
     def reset(self, env: Any, seed: int, recorder: Any = None) -> None:
         self.last_plan, self._dense, self._since, self.replanned = None, None, 0, False
-        self._prev_acc = None
+        self._prev_acc, self._profile = None, None
         self.seed = int(seed)
         if recorder is None and self.needs_history:
             from motionlm.sim import make_recorder
@@ -252,6 +257,7 @@ class PlanFollower:
             self.recorder.record()
         self._dense = None  # the next act() replans from the state it is handed
         self._prev_acc = None  # and the jerk limit starts from whatever it is doing
+        self._profile = None
 
     def make_plan(self, env: Any, state: VehicleState) -> dict[str, Any]:
         """{"chosen": (T, 2) world waypoints at token_dt, ...viz extras}. Subclasses."""
@@ -278,12 +284,21 @@ class PlanFollower:
             self._dense = dense
             self._since = 0
             self.last_plan = plan
+            if self.controller.longitudinal == "profile":
+                self._profile = acceleration_profile(
+                    dense, state.speed, self._prev_acc, self.controller
+                )
             if self.update_target_speed:
                 # IDM followers read the ego's target speed as its desired speed.
                 d = np.diff(self._dense[: round(2.0 / self.controller.dt) + 1], axis=0)
                 v_plan = float(np.linalg.norm(d, axis=-1).mean() / self.controller.dt)
                 env.unwrapped.vehicle.target_speed = float(np.clip(v_plan, 0.0, 40.0))
-        acc, steer = track(state, self._dense, self._since, self.controller, self._prev_acc)
+        target = None
+        if self.controller.longitudinal == "profile" and self._profile is not None:
+            target = float(self._profile[min(self._since, len(self._profile) - 1)])
+        acc, steer = track(
+            state, self._dense, self._since, self.controller, self._prev_acc, acc_target=target
+        )
         self._prev_acc = acc
         self._since += 1
         return np.array([acc, steer])
@@ -784,7 +799,7 @@ def load_policy(spec: str | Path, **kwargs: Any) -> Any:
     pretrained_model dir (ModelPolicy) or an export dir with export.json (ExportedPolicy).
     `kwargs` go to model policies (num_rollouts, plan_choice, temperature, top_p, seed,
     mode_hysteresis, plan_blend_steps, ...); `max_jerk`, `jerk_bypass_acc`, `interpolation`,
-    `start_velocity` and `speed_time_constant_s` set the tracking ControllerConfig of model and
+    `start_velocity`, `speed_time_constant_s`, `longitudinal` and `profile_horizon_s` set the tracking ControllerConfig of model and
     expert-plan policies."""
     kind = policy_kind(spec)
     keys = (
@@ -793,6 +808,9 @@ def load_policy(spec: str | Path, **kwargs: Any) -> Any:
         "interpolation",
         "start_velocity",
         "speed_time_constant_s",
+        "longitudinal",
+        "profile_horizon_s",
+        "profile_time_constant_s",
     )
     limit = {k: kwargs.pop(k) for k in keys if k in kwargs}
     if limit:

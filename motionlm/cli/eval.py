@@ -171,6 +171,23 @@ def add_cli(parser: argparse.ArgumentParser) -> None:
         "c2 a smooth plan is then tracked at its own jerk)",
     )
     parser.add_argument(
+        "--longitudinal",
+        default=None,
+        choices=("track", "profile"),
+        help="plan followers' speed control: track (the deadbeat position tracker, the default) "
+        "or profile (at each replan fit a smooth acceleration that continues the current one "
+        "to the plan's first --profile-horizon seconds and drive it open loop; a hard brake "
+        "of the tracker still passes)",
+    )
+    parser.add_argument(
+        "--profile-horizon",
+        type=float,
+        default=None,
+        metavar="S",
+        help="--longitudinal profile: seconds of the plan the acceleration profile fits "
+        "(default 2.0)",
+    )
+    parser.add_argument(
         "--mode-hysteresis",
         type=float,
         default=1.0,
@@ -384,6 +401,12 @@ def _follow_kwargs(args: argparse.Namespace) -> dict:
         kw["interpolation"] = args.interpolation
     if args.start_velocity is not None:
         kw["start_velocity"] = args.start_velocity
+    if args.longitudinal is not None:
+        kw["longitudinal"] = args.longitudinal
+    if args.profile_horizon is not None:
+        if args.longitudinal != "profile":
+            raise ValueError("--profile-horizon needs --longitudinal profile")
+        kw["profile_horizon_s"] = args.profile_horizon
     if args.plan_blend_steps:
         kw["plan_blend_steps"] = args.plan_blend_steps
     return kw
