@@ -19,6 +19,7 @@ def test_quick_demo_runs_every_stage(tmp_path):
         "constant-velocity",
         "pretrained",
         "finetuned (BC)",
+        "finetuned (BC), profile speed control",
         "dagger",
         "dagger (exported, onnxruntime)",
     ]
@@ -29,6 +30,10 @@ def test_quick_demo_runs_every_stage(tmp_path):
     # DAgger used expert labels; BC used none.
     labels = {r[0]: r[2] for r in result["rows"]}
     assert labels["dagger"] > 0 and labels["finetuned (BC)"] == 0
+    # The same model under profile speed control: the acceleration is continuous across
+    # replans, so its jerk is a fraction of the tracker's.
+    jerk = {r[0]: r[1]["mean_abs_jerk"] for r in result["rows"]}
+    assert jerk["finetuned (BC), profile speed control"] < 0.5 * jerk["finetuned (BC)"], jerk
     assert (out / "eval" / "finetuned.rrd").stat().st_size > 0
     assert json.loads((out / "export" / "export.json").read_text())
     assert set(result["times"]) == {

@@ -217,12 +217,15 @@ def run_demo(out: Path, cfg: DemoConfig, start: str = "collect") -> dict:
         "constant-velocity": "constant-velocity",
         "pretrained": str(pre),
         "finetuned (BC)": str(ft),
+        "finetuned (BC), profile speed control": str(ft),
         "dagger": dagger_ckpt,
     }
+    flags = {"finetuned (BC), profile speed control": ["--longitudinal", "profile"]}
 
     def run_evals() -> None:
         for name, spec in policies.items():
             extra = ["--rrd", str(rrd)] if name == "finetuned (BC)" else []
+            extra += flags.get(name, [])
             _cli(
                 [
                     "eval",
@@ -233,7 +236,7 @@ def run_demo(out: Path, cfg: DemoConfig, start: str = "collect") -> dict:
                     "--seed",
                     str(cfg.eval_seed),
                     "--out",
-                    str(ev / _slug(name)),
+                    str(ev / EVAL_DIRS.get(name, _slug(name))),
                     "--workers",
                     str(cfg.workers),
                     "--rollouts",
@@ -360,7 +363,7 @@ def run_demo(out: Path, cfg: DemoConfig, start: str = "collect") -> dict:
 
     rows, eval_dirs = [], {}
     for name in policies:
-        d = ev / ("exported" if "exported" in name else _slug(name))
+        d = ev / ("exported" if "exported" in name else EVAL_DIRS.get(name, _slug(name)))
         if not (d / "metrics.json").exists():
             continue
         m = _metrics(d)
@@ -512,6 +515,9 @@ def _probe_lines(probe_dir: Path) -> list[str]:
             + (f", ego NLL on them {' / '.join(nll)}" if nll else "")
         )
     return ["- DAgger probe: " + "; ".join(parts) + f" ({probe_dir / 'probe.md'})"]
+
+
+EVAL_DIRS = {"finetuned (BC), profile speed control": "finetuned-profile"}  # else _slug
 
 
 def _slug(name: str) -> str:
