@@ -799,8 +799,9 @@ def load_policy(spec: str | Path, **kwargs: Any) -> Any:
     pretrained_model dir (ModelPolicy) or an export dir with export.json (ExportedPolicy).
     `kwargs` go to model policies (num_rollouts, plan_choice, temperature, top_p, seed,
     mode_hysteresis, plan_blend_steps, ...); `max_jerk`, `jerk_bypass_acc`, `interpolation`,
-    `start_velocity`, `speed_time_constant_s`, `longitudinal` and `profile_horizon_s` set the tracking ControllerConfig of model and
-    expert-plan policies."""
+    `start_velocity`, `speed_time_constant_s`, `longitudinal`, `profile_horizon_s` and
+    `profile_time_constant_s` set the tracking ControllerConfig of model and expert-plan
+    policies."""
     kind = policy_kind(spec)
     keys = (
         "max_jerk",
