@@ -343,10 +343,14 @@ def track(
     dt = cfg.dt
     p, h, v = np.asarray(state.xy, np.float64), float(state.heading), float(state.speed)
 
-    profile = acc_target is not None and cfg.longitudinal == "profile"
+    profile_acc = acc_target if cfg.longitudinal == "profile" else None
     # Steering follows the plan from frame il: the plan's clock (il = i), or with a profile,
     # which lets the vehicle run ahead of or behind that clock, the dense point nearest it.
-    il = int(np.argmin(np.sum((q[: len(q) - 2] - p) ** 2, axis=-1))) if profile else i
+    il = (
+        int(np.argmin(np.sum((q[: len(q) - 2] - p) ** 2, axis=-1)))
+        if profile_acc is not None
+        else i
+    )
     chord = q[il + 1] - q[il]  # plan displacement over the next frame
     n1 = float(np.hypot(*chord))
     beta_max = math.atan(0.5 * math.tan(cfg.steer_range[1]))
@@ -362,8 +366,8 @@ def track(
         beta = min(max(beta, -beta_max), beta_max)
     steer = math.atan(2.0 * math.tan(beta))
 
-    if acc_target is not None and profile:  # the profile's command, never reversing
-        acc = max(float(acc_target), -max(v, 0.0) / dt)  # (highway-env's cars can reverse)
+    if profile_acc is not None:  # the profile's command, never reversing
+        acc = max(float(profile_acc), -max(v, 0.0) / dt)  # (highway-env's cars can reverse)
     else:
         # Where the vehicle will be after this frame (speed is fixed for it), then the speed
         # that reaches the plan one frame later along the track.

@@ -293,8 +293,8 @@ class PlanFollower:
                 d = np.diff(self._dense[: round(2.0 / self.controller.dt) + 1], axis=0)
                 v_plan = float(np.linalg.norm(d, axis=-1).mean() / self.controller.dt)
                 env.unwrapped.vehicle.target_speed = float(np.clip(v_plan, 0.0, 40.0))
-        target = None
-        if self.controller.longitudinal == "profile" and self._profile is not None:
+        target = None  # set only under "profile" control (the profile exists only then)
+        if self._profile is not None:
             target = float(self._profile[min(self._since, len(self._profile) - 1)])
         acc, steer = track(
             state, self._dense, self._since, self.controller, self._prev_acc, acc_target=target

@@ -175,9 +175,9 @@ def add_cli(parser: argparse.ArgumentParser) -> None:
         default=None,
         choices=("track", "profile"),
         help="plan followers' speed control: track (the deadbeat position tracker, the default) "
-        "or profile (at each replan fit a smooth acceleration that continues the current one "
-        "to the plan's first --profile-horizon seconds and drive it open loop; a hard brake "
-        "of the tracker still passes)",
+        "or profile (at each replan fit the plan's acceleration over its first "
+        "--profile-horizon seconds and approach it from the current one, open loop; a plan "
+        "that brakes hard within its first second is followed at once)",
     )
     parser.add_argument(
         "--profile-horizon",
