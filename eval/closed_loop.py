@@ -35,7 +35,7 @@ from typing import Any
 
 import numpy as np
 
-from motionlm.agent.policy import load_policy, policy_kind
+from motionlm.agent.policy import load_policy, policy_fingerprint, policy_kind
 from motionlm.config import atomic_write_text, save_json
 from motionlm.eval.metrics import EpisodeLog, aggregate_metrics, compute_metrics
 from motionlm.parallel import RunStats, check_backend, run_ordered
@@ -433,6 +433,9 @@ def evaluate(
     if int(workers) > 1 or replay or backend == "ray":
         make_eval_env(canon, env_overrides, mix).close()  # unknown config keys fail here too
     policy_kwargs = dict(policy_kwargs or {})
+    # The model files' digest and the resolved controller, read before the episodes run (a
+    # run dir trained further meanwhile would otherwise be recorded with the new files).
+    fingerprint = policy_fingerprint(policy_spec, **policy_kwargs)
     factory = functools.partial(load_policy, policy_spec, **policy_kwargs)
     seeds = [int(seed) + i for i in range(int(episodes))]
     out = Path(out_dir)
@@ -472,6 +475,7 @@ def evaluate(
     summary["config"] = {
         "policy_spec": str(policy_spec),
         "policy_kwargs": policy_kwargs,
+        **fingerprint,
         "env": canon,
         "env_overrides": dict(env_overrides or {}),
         "mix": mix,

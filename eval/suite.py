@@ -26,9 +26,12 @@ must not sample: a condition with `sample` keys is a SuiteError before anything 
 covering collection suites sample; the evaluation suites fix their configs).
 
 Resume. A cell whose DIR/metrics.json already holds the same configuration (seeds, policy
-spec and kwargs, env, overrides, driver mix) and whose episodes.jsonl has its rows is read
-back, not re-run, so an interrupted suite continues where it stopped. A metrics.json with a
-different configuration is an error naming the file (`overwrite=True` re-runs it).
+spec and kwargs, env, overrides, driver mix, and the policy's fingerprint: the digest of the
+model files the spec resolves to and the resolved controller settings) and whose
+episodes.jsonl has its rows is read back, not re-run, so an interrupted suite continues where
+it stopped. A metrics.json with a different configuration is an error naming the file and
+the keys that differ (`overwrite=True` re-runs it): a run dir trained further under the same
+path, or a changed controller default, is not silently reused.
 """
 
 from __future__ import annotations
@@ -43,7 +46,12 @@ from typing import Any
 
 import numpy as np
 
-from motionlm.agent.policy import BUILTIN_POLICIES, policy_kind
+from motionlm.agent.policy import (
+    BUILTIN_POLICIES,
+    MODEL_SPEC_KINDS,
+    policy_fingerprint,
+    policy_kind,
+)
 from motionlm.config import atomic_write_text, save_json
 from motionlm.eval.closed_loop import _dirname, _jsonable, evaluate
 from motionlm.sim.conditions import Condition, Suite, SuiteError
@@ -51,7 +59,7 @@ from motionlm.sim.conditions import Condition, Suite, SuiteError
 log = logging.getLogger(__name__)
 
 REFERENCE = "expert"  # the policy progress is measured against, evaluated in every condition
-MODEL_KINDS = ("checkpoint", "export")  # the specs `policy_kwargs` apply to
+MODEL_KINDS = MODEL_SPEC_KINDS  # the specs `policy_kwargs` apply to
 PLAN_DIAGNOSTICS = ("expert-plan", "expert-tokens")  # take the model's replan period only
 
 # (episode row key, cell key, kind): the per-episode values a cell summarises. Rates count the
@@ -71,7 +79,19 @@ GOALS: dict[str, float] = {
 }
 _EPS = 1e-9  # float slack in the goal comparisons (0.02 above the expert passes)
 # metrics.json "config" keys that decide a cell's episodes (workers / envs_per_worker do not).
-_SAME_KEYS = ("policy_spec", "policy_kwargs", "env", "env_overrides", "mix", "seed")
+# The fingerprint keys (`policy_fingerprint`: the model files' digest and the resolved
+# controller) were added later: a cell written before them is reused by its spec path, with
+# a warning, since nothing on disk says what it ran.
+_FINGERPRINT_KEYS = ("policy_digest", "controller")
+_SAME_KEYS = (
+    "policy_spec",
+    "policy_kwargs",
+    "env",
+    "env_overrides",
+    "mix",
+    "seed",
+    *_FINGERPRINT_KEYS,
+)
 
 
 # ------------------------------------------------------------------------------ statistics
@@ -187,10 +207,13 @@ def _norm(obj: Any) -> Any:
     return json.loads(json.dumps(_jsonable(obj)))
 
 
-def _cell_config(cond: Condition, spec: str, kwargs: dict, seed: int, episodes: int) -> dict:
+def _cell_config(
+    cond: Condition, spec: str, kwargs: dict, seed: int, episodes: int, fingerprint: dict
+) -> dict:
     return {
         "policy_spec": spec,
         "policy_kwargs": kwargs,
+        **fingerprint,
         "env": cond.env,
         "env_overrides": cond.overrides(),
         "mix": cond.mix,
@@ -208,7 +231,8 @@ def _existing(cell_dir: Path, want: dict, overwrite: bool) -> list[dict] | None:
     try:
         m = json.loads(mpath.read_text())
         cfg = m["config"]
-        have = {k: cfg.get(k) for k in _SAME_KEYS}
+        legacy = [k for k in _FINGERPRINT_KEYS if k not in cfg]
+        have = {k: cfg.get(k) for k in _SAME_KEYS if k not in legacy}
         have["seeds"] = m.get("seeds")
     except (json.JSONDecodeError, KeyError, TypeError, AttributeError) as e:
         if overwrite:
@@ -218,6 +242,15 @@ def _existing(cell_dir: Path, want: dict, overwrite: bool) -> list[dict] | None:
             "(--overwrite)"
         ) from e
     want = _norm(want)
+    unrecorded = [k for k in legacy if want.get(k) is not None]
+    if unrecorded:
+        log.warning(
+            "%s: written before %s were recorded; compared by its policy spec %r only",
+            mpath,
+            " and ".join(unrecorded),
+            want["policy_spec"],
+        )
+    want = {k: v for k, v in want.items() if k not in legacy}
     if have != want:
         if overwrite:
             log.info("%s: another configuration, re-running (overwrite)", mpath)
@@ -272,6 +305,7 @@ def evaluate_suite(
         raise SuiteError(f"--seed must be >= 0, got {first}")
     specs = suite_policies(policies)
     kwargs = {s: policy_kwargs_for(s, policy_kwargs) for s in specs}  # bad specs fail here
+    prints = {s: policy_fingerprint(s, **kwargs[s]) for s in specs}  # bad kwargs fail here
     keys = [_dirname(s) for s in specs]
     dup = sorted({k for k in keys if keys.count(k) > 1})
     if dup:
@@ -289,7 +323,8 @@ def evaluate_suite(
         for spec, key in zip(specs, keys)
     ]
     found = [
-        _existing(d, _cell_config(c, s, kwargs[s], first, n), overwrite) for c, s, _, d in plan
+        _existing(d, _cell_config(c, s, kwargs[s], first, n, prints[s]), overwrite)
+        for c, s, _, d in plan
     ]
     todo = sum(rows is None for rows in found)
     log.info(

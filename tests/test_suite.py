@@ -179,6 +179,100 @@ def test_a_cell_with_another_config_is_an_error_naming_it(tiny, monkeypatch):
     assert calls == [("expert", 2, 5, "two-lanes/expert")]
 
 
+ONE_CONDITION = """
+[suite]
+name = "one"
+seed = 910000
+episodes = 1
+
+[[condition]]
+name = "two-lanes"
+env = "highway"
+[condition.env_config]
+lanes_count = 2
+vehicles_count = 4
+duration = 1
+"""
+
+
+def _tiny_model(directory, seed):
+    import torch
+
+    from motionlm.checkpoint import save_pretrained
+    from motionlm.features import FeatureConfig
+    from motionlm.model import ModelConfig, MotionLM
+    from motionlm.tokenizer import build_tokenizer
+
+    torch.manual_seed(seed)
+    f = FeatureConfig()
+    tok = build_tokenizer({"kind": "verlet"})
+    cfg = ModelConfig.for_features(
+        f, tok.vocab_size, d_model=16, num_heads=2, enc_layers=0, dec_layers=1, num_latents=4
+    )
+    return save_pretrained(directory, MotionLM(cfg), tok, f)
+
+
+def test_policy_fingerprint_follows_the_files_and_the_resolved_controller(tmp_path):
+    from motionlm.agent.controller import ControllerConfig
+    from motionlm.agent.policy import policy_fingerprint
+
+    model = _tiny_model(tmp_path / "m" / "pretrained_model", seed=0)
+    a = policy_fingerprint(tmp_path / "m")
+    assert a == policy_fingerprint(model)  # the run / pretrained_model dir: the same files
+    assert len(a["policy_digest"]) == 16
+    assert a["controller"]["longitudinal"] == ControllerConfig().longitudinal
+    assert policy_fingerprint(tmp_path / "m", longitudinal="profile")["controller"] == {
+        **a["controller"],
+        "longitudinal": "profile",
+    }
+    _tiny_model(tmp_path / "m" / "pretrained_model", seed=1)  # retrained under the same path
+    assert policy_fingerprint(tmp_path / "m")["policy_digest"] != a["policy_digest"]
+    assert policy_fingerprint("expert") == {"policy_digest": None, "controller": None}
+    assert policy_fingerprint("expert-plan")["controller"] == a["controller"]
+    with pytest.raises(ValueError, match="longitudinal"):
+        policy_fingerprint(tmp_path / "m", longitudinal="cruise")
+
+
+def test_a_model_cell_is_reused_by_its_files_not_its_path(tmp_path, monkeypatch, caplog):
+    (tmp_path / "one.toml").write_text(ONE_CONDITION)
+    suite = load_suite(tmp_path / "one.toml")
+    _tiny_model(tmp_path / "m" / "pretrained_model", seed=0)
+    spec, kw, out = str(tmp_path / "m"), {"num_rollouts": 2}, tmp_path / "out"
+    first = evaluate_suite([spec], suite, out, policy_kwargs=kw, progress=False)
+    cell = out / "two-lanes" / "m" / "metrics.json"
+    saved = json.loads(cell.read_text())["config"]
+    assert saved["policy_digest"] and saved["controller"]["longitudinal"] == "track"
+
+    def refuse(*a, **k):
+        raise AssertionError("a reusable cell ran again")
+
+    monkeypatch.setattr(suite_mod, "evaluate", refuse)
+    again = evaluate_suite([spec], suite, out, policy_kwargs=kw, progress=False)
+    assert again["cells"]["two-lanes"]["m"]["reused"]
+    assert again["cells"]["two-lanes"]["m"]["progress_m"] == first["cells"]["two-lanes"]["m"][
+        "progress_m"
+    ]
+    # Retrained under the same path: the digest differs, nothing runs, the file is named.
+    _tiny_model(tmp_path / "m" / "pretrained_model", seed=1)
+    with pytest.raises(SuiteError, match=r"two-lanes/m/metrics\.json: holds .*policy_digest"):
+        evaluate_suite([spec], suite, out, policy_kwargs=kw, progress=False)
+    # A changed controller default (here: the stored cell ran with another lookahead).
+    _tiny_model(tmp_path / "m" / "pretrained_model", seed=0)
+    m = json.loads(cell.read_text())
+    m["config"]["controller"]["lookahead_s"] = 0.5
+    cell.write_text(json.dumps(m))
+    with pytest.raises(SuiteError, match="controller differ"):
+        evaluate_suite([spec], suite, out, policy_kwargs=kw, progress=False)
+    # A cell written before fingerprints were recorded: reused by its spec, with a warning.
+    for k in ("policy_digest", "controller"):
+        m["config"].pop(k)
+    cell.write_text(json.dumps(m))
+    with caplog.at_level("WARNING", logger=suite_mod.log.name):
+        legacy = evaluate_suite([spec], suite, out, policy_kwargs=kw, progress=False)
+    assert legacy["cells"]["two-lanes"]["m"]["reused"]
+    assert "written before policy_digest and controller were recorded" in caplog.text
+
+
 def test_sampling_suites_and_bad_policies_are_refused(tmp_path):
     with pytest.raises(
         SuiteError, match=r"'highway-sampled' samples config keys .*must not sample"

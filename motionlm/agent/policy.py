@@ -794,6 +794,67 @@ def reset_policy(policy: Any, env: Any, seed: int, recorder: Any) -> None:
         policy.reset(env, int(seed))
 
 
+# The load_policy keyword arguments that build the plan follower's ControllerConfig.
+CONTROLLER_KEYS: tuple[str, ...] = (
+    "max_jerk",
+    "jerk_bypass_acc",
+    "interpolation",
+    "start_velocity",
+    "speed_time_constant_s",
+    "longitudinal",
+    "profile_horizon_s",
+    "profile_time_constant_s",
+)
+# Kinds loaded from files (`policy_kwargs` of `motionlm eval` apply to them).
+MODEL_SPEC_KINDS: tuple[str, ...] = ("checkpoint", "export")
+# Kinds that follow plans through the controller (so their ControllerConfig decides behaviour).
+PLAN_FOLLOWER_KINDS: tuple[str, ...] = ("checkpoint", "export", "expert-plan", "expert-tokens")
+
+
+def _model_files(spec: str | Path, kind: str) -> list[Path]:
+    """The files a checkpoint / export spec resolves to now (a run dir: its newest step)."""
+    if kind == "checkpoint":
+        from motionlm.checkpoint import pretrained_dir
+
+        root = pretrained_dir(str(spec).strip())
+    else:
+        root = Path(str(spec).strip())
+    return sorted(f for f in root.rglob("*") if f.is_file())
+
+
+def policy_fingerprint(spec: str | Path, **kwargs: Any) -> dict[str, Any]:
+    """What decides a policy's behaviour beyond its spec string, for evaluations that are
+    reused by configuration (`motionlm eval --suite`):
+
+    - "policy_digest": the sha256 (first 16 hex digits) of the model files a checkpoint or
+      export spec resolves to *now* (a run dir follows checkpoints/last, so a run trained
+      further under the same path gets a new digest); None for the built-in policies;
+    - "controller": the ControllerConfig (as a dict) that plan-following policies drive
+      with, defaults included, so a changed default is a changed configuration; None for
+      policies that do not follow plans (expert, constant velocity, log replay).
+    """
+    import dataclasses
+    import hashlib
+
+    kind = policy_kind(spec)
+    digest = None
+    if kind in MODEL_SPEC_KINDS:
+        h = hashlib.sha256()
+        for f in _model_files(spec, kind):  # a few MB: read whole
+            h.update(f.name.encode() + b"\0" + f.read_bytes())
+        digest = h.hexdigest()[:16]
+    controller = None
+    if kind in PLAN_FOLLOWER_KINDS:
+        given = kwargs.get("controller")
+        cfg = (
+            given
+            if isinstance(given, ControllerConfig)
+            else ControllerConfig(**{k: kwargs[k] for k in CONTROLLER_KEYS if k in kwargs})
+        )
+        controller = dataclasses.asdict(cfg)
+    return {"policy_digest": digest, "controller": controller}
+
+
 def load_policy(spec: str | Path, **kwargs: Any) -> Any:
     """Resolve a policy spec: "expert", "constant-velocity", a run / checkpoint /
     pretrained_model dir (ModelPolicy) or an export dir with export.json (ExportedPolicy).
@@ -803,17 +864,7 @@ def load_policy(spec: str | Path, **kwargs: Any) -> Any:
     `profile_time_constant_s` set the tracking ControllerConfig of model and expert-plan
     policies."""
     kind = policy_kind(spec)
-    keys = (
-        "max_jerk",
-        "jerk_bypass_acc",
-        "interpolation",
-        "start_velocity",
-        "speed_time_constant_s",
-        "longitudinal",
-        "profile_horizon_s",
-        "profile_time_constant_s",
-    )
-    limit = {k: kwargs.pop(k) for k in keys if k in kwargs}
+    limit = {k: kwargs.pop(k) for k in CONTROLLER_KEYS if k in kwargs}
     if limit:
         kwargs["controller"] = ControllerConfig(**limit)
     if kind == "expert":
