@@ -249,9 +249,10 @@ def test_a_model_cell_is_reused_by_its_files_not_its_path(tmp_path, monkeypatch,
     monkeypatch.setattr(suite_mod, "evaluate", refuse)
     again = evaluate_suite([spec], suite, out, policy_kwargs=kw, progress=False)
     assert again["cells"]["two-lanes"]["m"]["reused"]
-    assert again["cells"]["two-lanes"]["m"]["progress_m"] == first["cells"]["two-lanes"]["m"][
-        "progress_m"
-    ]
+    assert (
+        again["cells"]["two-lanes"]["m"]["progress_m"]
+        == first["cells"]["two-lanes"]["m"]["progress_m"]
+    )
     # Retrained under the same path: the digest differs, nothing runs, the file is named.
     _tiny_model(tmp_path / "m" / "pretrained_model", seed=1)
     with pytest.raises(SuiteError, match=r"two-lanes/m/metrics\.json: holds .*policy_digest"):
