@@ -673,3 +673,64 @@ def test_rollout_policy_drives_instead_of_the_learner_and_every_replan_is_labell
     assert list(labels["t0"]) == list(range(0, int(steps), cfg.replan_every_steps))
     with pytest.raises(DaggerError, match="rollout_policy must be a built-in"):
         _cfg(rollout_policy="runs/ft")
+
+
+def test_prior_labels_join_every_round_of_a_new_run(tmp_path):
+    """prior_labels: an earlier run's labelled round dirs are fine-tuned on beside the new
+    run's own rounds (DAgger's aggregate across runs with other rollout policies); a dir
+    without labels is named before any rollout runs; the key is part of the run's config."""
+    from motionlm.train.dagger import DaggerError, LabelledWindows, run_dagger
+
+    first = Fakes()
+    run_dagger(_cfg(rounds=1), "init-ckpt", tmp_path / "a", hooks=first.hooks())
+    prior = tmp_path / "a" / "rounds" / "000"
+    fakes = Fakes()
+    cfg = _cfg(rounds=2, prior_labels=(str(prior),), rollout_policy="constant-velocity")
+    run_dagger(cfg, "init-ckpt", tmp_path / "b", hooks=fakes.hooks())
+    assert [names for _, names in fakes.finetuned] == [["000", "000"], ["000", "000", "001"]]
+    weights = (tmp_path / "b" / "rounds" / "000" / "train" / "weights.txt").read_text()
+    n_prior = len(LabelledWindows(prior, history_steps=10))
+    assert n_prior > 0 and weights.startswith(f"init-ckpt + [{n_prior}, ")
+    with pytest.raises(DaggerError, match=r"prior_labels: .*nowhere.*labels\.safetensors"):
+        run_dagger(
+            _cfg(rounds=1, prior_labels=(str(tmp_path / "nowhere"),)),
+            "init-ckpt",
+            tmp_path / "c",
+            hooks=Fakes().hooks(),
+        )
+    assert not (tmp_path / "c" / "rounds").exists()
+    with pytest.raises(ValueError, match="different 'prior_labels'"):
+        run_dagger(
+            _cfg(rounds=3, rollout_policy="constant-velocity"),
+            "init-ckpt",
+            tmp_path / "b",
+            hooks=Fakes().hooks(),
+        )
+
+
+def test_drifting_expert_holds_heading_errors_the_expert_never_has():
+    """The DART rollout policy for lateral drift: on the same seed the expert keeps its lane's
+    heading (outside lane changes) while the drifting expert spends frames at a held heading
+    error in the configured range; both are seeded (the same seed, the same episode)."""
+    import numpy as np
+
+    from motionlm.agent.policy import DriftingExpertPolicy, PolicyError, load_policy
+    from motionlm.eval.closed_loop import run_episode
+
+    env = {"lanes_count": 4, "vehicles_count": 5, "duration": 12}
+    drift = load_policy("drifting-expert")
+    assert isinstance(drift, DriftingExpertPolicy) and drift.ego_label == "learner"
+    paths = []
+    for _ in range(2):
+        _, ep = run_episode(drift, "highway", 500002, env, mix="none")
+        paths.append(ep.scene.tracks.xy[ep.scene.ego])
+    np.testing.assert_array_equal(paths[0], paths[1])
+    assert drift.lapse_steps > 10
+    tr, e = ep.scene.tracks, ep.scene.ego
+    h = np.abs(tr.heading[e][tr.valid[e]])  # straight lanes along +x: the heading error
+    held = (h > 0.008) & (h < 0.045)
+    _, ep_x = run_episode(load_policy("expert"), "highway", 500002, env, mix="none")
+    hx = np.abs(ep_x.scene.tracks.heading[ep_x.scene.ego][ep_x.scene.tracks.valid[ep_x.scene.ego]])
+    assert held.sum() >= 10 and held.sum() > 3 * ((hx > 0.008) & (hx < 0.045)).sum()
+    with pytest.raises(PolicyError, match="lapse_s"):
+        DriftingExpertPolicy(lapse_s=(2.0, 1.0))

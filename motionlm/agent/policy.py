@@ -92,6 +92,8 @@ BUILTIN_POLICIES: dict[str, str] = {
     "expert-tokens": "expert-tokens",
     # The expert with correlated acceleration noise (a DAgger rollout policy, DART-style).
     "perturbed-expert": "perturbed-expert",
+    # The expert with heading lapses (a DAgger rollout policy, DART for lateral drift).
+    "drifting-expert": "drifting-expert",
     # Log replay baselines (`motionlm.agent.baselines`): the logged ego continuation through
     # the plan interface, and IDM speed along the lane graph.
     "logged": "logged",
@@ -190,6 +192,81 @@ class PerturbedExpertPolicy(ExpertPolicy):
         )
         lo, hi = ACC_RANGE
         control[0] = float(np.clip(control[0] + self._noise, lo, hi))
+        return control
+
+
+LAPSE_MAX_STEER = 0.05  # rad: a lapse turns gently (the bicycle's 0.25 rad/s at 25 m/s)
+
+
+class DriftingExpertPolicy(ExpertPolicy):
+    """The expert with heading lapses: DART (Laskey et al. 2017) for the lateral drift.
+
+    Now and then (a Poisson process of rate `lapse_rate_per_s`) it turns to a small heading
+    error off its lane's direction (|error| uniform in `heading_rad`, either side) and holds
+    it for a time uniform in `lapse_s`, its speed still the expert's; then the expert drives
+    again. A learner that holds a heading error drifts across the lanes this way (a 0.023 rad
+    error held for 28 s, docs/results.md), and logged drivers never do, so nothing in the data
+    shows the way back. As a DAgger `rollout_policy` the clean expert labels every replan,
+    lapses included: the labels are the recovery from those states. A lapse ends early when
+    the vehicle leaves the road. Seeded by the episode seed.
+    """
+
+    ego_label = "learner"  # not good driving: never a fine-tuning centre agent
+
+    def __init__(
+        self,
+        name: str = "drifting-expert",
+        lapse_rate_per_s: float = 1.0 / 6.0,
+        heading_rad: tuple[float, float] = (0.01, 0.04),
+        lapse_s: tuple[float, float] = (1.5, 5.0),
+        turn_time_constant_s: float = 0.3,
+    ) -> None:
+        super().__init__(name)
+        lo, hi = heading_rad
+        a, b = lapse_s
+        if not (lapse_rate_per_s >= 0 and 0 <= lo <= hi and 0 < a <= b):
+            raise PolicyError(
+                f"{name}: lapse_rate_per_s >= 0, 0 <= heading_rad[0] <= heading_rad[1] and "
+                f"0 < lapse_s[0] <= lapse_s[1] required, got {lapse_rate_per_s}, "
+                f"{heading_rad}, {lapse_s}"
+            )
+        if not turn_time_constant_s > 0:
+            raise PolicyError(f"{name}: turn_time_constant_s > 0 required")
+        self.rate, self.heading_rad, self.lapse_s = float(lapse_rate_per_s), (lo, hi), (a, b)
+        self.tau = float(turn_time_constant_s)
+        self._rng = np.random.default_rng(0)
+        self._left = 0.0  # seconds of the current lapse left (0: the expert drives)
+        self._target = 0.0  # the lapse's heading error, rad (+ = left of the lane)
+        self.lapse_steps = 0  # frames driven in a lapse this episode
+
+    def reset(self, env: Any, seed: int, recorder: Any = None) -> None:
+        super().reset(env, seed, recorder)
+        self._rng = np.random.default_rng([int(seed), 23])
+        self._left, self._target, self.lapse_steps = 0.0, 0.0, 0
+
+    def act(self, env: Any) -> np.ndarray:
+        control = super().act(env)
+        dt = 1.0 / float(env.unwrapped.config.get("policy_frequency", 10))
+        veh = env.unwrapped.vehicle
+        if self._left <= 0.0 and self._rng.random() < 1.0 - math.exp(-self.rate * dt):
+            self._left = float(self._rng.uniform(*self.lapse_s))
+            size = float(self._rng.uniform(*self.heading_rad))
+            self._target = size if self._rng.random() < 0.5 else -size
+        if self._left <= 0.0:
+            return control
+        if not veh.on_road:
+            self._left = 0.0
+            return control
+        self._left -= dt
+        self.lapse_steps += 1
+        lane = veh.lane
+        lane_heading = float(lane.heading_at(lane.local_coordinates(veh.position)[0]))
+        err = math.atan2(math.sin(veh.heading - lane_heading), math.cos(veh.heading - lane_heading))
+        # The bicycle turns at about speed * steer / length rad/s: reach the target heading
+        # error with time constant tau, then hold it (steer 0 on a straight lane).
+        speed = max(float(veh.speed), 1.0)
+        steer = (self._target - err) * float(veh.LENGTH) / (speed * self.tau)
+        control[1] = float(np.clip(steer, -LAPSE_MAX_STEER, LAPSE_MAX_STEER))
         return control
 
 
@@ -873,6 +950,8 @@ def load_policy(spec: str | Path, **kwargs: Any) -> Any:
         return ConstantVelocityPolicy()
     if kind == "perturbed-expert":
         return PerturbedExpertPolicy()
+    if kind == "drifting-expert":
+        return DriftingExpertPolicy()
     if kind in ("logged", "idm"):
         from motionlm.agent.baselines import LaneIDMPolicy, LoggedPolicy
 

@@ -84,6 +84,11 @@ class DaggerConfig:
     # ChauffeurNet's synthesized perturbations). Fine-tuning still starts from --init.
     # Measured (docs/experiments.md): such labels change how often the model brakes, not when.
     rollout_policy: str | None = None
+    # Labelled rounds of earlier runs (RUN/rounds/NNN dirs with labels.safetensors) whose
+    # labels join every round's fine-tuning beside this run's own, as if they were its
+    # earlier rounds (DAgger's aggregate D): a run with another rollout policy or other
+    # conditions keeps what an earlier run's labels taught (e.g. the merge's yielding).
+    prior_labels: tuple[str, ...] = ()
     train_steps: int = 300  # fine-tuning steps per round
     # Where each round's fine-tuning starts: "previous" = the last round's checkpoint (the
     # policy that just drove), "init" = the --init checkpoint, retrained on the whole
@@ -313,6 +318,7 @@ _LEGACY_CONFIG: dict[str, Any] = {
     "top_p": 0.95,
     "rollout_policy": None,
     "suite": None,
+    "prior_labels": [],
 }
 
 

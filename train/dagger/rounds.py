@@ -232,6 +232,18 @@ def _dirname(name: str) -> str:
     return re.sub(r"[^A-Za-z0-9._-]+", "_", name).strip("._") or "condition"
 
 
+def prior_label_dirs(cfg: DaggerConfig) -> list[Path]:
+    """cfg.prior_labels as dirs; DaggerError naming the first without its labels file."""
+    dirs = [Path(p) for p in cfg.prior_labels]
+    for d in dirs:
+        if not (d / LABELS_FILE).is_file():
+            raise DaggerError(
+                f"prior_labels: {d / LABELS_FILE} does not exist (expected a DAgger round dir, "
+                "RUN/rounds/NNN, of a finished run)"
+            )
+    return dirs
+
+
 def _finished_rounds(run: Path) -> list[int]:
     """0, 1, ... up to the first round without its DONE file."""
     done = []
@@ -266,6 +278,7 @@ def run_dagger(
     run = Path(out_dir)
     run.mkdir(parents=True, exist_ok=True)
     check_run_config(run, cfg, str(init))
+    prior_label_dirs(cfg)  # a missing one is named before any rollout runs
     save_json({"init": str(init), **saved_config(cfg)}, run / "config.json")
     # The run's own files first, so a damaged one is named before any evaluation runs.
     rows = _load_rows(run)
@@ -355,7 +368,7 @@ def run_round(
     n_scen = _write_scenarios(run, cfg, r, episodes, dt)
     # Fine-tune on all rounds so far, then evaluate.
     t1 = time.perf_counter()
-    round_dirs = [run / "rounds" / f"{i:03d}" for i in range(r + 1)]
+    round_dirs = prior_label_dirs(cfg) + [run / "rounds" / f"{i:03d}" for i in range(r + 1)]
     start = init if cfg.train_from == "init" else ckpt
     new_ckpt = str(hooks.finetune(rdir, start, round_dirs, cfg)) if cfg.train_steps > 0 else ckpt
     t_train = time.perf_counter() - t1
