@@ -289,3 +289,61 @@ def test_expert_yields_at_roundabout_entry() -> None:
         env.reset(seed=seed)
         out = drive(env, Expert(env))
         assert not out["crashed"] and out["steps"] == 50, seed
+
+
+def test_expert_yields_to_a_ring_car_that_would_reach_its_flank() -> None:
+    """Seeds where the entry met a ring car side-on: the yield check counted only conflicts
+    ahead of the ego (the ring car was beside it at the overlap), so the expert entered at
+    13 m/s and was hit at 2 s. Counting crossing cars that reach the flank, it waits."""
+    env = make_env("roundabout", {"duration": 4})
+    for seed in (600002, 600006):
+        env.reset(seed=seed)
+        out = drive(env, Expert(env))
+        assert not out["crashed"] and out["steps"] == 40, seed
+
+
+def test_expert_brakes_to_a_stop_and_never_reverses() -> None:
+    """Stopped 1 m behind a stopped car, IDM asks for a brake that would reverse the car
+    (highway-env lets speeds go to -40 m/s); the expert's command stops at zero speed."""
+    env = make_env("highway", {"vehicles_count": 1, "duration": 3, "lanes_count": 2})
+    env.reset(seed=0)
+    u = env.unwrapped
+    ego = u.vehicle
+    other = next(v for v in u.road.vehicles if v is not ego)
+    other.position = ego.position + np.array([ego.LENGTH + 1.0, 0.0])
+    other.lane_index, other.lane = ego.lane_index, ego.lane
+    other.speed = other.target_speed = 0.0
+    ego.speed = 0.5
+    expert = Expert(env)
+    acc = expert.act(ego)[0]
+    assert acc == pytest.approx(-0.5 / expert.dt) and acc > -6.0
+    for _ in range(10):
+        env.step(env_action(env, expert.act(u.vehicle)))
+        assert u.vehicle.speed >= -1e-9
+
+
+def test_drivable_area_is_the_union_of_lanes_with_joints_and_map_ends() -> None:
+    """highway-env's `on_road` asks only the current lane: at a roundabout's entry joint and
+    past the end of an exit road (where the map ends) it says off-road; the recorder's
+    `on_drivable_area` asks every lane. Beside the highway's outer lane both say off-road."""
+    from motionlm.sim.recorder import JUNCTION_MARGIN_M, on_drivable_area
+
+    env = make_env("roundabout", {"duration": 2})
+    env.reset(seed=0)
+    veh = env.unwrapped.vehicle
+    net = veh.road.network
+    entry = net.get_lane(("ses", "se", 0))  # the entry curve that joins the ring
+    veh.lane_index, veh.lane = ("ses", "se", 0), entry
+    for lateral, expected in ((entry.width / 2 + 0.2, True), (entry.width / 2 + 3.0, False)):
+        veh.position = entry.position(entry.length - 1.0, lateral)
+        assert not veh.on_road and on_drivable_area(veh) is expected, lateral
+    end = net.get_lane(("nxs", "nxr", 0))  # the north exit road: no lane leaves its end
+    veh.lane_index, veh.lane = ("nxs", "nxr", 0), end
+    veh.position = end.position(end.length + 50.0, 0.0)
+    assert not veh.on_road and on_drivable_area(veh)
+    hw = make_env("highway", {"vehicles_count": 1, "duration": 2, "lanes_count": 2})
+    hw.reset(seed=0)
+    car = hw.unwrapped.vehicle  # lane centres y = 0 and 4, 4 m wide: the road is y in [-2, 6]
+    for y, expected in ((-2.0 - JUNCTION_MARGIN_M / 2, False), (5.9, True), (6.1, False)):
+        car.position = np.array([car.position[0] + 100.0, y])
+        assert on_drivable_area(car) is expected, y

@@ -28,6 +28,9 @@ from motionlm.sim.env import EGO_TARGET_SPEED, env_action
 log = logging.getLogger(__name__)
 
 SHADOW_ATTR = "motionlm_shadow"
+# A car moving more than this off the ego's heading crosses its path (a lane change turns
+# highway-env's cars by at most about 0.25 rad; a roundabout's ring meets an entry at ~1 rad).
+CROSSING_RAD = 0.5
 
 
 class Expert:
@@ -51,9 +54,12 @@ class Expert:
         IDM only sees vehicles on its own lane, so it drives into cars crossing its path
         (roundabout entries, cut-ins). Every vehicle within 60 m is extrapolated at constant
         velocity for `yield_horizon` s; the first one whose box would overlap the ego's while
-        ahead of it is treated as a leader at that point, moving at its speed along the
-        ego's heading. Same-lane leaders give a larger gap than IDM's own, so this only binds
-        at crossings.
+        ahead of it, or while crossing its path (moving more than CROSSING_RAD off the ego's
+        heading, not from behind), is treated as a leader at that point, moving at its speed
+        along the ego's heading. Same-lane leaders give a larger gap than IDM's own, so this
+        only binds at crossings. A crossing car that would reach the ego's flank counts: a
+        roundabout's entry yields to the ring (without it, the ego entered at 13 m/s into a
+        ring car's side in 2 of 8 episodes).
         """
         others = [v for v in vs if v is not ego]
         if not others:
@@ -74,7 +80,11 @@ class Expert:
         )
         lon = rel @ h  # (n, K)
         lat = rel @ n  # (n, K)
-        hit = (np.abs(lon) < ego.LENGTH + 0.5) & (np.abs(lat) < ego.WIDTH + 0.3) & (lon > 0)
+        speed = np.linalg.norm(V, axis=1)  # (n,)
+        along = (V @ h) / np.maximum(speed, 1e-6)  # cos of the angle to the ego's heading
+        crossing = (speed > 1.0) & (along < np.cos(CROSSING_RAD))  # (n,)
+        overlap = (np.abs(lon) < ego.LENGTH + 0.5) & (np.abs(lat) < ego.WIDTH + 0.3)
+        hit = overlap & ((lon > 0) | (crossing[:, None] & (lon > -ego.LENGTH)))
         if not hit.any():
             return np.inf
         k = np.argmax(hit, axis=1)  # first conflict step per vehicle
@@ -151,6 +161,9 @@ class Expert:
                 vs[i] = vehicle
         if self.yield_horizon > 0 and not sh.crashed:
             out[0] = min(out[0], self._yield_acc(sh, vehicle, vs))
+        # Brake to a stop, never into reverse (IDM's braking behind a stopped car otherwise
+        # takes the speed below 0: highway-env lets a car reverse at up to 40 m/s).
+        out[0] = max(out[0], -max(float(vehicle.speed), 0.0) / max(self.dt, 1e-6))
         sh.timer += self.dt
         return np.clip(out, [-6.0, -np.pi / 3], [6.0, np.pi / 3])
 

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import itertools
 import logging
+import math
 from collections import deque
 from dataclasses import dataclass
 from typing import Any
@@ -33,6 +34,50 @@ TRACK_ATTR = "motionlm_track_id"
 _OWNER_ATTR = "motionlm_track_owner"
 _CAR = AGENT_TYPES.index("car")
 _TOKENS = itertools.count(1)
+
+
+# Off-road is the centre outside the drivable area, the union of the road network's lanes,
+# with two allowances for where highway-env's lane shapes do not meet:
+# - within JUNCTION_REACH_M of a lane's start or end the lane is JUNCTION_MARGIN_M wider
+#   (a roundabout's entry curve and its ring leave corners of up to 0.2 m between them);
+# - a lane that ends where no other lane starts (the road leaves the map) goes on beyond
+#   its end, and one that starts where no lane ends reaches back before its start.
+JUNCTION_REACH_M = 8.0
+JUNCTION_MARGIN_M = 0.5
+
+
+def on_drivable_area(vehicle: Any) -> bool:
+    """Whether a highway-env vehicle's centre is on the drivable area (see above).
+
+    highway-env's own `vehicle.on_road` asks only the vehicle's current lane (the one it was
+    assigned at its last step), so a car crossing from a roundabout's ring onto an exit, or
+    between the segments of a merge, reads as off the road while it is on the next lane, and
+    a car past the last lane of its route reads as off the road though the map just ends
+    there. The current lane is asked first (the common case) and the others when it says no.
+    """
+    if vehicle.on_road:
+        return True
+    network = getattr(getattr(vehicle, "road", None), "network", None)
+    if network is None:
+        return False
+    graph = network.graph
+    ends = {to for nxt in graph.values() for to in nxt}  # nodes some lane ends at
+    position = vehicle.position
+    for start, nxt in graph.items():
+        open_before = start not in ends  # no lane arrives at the start node: the map begins
+        for end, lanes in nxt.items():
+            open_after = not graph.get(end)  # no lane leaves the end node: the map ends
+            for lane in lanes:
+                s, lat = lane.local_coordinates(position)
+                lo = -math.inf if open_before else -lane.VEHICLE_LENGTH
+                hi = math.inf if open_after else lane.length + lane.VEHICLE_LENGTH
+                if not lo <= s < hi:
+                    continue
+                near_joint = s < JUNCTION_REACH_M or s > lane.length - JUNCTION_REACH_M
+                margin = JUNCTION_MARGIN_M if near_joint else 0.0
+                if abs(lat) <= lane.width_at(s) / 2 + margin:
+                    return True
+    return False
 
 
 @dataclass(frozen=True)
@@ -129,7 +174,7 @@ class SceneRecorder:
             heading=wrap_angle(np.fromiter((v.heading for v in vs), np.float64, len(vs))),
             speed=np.fromiter((v.speed for v in vs), np.float64, len(vs)),
             crashed=np.fromiter((v.crashed for v in vs), bool, len(vs)),
-            on_road=np.fromiter((v.on_road for v in vs), bool, len(vs)),
+            on_road=np.fromiter((on_drivable_area(v) for v in vs), bool, len(vs)),
         )
         self._steps.append(st)
         self._recent.append(st)
