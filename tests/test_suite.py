@@ -228,6 +228,7 @@ def test_policy_fingerprint_follows_the_files_and_the_resolved_controller(tmp_pa
     _tiny_model(tmp_path / "m" / "pretrained_model", seed=1)  # retrained under the same path
     assert policy_fingerprint(tmp_path / "m")["policy_digest"] != a["policy_digest"]
     assert policy_fingerprint("expert") == {"policy_digest": None, "controller": None}
+    assert policy_fingerprint("cv", longitudinal="profile")["controller"] == a["controller"]
     assert policy_fingerprint("expert-plan")["controller"] == a["controller"]
     with pytest.raises(ValueError, match="longitudinal"):
         policy_fingerprint(tmp_path / "m", longitudinal="cruise")

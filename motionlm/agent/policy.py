@@ -884,8 +884,18 @@ CONTROLLER_KEYS: tuple[str, ...] = (
 )
 # Kinds loaded from files (`policy_kwargs` of `motionlm eval` apply to them).
 MODEL_SPEC_KINDS: tuple[str, ...] = ("checkpoint", "export")
-# Kinds that follow plans through the controller (so their ControllerConfig decides behaviour).
-PLAN_FOLLOWER_KINDS: tuple[str, ...] = ("checkpoint", "export", "expert-plan", "expert-tokens")
+# Kinds that follow plans through the controller (so their ControllerConfig decides behaviour;
+# the first four take its keywords, the others always use the default).
+PLAN_FOLLOWER_KINDS: tuple[str, ...] = (
+    "checkpoint",
+    "export",
+    "expert-plan",
+    "expert-tokens",
+    "constant-velocity",
+    "logged",
+    "idm",
+)
+_DEFAULT_CONTROLLER_KINDS: tuple[str, ...] = ("constant-velocity", "logged", "idm")
 
 
 def _model_files(spec: str | Path, kind: str) -> list[Path]:
@@ -907,8 +917,9 @@ def policy_fingerprint(spec: str | Path, **kwargs: Any) -> dict[str, Any]:
       export spec resolves to *now* (a run dir follows checkpoints/last, so a run trained
       further under the same path gets a new digest); None for the built-in policies;
     - "controller": the ControllerConfig (as a dict) that plan-following policies drive
-      with, defaults included, so a changed default is a changed configuration; None for
-      policies that do not follow plans (expert, constant velocity, log replay).
+      with, defaults included, so a changed default is a changed configuration (constant
+      velocity and the log-replay baselines take no controller keywords: theirs is the
+      default); None for the expert and its perturbations, which drive directly.
     """
     import dataclasses
     import hashlib
@@ -923,11 +934,12 @@ def policy_fingerprint(spec: str | Path, **kwargs: Any) -> dict[str, Any]:
     controller = None
     if kind in PLAN_FOLLOWER_KINDS:
         given = kwargs.get("controller")
-        cfg = (
-            given
-            if isinstance(given, ControllerConfig)
-            else ControllerConfig(**{k: kwargs[k] for k in CONTROLLER_KEYS if k in kwargs})
-        )
+        if kind in _DEFAULT_CONTROLLER_KINDS:
+            cfg = ControllerConfig()
+        elif isinstance(given, ControllerConfig):
+            cfg = given
+        else:
+            cfg = ControllerConfig(**{k: kwargs[k] for k in CONTROLLER_KEYS if k in kwargs})
         controller = dataclasses.asdict(cfg)
     return {"policy_digest": digest, "controller": controller}
 
