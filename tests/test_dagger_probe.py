@@ -228,3 +228,114 @@ def test_a_directory_without_rounds_is_named(tmp_path):
 
     with pytest.raises(ProbeError, match="not a DAgger run"):
         probe_run(tmp_path)
+
+
+def test_direction_shares_of_a_hand_built_distribution():
+    from motionlm.train.dagger.probe import direction_shares
+
+    probs = np.array([[0.5, 0.3, 0.2], [0.0, 1.0, 0.0]])
+    toward = np.array([[1, 0, -2], [3, 0, -1]])
+    d = direction_shares(probs, toward)
+    assert d["back"] == pytest.approx(0.25) and d["straight"] == pytest.approx(0.65)
+    assert d["away"] == pytest.approx(0.10)
+    assert d["bins_toward"] == pytest.approx((0.5 - 0.4 + 0.0) / 2)
+    assert direction_shares(np.zeros((0, 3)), np.zeros((0, 3)))["back"] is None
+
+
+def test_signed_heading_error_keeps_its_sign():
+    from motionlm.train.dagger.probe import lane_offsets
+
+    xy = np.zeros((1, 10, 2))
+    xy[0, :, 0] = np.arange(10)
+    for h in (0.03, -0.03):
+        sc = hand_scene(xy, lane_lines(LANES, -10, 50, 10), heading=np.full((1, 10), h))
+        _, err = lane_offsets(sc, 0, np.arange(0, 10, 3), signed=True)
+        assert err == pytest.approx([h] * 4, abs=1e-6)
+        _, aerr = lane_offsets(sc, 0, np.arange(0, 10, 3))
+        assert aerr == pytest.approx([abs(h)] * 4, abs=1e-6)
+
+
+@pytest.fixture(scope="module")
+def drift_run(tmp_path_factory):
+    """A round whose ego holds a 0.02 rad heading error off lane y = 0 (20 m/s, drifting 0.4
+    m/s to +y); two labels at that drift turn back to the lane, one cruise label at t0 = 5 has
+    no heading error (the first 5 steps run straight along the lane)."""
+    import torch
+
+    from motionlm.checkpoint import save_pretrained
+    from motionlm.dataset import write_dataset
+    from motionlm.features import FeatureConfig
+    from motionlm.model import ModelConfig, MotionLM
+    from motionlm.tokenizer import build_tokenizer
+    from motionlm.train.dagger.labels import LABELS_FILE, save_labels
+    from motionlm.train.dagger.rollouts import Label
+
+    v, e = 20.0, 0.02
+    t = np.arange(T) * DT
+    xy = np.zeros((2, T, 2))
+    heading = np.zeros((2, T))
+    xy[0, :, 0] = v * t
+    xy[0, 6:, 1] = v * np.sin(e) * (t[6:] - t[5])  # straight until step 5, then drifting
+    heading[0, 6:] = e
+    xy[1, :, 0] = 60.0 + v * t
+    road = lane_lines(LANES, -50, 50 + v * T * DT + 60, 10)
+    scene = hand_scene(xy, road, speed=v, heading=heading, scene_id="drift", dt=DT)
+    root = tmp_path_factory.mktemp("recovery")
+    rdir = root / "run" / "rounds" / "000"
+    write_dataset(rdir, [scene])
+    k = np.arange(1, HORIZON + 1)
+
+    def back(t0: int) -> Label:
+        x0, y0 = xy[0, t0]
+        s = np.minimum(k / 10, 1.0)  # back on the lane centre 1 s later
+        lab = np.stack([x0 + v * k * DT, y0 * (1 - s) ** 2], -1)
+        return Label(
+            step=t0, xy=lab, heading=np.zeros(HORIZON), speed=np.full(HORIZON, v), reason="dagger"
+        )
+
+    cruise = Label(
+        step=5,
+        xy=np.stack([xy[0, 5, 0] + v * k * DT, np.zeros(HORIZON)], -1),
+        heading=np.zeros(HORIZON),
+        speed=np.full(HORIZON, v),
+        reason="dagger",
+    )
+    ep = SimpleNamespace(seed=1, labels=[back(30), back(45), cruise])
+    assert save_labels(rdir / LABELS_FILE, [ep], 0, HORIZON, conditions=["a"]) == 3
+    torch.manual_seed(1)
+    feat = FeatureConfig(future_tokens=8)
+    tok = build_tokenizer({"kind": "verlet"})
+    model = MotionLM(ModelConfig.for_features(feat, tok.vocab_size, d_model=32, num_latents=8))
+    ckpt = save_pretrained(root / "init" / "pretrained_model", model, tok, feat)
+    return rdir, ckpt
+
+
+def test_recovery_reads_the_expert_turning_back_and_the_model_mass(drift_run):
+    from motionlm.checkpoint import load_pretrained
+    from motionlm.train.dagger.probe import ProbeConfig, labelled_index, recovery_fit
+
+    rdir, ckpt = drift_run
+    pre = load_pretrained(ckpt)
+    ix = labelled_index(rdir, pre, HORIZON, ProbeConfig())
+    rec = recovery_fit(pre, ix, ProbeConfig(top_p=0.5))
+    assert rec["windows"] == 3 and rec["states"] == 2  # the cruise label is not a drift
+    assert rec["expert"]["back"] == 1.0 and rec["expert"]["straight"] == 0.0
+    # The label turns 0.4 m/s sideways into 0.8 m/s back within 0.5 s: >= 2 bins of 0.2 m.
+    assert rec["expert"]["bins_toward"] >= 2.0
+    m = rec["model"]
+    assert m["back"] + m["straight"] + m["away"] == pytest.approx(1.0, abs=1e-5)
+    assert 0.0 < rec["p_expert_token"] < 1.0
+    # The nucleus at top-p 1 is the raw distribution; a narrow band finds no drift states.
+    full = recovery_fit(pre, ix, ProbeConfig(top_p=1.0))
+    assert full["model_top_p"]["back"] == pytest.approx(m["back"], abs=1e-6)
+    none = recovery_fit(pre, ix, ProbeConfig(recovery_heading_rad=(0.03, 0.05)))
+    assert none["states"] == 0 and none["expert"]["back"] is None
+
+
+def test_recovery_band_and_top_p_are_checked():
+    from motionlm.train.dagger.probe import ProbeConfig, ProbeError
+
+    with pytest.raises(ProbeError, match="recovery_heading_rad"):
+        ProbeConfig(recovery_heading_rad=(0.05, 0.01))
+    with pytest.raises(ProbeError, match="top_p"):
+        ProbeConfig(top_p=0.0)

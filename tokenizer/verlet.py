@@ -142,6 +142,12 @@ class VerletTokenizer(MotionTokenizer):
         return self.cfg.token_dt
 
     @property
+    def changes(self) -> torch.Tensor:
+        """(V, 2) int64: each token's change of the quantised delta in grid bins (x, y) of the
+        agent's t0 frame; (0, 0) is `centre_token`."""
+        return self._changes.clone()
+
+    @property
     def centre_token(self) -> int:
         """The token that repeats the last delta."""
         return int(self.half_xy[0]) * self.bins[1] + int(self.half_xy[1])

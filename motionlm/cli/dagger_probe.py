@@ -6,7 +6,9 @@
 
 Writes OUT/probe.json and OUT/probe.md: per round (and per condition of a suite run) the
 label content, the visited states against the good-driving data and each model's ego token
-NLL on the labelled windows and on good-data windows. --model entries: "init" (the run's
+NLL on the labelled windows and on good-data windows, and at the labelled states that hold a
+small heading error to their lane, which way the expert's first token turns against each
+model's first-token probabilities (raw and in the --top-p nucleus). --model entries: "init" (the run's
 init checkpoint), "round" (each round's own fine-tuned checkpoint) or a checkpoint path.
 """
 
@@ -38,6 +40,20 @@ def add_cli(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--max-data-scenes", type=int, default=200, help="good-data scenes read")
     parser.add_argument("--seed", type=int, default=0, help="seed of the window samples")
+    parser.add_argument(
+        "--top-p",
+        type=float,
+        default=0.5,
+        help="nucleus of the recovery measurement's first token (default 0.5: eval's)",
+    )
+    parser.add_argument(
+        "--heading-band",
+        type=float,
+        nargs=2,
+        default=[0.008, 0.045],
+        metavar=("LO", "HI"),
+        help="heading errors to the lane (rad) that count as a drift (default 0.008 0.045)",
+    )
 
 
 def run_cli(args: argparse.Namespace) -> int:
@@ -46,7 +62,11 @@ def run_cli(args: argparse.Namespace) -> int:
     if args.max_windows < 1:
         raise ProbeError(f"--max-windows must be >= 1, got {args.max_windows}")
     cfg = ProbeConfig(
-        max_windows=args.max_windows, seed=args.seed, max_data_scenes=args.max_data_scenes
+        max_windows=args.max_windows,
+        seed=args.seed,
+        max_data_scenes=args.max_data_scenes,
+        recovery_heading_rad=(float(args.heading_band[0]), float(args.heading_band[1])),
+        top_p=args.top_p,
     )
     report = probe_run(args.run, args.data, tuple(args.model), cfg)
     out = write_probe(report, args.out)

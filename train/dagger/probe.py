@@ -30,6 +30,14 @@ beside the "all" group):
    (`motionlm.train.step.token_loss` on the centre agent, no label smoothing, uniform token
    weights) in eval mode without gradients.
 
+4. Recovery (`recovery_fit`): at the labelled states where the ego holds a small heading
+   error to its lane (cfg.recovery_heading_rad, a drift rather than a lane change), which way
+   the expert label's first token turns (back towards the lane, straight on, further away)
+   against each model's first-token probability mass on the same three, raw and inside the
+   top-p nucleus the learner samples from. Replanning executes only a plan's first steps, so
+   a model that puts its mass on "straight" here holds the drift however its later tokens
+   turn (Verlet tokenizers only).
+
 Reading it: labels that are mostly cruise teach little the BC data did not; visited states
 far outside the data's range mean the labels sit where BC has no support; a labelled NLL far
 above the data NLL after the round's fine-tuning means the model did not fit the labels
@@ -63,6 +71,8 @@ LABEL_KINDS: tuple[str, ...] = ("braking", "speeding", "lane_change", "cruise")
 STATE_KEYS: tuple[str, ...] = ("speed", "lead_gap", "lane_offset", "heading_error")
 STATE_UNITS = {"speed": "m/s", "lead_gap": "m", "lane_offset": "m", "heading_error": "rad"}
 ALL = "all"
+RECOVERY_HEADING_RAD = (0.008, 0.045)
+DIRECTIONS: tuple[str, ...] = ("back", "straight", "away")  # first token, lateral, vs the lane
 
 
 class ProbeError(DaggerError):
@@ -78,6 +88,20 @@ class ProbeConfig:
     seed: int = 0
     max_data_scenes: int = 200  # good-data scenes read for the state distributions
     state_stride: int = STATE_STRIDE
+    # Recovery (item 4): labelled states whose heading error to the nearest lane centre lies
+    # in this band (rad; at 30 m/s 0.008-0.045 rad is a 0.24-1.35 m/s sideways drift, below
+    # a lane change's), and the nucleus the learner samples its first token from.
+    recovery_heading_rad: tuple[float, float] = RECOVERY_HEADING_RAD
+    top_p: float = 0.5
+
+    def __post_init__(self) -> None:
+        lo, hi = self.recovery_heading_rad
+        if not 0.0 <= lo < hi:
+            raise ProbeError(
+                f"ProbeConfig.recovery_heading_rad={self.recovery_heading_rad}: need 0 <= lo < hi"
+            )
+        if not 0.0 < self.top_p <= 1.0:
+            raise ProbeError(f"ProbeConfig.top_p={self.top_p}: need 0 < top_p <= 1")
 
 
 # ----------------------------------------------------------------------------- 1. labels
@@ -170,12 +194,13 @@ def label_content(kinds: LabelKinds, reasons: Sequence[str], mask: np.ndarray) -
 
 
 def lane_offsets(
-    scene: Scene, agent: int, steps: np.ndarray, chunk: int = 256
+    scene: Scene, agent: int, steps: np.ndarray, chunk: int = 256, signed: bool = False
 ) -> tuple[np.ndarray, np.ndarray]:
     """(|lateral offset| m, |heading error| rad), each (len(steps),): the agent's distance to
     the nearest lane-centre segment of the scene's map whose direction is within 90 degrees
     of its heading (any centre segment where none is), and the angle between its heading and
-    that segment. NaN where the map has no lane centres."""
+    that segment. `signed`: the heading error keeps its sign (agent heading minus segment
+    direction, wrapped). NaN where the map has no lane centres."""
     road = scene.road
     lane = road.kind == MAP_KINDS.index("centre")
     steps = np.asarray(steps, np.int64)
@@ -196,12 +221,13 @@ def lane_offsets(
         t = np.clip((rel * d[None]).sum(-1) / seg_len2[None], 0.0, 1.0)
         dist = np.linalg.norm(rel - t[..., None] * d[None], axis=-1)  # (s, G)
         seg_h = np.arctan2(u[:, 1], u[:, 0])  # (G,)
-        e = np.abs(wrap_angle(h[:, None] - seg_h[None]))  # (s, G)
+        es = wrap_angle(h[:, None] - seg_h[None])  # (s, G) signed
+        e = np.abs(es)
         score = np.where(e < np.pi / 2, dist, np.inf)
         score = np.where(np.isfinite(score).any(1, keepdims=True), score, dist)
         best = np.argmin(score, axis=1)
         r = np.arange(len(p))
-        off[lo : lo + chunk], err[lo : lo + chunk] = dist[r, best], e[r, best]
+        off[lo : lo + chunk], err[lo : lo + chunk] = dist[r, best], (es if signed else e)[r, best]
     return off, err
 
 
@@ -320,6 +346,86 @@ def window_nll(
             s, c, _ = token_loss(logits, tok, valid, wi)
             sums[i], counts[i] = float(s), float(c)
     return sums, counts
+
+
+def direction_shares(probs: np.ndarray, toward: np.ndarray) -> dict[str, float | None]:
+    """Mean probability mass over windows of first tokens that turn back to the lane, hold the
+    lateral delta, or turn further away, and the mean expected change toward the lane in
+    grid bins. probs (n, V) rows summing to 1; toward (n, V) int: each token's lateral change
+    in bins, signed so that > 0 turns back towards the lane centre."""
+    if probs.shape[0] == 0:
+        return {k: None for k in (*DIRECTIONS, "bins_toward")}
+    return {
+        "back": float((probs * (toward > 0)).sum(1).mean()),
+        "straight": float((probs * (toward == 0)).sum(1).mean()),
+        "away": float((probs * (toward < 0)).sum(1).mean()),
+        "bins_toward": float((probs * toward).sum(1).mean()),
+    }
+
+
+def recovery_fit(pre: Any, index: Any, cfg: ProbeConfig) -> dict[str, Any]:
+    """Item 4 of the module docstring for one model on a round's labelled windows: at the
+    states whose (signed) heading error e to the nearest lane centre has cfg.recovery_heading_rad[0]
+    <= |e| <= [1], the direction of the expert label's first token (one-hot) against the
+    model's first-token distribution, raw and inside the cfg.top_p nucleus the learner
+    samples from (`motionlm.model.filter_logits`). In the agent's t0 frame the lane runs at
+    -e, so a lateral change of sign -sign(e) turns back. Needs a tokenizer whose tokens are
+    lateral changes (Verlet); others are reported as skipped."""
+    import torch
+
+    from motionlm.device import autocast
+    from motionlm.model import filter_logits
+    from motionlm.train.data import WindowData, encode_batch
+    from motionlm.train.step import model_inputs, to_device
+
+    tok = pre.tokenizer
+    if not hasattr(tok, "changes"):
+        return {
+            "skipped": f"tokenizer kind {getattr(tok, 'kind', '?')!r}: tokens are not delta changes"
+        }
+    lo, hi = cfg.recovery_heading_rad
+    errs = np.full(len(index), np.nan)
+    for w in range(len(index)):
+        sc = index.sources[int(index.source[w])].dataset[int(index.scene[w])]
+        _, e = lane_offsets(sc, int(index.centre[w]), np.array([int(index.t0[w])]), signed=True)
+        errs[w] = e[0]
+    sel = np.nonzero(np.isfinite(errs) & (np.abs(errs) >= lo) & (np.abs(errs) <= hi))[0]
+    dy = tok.changes[:, 1].numpy()  # (V,) lateral change in bins
+    out: dict[str, Any] = {"states": int(sel.size), "windows": len(index), "top_p": cfg.top_p}
+    data = WindowData(index, pre.features, tok)
+    model = pre.model
+    model.eval()
+    dev = torch.device("cpu")
+    first, raw, nucleus, keep = [], [], [], []
+    with torch.no_grad():
+        for b0 in range(0, sel.size, cfg.batch_size):
+            rows = sel[b0 : b0 + cfg.batch_size]
+            b = to_device(data[rows.tolist()], dev)
+            if "tokens" not in b:
+                encode_batch(tok, b, pre.features.num_modeled)
+            with autocast(dev):
+                logits, _ = model(model_inputs(b, dev), b["tokens"], b["token_valid"])
+            lg = logits[:, 0, 0].float()  # (n, V): the centre agent's first step
+            raw.append(torch.softmax(lg, -1).numpy())
+            nucleus.append(torch.softmax(filter_logits(lg, 0, cfg.top_p), -1).numpy())
+            first.append(b["tokens"][:, 0, 0].numpy())
+            keep.append(b["token_valid"][:, 0, 0].numpy())
+    V = dy.shape[0]
+    ok = np.concatenate(keep).astype(bool) if keep else np.zeros(0, bool)
+    lab = np.concatenate(first)[ok] if first else np.zeros(0, np.int64)
+    P = np.concatenate(raw)[ok] if raw else np.zeros((0, V))
+    Q = np.concatenate(nucleus)[ok] if nucleus else np.zeros((0, V))
+    toward = dy[None, :] * -np.sign(errs[sel][ok])[:, None]  # (n, V)
+    onehot = np.zeros_like(P)
+    onehot[np.arange(len(lab)), lab] = 1.0
+    out.update(
+        states=int(ok.sum()),
+        expert=direction_shares(onehot, toward),
+        model=direction_shares(P, toward),
+        model_top_p=direction_shares(Q, toward),
+        p_expert_token=float(P[np.arange(len(lab)), lab].mean()) if len(lab) else None,
+    )
+    return out
 
 
 def index_nll(pre: Any, index: Any, cfg: ProbeConfig) -> tuple[np.ndarray, np.ndarray]:
@@ -523,6 +629,7 @@ def probe_run(
                 for k in LABEL_KINDS:
                     row["by_kind"][k] = _nll_row(sums, counts, gm & kinds.mask(k)[lab_rows])
                 m_entry["groups"][g] = row
+            m_entry["recovery"] = recovery_fit(pre, lix, cfg)
             if data is not None:
                 dix = data_index(Path(data), pre, max(1, len(lix)), cfg)
                 ds_sums, ds_counts = index_nll(pre, dix, cfg)
@@ -627,6 +734,34 @@ def render_markdown(report: dict[str, Any]) -> str:
                         f"{dtxt} |"
                     )
             lines.append("")
+            rec = [(n, me["recovery"]) for n, me in r["models"].items() if "recovery" in me]
+            if rec:
+                lo, hi = report["config"]["recovery_heading_rad"]
+                lines += [
+                    f"### Recovery: first token at heading errors of {lo:g}-{hi:g} rad",
+                    "",
+                    "Share turning back / straight / away; bins toward the lane (expected).",
+                    "",
+                    "| model | states | expert | model | model, top-p | bins: expert / model / top-p "
+                    "| p(expert token) |",
+                    "|---|---|---|---|---|---|---|",
+                ]
+                for name, rc in rec:
+                    if "skipped" in rc:
+                        lines.append(f"| {name} | - | {rc['skipped']} | | | | |")
+                        continue
+
+                    def trio(d: dict) -> str:
+                        return " / ".join(_f(d[k]) for k in DIRECTIONS)
+
+                    e, m, q = rc["expert"], rc["model"], rc["model_top_p"]
+                    lines.append(
+                        f"| {name} | {rc['states']} of {rc['windows']} | {trio(e)} | {trio(m)} | "
+                        f"{trio(q)} (p={rc['top_p']:g}) | {_f(e['bins_toward'])} / "
+                        f"{_f(m['bins_toward'])} / {_f(q['bins_toward'])} | "
+                        f"{_f(rc['p_expert_token'], 3)} |"
+                    )
+                lines.append("")
             paths = {n: me.get("path") for n, me in r["models"].items()}
             lines += [", ".join(f"{n}: {p}" for n, p in paths.items()), ""]
     return "\n".join(lines)
