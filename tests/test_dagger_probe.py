@@ -312,12 +312,18 @@ def drift_run(tmp_path_factory):
 
 def test_recovery_reads_the_expert_turning_back_and_the_model_mass(drift_run):
     from motionlm.checkpoint import load_pretrained
-    from motionlm.train.dagger.probe import ProbeConfig, labelled_index, recovery_fit
+    from motionlm.train.dagger.probe import (
+        ProbeConfig,
+        labelled_index,
+        recovery_fit,
+        round_label_kinds,
+    )
 
     rdir, ckpt = drift_run
     pre = load_pretrained(ckpt)
     ix = labelled_index(rdir, pre, HORIZON, ProbeConfig())
-    rec = recovery_fit(pre, ix, ProbeConfig(top_p=0.5))
+    herr = round_label_kinds(rdir)[0].heading_error
+    rec = recovery_fit(pre, ix, herr, ProbeConfig(top_p=0.5))
     assert rec["windows"] == 3 and rec["states"] == 2  # the cruise label is not a drift
     assert rec["expert"]["back"] == 1.0 and rec["expert"]["straight"] == 0.0
     # The label turns 0.4 m/s sideways into 0.8 m/s back within 0.5 s: >= 2 bins of 0.2 m.
@@ -326,9 +332,9 @@ def test_recovery_reads_the_expert_turning_back_and_the_model_mass(drift_run):
     assert m["back"] + m["straight"] + m["away"] == pytest.approx(1.0, abs=1e-5)
     assert 0.0 < rec["p_expert_token"] < 1.0
     # The nucleus at top-p 1 is the raw distribution; a narrow band finds no drift states.
-    full = recovery_fit(pre, ix, ProbeConfig(top_p=1.0))
+    full = recovery_fit(pre, ix, herr, ProbeConfig(top_p=1.0))
     assert full["model_top_p"]["back"] == pytest.approx(m["back"], abs=1e-6)
-    none = recovery_fit(pre, ix, ProbeConfig(recovery_heading_rad=(0.03, 0.05)))
+    none = recovery_fit(pre, ix, herr, ProbeConfig(recovery_heading_rad=(0.03, 0.05)))
     assert none["states"] == 0 and none["expert"]["back"] is None
 
 

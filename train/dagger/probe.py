@@ -115,6 +115,9 @@ class LabelKinds:
     speeding: np.ndarray  # (L,) bool
     lane_change: np.ndarray  # (L,) bool
     lateral_end: np.ndarray  # (L,) float: |lateral displacement| at the last valid step, m
+    # (L,) float: the ego's signed heading error to its lane at t0 (`lane_offsets`), rad;
+    # set by round_label_kinds, which reads the t0 states
+    heading_error: np.ndarray | None = None
 
     @property
     def cruise(self) -> np.ndarray:
@@ -160,7 +163,7 @@ def round_label_kinds(round_dir: Path) -> tuple[LabelKinds, dict[str, np.ndarray
     except (DatasetError, OSError) as e:
         raise ProbeError(f"round {round_dir}: {e}") from None
     L = int(arrays["scene"].shape[0])
-    v0, xy0, h0 = np.zeros(L), np.zeros((L, 2)), np.zeros(L)
+    v0, xy0, h0, herr = np.zeros(L), np.zeros((L, 2)), np.zeros(L), np.zeros(L)
     dt = float(ds.info.get("dt", 0.1))
     cache: dict[int, Scene] = {}
     for j in range(L):
@@ -171,10 +174,11 @@ def round_label_kinds(round_dir: Path) -> tuple[LabelKinds, dict[str, np.ndarray
         ego = sc.ego
         v0[j], xy0[j] = sc.tracks.speed[ego, t0], sc.tracks.xy[ego, t0]
         h0[j] = sc.tracks.heading[ego, t0]
+        herr[j] = lane_offsets(sc, ego, np.array([t0]), signed=True)[1][0]
     kinds = classify_labels(
         v0, xy0, h0, arrays["speed"], arrays["xy"], arrays["valid"].astype(bool), dt
     )
-    return kinds, arrays, meta
+    return dataclasses.replace(kinds, heading_error=herr), arrays, meta
 
 
 def label_content(kinds: LabelKinds, reasons: Sequence[str], mask: np.ndarray) -> dict[str, Any]:
@@ -363,10 +367,13 @@ def direction_shares(probs: np.ndarray, toward: np.ndarray) -> dict[str, float |
     }
 
 
-def recovery_fit(pre: Any, index: Any, cfg: ProbeConfig) -> dict[str, Any]:
-    """Item 4 of the module docstring for one model on a round's labelled windows: at the
-    states whose (signed) heading error e to the nearest lane centre has cfg.recovery_heading_rad[0]
-    <= |e| <= [1], the direction of the expert label's first token (one-hot) against the
+def recovery_fit(
+    pre: Any, index: Any, heading_error: np.ndarray | None, cfg: ProbeConfig
+) -> dict[str, Any]:
+    """Item 4 of the module docstring for one model on a round's labelled windows (`index`
+    from `labelled_index`; `heading_error` (L,) per label, `LabelKinds.heading_error`): at the
+    states whose signed heading error e to the nearest lane centre has
+    cfg.recovery_heading_rad[0] <= |e| <= [1], the direction of the expert label's first token (one-hot) against the
     model's first-token distribution, raw and inside the cfg.top_p nucleus the learner
     samples from (`motionlm.model.filter_logits`). In the agent's t0 frame the lane runs at
     -e, so a lateral change of sign -sign(e) turns back. Needs a tokenizer whose tokens are
@@ -383,12 +390,10 @@ def recovery_fit(pre: Any, index: Any, cfg: ProbeConfig) -> dict[str, Any]:
         return {
             "skipped": f"tokenizer kind {getattr(tok, 'kind', '?')!r}: tokens are not delta changes"
         }
+    if heading_error is None:
+        raise ProbeError("recovery_fit: needs the labels' heading errors (round_label_kinds)")
     lo, hi = cfg.recovery_heading_rad
-    errs = np.full(len(index), np.nan)
-    for w in range(len(index)):
-        sc = index.sources[int(index.source[w])].dataset[int(index.scene[w])]
-        _, e = lane_offsets(sc, int(index.centre[w]), np.array([int(index.t0[w])]), signed=True)
-        errs[w] = e[0]
+    errs = np.asarray(heading_error, np.float64)[index.scene]  # item j of the index is label j
     sel = np.nonzero(np.isfinite(errs) & (np.abs(errs) >= lo) & (np.abs(errs) <= hi))[0]
     dy = tok.changes[:, 1].numpy()  # (V,) lateral change in bins
     out: dict[str, Any] = {"states": int(sel.size), "windows": len(index), "top_p": cfg.top_p}
@@ -629,7 +634,7 @@ def probe_run(
                 for k in LABEL_KINDS:
                     row["by_kind"][k] = _nll_row(sums, counts, gm & kinds.mask(k)[lab_rows])
                 m_entry["groups"][g] = row
-            m_entry["recovery"] = recovery_fit(pre, lix, cfg)
+            m_entry["recovery"] = recovery_fit(pre, lix, kinds.heading_error, cfg)
             if data is not None:
                 dix = data_index(Path(data), pre, max(1, len(lix)), cfg)
                 ds_sums, ds_counts = index_nll(pre, dix, cfg)
