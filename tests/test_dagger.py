@@ -734,3 +734,33 @@ def test_drifting_expert_holds_heading_errors_the_expert_never_has():
     assert held.sum() >= 10 and held.sum() > 3 * ((hx > 0.008) & (hx < 0.045)).sum()
     with pytest.raises(PolicyError, match="lapse_s"):
         DriftingExpertPolicy(lapse_s=(2.0, 1.0))
+
+
+def test_a_rollout_ends_once_the_ego_has_been_off_the_road_for_offroad_end_s():
+    """highway-env drives on off the road; a round's rollout stops labelling 1 s after."""
+    from motionlm.agent.policy import ExpertPolicy
+    from motionlm.sim import Expert, make_env
+    from motionlm.train.dagger import rollout_episode
+
+    class SteersOff(ExpertPolicy):
+        def act(self, env):
+            return np.array([0.0, 0.15])  # (accel m/s^2, steering rad): off the road in ~2 s
+
+    env = make_env("highway", {"vehicles_count": 5, "duration": 20})
+    ep = rollout_episode(env, 200000, SteersOff(), Expert(env), _cfg(offroad_end_s=1.0), 0.0, 0)
+    on = ep.scene.tracks.on_road[ep.scene.ego]
+    assert ep.ended_offroad and not ep.crashed
+    # Exactly the last 10 steps (1 s at 10 Hz) are off the road, none before them.
+    assert not on[-10:].any() and on[:-10].all()
+    assert len(ep.actions) < 100  # well before the 20 s episode's end
+    on_to_end = rollout_episode(
+        env, 200000, SteersOff(), Expert(env), _cfg(offroad_end_s=None), 0.0, 0
+    )
+    assert not on_to_end.ended_offroad and len(on_to_end.actions) > len(ep.actions)
+
+
+def test_offroad_end_s_is_checked():
+    from motionlm.train.dagger import DaggerConfig, DaggerError
+
+    with pytest.raises(DaggerError, match="offroad_end_s"):
+        DaggerConfig(offroad_end_s=0.0)

@@ -345,3 +345,110 @@ def test_recovery_band_and_top_p_are_checked():
         ProbeConfig(recovery_heading_rad=(0.05, 0.01))
     with pytest.raises(ProbeError, match="top_p"):
         ProbeConfig(top_p=0.0)
+
+
+def _edged_road(ys_centre=(0.0, 4.0), x0=-50.0, x1=200.0):
+    """Two lanes (centres y = 0, 4) between solid edge lines at y = -2 and 6, a striped
+    divider at y = 2: highway-env's layout, which stores no road_edge polylines."""
+    from motionlm.scene import MAP_KINDS
+
+    ys = (-2.0, *ys_centre, 2.0, 6.0)
+    kinds = [MAP_KINDS.index(k) for k in ("boundary_solid", "centre", "centre")]
+    kinds += [MAP_KINDS.index("boundary_striped"), MAP_KINDS.index("boundary_solid")]
+    return lane_lines(ys, x0, x1, 26), np.asarray(kinds, np.int64)
+
+
+def test_edge_offsets_measure_both_sides_in_the_agents_frame():
+    from motionlm.train.dagger.probe import edge_offsets
+
+    pts, kinds = _edged_road()
+    xy = np.zeros((1, 10, 2))
+    xy[0, :, 0] = 50.0 + np.arange(10)
+    xy[0, :, 1] = 4.0  # the outer lane on the +y side: its edge 2 m away, the other 6 m
+    sc = hand_scene(xy, pts, road_kind=kinds)
+    plus, minus = edge_offsets(sc, 0, np.arange(0, 10, 3))
+    assert plus == pytest.approx([2.0] * 4, abs=1e-4)
+    assert minus == pytest.approx([6.0] * 4, abs=1e-4)
+    # Driving the other way (heading pi), the frame's +y is the world's -y.
+    back = hand_scene(xy, pts, road_kind=kinds, heading=np.full((1, 10), np.pi))
+    plus, minus = edge_offsets(back, 0, np.array([0, 5]))
+    assert plus == pytest.approx([6.0, 6.0], abs=1e-4)
+    assert minus == pytest.approx([2.0, 2.0], abs=1e-4)
+
+
+@pytest.fixture(scope="module")
+def edge_run(tmp_path_factory):
+    """A round whose ego cruises at 20 m/s in the outer lane y = 4 (its +y edge 2 m away):
+    one label changes lanes away from the edge (to y = 0), one cruises on."""
+    import torch
+
+    from motionlm.checkpoint import save_pretrained
+    from motionlm.dataset import write_dataset
+    from motionlm.features import FeatureConfig
+    from motionlm.model import ModelConfig, MotionLM
+    from motionlm.tokenizer import build_tokenizer
+    from motionlm.train.dagger.labels import LABELS_FILE, save_labels
+    from motionlm.train.dagger.rollouts import Label
+
+    v = 20.0
+    t = np.arange(T) * DT
+    xy = np.zeros((2, T, 2))
+    xy[0, :, 0], xy[0, :, 1] = v * t, 4.0
+    xy[1, :, 0], xy[1, :, 1] = 60.0 + v * t, 0.0
+    pts, kinds = _edged_road(x1=50 + v * T * DT + 60)
+    scene = hand_scene(xy, pts, road_kind=kinds, speed=v, scene_id="edge", dt=DT)
+    root = tmp_path_factory.mktemp("edges")
+    rdir = root / "run" / "rounds" / "000"
+    write_dataset(rdir, [scene])
+    k = np.arange(1, HORIZON + 1)
+    s = k / HORIZON
+
+    def label(t0: int, dy: float) -> Label:
+        lab = np.stack([xy[0, t0, 0] + v * k * DT, 4.0 + dy * s * s * (3 - 2 * s)], -1)
+        return Label(
+            step=t0, xy=lab, heading=np.zeros(HORIZON), speed=np.full(HORIZON, v), reason="dagger"
+        )
+
+    ep = SimpleNamespace(seed=1, labels=[label(30, -4.0), label(45, 0.0)])
+    assert save_labels(rdir / LABELS_FILE, [ep], 0, HORIZON, conditions=["a"]) == 2
+    torch.manual_seed(2)
+    feat = FeatureConfig(future_tokens=8)
+    tok = build_tokenizer({"kind": "verlet"})
+    model = MotionLM(ModelConfig.for_features(feat, tok.vocab_size, d_model=32, num_latents=8))
+    ckpt = save_pretrained(root / "init" / "pretrained_model", model, tok, feat)
+    return rdir, ckpt
+
+
+def test_edge_fit_reads_the_outer_lane_side_and_the_label_moving_away(edge_run):
+    from motionlm.checkpoint import load_pretrained
+    from motionlm.train.dagger.probe import ProbeConfig, edge_fit, labelled_index, round_label_kinds
+
+    rdir, ckpt = edge_run
+    pre = load_pretrained(ckpt)
+    kinds = round_label_kinds(rdir)[0]
+    assert kinds.edge_plus == pytest.approx([2.0, 2.0], abs=1e-3)
+    assert kinds.edge_minus == pytest.approx([6.0, 6.0], abs=1e-3)
+    assert kinds.lane_offset == pytest.approx([0.0, 0.0], abs=1e-3)
+    ix = labelled_index(rdir, pre, HORIZON, ProbeConfig())
+    ed = edge_fit(pre, ix, kinds, ProbeConfig())
+    plus = ed["plus"]["all"]
+    assert plus["states"] == 2 and ed["minus"]["all"]["states"] == 0
+    assert ed["plus"]["centred"]["states"] == 2  # on the lane centre, heading along it
+    # The lane change's first token moves away from the edge (-y); the cruise holds.
+    assert plus["expert"]["back"] == 0.5
+    assert plus["expert"]["straight"] == 0.5
+    assert plus["expert"]["away"] == 0.0
+    assert plus["expert"]["bins_toward"] > 0.0
+    m = plus["model"]
+    assert m["back"] + m["straight"] + m["away"] == pytest.approx(1.0, abs=1e-5)
+    assert ed["minus"]["all"]["expert"]["back"] is None
+    # A 1.5 m reach leaves no state in an outer lane.
+    none = edge_fit(pre, ix, kinds, ProbeConfig(edge_near_m=1.5))
+    assert none["plus"]["all"]["states"] == 0
+
+
+def test_edge_reach_is_checked():
+    from motionlm.train.dagger.probe import ProbeConfig, ProbeError
+
+    with pytest.raises(ProbeError, match="edge_near_m"):
+        ProbeConfig(edge_near_m=0.0)

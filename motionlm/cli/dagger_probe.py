@@ -54,6 +54,14 @@ def add_cli(parser: argparse.ArgumentParser) -> None:
         metavar=("LO", "HI"),
         help="heading errors to the lane (rad) that count as a drift (default 0.008 0.045)",
     )
+    parser.add_argument(
+        "--edge-near",
+        type=float,
+        default=3.0,
+        metavar="M",
+        help="a road edge this close sideways (m) puts a labelled state in an outer lane "
+        "(default 3: highway-env's lane centres sit 2 m from its edges)",
+    )
 
 
 def run_cli(args: argparse.Namespace) -> int:
@@ -67,6 +75,7 @@ def run_cli(args: argparse.Namespace) -> int:
         max_data_scenes=args.max_data_scenes,
         recovery_heading_rad=(float(args.heading_band[0]), float(args.heading_band[1])),
         top_p=args.top_p,
+        edge_near_m=args.edge_near,
     )
     report = probe_run(args.run, args.data, tuple(args.model), cfg)
     out = write_probe(report, args.out)

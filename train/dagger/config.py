@@ -89,6 +89,11 @@ class DaggerConfig:
     # earlier rounds (DAgger's aggregate D): a run with another rollout policy or other
     # conditions keeps what an earlier run's labels taught (e.g. the merge's yielding).
     prior_labels: tuple[str, ...] = ()
+    # A rollout ends once the ego has been off the road this long (s), as a crash ends it:
+    # highway-env drives on off the road, and a learner that left it at 2 s was labelled for
+    # 38 s from 15-150 m beside the road (expert continuations steering back across a field),
+    # states no policy should learn from. None: drive on to the episode's end.
+    offroad_end_s: float | None = 1.0
     train_steps: int = 300  # fine-tuning steps per round
     # Where each round's fine-tuning starts: "previous" = the last round's checkpoint (the
     # policy that just drove), "init" = the --init checkpoint, retrained on the whole
@@ -122,6 +127,10 @@ class DaggerConfig:
             raise DaggerError("DaggerConfig: label_horizon_s > 0 and replan_every_steps >= 1")
         if self.label_repeat < 1:
             raise DaggerError("DaggerConfig: label_repeat must be >= 1")
+        if self.offroad_end_s is not None and not self.offroad_end_s > 0:
+            raise DaggerError(
+                f"DaggerConfig: offroad_end_s must be > 0 or null, got {self.offroad_end_s}"
+            )
         if self.label_share is not None and not 0.0 < self.label_share < 1.0:
             raise DaggerError("DaggerConfig: label_share must be in (0, 1) or None")
         if self.plan_choice not in ("mode", "greedy", "sample"):
@@ -319,6 +328,7 @@ _LEGACY_CONFIG: dict[str, Any] = {
     "rollout_policy": None,
     "suite": None,
     "prior_labels": [],
+    "offroad_end_s": None,
 }
 
 

@@ -37,6 +37,13 @@ beside the "all" group):
    top-p nucleus the learner samples from. Replanning executes only a plan's first steps, so
    a model that puts its mass on "straight" here holds the drift however its later tokens
    turn (Verlet tokenizers only).
+5. Edges (`edge_fit`): at the labelled states in an outer lane (a road edge within
+   cfg.edge_near_m on one side, `edge_offsets`: the edges the model's lane features see),
+   per side, the share of the expert label's first token and of each model's first-token
+   mass that moves toward that edge, holds, or moves away from it; over all those states and
+   over the centred ones (within EDGE_CENTRED_M of the lane centre, heading error below the
+   recovery band: cruising, where no good move heads for the edge). A model whose mass moves
+   toward the edge where the expert's never does has not tied its lane changes to the map.
 
 Reading it: labels that are mostly cruise teach little the BC data did not; visited states
 far outside the data's range mean the labels sit where BC has no support; a labelled NLL far
@@ -73,6 +80,11 @@ STATE_UNITS = {"speed": "m/s", "lead_gap": "m", "lane_offset": "m", "heading_err
 ALL = "all"
 RECOVERY_HEADING_RAD = (0.008, 0.045)
 DIRECTIONS: tuple[str, ...] = ("back", "straight", "away")  # first token, lateral, vs the lane
+# An outer-lane state: a road edge this close sideways (highway-env's lane centres sit 2 m
+# from its edge line, the next lane's 6 m).
+EDGE_NEAR_M = 3.0
+EDGE_SIDES: tuple[str, ...] = ("plus", "minus")  # the frame's +y / -y side of the agent
+EDGE_CENTRED_M = 0.5  # an outer-lane state this close to its lane centre is "centred"
 
 
 class ProbeError(DaggerError):
@@ -93,6 +105,8 @@ class ProbeConfig:
     # a lane change's), and the nucleus the learner samples its first token from.
     recovery_heading_rad: tuple[float, float] = RECOVERY_HEADING_RAD
     top_p: float = 0.5
+    # Edges (item 5): a labelled state is in an outer lane when a road edge is this close.
+    edge_near_m: float = EDGE_NEAR_M
 
     def __post_init__(self) -> None:
         lo, hi = self.recovery_heading_rad
@@ -102,6 +116,8 @@ class ProbeConfig:
             )
         if not 0.0 < self.top_p <= 1.0:
             raise ProbeError(f"ProbeConfig.top_p={self.top_p}: need 0 < top_p <= 1")
+        if not self.edge_near_m > 0.0:
+            raise ProbeError(f"ProbeConfig.edge_near_m={self.edge_near_m}: need > 0")
 
 
 # ----------------------------------------------------------------------------- 1. labels
@@ -118,6 +134,11 @@ class LabelKinds:
     # (L,) float: the ego's signed heading error to its lane at t0 (`lane_offsets`), rad;
     # set by round_label_kinds, which reads the t0 states
     heading_error: np.ndarray | None = None
+    # (L,) float each: the distance to the nearest road edge on the +y / -y side of the ego's
+    # t0 frame (`edge_offsets`), m; set by round_label_kinds
+    edge_plus: np.ndarray | None = None
+    edge_minus: np.ndarray | None = None
+    lane_offset: np.ndarray | None = None  # (L,) |offset from the nearest lane centre| at t0, m
 
     @property
     def cruise(self) -> np.ndarray:
@@ -164,6 +185,7 @@ def round_label_kinds(round_dir: Path) -> tuple[LabelKinds, dict[str, np.ndarray
         raise ProbeError(f"round {round_dir}: {e}") from None
     L = int(arrays["scene"].shape[0])
     v0, xy0, h0, herr = np.zeros(L), np.zeros((L, 2)), np.zeros(L), np.zeros(L)
+    e_plus, e_minus, offset = np.zeros(L), np.zeros(L), np.zeros(L)
     dt = float(ds.info.get("dt", 0.1))
     cache: dict[int, Scene] = {}
     for j in range(L):
@@ -174,11 +196,17 @@ def round_label_kinds(round_dir: Path) -> tuple[LabelKinds, dict[str, np.ndarray
         ego = sc.ego
         v0[j], xy0[j] = sc.tracks.speed[ego, t0], sc.tracks.xy[ego, t0]
         h0[j] = sc.tracks.heading[ego, t0]
-        herr[j] = lane_offsets(sc, ego, np.array([t0]), signed=True)[1][0]
+        off, err = lane_offsets(sc, ego, np.array([t0]), signed=True)
+        offset[j], herr[j] = off[0], err[0]
+        plus, minus = edge_offsets(sc, ego, np.array([t0]))
+        e_plus[j], e_minus[j] = plus[0], minus[0]
     kinds = classify_labels(
         v0, xy0, h0, arrays["speed"], arrays["xy"], arrays["valid"].astype(bool), dt
     )
-    return dataclasses.replace(kinds, heading_error=herr), arrays, meta
+    kinds = dataclasses.replace(
+        kinds, heading_error=herr, edge_plus=e_plus, edge_minus=e_minus, lane_offset=offset
+    )
+    return kinds, arrays, meta
 
 
 def label_content(kinds: LabelKinds, reasons: Sequence[str], mask: np.ndarray) -> dict[str, Any]:
@@ -233,6 +261,36 @@ def lane_offsets(
         r = np.arange(len(p))
         off[lo : lo + chunk], err[lo : lo + chunk] = dist[r, best], (es if signed else e)[r, best]
     return off, err
+
+
+def edge_offsets(scene: Scene, agent: int, steps: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(plus, minus), each (len(steps),) m: the distance from the agent to the nearest road
+    edge on the +y and on the -y side of its own frame at those steps, as the model's lane
+    features measure it (`motionlm.lanes.edge_distances`: "road_edge" polylines, else the
+    solid lines), `motionlm.lanes.LANE_EDGE_NONE` where none is within reach. In
+    highway-env's y-down world the +y side is the driver's right."""
+    import torch
+
+    from motionlm import lanes
+
+    steps = np.asarray(steps, np.int64)
+    road = scene.road
+    edge_kind = (
+        "road_edge" if (road.kind == MAP_KINDS.index("road_edge")).any() else "boundary_solid"
+    )
+    is_edge = road.kind == MAP_KINDS.index(edge_kind)
+    if not is_edge.any() or steps.size == 0:
+        none = np.full(steps.size, lanes.LANE_EDGE_NONE)
+        return none, none.copy()
+    with torch.no_grad():
+        plus, minus, _, _ = lanes.edge_distances(
+            torch.from_numpy(scene.tracks.xy[agent, steps].astype(np.float32))[None],
+            torch.from_numpy(scene.tracks.heading[agent, steps].astype(np.float32))[None],
+            torch.from_numpy(road.points.astype(np.float32))[None],
+            torch.from_numpy(road.valid.astype(bool))[None],
+            torch.from_numpy(is_edge)[None],
+        )
+    return plus[0].numpy().astype(np.float64), minus[0].numpy().astype(np.float64)
 
 
 def agent_states(scene: Scene, agent: int, stride: int) -> dict[str, np.ndarray]:
@@ -367,17 +425,13 @@ def direction_shares(probs: np.ndarray, toward: np.ndarray) -> dict[str, float |
     }
 
 
-def recovery_fit(
-    pre: Any, index: Any, heading_error: np.ndarray | None, cfg: ProbeConfig
-) -> dict[str, Any]:
-    """Item 4 of the module docstring for one model on a round's labelled windows (`index`
-    from `labelled_index`; `heading_error` (L,) per label, `LabelKinds.heading_error`): at the
-    states whose signed heading error e to the nearest lane centre has
-    cfg.recovery_heading_rad[0] <= |e| <= [1], the direction of the expert label's first token (one-hot) against the
-    model's first-token distribution, raw and inside the cfg.top_p nucleus the learner
-    samples from (`motionlm.model.filter_logits`). In the agent's t0 frame the lane runs at
-    -e, so a lateral change of sign -sign(e) turns back. Needs a tokenizer whose tokens are
-    lateral changes (Verlet); others are reported as skipped."""
+def _first_tokens(
+    pre: Any, index: Any, rows: np.ndarray, cfg: ProbeConfig
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """For the windows `rows` of `index`: (label (n,), raw (n, V), nucleus (n, V), kept (len(rows),)
+    bool): the expert label's first ego token, the model's first-token distribution raw and
+    inside the cfg.top_p nucleus (`motionlm.model.filter_logits`, the sampler's filter), for
+    the rows whose first token is valid (`kept`)."""
     import torch
 
     from motionlm.device import autocast
@@ -386,26 +440,14 @@ def recovery_fit(
     from motionlm.train.step import model_inputs, to_device
 
     tok = pre.tokenizer
-    if not hasattr(tok, "changes"):
-        return {
-            "skipped": f"tokenizer kind {getattr(tok, 'kind', '?')!r}: tokens are not delta changes"
-        }
-    if heading_error is None:
-        raise ProbeError("recovery_fit: needs the labels' heading errors (round_label_kinds)")
-    lo, hi = cfg.recovery_heading_rad
-    errs = np.asarray(heading_error, np.float64)[index.scene]  # item j of the index is label j
-    sel = np.nonzero(np.isfinite(errs) & (np.abs(errs) >= lo) & (np.abs(errs) <= hi))[0]
-    dy = tok.changes[:, 1].numpy()  # (V,) lateral change in bins
-    out: dict[str, Any] = {"states": int(sel.size), "windows": len(index), "top_p": cfg.top_p}
     data = WindowData(index, pre.features, tok)
     model = pre.model
     model.eval()
     dev = torch.device("cpu")
     first, raw, nucleus, keep = [], [], [], []
     with torch.no_grad():
-        for b0 in range(0, sel.size, cfg.batch_size):
-            rows = sel[b0 : b0 + cfg.batch_size]
-            b = to_device(data[rows.tolist()], dev)
+        for b0 in range(0, rows.size, cfg.batch_size):
+            b = to_device(data[rows[b0 : b0 + cfg.batch_size].tolist()], dev)
             if "tokens" not in b:
                 encode_batch(tok, b, pre.features.num_modeled)
             with autocast(dev):
@@ -415,21 +457,97 @@ def recovery_fit(
             nucleus.append(torch.softmax(filter_logits(lg, 0, cfg.top_p), -1).numpy())
             first.append(b["tokens"][:, 0, 0].numpy())
             keep.append(b["token_valid"][:, 0, 0].numpy())
-    V = dy.shape[0]
+    V = int(tok.vocab_size)
     ok = np.concatenate(keep).astype(bool) if keep else np.zeros(0, bool)
     lab = np.concatenate(first)[ok] if first else np.zeros(0, np.int64)
     P = np.concatenate(raw)[ok] if raw else np.zeros((0, V))
     Q = np.concatenate(nucleus)[ok] if nucleus else np.zeros((0, V))
+    return lab, P, Q, ok
+
+
+def _one_hot(lab: np.ndarray, V: int) -> np.ndarray:
+    out = np.zeros((lab.size, V))
+    out[np.arange(lab.size), lab] = 1.0
+    return out
+
+
+def _skip_non_delta(tok: Any) -> dict[str, Any] | None:
+    if hasattr(tok, "changes"):
+        return None
+    return {
+        "skipped": f"tokenizer kind {getattr(tok, 'kind', '?')!r}: tokens are not delta changes"
+    }
+
+
+def recovery_fit(
+    pre: Any, index: Any, heading_error: np.ndarray | None, cfg: ProbeConfig
+) -> dict[str, Any]:
+    """Item 4 of the module docstring for one model on a round's labelled windows (`index`
+    from `labelled_index`; `heading_error` (L,) per label, `LabelKinds.heading_error`): at the
+    states whose signed heading error e to the nearest lane centre has
+    cfg.recovery_heading_rad[0] <= |e| <= [1], the direction of the expert label's first
+    token (one-hot) against the model's first-token distribution, raw and inside the
+    cfg.top_p nucleus the learner samples from. In the agent's t0 frame the lane runs at -e,
+    so a lateral change of sign -sign(e) turns back. Needs a tokenizer whose tokens are
+    lateral changes (Verlet); others are reported as skipped."""
+    tok = pre.tokenizer
+    skipped = _skip_non_delta(tok)
+    if skipped:
+        return skipped
+    if heading_error is None:
+        raise ProbeError("recovery_fit: needs the labels' heading errors (round_label_kinds)")
+    lo, hi = cfg.recovery_heading_rad
+    errs = np.asarray(heading_error, np.float64)[index.scene]  # item j of the index is label j
+    sel = np.nonzero(np.isfinite(errs) & (np.abs(errs) >= lo) & (np.abs(errs) <= hi))[0]
+    dy = tok.changes[:, 1].numpy()  # (V,) lateral change in bins
+    lab, P, Q, ok = _first_tokens(pre, index, sel, cfg)
     toward = dy[None, :] * -np.sign(errs[sel][ok])[:, None]  # (n, V)
-    onehot = np.zeros_like(P)
-    onehot[np.arange(len(lab)), lab] = 1.0
-    out.update(
-        states=int(ok.sum()),
-        expert=direction_shares(onehot, toward),
-        model=direction_shares(P, toward),
-        model_top_p=direction_shares(Q, toward),
-        p_expert_token=float(P[np.arange(len(lab)), lab].mean()) if len(lab) else None,
+    return {
+        "states": int(ok.sum()),
+        "windows": len(index),
+        "top_p": cfg.top_p,
+        "expert": direction_shares(_one_hot(lab, dy.shape[0]), toward),
+        "model": direction_shares(P, toward),
+        "model_top_p": direction_shares(Q, toward),
+        "p_expert_token": float(P[np.arange(len(lab)), lab].mean()) if len(lab) else None,
+    }
+
+
+def edge_fit(pre: Any, index: Any, kinds: LabelKinds, cfg: ProbeConfig) -> dict[str, Any]:
+    """Item 5 of the module docstring for one model on a round's labelled windows: per side
+    ("plus" / "minus": the +y / -y side of the ego's t0 frame; highway-env's right / left),
+    at the states with that side's road edge within cfg.edge_near_m and nearer than the
+    other side's ("all"), and at those of them that are centred ("centred": |lane offset| <=
+    EDGE_CENTRED_M, |heading error| < cfg.recovery_heading_rad[0]), the direction of the
+    expert label's first token against the model's first-token mass: "back" = away from the
+    edge, "away" = toward it (`direction_shares` with the lateral change signed away from
+    the edge). Verlet tokenizers only."""
+    tok = pre.tokenizer
+    skipped = _skip_non_delta(tok)
+    if skipped:
+        return skipped
+    if kinds.edge_plus is None or kinds.edge_minus is None or kinds.lane_offset is None:
+        raise ProbeError("edge_fit: needs the labels' edge distances (round_label_kinds)")
+    plus = np.asarray(kinds.edge_plus, np.float64)[index.scene]
+    minus = np.asarray(kinds.edge_minus, np.float64)[index.scene]
+    herr = np.abs(np.asarray(kinds.heading_error, np.float64)[index.scene])
+    centred = (np.asarray(kinds.lane_offset, np.float64)[index.scene] <= EDGE_CENTRED_M) & (
+        herr < cfg.recovery_heading_rad[0]
     )
+    dy = tok.changes[:, 1].numpy()
+    out: dict[str, Any] = {"windows": len(index), "top_p": cfg.top_p, "near_m": cfg.edge_near_m}
+    for side, near, other, sign in (("plus", plus, minus, 1.0), ("minus", minus, plus, -1.0)):
+        outer = (near <= cfg.edge_near_m) & (near < other)
+        out[side] = {}
+        for subset, mask in (("all", outer), ("centred", outer & centred)):
+            lab, P, Q, ok = _first_tokens(pre, index, np.nonzero(mask)[0], cfg)
+            from_edge = np.broadcast_to(-sign * dy[None, :], (int(ok.sum()), dy.shape[0]))
+            out[side][subset] = {
+                "states": int(ok.sum()),
+                "expert": direction_shares(_one_hot(lab, dy.shape[0]), from_edge),
+                "model": direction_shares(P, from_edge),
+                "model_top_p": direction_shares(Q, from_edge),
+            }
     return out
 
 
@@ -635,6 +753,7 @@ def probe_run(
                     row["by_kind"][k] = _nll_row(sums, counts, gm & kinds.mask(k)[lab_rows])
                 m_entry["groups"][g] = row
             m_entry["recovery"] = recovery_fit(pre, lix, kinds.heading_error, cfg)
+            m_entry["edges"] = edge_fit(pre, lix, kinds, cfg)
             if data is not None:
                 dix = data_index(Path(data), pre, max(1, len(lix)), cfg)
                 ds_sums, ds_counts = index_nll(pre, dix, cfg)
@@ -653,6 +772,10 @@ def _f(x: Any, nd: int = 2) -> str:
     if isinstance(x, float):
         return f"{x:.{nd}f}"
     return str(x)
+
+
+def _trio(d: dict) -> str:
+    return " / ".join(_f(d[k]) for k in DIRECTIONS)
 
 
 def render_markdown(report: dict[str, Any]) -> str:
@@ -756,16 +879,36 @@ def render_markdown(report: dict[str, Any]) -> str:
                         lines.append(f"| {name} | - | {rc['skipped']} | | | | |")
                         continue
 
-                    def trio(d: dict) -> str:
-                        return " / ".join(_f(d[k]) for k in DIRECTIONS)
-
                     e, m, q = rc["expert"], rc["model"], rc["model_top_p"]
                     lines.append(
-                        f"| {name} | {rc['states']} of {rc['windows']} | {trio(e)} | {trio(m)} | "
-                        f"{trio(q)} (p={rc['top_p']:g}) | {_f(e['bins_toward'])} / "
+                        f"| {name} | {rc['states']} of {rc['windows']} | {_trio(e)} | {_trio(m)} | "
+                        f"{_trio(q)} (p={rc['top_p']:g}) | {_f(e['bins_toward'])} / "
                         f"{_f(m['bins_toward'])} / {_f(q['bins_toward'])} | "
                         f"{_f(rc['p_expert_token'], 3)} |"
                     )
+                lines.append("")
+            edges = [(n, me["edges"]) for n, me in r["models"].items() if "edges" in me]
+            if edges:
+                near = report["config"]["edge_near_m"]
+                lines += [
+                    f"### Edges: first token in an outer lane (a road edge within {near:g} m)",
+                    "",
+                    "Share moving away from the edge / holding / toward it; side plus = the "
+                    "frame's +y (highway-env: the driver's right), minus = -y.",
+                    "",
+                    "| model | side | states | expert | model | model, top-p |",
+                    "|---|---|---|---|---|---|",
+                ]
+                for name, ed in edges:
+                    if "skipped" in ed:
+                        lines.append(f"| {name} | - | - | {ed['skipped']} | | |")
+                        continue
+                    for side, subset in ((a, b) for a in EDGE_SIDES for b in ("all", "centred")):
+                        d = ed[side][subset]
+                        lines.append(
+                            f"| {name} | {side}, {subset} | {d['states']} | {_trio(d['expert'])} | "
+                            f"{_trio(d['model'])} | {_trio(d['model_top_p'])} (p={ed['top_p']:g}) |"
+                        )
                 lines.append("")
             paths = {n: me.get("path") for n, me in r["models"].items()}
             lines += [", ".join(f"{n}: {p}" for n, p in paths.items()), ""]

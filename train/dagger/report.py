@@ -60,6 +60,7 @@ def write_report(run: Path, rows: list[dict[str, Any]]) -> None:
         ("progress_m", "progress (m)"),
         ("hard_brake_rate", "hard brakes"),
         ("learner_crashes", "learner crashes (rollouts)"),
+        ("ended_offroad", "ended off-road (rollouts)"),
         ("scenarios_added", "scenarios +"),
         ("label_time_s", "label s"),
         ("wall_s", "wall s"),

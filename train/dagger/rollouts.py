@@ -57,6 +57,8 @@ class RolloutLog:
     expert_steps: int  # frames the expert drove
     learner_crashed: bool  # the ego crashed while the learner drove
     crashed: bool
+    # the rollout ended because the ego was off the road for cfg.offroad_end_s
+    ended_offroad: bool
     progress_m: float
     label_time_s: float  # wall time spent in Expert.continuation
     wall_s: float
@@ -91,6 +93,7 @@ def rollout_episode(
     the simulator's RNG, so the same round replays identically.
     """
     from motionlm.sim import env_action, make_recorder
+    from motionlm.sim.recorder import on_drivable_area
 
     t_start = time.perf_counter()
     env.reset(seed=seed)
@@ -111,6 +114,9 @@ def rollout_episode(
     expert_drives = False
     expert_steps = 0
     learner_crashed = False
+    offroad_steps = 0
+    offroad_end = None if cfg.offroad_end_s is None else max(1, round(cfg.offroad_end_s / dt))
+    ended_offroad = False
     label_time = 0.0
     x0 = float(u.vehicle.position[0])
     step = 0
@@ -173,6 +179,10 @@ def rollout_episode(
         if bool(u.vehicle.crashed):
             learner_crashed = not expert_drives
             break
+        offroad_steps = 0 if on_drivable_area(u.vehicle) else offroad_steps + 1
+        if offroad_end is not None and offroad_steps >= offroad_end:
+            ended_offroad = True
+            break
         if terminated or truncated:
             break
     if current is not None:
@@ -188,6 +198,7 @@ def rollout_episode(
         expert_steps=expert_steps,
         learner_crashed=learner_crashed,
         crashed=bool(u.vehicle.crashed),
+        ended_offroad=ended_offroad,
         progress_m=float(u.vehicle.position[0] - x0),
         label_time_s=label_time,
         wall_s=time.perf_counter() - t_start,

@@ -387,6 +387,7 @@ def run_round(
         / max(1, sum(len(ep.actions) for ep in episodes)),
         "rollout_crashes": sum(ep.crashed for ep in episodes),
         "learner_crashes": sum(ep.learner_crashed for ep in episodes),
+        "ended_offroad": sum(ep.ended_offroad for ep in episodes),
         "scenarios_added": n_scen,
         "label_time_s": sum(ep.label_time_s for ep in episodes),
         "rollout_s": t_roll,
