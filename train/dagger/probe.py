@@ -84,7 +84,7 @@ DIRECTIONS: tuple[str, ...] = ("back", "straight", "away")  # first token, later
 # from its edge line, the next lane's 6 m).
 EDGE_NEAR_M = 3.0
 EDGE_SIDES: tuple[str, ...] = ("plus", "minus")  # the frame's +y / -y side of the agent
-EDGE_CENTRED_M = 0.5  # an outer-lane state this close to its lane centre is "centred"
+EDGE_CENTRED_M = 0.15  # an outer-lane state this close to its lane centre is "centred"
 
 
 class ProbeError(DaggerError):
