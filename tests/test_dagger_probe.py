@@ -421,7 +421,13 @@ def edge_run(tmp_path_factory):
 
 def test_edge_fit_reads_the_outer_lane_side_and_the_label_moving_away(edge_run):
     from motionlm.checkpoint import load_pretrained
-    from motionlm.train.dagger.probe import ProbeConfig, edge_fit, labelled_index, round_label_kinds
+    from motionlm.train.dagger.probe import (
+        ProbeConfig,
+        edge_fit,
+        edge_plans,
+        labelled_index,
+        round_label_kinds,
+    )
 
     rdir, ckpt = edge_run
     pre = load_pretrained(ckpt)
@@ -442,6 +448,16 @@ def test_edge_fit_reads_the_outer_lane_side_and_the_label_moving_away(edge_run):
     m = plus["model"]
     assert m["back"] + m["straight"] + m["away"] == pytest.approx(1.0, abs=1e-5)
     assert ed["minus"]["all"]["expert"]["back"] is None
+    # Sampled plans: neither label moves toward the +y edge; 16 plans per state.
+    plans = plus["plans_to_edge"]
+    assert plans["expert"] == 0.0 and plans["rollouts"] == 16
+    assert 0.0 <= plans["model"] <= 1.0
+    # Seen from the other side, the lane change (4 m toward -y within 2 s) heads for an edge.
+    rows = np.arange(len(ix))
+    other = edge_plans(pre, ix, rows, -1.0, ProbeConfig())
+    assert other["expert"] == 0.5
+    assert edge_plans(pre, ix, rows, -1.0, ProbeConfig())["model"] == other["model"]  # seeded
+    assert edge_plans(pre, ix, rows, -1.0, ProbeConfig(edge_rollouts=0))["model"] is None
     # A 1.5 m reach leaves no state in an outer lane.
     none = edge_fit(pre, ix, kinds, ProbeConfig(edge_near_m=1.5))
     assert none["plus"]["all"]["states"] == 0

@@ -44,6 +44,10 @@ beside the "all" group):
    over the centred ones (within EDGE_CENTRED_M of the lane centre, heading error below the
    recovery band: cruising, where no good move heads for the edge). A model whose mass moves
    toward the edge where the expert's never does has not tied its lane changes to the map.
+   The first token is not the whole story (the controller tracks the plan ahead of the car),
+   so each state's plans are also sampled (cfg.edge_rollouts, the sampler and nucleus of
+   closed loop): the share of plans whose ego moves EDGE_PLAN_M toward the edge within
+   EDGE_PLAN_S, against the expert label's.
 
 Reading it: labels that are mostly cruise teach little the BC data did not; visited states
 far outside the data's range mean the labels sit where BC has no support; a labelled NLL far
@@ -85,6 +89,8 @@ DIRECTIONS: tuple[str, ...] = ("back", "straight", "away")  # first token, later
 EDGE_NEAR_M = 3.0
 EDGE_SIDES: tuple[str, ...] = ("plus", "minus")  # the frame's +y / -y side of the agent
 EDGE_CENTRED_M = 0.15  # an outer-lane state this close to its lane centre is "centred"
+EDGE_PLAN_M = 1.0  # a plan heads for the edge when its ego moves this far toward it ...
+EDGE_PLAN_S = 3.0  # ... within this many seconds
 
 
 class ProbeError(DaggerError):
@@ -107,6 +113,7 @@ class ProbeConfig:
     top_p: float = 0.5
     # Edges (item 5): a labelled state is in an outer lane when a road edge is this close.
     edge_near_m: float = EDGE_NEAR_M
+    edge_rollouts: int = 16  # plans sampled per outer-lane state (0: first tokens only)
 
     def __post_init__(self) -> None:
         lo, hi = self.recovery_heading_rad
@@ -118,6 +125,8 @@ class ProbeConfig:
             raise ProbeError(f"ProbeConfig.top_p={self.top_p}: need 0 < top_p <= 1")
         if not self.edge_near_m > 0.0:
             raise ProbeError(f"ProbeConfig.edge_near_m={self.edge_near_m}: need > 0")
+        if self.edge_rollouts < 0:
+            raise ProbeError(f"ProbeConfig.edge_rollouts={self.edge_rollouts}: need >= 0")
 
 
 # ----------------------------------------------------------------------------- 1. labels
@@ -513,6 +522,45 @@ def recovery_fit(
     }
 
 
+def edge_plans(
+    pre: Any, index: Any, rows: np.ndarray, sign: float, cfg: ProbeConfig
+) -> dict[str, float | None]:
+    """At the windows `rows` of `index`: the share of the expert labels and of the model's
+    sampled plans (cfg.edge_rollouts per window, temperature 1, nucleus cfg.top_p; window r
+    drawn from a generator seeded cfg.seed + r) whose ego moves at least EDGE_PLAN_M toward
+    the edge on side `sign` (+1: the frame's +y) within EDGE_PLAN_S."""
+    import torch
+
+    from motionlm.rollout import predict
+    from motionlm.train.data import WindowData
+    from motionlm.train.step import to_device
+
+    f = pre.features
+    k = max(1, min(f.future_tokens, round(EDGE_PLAN_S / f.token_dt)))
+    if rows.size == 0 or cfg.edge_rollouts == 0:
+        return {"expert": None, "model": None, "rollouts": cfg.edge_rollouts}
+    data = WindowData(index, f, pre.tokenizer)
+    model = pre.model
+    model.eval()
+    dev = torch.device("cpu")
+    lab, mod = [], []
+    for b0 in range(0, rows.size, cfg.batch_size):
+        r = rows[b0 : b0 + cfg.batch_size]
+        b = to_device(data[r.tolist()], dev)
+        gens = [torch.Generator().manual_seed(cfg.seed + int(i)) for i in r]
+        pred = predict(model, pre.tokenizer, b, cfg.edge_rollouts, gens, top_p=cfg.top_p)
+        side = sign * pred.xy[:, :, 0, :k, 1]  # (n, R, k): the ego's plans, toward the edge
+        mod.append((side.max(-1) >= EDGE_PLAN_M).mean(-1))
+        fut = sign * b["future_xy"][:, 0, :k, 1].numpy()  # (n, k): the expert label
+        ok = b["future_valid"][:, 0, :k].numpy().astype(bool)
+        lab.append((np.where(ok, fut, -np.inf).max(-1) >= EDGE_PLAN_M).astype(np.float64))
+    return {
+        "expert": float(np.concatenate(lab).mean()),
+        "model": float(np.concatenate(mod).mean()),
+        "rollouts": cfg.edge_rollouts,
+    }
+
+
 def edge_fit(pre: Any, index: Any, kinds: LabelKinds, cfg: ProbeConfig) -> dict[str, Any]:
     """Item 5 of the module docstring for one model on a round's labelled windows: per side
     ("plus" / "minus": the +y / -y side of the ego's t0 frame; highway-env's right / left),
@@ -540,13 +588,15 @@ def edge_fit(pre: Any, index: Any, kinds: LabelKinds, cfg: ProbeConfig) -> dict[
         outer = (near <= cfg.edge_near_m) & (near < other)
         out[side] = {}
         for subset, mask in (("all", outer), ("centred", outer & centred)):
-            lab, P, Q, ok = _first_tokens(pre, index, np.nonzero(mask)[0], cfg)
+            rows = np.nonzero(mask)[0]
+            lab, P, Q, ok = _first_tokens(pre, index, rows, cfg)
             from_edge = np.broadcast_to(-sign * dy[None, :], (int(ok.sum()), dy.shape[0]))
             out[side][subset] = {
                 "states": int(ok.sum()),
                 "expert": direction_shares(_one_hot(lab, dy.shape[0]), from_edge),
                 "model": direction_shares(P, from_edge),
                 "model_top_p": direction_shares(Q, from_edge),
+                "plans_to_edge": edge_plans(pre, index, rows[ok], sign, cfg),
             }
     return out
 
@@ -896,18 +946,22 @@ def render_markdown(report: dict[str, Any]) -> str:
                     "Share moving away from the edge / holding / toward it; side plus = the "
                     "frame's +y (highway-env: the driver's right), minus = -y.",
                     "",
-                    "| model | side | states | expert | model | model, top-p |",
-                    "|---|---|---|---|---|---|",
+                    f"Plans to the edge: the share moving {EDGE_PLAN_M:g} m toward it within "
+                    f"{EDGE_PLAN_S:g} s (expert label / the model's sampled plans).",
+                    "",
+                    "| model | side | states | expert | model | model, top-p | plans to the edge |",
+                    "|---|---|---|---|---|---|---|",
                 ]
                 for name, ed in edges:
                     if "skipped" in ed:
-                        lines.append(f"| {name} | - | - | {ed['skipped']} | | |")
+                        lines.append(f"| {name} | - | - | {ed['skipped']} | | | |")
                         continue
                     for side, subset in ((a, b) for a in EDGE_SIDES for b in ("all", "centred")):
                         d = ed[side][subset]
                         lines.append(
                             f"| {name} | {side}, {subset} | {d['states']} | {_trio(d['expert'])} | "
-                            f"{_trio(d['model'])} | {_trio(d['model_top_p'])} (p={ed['top_p']:g}) |"
+                            f"{_trio(d['model'])} | {_trio(d['model_top_p'])} (p={ed['top_p']:g}) | "
+                            f"{_f(d['plans_to_edge']['expert'])} / {_f(d['plans_to_edge']['model'])} |"
                         )
                 lines.append("")
             paths = {n: me.get("path") for n, me in r["models"].items()}
