@@ -42,6 +42,8 @@ class ScenarioResult:
     crash_time_s: float | None  # seconds after the model took over
     steps_driven: int
     prefix_matches: bool  # the ego pose at the start matches the recorded one (if recorded)
+    # expected "on_road": seconds after the take-over at which the ego left the road
+    offroad_time_s: float | None = None
 
     def to_json(self) -> dict[str, Any]:
         return dict(self.__dict__)
@@ -67,6 +69,7 @@ def replay_scenario(
     full history at the hand-over; it is first called (and plans) at ``start_step``.
     """
     from motionlm.sim import env_action, make_recorder
+    from motionlm.sim.recorder import on_drivable_area
 
     env = (make_env or scenario_env)(scenario)
     try:
@@ -91,12 +94,16 @@ def replay_scenario(
         if ego_crashed(env):
             return ScenarioResult(scenario.name, False, True, 0.0, 0, prefix_ok)
         steps = math.ceil(scenario.horizon_s / dt - 1e-9)
+        on_road = scenario.expected == "on_road"
         for i in range(steps):
             control = policy.act(env)
             _, _, terminated, truncated, _ = env.step(env_action(env, control))
             rec.record()
             if ego_crashed(env):
                 return ScenarioResult(scenario.name, False, True, (i + 1) * dt, i + 1, prefix_ok)
+            if on_road and not on_drivable_area(env.unwrapped.vehicle):
+                t = (i + 1) * dt
+                return ScenarioResult(scenario.name, False, False, None, i + 1, prefix_ok, t)
             if terminated or truncated:
                 return ScenarioResult(scenario.name, True, False, None, i + 1, prefix_ok)
         return ScenarioResult(scenario.name, True, False, None, steps, prefix_ok)
@@ -152,10 +159,11 @@ def scenarios_markdown(summary: dict[str, Any]) -> str:
         "",
         f"Policy `{summary['policy']}` on `{summary['scenarios_dir']}`.",
         "",
-        "| scenario | result | crash after (s) |",
-        "|---|---|---|",
+        "| scenario | result | crash after (s) | off the road after (s) |",
+        "|---|---|---|---|",
     ]
     for r in summary["results"]:
         t = "" if r["crash_time_s"] is None else f"{r['crash_time_s']:.1f}"
-        lines.append(f"| {r['name']} | {'pass' if r['passed'] else 'FAIL'} | {t} |")
+        o = "" if r.get("offroad_time_s") is None else f"{r['offroad_time_s']:.1f}"
+        lines.append(f"| {r['name']} | {'pass' if r['passed'] else 'FAIL'} | {t} | {o} |")
     return "\n".join(lines) + "\n"

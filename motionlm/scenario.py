@@ -1,9 +1,11 @@
 """Intervention scenarios as files: what to replay, not how (that is motionlm.eval.scenarios).
 
-Every HG-DAgger intervention (and every learner crash in a DAgger rollout) is a moment where
-the learner needed rescue. It is kept as a scenario: the env name and config, the reset seed,
-the exact env actions applied before the moment (the *action prefix*), the step at which the
-model under test takes over, and the expected outcome (no ego crash within ``horizon_s``).
+Every HG-DAgger intervention (and every learner crash or road departure in a DAgger rollout)
+is a moment where the learner needed rescue. It is kept as a scenario: the env name and config,
+the reset seed, the exact env actions applied before the moment (the *action prefix*), the step
+at which the model under test takes over, and the expected outcome within ``horizon_s``:
+"no_crash" (no ego crash), or "on_road" (no crash and the ego's centre stays on the drivable
+area, `motionlm.sim.recorder.on_drivable_area`: a learner that left the road).
 highway-env is deterministic given the seed and the actions, so no simulator snapshot is needed:
 replaying the prefix reproduces the state bit for bit. DAgger writes them (RUN/scenarios/ grows
 with every round); `motionlm eval --scenarios` replays them.
@@ -43,7 +45,7 @@ from motionlm.config import atomic_write_text, read_json
 
 SCENARIO_FORMAT = "motionlm-scenario"
 SCENARIO_VERSION = 1
-EXPECTED_OUTCOMES: tuple[str, ...] = ("no_crash",)
+EXPECTED_OUTCOMES: tuple[str, ...] = ("no_crash", "on_road")
 
 
 class ScenarioError(ValueError):
@@ -136,6 +138,7 @@ def make_scenario(
     mix: dict[str, float] | None = None,
     ego_at_start: dict[str, float] | None = None,
     target_speed: np.ndarray | None = None,  # (S,) ego target speed before each step
+    expected: str = "no_crash",
 ) -> Scenario:
     """A scenario whose model takes over ``lead_s`` before the event (clamped at step 0)."""
     start = max(0, int(event_step) - round(lead_s / dt))
@@ -147,6 +150,7 @@ def make_scenario(
         actions=np.asarray(actions, np.float64)[:start],
         target_speed=None if target_speed is None else np.asarray(target_speed)[:start],
         horizon_s=float(horizon_s),
+        expected=expected,
         env_overrides=dict(env_overrides),
         mix=None if mix is None else dict(mix),
         source={

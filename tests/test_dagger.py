@@ -736,27 +736,50 @@ def test_drifting_expert_holds_heading_errors_the_expert_never_has():
         DriftingExpertPolicy(lapse_s=(2.0, 1.0))
 
 
-def test_a_rollout_ends_once_the_ego_has_been_off_the_road_for_offroad_end_s():
+def test_a_rollout_ends_once_the_ego_has_been_off_the_road_for_offroad_end_s(tmp_path):
     """highway-env drives on off the road; a round's rollout stops labelling 1 s after."""
     from motionlm.agent.policy import ExpertPolicy
     from motionlm.sim import Expert, make_env
     from motionlm.train.dagger import rollout_episode
 
     class SteersOff(ExpertPolicy):
-        def act(self, env):
-            return np.array([0.0, 0.15])  # (accel m/s^2, steering rad): off the road in ~2 s
+        """The expert for 3 s, then a constant steer: off the road about 1-2 s later."""
 
-    env = make_env("highway", {"vehicles_count": 5, "duration": 20})
-    ep = rollout_episode(env, 200000, SteersOff(), Expert(env), _cfg(offroad_end_s=1.0), 0.0, 0)
+        def reset(self, env, seed, recorder=None):
+            super().reset(env, seed, recorder)
+            self.calls = 0
+
+        def act(self, env):
+            self.calls += 1
+            if self.calls <= 30:
+                return super().act(env)
+            return np.array([0.0, -0.15])  # (accel m/s^2, steering rad): to the -y side
+
+    over = {"vehicles_count": 5, "duration": 20}
+    env = make_env("highway", over)
+    cfg = _cfg(offroad_end_s=1.0, env_overrides=over)
+    ep = rollout_episode(env, 200000, SteersOff(), Expert(env), cfg, 0.0, 0)
     on = ep.scene.tracks.on_road[ep.scene.ego]
     assert ep.ended_offroad and not ep.crashed
     # Exactly the last 10 steps (1 s at 10 Hz) are off the road, none before them.
     assert not on[-10:].any() and on[:-10].all()
-    assert len(ep.actions) < 100  # well before the 20 s episode's end
+    assert ep.offroad_step == len(ep.actions) - 10
+    assert 30 < ep.offroad_step and len(ep.actions) < 100  # well before the episode's end
     on_to_end = rollout_episode(
         env, 200000, SteersOff(), Expert(env), _cfg(offroad_end_s=None), 0.0, 0
     )
     assert not on_to_end.ended_offroad and len(on_to_end.actions) > len(ep.actions)
+    # The departure is kept as a regression scenario the model must drive on the road.
+    from motionlm.eval.scenarios import replay_scenario
+    from motionlm.scenario import load_scenarios
+    from motionlm.train.dagger.rounds import _write_scenarios
+
+    assert _write_scenarios(tmp_path, cfg, 0, [ep], 0.1) == 1
+    (sc,) = load_scenarios(tmp_path / "scenarios")
+    assert sc.expected == "on_road" and sc.source["reason"] == "offroad"
+    assert sc.start_step == ep.offroad_step - round(cfg.scenario_crash_lead_s / 0.1)
+    assert not replay_scenario(sc, SteersOff()).passed
+    assert replay_scenario(sc, ExpertPolicy()).passed
 
 
 def test_offroad_end_s_is_checked():

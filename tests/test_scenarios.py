@@ -154,3 +154,24 @@ def test_replay_restores_the_ego_target_speed_the_learner_set():
     assert res.prefix_matches and seen["ts"] == speeds[-1]
     with pytest.raises(ScenarioError, match="target_speed has 3 values for 20"):
         Scenario(**{**sc.__dict__, "target_speed": np.ones(3)})
+
+
+def test_an_on_road_scenario_fails_a_policy_that_leaves_the_road_and_passes_the_expert(tmp_path):
+    from motionlm.agent.policy import ExpertPolicy
+
+    class SteersOff(ExpertPolicy):
+        def act(self, env):
+            return np.array([0.0, 0.15])  # (accel m/s^2, steering rad): off the road in ~2 s
+
+    acts, _ = _recorded_prefix(10, 200123)
+    sc = _scenario(acts, lead_s=0.0, reason="offroad", expected="on_road", horizon_s=3.0)
+    sc = load_scenario(write_scenario(tmp_path, sc))
+    assert sc.expected == "on_road"
+    off = replay_scenario(sc, SteersOff())
+    assert not off.passed and not off.crashed
+    assert off.offroad_time_s is not None and 0.5 < off.offroad_time_s < 3.0
+    assert off.steps_driven == round(off.offroad_time_s * 10)
+    ok = replay_scenario(sc, ExpertPolicy())
+    assert ok.passed and ok.offroad_time_s is None and ok.steps_driven == 30
+    # The same departure under "no_crash" passes: only "on_road" asks for the road.
+    assert replay_scenario(_scenario(acts, lead_s=0.0, horizon_s=3.0), SteersOff()).passed

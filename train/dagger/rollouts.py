@@ -57,8 +57,9 @@ class RolloutLog:
     expert_steps: int  # frames the expert drove
     learner_crashed: bool  # the ego crashed while the learner drove
     crashed: bool
-    # the rollout ended because the ego was off the road for cfg.offroad_end_s
+    # the rollout ended because the ego was off the road for cfg.offroad_end_s ...
     ended_offroad: bool
+    offroad_step: int | None  # ... since this step (None: it did not)
     progress_m: float
     label_time_s: float  # wall time spent in Expert.continuation
     wall_s: float
@@ -199,6 +200,7 @@ def rollout_episode(
         learner_crashed=learner_crashed,
         crashed=bool(u.vehicle.crashed),
         ended_offroad=ended_offroad,
+        offroad_step=step - offroad_steps if ended_offroad else None,
         progress_m=float(u.vehicle.position[0] - x0),
         label_time_s=label_time,
         wall_s=time.perf_counter() - t_start,

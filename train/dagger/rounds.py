@@ -561,7 +561,8 @@ def _episode_config(cfg: DaggerConfig, seed: int) -> DaggerConfig:
 def _write_scenarios(
     run: Path, cfg: DaggerConfig, r: int, episodes: list[RolloutLog], dt: float
 ) -> int:
-    """One scenario per intervention and per learner crash; returns how many were added."""
+    """One scenario per intervention, per learner crash and per rollout ended off the road
+    (expected "on_road"); returns how many were added."""
     out = run / "scenarios"
     added = 0
     for ep in episodes:
@@ -572,6 +573,8 @@ def _write_scenarios(
         ]
         if ep.learner_crashed:
             events.append((len(ep.actions), "crash", cfg.scenario_crash_lead_s, None))
+        if ep.ended_offroad and ep.offroad_step is not None:
+            events.append((ep.offroad_step, "offroad", cfg.scenario_crash_lead_s, None))
         # (T, 2) from the first driven step: a replayed log's scene starts with its history
         ego_xy = ep.scene.tracks.xy[ep.scene.ego, max(ep.scene.current_step, 0) :]
         ego_xy = ego_xy.astype(np.float64)
@@ -592,6 +595,7 @@ def _write_scenarios(
                 mix=ecfg.mix,
                 ego_at_start={"x": float(ego_xy[start, 0]), "y": float(ego_xy[start, 1])},
                 target_speed=ep.target_speed,
+                expected="on_road" if reason == "offroad" else "no_crash",
             )
             path = out / f"{sc.name}.json"
             if not path.exists():
