@@ -255,19 +255,33 @@ def test_signed_heading_error_keeps_its_sign():
         assert aerr == pytest.approx([abs(h)] * 4, abs=1e-6)
 
 
+def _labelled_round(rdir, root, labels, seed: int):
+    """Save `labels` as the round's labels file (one episode, condition "a") and a small
+    random Verlet checkpoint (torch seed `seed`) as the init; returns the checkpoint path."""
+    import torch
+
+    from motionlm.checkpoint import save_pretrained
+    from motionlm.features import FeatureConfig
+    from motionlm.model import ModelConfig, MotionLM
+    from motionlm.tokenizer import build_tokenizer
+    from motionlm.train.dagger.labels import LABELS_FILE, save_labels
+
+    ep = SimpleNamespace(seed=1, labels=labels)
+    assert save_labels(rdir / LABELS_FILE, [ep], 0, HORIZON, conditions=["a"]) == len(labels)
+    torch.manual_seed(seed)
+    feat = FeatureConfig(future_tokens=8)
+    tok = build_tokenizer({"kind": "verlet"})
+    model = MotionLM(ModelConfig.for_features(feat, tok.vocab_size, d_model=32, num_latents=8))
+    return save_pretrained(root / "init" / "pretrained_model", model, tok, feat)
+
+
 @pytest.fixture(scope="module")
 def drift_run(tmp_path_factory):
     """A round whose ego holds a 0.02 rad heading error off lane y = 0 (20 m/s, drifting 0.4
     m/s to +y); two labels at that drift turn back to the lane, one cruise label at t0 = 5 has
     no heading error (the first 5 steps run straight along the lane)."""
-    import torch
 
-    from motionlm.checkpoint import save_pretrained
     from motionlm.dataset import write_dataset
-    from motionlm.features import FeatureConfig
-    from motionlm.model import ModelConfig, MotionLM
-    from motionlm.tokenizer import build_tokenizer
-    from motionlm.train.dagger.labels import LABELS_FILE, save_labels
     from motionlm.train.dagger.rollouts import Label
 
     v, e = 20.0, 0.02
@@ -300,14 +314,7 @@ def drift_run(tmp_path_factory):
         speed=np.full(HORIZON, v),
         reason="dagger",
     )
-    ep = SimpleNamespace(seed=1, labels=[back(30), back(45), cruise])
-    assert save_labels(rdir / LABELS_FILE, [ep], 0, HORIZON, conditions=["a"]) == 3
-    torch.manual_seed(1)
-    feat = FeatureConfig(future_tokens=8)
-    tok = build_tokenizer({"kind": "verlet"})
-    model = MotionLM(ModelConfig.for_features(feat, tok.vocab_size, d_model=32, num_latents=8))
-    ckpt = save_pretrained(root / "init" / "pretrained_model", model, tok, feat)
-    return rdir, ckpt
+    return rdir, _labelled_round(rdir, root, [back(30), back(45), cruise], seed=1)
 
 
 def test_recovery_reads_the_expert_turning_back_and_the_model_mass(drift_run):
@@ -380,14 +387,8 @@ def test_edge_offsets_measure_both_sides_in_the_agents_frame():
 def edge_run(tmp_path_factory):
     """A round whose ego cruises at 20 m/s in the outer lane y = 4 (its +y edge 2 m away):
     one label changes lanes away from the edge (to y = 0), one cruises on."""
-    import torch
 
-    from motionlm.checkpoint import save_pretrained
     from motionlm.dataset import write_dataset
-    from motionlm.features import FeatureConfig
-    from motionlm.model import ModelConfig, MotionLM
-    from motionlm.tokenizer import build_tokenizer
-    from motionlm.train.dagger.labels import LABELS_FILE, save_labels
     from motionlm.train.dagger.rollouts import Label
 
     v = 20.0
@@ -409,14 +410,7 @@ def edge_run(tmp_path_factory):
             step=t0, xy=lab, heading=np.zeros(HORIZON), speed=np.full(HORIZON, v), reason="dagger"
         )
 
-    ep = SimpleNamespace(seed=1, labels=[label(30, -4.0), label(45, 0.0)])
-    assert save_labels(rdir / LABELS_FILE, [ep], 0, HORIZON, conditions=["a"]) == 2
-    torch.manual_seed(2)
-    feat = FeatureConfig(future_tokens=8)
-    tok = build_tokenizer({"kind": "verlet"})
-    model = MotionLM(ModelConfig.for_features(feat, tok.vocab_size, d_model=32, num_latents=8))
-    ckpt = save_pretrained(root / "init" / "pretrained_model", model, tok, feat)
-    return rdir, ckpt
+    return rdir, _labelled_round(rdir, root, [label(30, -4.0), label(45, 0.0)], seed=2)
 
 
 def test_edge_fit_reads_the_outer_lane_side_and_the_label_moving_away(edge_run):

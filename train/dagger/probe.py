@@ -824,6 +824,14 @@ def _f(x: Any, nd: int = 2) -> str:
     return str(x)
 
 
+def _table_head(title: str, notes: Sequence[str], header: str) -> list[str]:
+    """A section title, its notes (a paragraph each) and a markdown table header."""
+    lines = [title, ""]
+    for n in notes:
+        lines += [n, ""]
+    return [*lines, header, "|" + "---|" * (header.count("|") - 1)]
+
+
 def _trio(d: dict) -> str:
     return " / ".join(_f(d[k]) for k in DIRECTIONS)
 
@@ -915,15 +923,12 @@ def render_markdown(report: dict[str, Any]) -> str:
             rec = [(n, me["recovery"]) for n, me in r["models"].items() if "recovery" in me]
             if rec:
                 lo, hi = report["config"]["recovery_heading_rad"]
-                lines += [
+                lines += _table_head(
                     f"### Recovery: first token at heading errors of {lo:g}-{hi:g} rad",
-                    "",
-                    "Share turning back / straight / away; bins toward the lane (expected).",
-                    "",
+                    ["Share turning back / straight / away; bins toward the lane (expected)."],
                     "| model | states | expert | model | model, top-p | bins: expert / model / top-p "
                     "| p(expert token) |",
-                    "|---|---|---|---|---|---|---|",
-                ]
+                )
                 for name, rc in rec:
                     if "skipped" in rc:
                         lines.append(f"| {name} | - | {rc['skipped']} | | | | |")
@@ -940,18 +945,16 @@ def render_markdown(report: dict[str, Any]) -> str:
             edges = [(n, me["edges"]) for n, me in r["models"].items() if "edges" in me]
             if edges:
                 near = report["config"]["edge_near_m"]
-                lines += [
+                lines += _table_head(
                     f"### Edges: first token in an outer lane (a road edge within {near:g} m)",
-                    "",
-                    "Share moving away from the edge / holding / toward it; side plus = the "
-                    "frame's +y (highway-env: the driver's right), minus = -y.",
-                    "",
-                    f"Plans to the edge: the share moving {EDGE_PLAN_M:g} m toward it within "
-                    f"{EDGE_PLAN_S:g} s (expert label / the model's sampled plans).",
-                    "",
+                    [
+                        "Share moving away from the edge / holding / toward it; side plus = the "
+                        "frame's +y (highway-env: the driver's right), minus = -y.",
+                        f"Plans to the edge: the share moving {EDGE_PLAN_M:g} m toward it within "
+                        f"{EDGE_PLAN_S:g} s (expert label / the model's sampled plans).",
+                    ],
                     "| model | side | states | expert | model | model, top-p | plans to the edge |",
-                    "|---|---|---|---|---|---|---|",
-                ]
+                )
                 for name, ed in edges:
                     if "skipped" in ed:
                         lines.append(f"| {name} | - | - | {ed['skipped']} | | | |")
