@@ -522,13 +522,10 @@ def recovery_fit(
     }
 
 
-def edge_plans(
+def _edge_plan_hits(
     pre: Any, index: Any, rows: np.ndarray, sign: float, cfg: ProbeConfig
-) -> dict[str, float | None]:
-    """At the windows `rows` of `index`: the share of the expert labels and of the model's
-    sampled plans (cfg.edge_rollouts per window, temperature 1, nucleus cfg.top_p; window r
-    drawn from a generator seeded cfg.seed + r) whose ego moves at least EDGE_PLAN_M toward
-    the edge on side `sign` (+1: the frame's +y) within EDGE_PLAN_S."""
+) -> tuple[np.ndarray, np.ndarray]:
+    """Per window of `rows`: (expert (n,) 0/1, model (n,) share of its plans), see edge_plans."""
     import torch
 
     from motionlm.rollout import predict
@@ -537,13 +534,11 @@ def edge_plans(
 
     f = pre.features
     k = max(1, min(f.future_tokens, round(EDGE_PLAN_S / f.token_dt)))
-    if rows.size == 0 or cfg.edge_rollouts == 0:
-        return {"expert": None, "model": None, "rollouts": cfg.edge_rollouts}
     data = WindowData(index, f, pre.tokenizer)
     model = pre.model
     model.eval()
     dev = torch.device("cpu")
-    lab, mod = [], []
+    lab, mod = [np.zeros(0)], [np.zeros(0)]
     for b0 in range(0, rows.size, cfg.batch_size):
         r = rows[b0 : b0 + cfg.batch_size]
         b = to_device(data[r.tolist()], dev)
@@ -554,11 +549,29 @@ def edge_plans(
         fut = sign * b["future_xy"][:, 0, :k, 1].numpy()  # (n, k): the expert label
         ok = b["future_valid"][:, 0, :k].numpy().astype(bool)
         lab.append((np.where(ok, fut, -np.inf).max(-1) >= EDGE_PLAN_M).astype(np.float64))
+    return np.concatenate(lab), np.concatenate(mod)
+
+
+def _plan_shares(expert: np.ndarray, model: np.ndarray, cfg: ProbeConfig) -> dict[str, Any]:
+    if expert.size == 0 or cfg.edge_rollouts == 0:
+        return {"expert": None, "model": None, "rollouts": cfg.edge_rollouts}
     return {
-        "expert": float(np.concatenate(lab).mean()),
-        "model": float(np.concatenate(mod).mean()),
+        "expert": float(expert.mean()),
+        "model": float(model.mean()),
         "rollouts": cfg.edge_rollouts,
     }
+
+
+def edge_plans(
+    pre: Any, index: Any, rows: np.ndarray, sign: float, cfg: ProbeConfig
+) -> dict[str, float | None]:
+    """At the windows `rows` of `index`: the share of the expert labels and of the model's
+    sampled plans (cfg.edge_rollouts per window, temperature 1, nucleus cfg.top_p; window r
+    drawn from a generator seeded cfg.seed + r) whose ego moves at least EDGE_PLAN_M toward
+    the edge on side `sign` (+1: the frame's +y) within EDGE_PLAN_S."""
+    if rows.size == 0 or cfg.edge_rollouts == 0:
+        return _plan_shares(np.zeros(0), np.zeros(0), cfg)
+    return _plan_shares(*_edge_plan_hits(pre, index, rows, sign, cfg), cfg)
 
 
 def edge_fit(pre: Any, index: Any, kinds: LabelKinds, cfg: ProbeConfig) -> dict[str, Any]:
@@ -585,18 +598,24 @@ def edge_fit(pre: Any, index: Any, kinds: LabelKinds, cfg: ProbeConfig) -> dict[
     dy = tok.changes[:, 1].numpy()
     out: dict[str, Any] = {"windows": len(index), "top_p": cfg.top_p, "near_m": cfg.edge_near_m}
     for side, near, other, sign in (("plus", plus, minus, 1.0), ("minus", minus, plus, -1.0)):
-        outer = (near <= cfg.edge_near_m) & (near < other)
+        # One pass over the outer-lane windows; the centred ones are a subset of them.
+        rows = np.nonzero((near <= cfg.edge_near_m) & (near < other))[0]
+        lab, P, Q, ok = _first_tokens(pre, index, rows, cfg)
+        kept = rows[ok]
+        hits = (
+            _edge_plan_hits(pre, index, kept, sign, cfg)
+            if kept.size and cfg.edge_rollouts
+            else (np.zeros(kept.size), np.zeros(kept.size))
+        )
         out[side] = {}
-        for subset, mask in (("all", outer), ("centred", outer & centred)):
-            rows = np.nonzero(mask)[0]
-            lab, P, Q, ok = _first_tokens(pre, index, rows, cfg)
-            from_edge = np.broadcast_to(-sign * dy[None, :], (int(ok.sum()), dy.shape[0]))
+        for subset, m in (("all", np.ones(kept.size, bool)), ("centred", centred[kept])):
+            from_edge = np.broadcast_to(-sign * dy[None, :], (int(m.sum()), dy.shape[0]))
             out[side][subset] = {
-                "states": int(ok.sum()),
-                "expert": direction_shares(_one_hot(lab, dy.shape[0]), from_edge),
-                "model": direction_shares(P, from_edge),
-                "model_top_p": direction_shares(Q, from_edge),
-                "plans_to_edge": edge_plans(pre, index, rows[ok], sign, cfg),
+                "states": int(m.sum()),
+                "expert": direction_shares(_one_hot(lab[m], dy.shape[0]), from_edge),
+                "model": direction_shares(P[m], from_edge),
+                "model_top_p": direction_shares(Q[m], from_edge),
+                "plans_to_edge": _plan_shares(hits[0][m], hits[1][m], cfg),
             }
     return out
 
