@@ -175,3 +175,81 @@ def test_a_straight_plan_on_a_real_highway_stays_on_the_road():
         assert not off[0], seed
         if lane >= 2:  # two lanes to the left of lanes 2 and 3 is off the road
             assert off[1], seed
+
+
+def test_brake_plan_stops_at_the_kinematic_distance_along_the_heading():
+    from motionlm.agent.plan_check import brake_plan
+
+    last = np.array([1.0, 2.0, 0.0, 1.0, 0.0, 20.0, 5.0, 2.0])  # heading +y at 20 m/s
+    b = brake_plan(last, T, DT, 5.0)
+    s = b[:, 1] - 2.0
+    assert np.allclose(b[:, 0], 1.0)
+    assert s[1] == pytest.approx(20 * 1.0 - 2.5 * 1.0)  # t = 1 s: 17.5 m
+    assert s[7:] == pytest.approx(np.full(T - 7, 40.0))  # stopped after 4 s, 40 m on
+    with pytest.raises(ValueError, match="decel"):
+        brake_plan(last, T, DT, 0.0)
+
+
+def test_braking_overlaps_later_than_driving_on_only_where_it_can_stop_short():
+    from motionlm.agent.plan_check import brake_first_overlap, brake_plan
+
+    for gap, lead_v, want_brake, want_drive in ((30.0, 10.0, 6, 4), (20.0, 0.0, 1, 1)):
+        f, v, base = straight_road(lead_gap=gap, lead_speed=lead_v)
+        xy = np.repeat(base, 2, axis=0)
+        xy[:, 0, :, 0] = 20 * t  # every proposal keeps 20 m/s
+        assert first_overlap_step(xy, f, v, DT).tolist() == [want_drive] * 2
+        b = brake_plan(f[0, -1], T, DT, 5.0)
+        # 30 m ahead at 10 m/s: the gap 30 - 10 t + 2.5 t^2 never falls below the 5.9 m
+        # of touching discs. A stopped car 20 m ahead: braking covers 14.1 m by 0.86 s.
+        assert brake_first_overlap(xy, b, f, v, DT) == want_brake
+
+
+def _stopped_car_factory(seed: int):
+    """16 rollouts that keep the ego's speed into modeled agent 1, stopped 2 s ahead."""
+
+    def plan_fn(batch):
+        speed = float(np.hypot(*batch["agent_feat"][0, 0, -1, 4:6]))
+        xy = np.zeros((16, A, T, 2))
+        xy[:, 1:, :, 1] = 50.0
+        xy[:, 0, :, 0] = speed * t
+        xy[:, 1, :, 0], xy[:, 1, :, 1] = 2.0 * speed, 0.0
+        return xy.astype(np.float32), np.zeros((16, A, T), np.int64)
+
+    return plan_fn
+
+
+@pytest.mark.parametrize("brake", [None, 5.0])
+def test_checked_policy_brakes_when_every_proposal_runs_into_a_car(brake):
+    from motionlm.sim.env import make_env
+
+    env = make_env("highway", {"vehicles_count": 1, "duration": 2})
+    env.reset(seed=100001)
+    p = ModelPolicy(
+        plan_fn_factory=_stopped_car_factory,
+        features=FeatureConfig(),
+        plan_choice="checked",
+        check_brake=brake,
+    )
+    p.reset(env, 100001)
+    p.act(env)
+    plan = p.last_plan
+    v = env.unwrapped.vehicle
+    travelled = float(np.linalg.norm(plan["chosen"][-1] - v.position))
+    assert plan["free"] == 0 and plan["braked"] == (brake is not None)
+    if brake is None:  # the latest-overlapping proposal: on at full speed
+        assert travelled == pytest.approx(v.speed * T * DT, rel=0.02)
+    else:  # stops v^2 / (2 a) ahead (5 s at 5 m/s^2 from highway-env's 25 m/s)
+        assert travelled == pytest.approx(v.speed**2 / (2 * brake), rel=0.02)
+
+
+def test_check_brake_needs_the_checked_choice_and_a_feasible_deceleration():
+    from motionlm.agent.policy import PolicyError
+
+    for choice, a in (("mode", 5.0), ("checked", 0.0), ("checked", 9.0)):
+        with pytest.raises(PolicyError, match="check_brake"):
+            ModelPolicy(
+                plan_fn_factory=_stopped_car_factory,
+                features=FeatureConfig(),
+                plan_choice=choice,
+                check_brake=a,
+            )

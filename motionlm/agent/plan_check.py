@@ -12,8 +12,13 @@ and, among the rest, the rollouts whose ego leaves the lanes (its centre farther
 `lane_half_width_m` from every lane-centre polyline of the scene's road; highway-env lanes are
 4 m wide and count as off-road outside them). It takes the most likely mode of the rollouts
 that remain (if every rollout overlaps, those whose first overlap comes latest; if every
-collision-free one leaves the road, the collision-free ones). Cars are three discs along their length (radius half the
-width plus `margin_m`), oriented by their direction of motion. This is a planner built on the
+collision-free one leaves the road, the collision-free ones). Cars are three discs along their
+length (radius half the width plus `margin_m`), oriented by their direction of motion.
+
+A braking fallback (`brake_plan`, the policy's `check_brake`): where every proposal overlaps,
+the ego may instead brake straight ahead at a fixed deceleration. That plan is checked against
+each rollout's prediction of the other cars and followed when its first overlap, in the worst
+rollout, comes later than the best proposal's. This is a planner built on the
 model's proposals, not the model: evaluation reports name the plan choice, and the model's
 own numbers are the `mode` / `greedy` rows.
 """
@@ -142,6 +147,35 @@ def leaves_road(
     u = np.clip(((q - a) * seg).sum(-1) / len2, 0.0, 1.0)  # (R, Tc, G)
     d = np.linalg.norm(q - (a + u[..., None] * seg), axis=-1).min(axis=-1)  # (R, Tc)
     return (d > cfg.lane_half_width_m).any(axis=1)
+
+
+def brake_plan(ego_last: np.ndarray, T: int, token_dt: float, decel: float) -> np.ndarray:
+    """(T, 2) the ego braking at `decel` m/s^2 along its heading until it stops, from its last
+    window state `ego_last` (F,) (x, y, cos h, sin h, vx, vy, ...), at token times
+    token_dt * (1..T): the same frame and clock as a sampled plan."""
+    if not decel > 0:
+        raise ValueError(f"brake_plan: decel must be > 0, got {decel}")
+    v0 = float(np.hypot(ego_last[_VX], ego_last[_VY]))
+    t = np.minimum(token_dt * np.arange(1, T + 1), v0 / decel)  # stopped after v0 / decel
+    s = v0 * t - 0.5 * decel * t**2  # (T,) distance along the heading
+    h = np.arctan2(ego_last[_SIN], ego_last[_COS])
+    u = np.array([np.cos(h), np.sin(h)])
+    return np.asarray(ego_last[_X : _Y + 1], np.float64) + s[:, None] * u
+
+
+def brake_first_overlap(
+    rollout_xy: np.ndarray,  # (R, A, T, 2) window frame, slot 0 = ego
+    brake_xy: np.ndarray,  # (T, 2) the braking plan, same frame
+    agent_feat: np.ndarray,  # (N, H, F)
+    agent_valid: np.ndarray,  # (N, H) bool
+    token_dt: float,
+    cfg: CheckConfig | None = None,
+) -> int:
+    """The braking plan's first overlap step in the worst case over the rollouts' predictions
+    of the other modeled agents (the unmodeled ones at constant velocity, as for proposals)."""
+    xy = np.array(rollout_xy, np.float64, copy=True)
+    xy[:, 0] = brake_xy
+    return int(first_overlap_step(xy, agent_feat, agent_valid, token_dt, cfg).min())
 
 
 def safe_rollouts(

@@ -550,6 +550,7 @@ class ModelPolicy(PlanFollower):
         mode_hysteresis: float = 1.0,
         hysteresis_tokens: int = 6,
         plan_blend_steps: int = 0,
+        check_brake: float | None = None,
     ) -> None:
         if plan_choice not in PLAN_CHOICES:
             raise PolicyError(f"plan_choice={plan_choice!r}: expected one of {PLAN_CHOICES}")
@@ -577,6 +578,14 @@ class ModelPolicy(PlanFollower):
             )
         self.mode_hysteresis = float(mode_hysteresis)
         self.hysteresis_tokens = int(hysteresis_tokens)
+        # "checked" only: where every proposal overlaps another car, brake straight ahead at
+        # check_brake m/s^2 instead if that overlaps later (None: off; see plan_check).
+        if check_brake is not None and (plan_choice != "checked" or not 0 < check_brake <= 6.0):
+            raise PolicyError(
+                f"check_brake={check_brake}: needs plan_choice='checked' (got {plan_choice!r}) "
+                "and a deceleration in (0, 6] m/s^2 (the controller's range)"
+            )
+        self.check_brake = None if check_brake is None else float(check_brake)
         self.pretrained: Any = None  # set for eager checkpoints
         # Tokens sampled per replan (None: the model's full horizon, 16 = 8 s). Fewer tokens
         # cost proportionally less; the ego only follows the first replan_every_s of a plan.
@@ -665,6 +674,8 @@ class ModelPolicy(PlanFollower):
         xy, _tokens = self._plan_fn(stack_windows([w]))  # (R, A, T, 2) window frame
         xy = np.asarray(xy, np.float64)
         keep = np.ones(len(xy), bool)
+        free = len(xy)  # proposals without an overlap ("checked"; all of them otherwise)
+        brake: np.ndarray | None = None  # the braking fallback's (T, 2) world plan, if taken
         if self.plan_choice == "checked":
             from motionlm.agent.plan_check import (
                 CheckConfig,
@@ -679,7 +690,16 @@ class ModelPolicy(PlanFollower):
             first = first_overlap_step(xy, w.agent_feat, w.agent_valid, self.token_dt, check)
             seg_a, seg_b = lane_centre_segments(scene.road, w.origin)
             off = leaves_road(xy[:, 0], seg_a, seg_b, self.token_dt, check)
-            keep = safe_rollouts(first, checked_steps(xy.shape[2], self.token_dt, check), off)
+            Tc = checked_steps(xy.shape[2], self.token_dt, check)
+            keep = safe_rollouts(first, Tc, off)
+            free = int((first >= Tc).sum())
+            if self.check_brake is not None and free == 0:
+                from motionlm.agent.plan_check import brake_first_overlap, brake_plan
+
+                b = brake_plan(w.agent_feat[0, -1], xy.shape[2], self.token_dt, self.check_brake)
+                fb = brake_first_overlap(xy, b, w.agent_feat, w.agent_valid, self.token_dt, check)
+                if fb > int(first.max()):
+                    brake = from_frame(b, w.origin)
         K = min(self.num_modes, int(keep.sum()))
         # The ego's plan is the most likely mode of the ego's own futures (its marginal), not
         # of the joint futures: with 16 rollouts of 4 agents almost no two rollouts agree on
@@ -700,6 +720,8 @@ class ModelPolicy(PlanFollower):
         chosen = (
             modes_world[chosen_mode] if self.plan_choice in ("mode", "checked") else ego_world[0]
         )
+        if brake is not None:
+            chosen = brake
         assignment = np.full(len(xy), -1, np.int64)  # -1: dropped by the check
         assignment[keep] = np.asarray(ego_modes.assignment, np.int64)
         return {
@@ -710,6 +732,8 @@ class ModelPolicy(PlanFollower):
             "modes": modes_world.astype(np.float32),
             "chosen_mode": chosen_mode,
             "chosen": chosen,
+            "free": free,
+            "braked": brake is not None,
         }
 
     def _previous_path(self, T: int) -> np.ndarray:

@@ -196,6 +196,15 @@ def add_cli(parser: argparse.ArgumentParser) -> None:
         "most likely one is more than R times as likely (default 1.0: off)",
     )
     parser.add_argument(
+        "--check-brake",
+        type=float,
+        default=None,
+        metavar="A",
+        help="--plan-choice checked: where every proposal runs into another car within 3 s, "
+        "brake straight ahead at A m/s^2 (0 < A <= 6) if that runs into it later (default: "
+        "off)",
+    )
+    parser.add_argument(
         "--plan-blend-steps",
         type=int,
         default=0,
@@ -385,6 +394,8 @@ def _model_kwargs(args: argparse.Namespace) -> dict:
         kw["plan_tokens"] = args.plan_tokens
     if args.mode_hysteresis != 1.0:
         kw["mode_hysteresis"] = args.mode_hysteresis
+    if args.check_brake is not None:
+        kw["check_brake"] = args.check_brake
     return kw
 
 
