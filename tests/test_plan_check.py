@@ -234,12 +234,14 @@ def test_checked_policy_brakes_when_every_proposal_runs_into_a_car(brake):
     p.act(env)
     plan = p.last_plan
     v = env.unwrapped.vehicle
-    travelled = float(np.linalg.norm(plan["chosen"][-1] - v.position))
     assert plan["free"] == 0 and plan["braked"] == (brake is not None)
     if brake is None:  # the latest-overlapping proposal: on at full speed
+        travelled = float(np.linalg.norm(plan["chosen"][-1] - v.position))
         assert travelled == pytest.approx(v.speed * T * DT, rel=0.02)
-    else:  # stops v^2 / (2 a) ahead (5 s at 5 m/s^2 from highway-env's 25 m/s)
-        assert travelled == pytest.approx(v.speed**2 / (2 * brake), rel=0.02)
+    else:  # stops v^2 / (2 a) ahead (5 s at 5 m/s^2 from highway-env's 25 m/s), one lane over
+        ahead, side = plan["chosen"][-1] - v.position
+        assert ahead == pytest.approx(v.speed**2 / (2 * brake), rel=0.02)
+        assert abs(side) == pytest.approx(4.0, abs=0.1)  # the car ahead is in its own lane
 
 
 def test_check_brake_needs_the_checked_choice_and_a_feasible_deceleration():
@@ -253,3 +255,36 @@ def test_check_brake_needs_the_checked_choice_and_a_feasible_deceleration():
                 plan_choice=choice,
                 check_brake=a,
             )
+
+
+def test_braking_others_checks_a_lead_that_keeps_braking_as_its_history_shows():
+    from motionlm.agent.plan_check import braking_decel
+
+    f, v, base = straight_road(lead_gap=12.0, lead_speed=22.0)
+    f[5, -3, 4], f[5, -2, 4] = 23.2, 22.6  # the lead has slowed 6 m/s^2 over 0.2 s
+    dec = braking_decel(f, v, 0.1)
+    assert dec[5] == pytest.approx(6.0) and dec[0] == 0.0  # the ego's history: 0 -> 20 m/s
+    assert braking_decel(f, v, 0.1, frames=1)[5] == pytest.approx(6.0)
+    v1 = v.copy()
+    v1[5, :-1] = False  # one valid frame: nothing to read a deceleration from
+    assert braking_decel(f, v1, 0.1)[5] == 0.0
+    xy = base.copy()
+    xy[0, 0, :, 0] = 20 * t  # the ego keeps 20 m/s behind a 22 m/s lead 12 m ahead
+    assert first_overlap_step(xy, f, v, DT).tolist() == [6]  # at constant velocity: free
+    # Braking on: gap 12 + 2 t - 3 t^2 falls below the 5.9 m of touching discs at 1.79 s.
+    cfg = CheckConfig(braking_others=True)
+    assert first_overlap_step(xy, f, v, DT, cfg, hist_dt=0.1).tolist() == [3]
+    with pytest.raises(ValueError, match="accel_frames"):
+        CheckConfig(accel_frames=0)
+
+
+def test_brake_plan_moves_one_lane_sideways_on_a_smoothstep():
+    from motionlm.agent.plan_check import BRAKE_SHIFT_S, brake_plan
+
+    last = np.array([0.0, 0.0, 1.0, 0.0, 20.0, 0.0, 5.0, 2.0])  # heading +x
+    b = brake_plan(last, T, DT, 5.0, shift_m=4.0)
+    side = b[:, 1]
+    assert side[1] == pytest.approx(2.0)  # t = 1 s: half of BRAKE_SHIFT_S, half the shift
+    assert side[round(BRAKE_SHIFT_S / DT) - 1 :] == pytest.approx(4.0)
+    assert b[:, 0] == pytest.approx(brake_plan(last, T, DT, 5.0)[:, 0])  # the same braking
+    assert brake_plan(last, T, DT, 5.0, shift_m=-4.0)[-1, 1] == pytest.approx(-4.0)

@@ -16,9 +16,12 @@ collision-free one leaves the road, the collision-free ones). Cars are three dis
 length (radius half the width plus `margin_m`), oriented by their direction of motion.
 
 A braking fallback (`brake_plan`, the policy's `check_brake`): where every proposal overlaps,
-the ego may instead brake straight ahead at a fixed deceleration. That plan is checked against
-each rollout's prediction of the other cars and followed when its first overlap, in the worst
-rollout, comes later than the best proposal's. This is a planner built on the
+the ego may instead brake at a fixed deceleration, straight on or moving one lane to either
+side. Those plans that stay on the road are checked against each rollout's prediction of the
+other cars; the one whose first overlap, in the worst rollout, comes latest is followed when
+that is later than the best proposal's. `CheckConfig.braking_others` (the policy's
+`check_braking_others`) also checks every plan against the other cars braking on at the
+deceleration their history shows. This is a planner built on the
 model's proposals, not the model: evaluation reports name the plan choice, and the model's
 own numbers are the `mode` / `greedy` rows.
 """
@@ -39,12 +42,20 @@ class CheckConfig:
     horizon_s: float = 3.0  # overlaps later than this are not counted
     margin_m: float = 0.3  # added to every disc radius
     lane_half_width_m: float | None = 2.0  # None: no road check
+    # Also check every other car braking on at the deceleration its history shows (the speed
+    # change over its last `accel_frames` frames, 0 where it is not slowing; it stops, not
+    # reverses), beside the rollout's prediction of it: a motion model trained on calm
+    # traffic predicts a hard-braking lead to ease off (see docs/results.md). False: off.
+    braking_others: bool = False
+    accel_frames: int = 2
 
     def __post_init__(self) -> None:
         if not self.horizon_s > 0 or self.margin_m < 0:
             raise ValueError(f"CheckConfig: horizon_s > 0 and margin_m >= 0, got {self}")
         if self.lane_half_width_m is not None and not self.lane_half_width_m > 0:
             raise ValueError(f"CheckConfig: lane_half_width_m must be > 0, got {self}")
+        if self.accel_frames < 1:
+            raise ValueError(f"CheckConfig: accel_frames must be >= 1, got {self}")
 
 
 def _headings(xy: np.ndarray, start_xy: np.ndarray, start_heading: np.ndarray) -> np.ndarray:
@@ -68,16 +79,51 @@ def checked_steps(T: int, token_dt: float, cfg: CheckConfig) -> int:
     return max(1, min(T, round(cfg.horizon_s / token_dt)))
 
 
+def braking_decel(
+    agent_feat: np.ndarray,  # (N, H, F)
+    agent_valid: np.ndarray,  # (N, H) bool
+    hist_dt: float,
+    frames: int = 2,
+) -> np.ndarray:
+    """(N,) m/s^2 >= 0: each car's deceleration over its last `frames` history frames (its
+    speed drop per second; 0 where it is not slowing, has no earlier valid frame, or the
+    history is one frame long)."""
+    H = agent_feat.shape[1]
+    k = min(int(frames), H - 1)
+    if k < 1:
+        return np.zeros(len(agent_feat))
+    speed = np.hypot(agent_feat[:, :, _VX], agent_feat[:, :, _VY]).astype(np.float64)
+    ok = agent_valid[:, -1] & agent_valid[:, -1 - k]
+    drop = (speed[:, -1 - k] - speed[:, -1]) / (k * hist_dt)
+    return np.where(ok, np.maximum(drop, 0.0), 0.0)
+
+
+def braking_xy(last: np.ndarray, decel: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """(N, T, 2): cars from their last state (N, F) along their heading, slowing at `decel`
+    (N,) m/s^2 until they stop, at times t (T,) (constant velocity where decel is 0)."""
+    v = np.hypot(last[:, _VX], last[:, _VY]).astype(np.float64)[:, None]  # (N, 1)
+    a = np.asarray(decel, np.float64)[:, None]
+    stop = np.where(a > 0, v / np.maximum(a, 1e-9), np.inf)  # (N, 1)
+    tt = np.minimum(t[None, :], stop)  # (N, T)
+    s = v * tt - 0.5 * a * tt**2
+    u = np.stack([last[:, _COS], last[:, _SIN]], -1).astype(np.float64)
+    u /= np.maximum(np.linalg.norm(u, axis=-1, keepdims=True), 1e-9)
+    return last[:, None, _X : _Y + 1].astype(np.float64) + s[..., None] * u[:, None, :]
+
+
 def first_overlap_step(
     rollout_xy: np.ndarray,  # (R, A, T, 2) window frame, slot 0 = ego
     agent_feat: np.ndarray,  # (N, H, F) window agent features (slots 0..A-1 = modeled)
     agent_valid: np.ndarray,  # (N, H) bool
     token_dt: float,
     cfg: CheckConfig | None = None,
+    hist_dt: float = 0.1,
 ) -> np.ndarray:
     """(R,) int: index of the first future step at which the rollout's ego overlaps another car
-    (modeled agents as the rollout predicts them, the rest at constant velocity); T_check (the
-    number of checked steps) where it does not within cfg.horizon_s."""
+    (modeled agents as the rollout predicts them, the rest at constant velocity; with
+    cfg.braking_others also every other car braking on as its history shows, `braking_decel`
+    over frames `hist_dt` s apart); T_check (the number of checked steps) where it does not
+    within cfg.horizon_s."""
     cfg = cfg or CheckConfig()
     R, A, T, _ = rollout_xy.shape
     Tc = checked_steps(T, token_dt, cfg)
@@ -98,9 +144,16 @@ def first_overlap_step(
     cv = _discs(cv_xy.astype(np.float64), cv_h, length[A:])  # (N-A, Tc, 3, 2)
     others = np.concatenate([mod, np.broadcast_to(cv[None], (R, *cv.shape))], axis=1)
     ok = np.broadcast_to(here[1:], (R, N - 1))
-    # (R, N-1, Tc, 3, 3) pairwise disc distances -> overlap per (R, N-1, Tc)
-    d = np.linalg.norm(ego[:, None, :, :, None, :] - others[:, :, :, None, :, :], axis=-1)
     reach = radius[0] + radius[1:]  # (N-1,)
+    if cfg.braking_others:  # every other car once more, braking on (N-1 more "cars")
+        dec = braking_decel(agent_feat, agent_valid, hist_dt, cfg.accel_frames)[1:]
+        bxy = braking_xy(last[1:], dec, t)  # (N-1, Tc, 2)
+        br = _discs(bxy, np.broadcast_to(start_h[1:, None], (N - 1, Tc)), length[1:])
+        others = np.concatenate([others, np.broadcast_to(br[None], (R, *br.shape))], axis=1)
+        ok = np.concatenate([ok, ok], axis=1)
+        reach = np.concatenate([reach, reach])
+    # (R, N', Tc, 3, 3) pairwise disc distances -> overlap per (R, N', Tc)
+    d = np.linalg.norm(ego[:, None, :, :, None, :] - others[:, :, :, None, :, :], axis=-1)
     hit = (d < reach[None, :, None, None, None]).any(axis=(-1, -2)) & ok[:, :, None]
     hit_t = hit.any(axis=1)  # (R, Tc)
     return np.where(hit_t.any(axis=1), hit_t.argmax(axis=1), Tc)
@@ -149,18 +202,30 @@ def leaves_road(
     return (d > cfg.lane_half_width_m).any(axis=1)
 
 
-def brake_plan(ego_last: np.ndarray, T: int, token_dt: float, decel: float) -> np.ndarray:
+# The braking fallback's sideways moves: stay, or one lane (highway-env's 4 m) to either side.
+BRAKE_SHIFTS_M: tuple[float, ...] = (0.0, 4.0, -4.0)
+BRAKE_SHIFT_S = 2.0  # seconds over which a sideways move is made
+
+
+def brake_plan(
+    ego_last: np.ndarray, T: int, token_dt: float, decel: float, shift_m: float = 0.0
+) -> np.ndarray:
     """(T, 2) the ego braking at `decel` m/s^2 along its heading until it stops, from its last
     window state `ego_last` (F,) (x, y, cos h, sin h, vx, vy, ...), at token times
-    token_dt * (1..T): the same frame and clock as a sampled plan."""
+    token_dt * (1..T): the same frame and clock as a sampled plan. `shift_m` moves it sideways
+    (+: to the left of its heading) on a smoothstep over BRAKE_SHIFT_S, as it brakes."""
     if not decel > 0:
         raise ValueError(f"brake_plan: decel must be > 0, got {decel}")
     v0 = float(np.hypot(ego_last[_VX], ego_last[_VY]))
-    t = np.minimum(token_dt * np.arange(1, T + 1), v0 / decel)  # stopped after v0 / decel
+    tk = token_dt * np.arange(1, T + 1)
+    t = np.minimum(tk, v0 / decel)  # stopped after v0 / decel
     s = v0 * t - 0.5 * decel * t**2  # (T,) distance along the heading
+    r = np.clip(tk / BRAKE_SHIFT_S, 0.0, 1.0)
+    side = float(shift_m) * r * r * (3.0 - 2.0 * r)  # (T,) smoothstep
     h = np.arctan2(ego_last[_SIN], ego_last[_COS])
     u = np.array([np.cos(h), np.sin(h)])
-    return np.asarray(ego_last[_X : _Y + 1], np.float64) + s[:, None] * u
+    n = np.array([-u[1], u[0]])  # left of the heading
+    return np.asarray(ego_last[_X : _Y + 1], np.float64) + s[:, None] * u + side[:, None] * n
 
 
 def brake_first_overlap(
@@ -170,12 +235,13 @@ def brake_first_overlap(
     agent_valid: np.ndarray,  # (N, H) bool
     token_dt: float,
     cfg: CheckConfig | None = None,
+    hist_dt: float = 0.1,
 ) -> int:
     """The braking plan's first overlap step in the worst case over the rollouts' predictions
     of the other modeled agents (the unmodeled ones at constant velocity, as for proposals)."""
     xy = np.array(rollout_xy, np.float64, copy=True)
     xy[:, 0] = brake_xy
-    return int(first_overlap_step(xy, agent_feat, agent_valid, token_dt, cfg).min())
+    return int(first_overlap_step(xy, agent_feat, agent_valid, token_dt, cfg, hist_dt).min())
 
 
 def safe_rollouts(

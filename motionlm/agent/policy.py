@@ -551,6 +551,7 @@ class ModelPolicy(PlanFollower):
         hysteresis_tokens: int = 6,
         plan_blend_steps: int = 0,
         check_brake: float | None = None,
+        check_braking_others: bool = False,
     ) -> None:
         if plan_choice not in PLAN_CHOICES:
             raise PolicyError(f"plan_choice={plan_choice!r}: expected one of {PLAN_CHOICES}")
@@ -586,6 +587,13 @@ class ModelPolicy(PlanFollower):
                 "and a deceleration in (0, 6] m/s^2 (the controller's range)"
             )
         self.check_brake = None if check_brake is None else float(check_brake)
+        # "checked" only: also check the plans against the other cars braking on as their
+        # history shows (CheckConfig.braking_others).
+        if check_braking_others and plan_choice != "checked":
+            raise PolicyError(
+                f"check_braking_others needs plan_choice='checked' (got {plan_choice!r})"
+            )
+        self.check_braking_others = bool(check_braking_others)
         self.pretrained: Any = None  # set for eager checkpoints
         # Tokens sampled per replan (None: the model's full horizon, 16 = 8 s). Fewer tokens
         # cost proportionally less; the ego only follows the first replan_every_s of a plan.
@@ -686,20 +694,34 @@ class ModelPolicy(PlanFollower):
                 safe_rollouts,
             )
 
-            check = CheckConfig()
-            first = first_overlap_step(xy, w.agent_feat, w.agent_valid, self.token_dt, check)
+            check = CheckConfig(braking_others=self.check_braking_others)
+            hist_dt = self.token_dt / f.steps_per_token
+            args = (w.agent_feat, w.agent_valid, self.token_dt, check, hist_dt)
+            first = first_overlap_step(xy, *args)
             seg_a, seg_b = lane_centre_segments(scene.road, w.origin)
             off = leaves_road(xy[:, 0], seg_a, seg_b, self.token_dt, check)
             Tc = checked_steps(xy.shape[2], self.token_dt, check)
             keep = safe_rollouts(first, Tc, off)
             free = int((first >= Tc).sum())
             if self.check_brake is not None and free == 0:
-                from motionlm.agent.plan_check import brake_first_overlap, brake_plan
+                from motionlm.agent.plan_check import (
+                    BRAKE_SHIFTS_M,
+                    brake_first_overlap,
+                    brake_plan,
+                )
 
-                b = brake_plan(w.agent_feat[0, -1], xy.shape[2], self.token_dt, self.check_brake)
-                fb = brake_first_overlap(xy, b, w.agent_feat, w.agent_valid, self.token_dt, check)
-                if fb > int(first.max()):
-                    brake = from_frame(b, w.origin)
+                best, best_first = None, int(first.max())
+                for dy in BRAKE_SHIFTS_M:  # straight first: it wins ties
+                    b = brake_plan(
+                        w.agent_feat[0, -1], xy.shape[2], self.token_dt, self.check_brake, dy
+                    )
+                    if dy and leaves_road(b[None], seg_a, seg_b, self.token_dt, check)[0]:
+                        continue
+                    fb = brake_first_overlap(xy, b, *args)
+                    if fb > best_first:
+                        best, best_first = b, fb
+                if best is not None:
+                    brake = from_frame(best, w.origin)
         K = min(self.num_modes, int(keep.sum()))
         # The ego's plan is the most likely mode of the ego's own futures (its marginal), not
         # of the joint futures: with 16 rollouts of 4 agents almost no two rollouts agree on

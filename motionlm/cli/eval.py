@@ -201,8 +201,14 @@ def add_cli(parser: argparse.ArgumentParser) -> None:
         default=None,
         metavar="A",
         help="--plan-choice checked: where every proposal runs into another car within 3 s, "
-        "brake straight ahead at A m/s^2 (0 < A <= 6) if that runs into it later (default: "
-        "off)",
+        "brake at A m/s^2 (0 < A <= 6), straight on or one lane to either side, if that runs "
+        "into it later (default: off)",
+    )
+    parser.add_argument(
+        "--check-braking-others",
+        action="store_true",
+        help="--plan-choice checked: also check each plan against every other car braking on "
+        "at the deceleration its last 0.2 s show",
     )
     parser.add_argument(
         "--plan-blend-steps",
@@ -396,6 +402,8 @@ def _model_kwargs(args: argparse.Namespace) -> dict:
         kw["mode_hysteresis"] = args.mode_hysteresis
     if args.check_brake is not None:
         kw["check_brake"] = args.check_brake
+    if args.check_braking_others:
+        kw["check_braking_others"] = True
     return kw
 
 
