@@ -288,3 +288,23 @@ def test_brake_plan_moves_one_lane_sideways_on_a_smoothstep():
     assert side[round(BRAKE_SHIFT_S / DT) - 1 :] == pytest.approx(4.0)
     assert b[:, 0] == pytest.approx(brake_plan(last, T, DT, 5.0)[:, 0])  # the same braking
     assert brake_plan(last, T, DT, 5.0, shift_m=-4.0)[-1, 1] == pytest.approx(-4.0)
+
+
+def test_brake_plans_follow_the_lane_into_lane_centres_whatever_the_heading():
+    from motionlm.agent.plan_check import brake_plans, lane_axis, lane_centre_segments
+
+    a, b = lane_centre_segments(_lane_road((0.0, 4.0)), np.zeros(3))
+    # 0.8 m right of the lane at y = 0 (y = -0.8), heading 0.1 rad to the left of the lane.
+    h = 0.1
+    last = np.array([0.0, -0.8, np.cos(h), np.sin(h), 20 * np.cos(h), 20 * np.sin(h), 5.0, 2.0])
+    d, off = lane_axis(last[:2], h, a, b)
+    assert d == pytest.approx([1.0, 0.0]) and off == pytest.approx(-0.8)
+    own, left, right = brake_plans(last, T, DT, 5.0, a, b)
+    assert own[-1] == pytest.approx([40.0, 0.0])  # 20 m/s at 5 m/s^2 stops 40 m on, centred
+    assert left[-1] == pytest.approx([40.0, 4.0]) and right[-1] == pytest.approx([40.0, -4.0])
+    # Driving the other way, "left" is -y; without a map the heading is the direction.
+    back = last.copy()
+    back[2:6] = [-1.0, 0.0, -20.0, 0.0]
+    assert brake_plans(back, T, DT, 5.0, a, b)[1][-1] == pytest.approx([-40.0, -4.0])
+    no_map = brake_plans(last, T, DT, 5.0, a[:0], b[:0])[0]
+    assert no_map[-1] == pytest.approx(last[:2] + 40.0 * np.array([np.cos(h), np.sin(h)]))

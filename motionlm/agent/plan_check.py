@@ -16,8 +16,8 @@ collision-free one leaves the road, the collision-free ones). Cars are three dis
 length (radius half the width plus `margin_m`), oriented by their direction of motion.
 
 A braking fallback (`brake_plan`, the policy's `check_brake`): where every proposal overlaps,
-the ego may instead brake at a fixed deceleration, straight on or moving one lane to either
-side. Those plans that stay on the road are checked against each rollout's prediction of the
+the ego may instead brake at a fixed deceleration along its lane, into the centre of that lane
+or of the lane to either side (`brake_plans`). Those that stay on the road are checked against each rollout's prediction of the
 other cars; the one whose first overlap, in the worst rollout, comes latest is followed when
 that is later than the best proposal's. `CheckConfig.braking_others` (the policy's
 `check_braking_others`) also checks every plan against the other cars braking on at the
@@ -202,30 +202,82 @@ def leaves_road(
     return (d > cfg.lane_half_width_m).any(axis=1)
 
 
-# The braking fallback's sideways moves: stay, or one lane (highway-env's 4 m) to either side.
-BRAKE_SHIFTS_M: tuple[float, ...] = (0.0, 4.0, -4.0)
-BRAKE_SHIFT_S = 2.0  # seconds over which a sideways move is made
+# The braking fallback's targets: the centre of the ego's lane, or of the lane one LANE_WIDTH_M
+# to either side (highway-env's lanes are 4 m wide).
+LANE_WIDTH_M = 4.0
+BRAKE_LANES: tuple[int, ...] = (0, 1, -1)  # own lane first: it wins ties; +1 = to the left
+BRAKE_SHIFT_S = 2.0  # seconds over which the sideways move is made
+
+
+def lane_axis(
+    p: np.ndarray, heading: float, seg_a: np.ndarray, seg_b: np.ndarray
+) -> tuple[np.ndarray, float] | None:
+    """The lane direction at point p (2,) and p's signed offset from that lane's centre (+: to
+    the left of the direction): from the nearest lane-centre segment, oriented along `heading`.
+    None without segments."""
+    if len(seg_a) == 0:
+        return None
+    a, b = np.asarray(seg_a, np.float64), np.asarray(seg_b, np.float64)
+    seg = b - a
+    len2 = np.maximum((seg**2).sum(-1), 1e-9)
+    u = np.clip(((p - a) * seg).sum(-1) / len2, 0.0, 1.0)
+    near = a + u[:, None] * seg
+    j = int(np.argmin(np.linalg.norm(p - near, axis=-1)))
+    d = seg[j] / np.sqrt(len2[j])
+    if d @ np.array([np.cos(heading), np.sin(heading)]) < 0:
+        d = -d
+    n = np.array([-d[1], d[0]])
+    return d, float((p - near[j]) @ n)
 
 
 def brake_plan(
-    ego_last: np.ndarray, T: int, token_dt: float, decel: float, shift_m: float = 0.0
+    ego_last: np.ndarray,
+    T: int,
+    token_dt: float,
+    decel: float,
+    shift_m: float = 0.0,
+    direction: np.ndarray | None = None,
 ) -> np.ndarray:
-    """(T, 2) the ego braking at `decel` m/s^2 along its heading until it stops, from its last
-    window state `ego_last` (F,) (x, y, cos h, sin h, vx, vy, ...), at token times
-    token_dt * (1..T): the same frame and clock as a sampled plan. `shift_m` moves it sideways
-    (+: to the left of its heading) on a smoothstep over BRAKE_SHIFT_S, as it brakes."""
+    """(T, 2) the ego braking at `decel` m/s^2 until it stops, from its last window state
+    `ego_last` (F,) (x, y, cos h, sin h, vx, vy, ...), at token times token_dt * (1..T): the
+    same frame and clock as a sampled plan. It moves along `direction` (2,) (a lane's, see
+    `lane_axis`; None: the ego's heading) and `shift_m` sideways (+: to the left of it) on a
+    smoothstep over BRAKE_SHIFT_S."""
     if not decel > 0:
         raise ValueError(f"brake_plan: decel must be > 0, got {decel}")
     v0 = float(np.hypot(ego_last[_VX], ego_last[_VY]))
     tk = token_dt * np.arange(1, T + 1)
     t = np.minimum(tk, v0 / decel)  # stopped after v0 / decel
-    s = v0 * t - 0.5 * decel * t**2  # (T,) distance along the heading
+    s = v0 * t - 0.5 * decel * t**2  # (T,) distance along the direction
     r = np.clip(tk / BRAKE_SHIFT_S, 0.0, 1.0)
     side = float(shift_m) * r * r * (3.0 - 2.0 * r)  # (T,) smoothstep
-    h = np.arctan2(ego_last[_SIN], ego_last[_COS])
-    u = np.array([np.cos(h), np.sin(h)])
-    n = np.array([-u[1], u[0]])  # left of the heading
+    if direction is None:
+        h = np.arctan2(ego_last[_SIN], ego_last[_COS])
+        u = np.array([np.cos(h), np.sin(h)])
+    else:
+        u = np.asarray(direction, np.float64) / max(float(np.linalg.norm(direction)), 1e-9)
+    n = np.array([-u[1], u[0]])  # left of the direction
     return np.asarray(ego_last[_X : _Y + 1], np.float64) + s[:, None] * u + side[:, None] * n
+
+
+def brake_plans(
+    ego_last: np.ndarray,
+    T: int,
+    token_dt: float,
+    decel: float,
+    seg_a: np.ndarray,
+    seg_b: np.ndarray,
+) -> list[np.ndarray]:
+    """The fallback's candidates, (T, 2) each, own lane first: braking along the lane into the
+    centre of the ego's lane and of the lanes LANE_WIDTH_M to either side (without a map:
+    along the heading, straight and 4 m to either side)."""
+    p = np.asarray(ego_last[_X : _Y + 1], np.float64)
+    h = float(np.arctan2(ego_last[_SIN], ego_last[_COS]))
+    axis = lane_axis(p, h, seg_a, seg_b)
+    d, off = (None, 0.0) if axis is None else axis
+    return [
+        brake_plan(ego_last, T, token_dt, decel, k * LANE_WIDTH_M - off, d) for k in BRAKE_LANES
+    ]
 
 
 def brake_first_overlap(

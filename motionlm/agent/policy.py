@@ -704,18 +704,14 @@ class ModelPolicy(PlanFollower):
             keep = safe_rollouts(first, Tc, off)
             free = int((first >= Tc).sum())
             if self.check_brake is not None and free == 0:
-                from motionlm.agent.plan_check import (
-                    BRAKE_SHIFTS_M,
-                    brake_first_overlap,
-                    brake_plan,
-                )
+                from motionlm.agent.plan_check import brake_first_overlap, brake_plans
 
                 best, best_first = None, int(first.max())
-                for dy in BRAKE_SHIFTS_M:  # straight first: it wins ties
-                    b = brake_plan(
-                        w.agent_feat[0, -1], xy.shape[2], self.token_dt, self.check_brake, dy
-                    )
-                    if dy and leaves_road(b[None], seg_a, seg_b, self.token_dt, check)[0]:
+                cands = brake_plans(
+                    w.agent_feat[0, -1], xy.shape[2], self.token_dt, self.check_brake, seg_a, seg_b
+                )
+                for i, b in enumerate(cands):  # own lane first: it wins ties
+                    if i and leaves_road(b[None], seg_a, seg_b, self.token_dt, check)[0]:
                         continue
                     fb = brake_first_overlap(xy, b, *args)
                     if fb > best_first:
