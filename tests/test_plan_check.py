@@ -187,7 +187,7 @@ def test_brake_plan_stops_at_the_kinematic_distance_along_the_heading():
     assert s[1] == pytest.approx(20 * 1.0 - 2.5 * 1.0)  # t = 1 s: 17.5 m
     assert s[7:] == pytest.approx(np.full(T - 7, 40.0))  # stopped after 4 s, 40 m on
     with pytest.raises(ValueError, match="decel"):
-        brake_plan(last, T, DT, 0.0)
+        brake_plan(last, T, DT, -1.0)
 
 
 def test_braking_overlaps_later_than_driving_on_only_where_it_can_stop_short():
@@ -234,7 +234,7 @@ def test_checked_policy_brakes_when_every_proposal_runs_into_a_car(brake):
     p.act(env)
     plan = p.last_plan
     v = env.unwrapped.vehicle
-    assert plan["free"] == 0 and plan["braked"] == (brake is not None)
+    assert plan["free"] == 0 and plan["fallback"] == (brake is not None)
     if brake is None:  # the latest-overlapping proposal: on at full speed
         travelled = float(np.linalg.norm(plan["chosen"][-1] - v.position))
         assert travelled == pytest.approx(v.speed * T * DT, rel=0.02)
@@ -308,3 +308,42 @@ def test_brake_plans_follow_the_lane_into_lane_centres_whatever_the_heading():
     assert brake_plans(back, T, DT, 5.0, a, b)[1][-1] == pytest.approx([-40.0, -4.0])
     no_map = brake_plans(last, T, DT, 5.0, a[:0], b[:0])[0]
     assert no_map[-1] == pytest.approx(last[:2] + 40.0 * np.array([np.cos(h), np.sin(h)]))
+
+
+def _drifting_factory(seed: int):
+    """16 free rollouts that all drift 6 m/s sideways, off any 4-lane road within 3 s."""
+
+    def plan_fn(batch):
+        speed = float(np.hypot(*batch["agent_feat"][0, 0, -1, 4:6]))
+        xy = np.zeros((16, A, T, 2))
+        xy[:, 1:, :, 1] = 50.0
+        xy[:, 0, :, 0] = speed * t
+        xy[:, 0, :, 1] = 6.0 * t * np.where(np.arange(16) % 2, 1.0, -1.0)[:, None]
+        return xy.astype(np.float32), np.zeros((16, A, T), np.int64)
+
+    return plan_fn
+
+
+@pytest.mark.parametrize("brake", [None, 5.0])
+def test_checked_policy_holds_its_lane_when_every_free_proposal_leaves_the_road(brake):
+    from motionlm.sim.env import make_env
+
+    env = make_env("highway", {"vehicles_count": 1, "duration": 2})
+    env.reset(seed=100001)
+    p = ModelPolicy(
+        plan_fn_factory=_drifting_factory,
+        features=FeatureConfig(),
+        plan_choice="checked",
+        check_brake=brake,
+    )
+    p.reset(env, 100001)
+    p.act(env)
+    plan = p.last_plan
+    v = env.unwrapped.vehicle
+    ahead, side = plan["chosen"][-1] - v.position
+    assert plan["free"] == 16 and plan["on_road"] == 0 and plan["fallback"] == (brake is not None)
+    if brake is None:  # a drifting proposal: 48 m sideways by 8 s
+        assert abs(side) == pytest.approx(48.0, abs=0.5)
+    else:  # holding its speed along its lane's centre (where highway-env spawns it)
+        assert ahead == pytest.approx(v.speed * T * DT, rel=0.01)
+        assert side == pytest.approx(0.0, abs=0.05)

@@ -17,9 +17,11 @@ length (radius half the width plus `margin_m`), oriented by their direction of m
 
 A braking fallback (`brake_plan`, the policy's `check_brake`): where every proposal overlaps,
 the ego may instead brake at a fixed deceleration along its lane, into the centre of that lane
-or of the lane to either side (`brake_plans`). Those that stay on the road are checked against each rollout's prediction of the
-other cars; the one whose first overlap, in the worst rollout, comes latest is followed when
-that is later than the best proposal's. `CheckConfig.braking_others` (the policy's
+or of the lane to either side (`brake_plans`). Those that stay on the road are checked against
+each rollout's prediction of the other cars; the one whose first overlap, in the worst
+rollout, comes latest is followed when that is later than the best proposal's. Where
+proposals are free but every free one leaves the road, it tries holding its speed back into
+its lane centre, then the braking plans, and follows the first that is free and on the road. `CheckConfig.braking_others` (the policy's
 `check_braking_others`) also checks every plan against the other cars braking on at the
 deceleration their history shows. This is a planner built on the
 model's proposals, not the model: evaluation reports name the plan choice, and the model's
@@ -238,16 +240,16 @@ def brake_plan(
     shift_m: float = 0.0,
     direction: np.ndarray | None = None,
 ) -> np.ndarray:
-    """(T, 2) the ego braking at `decel` m/s^2 until it stops, from its last window state
-    `ego_last` (F,) (x, y, cos h, sin h, vx, vy, ...), at token times token_dt * (1..T): the
-    same frame and clock as a sampled plan. It moves along `direction` (2,) (a lane's, see
+    """(T, 2) the ego braking at `decel` m/s^2 (0: holding its speed) until it stops, from
+    its last window state `ego_last` (F,) (x, y, cos h, sin h, vx, vy, ...), at token times
+    token_dt * (1..T): the same frame and clock as a sampled plan. It moves along `direction` (2,) (a lane's, see
     `lane_axis`; None: the ego's heading) and `shift_m` sideways (+: to the left of it) on a
     smoothstep over BRAKE_SHIFT_S."""
-    if not decel > 0:
-        raise ValueError(f"brake_plan: decel must be > 0, got {decel}")
+    if not decel >= 0:
+        raise ValueError(f"brake_plan: decel must be >= 0, got {decel}")
     v0 = float(np.hypot(ego_last[_VX], ego_last[_VY]))
     tk = token_dt * np.arange(1, T + 1)
-    t = np.minimum(tk, v0 / decel)  # stopped after v0 / decel
+    t = np.minimum(tk, v0 / decel) if decel > 0 else tk  # stopped after v0 / decel
     s = v0 * t - 0.5 * decel * t**2  # (T,) distance along the direction
     r = np.clip(tk / BRAKE_SHIFT_S, 0.0, 1.0)
     side = float(shift_m) * r * r * (3.0 - 2.0 * r)  # (T,) smoothstep
@@ -268,9 +270,9 @@ def brake_plans(
     seg_a: np.ndarray,
     seg_b: np.ndarray,
 ) -> list[np.ndarray]:
-    """The fallback's candidates, (T, 2) each, own lane first: braking along the lane into the
-    centre of the ego's lane and of the lanes LANE_WIDTH_M to either side (without a map:
-    along the heading, straight and 4 m to either side)."""
+    """The fallback's candidates, (T, 2) each, own lane first: braking at `decel` (0: holding
+    the speed) along the lane into the centre of the ego's lane and of the lanes LANE_WIDTH_M
+    to either side (without a map: along the heading, straight and 4 m to either side)."""
     p = np.asarray(ego_last[_X : _Y + 1], np.float64)
     h = float(np.arctan2(ego_last[_SIN], ego_last[_COS]))
     axis = lane_axis(p, h, seg_a, seg_b)

@@ -683,7 +683,8 @@ class ModelPolicy(PlanFollower):
         xy = np.asarray(xy, np.float64)
         keep = np.ones(len(xy), bool)
         free = len(xy)  # proposals without an overlap ("checked"; all of them otherwise)
-        brake: np.ndarray | None = None  # the braking fallback's (T, 2) world plan, if taken
+        on_road = len(xy)  # proposals that stay on the road ("checked"; all otherwise)
+        brake: np.ndarray | None = None  # the fallback's (T, 2) world plan, if taken
         if self.plan_choice == "checked":
             from motionlm.agent.plan_check import (
                 CheckConfig,
@@ -703,19 +704,25 @@ class ModelPolicy(PlanFollower):
             Tc = checked_steps(xy.shape[2], self.token_dt, check)
             keep = safe_rollouts(first, Tc, off)
             free = int((first >= Tc).sum())
-            if self.check_brake is not None and free == 0:
+            on_road = int((~off).sum())
+            stays = bool(((first >= Tc) & ~off).any())
+            if self.check_brake is not None and (free == 0 or not stays):
                 from motionlm.agent.plan_check import brake_first_overlap, brake_plans
 
-                best, best_first = None, int(first.max())
-                cands = brake_plans(
-                    w.agent_feat[0, -1], xy.shape[2], self.token_dt, self.check_brake, seg_a, seg_b
-                )
+                ego, T = w.agent_feat[0, -1], xy.shape[2]
+                cands = brake_plans(ego, T, self.token_dt, self.check_brake, seg_a, seg_b)
+                if free:  # free proposals, all leaving the road: hold the lane first
+                    cands = [brake_plans(ego, T, self.token_dt, 0.0, seg_a, seg_b)[0], *cands]
+                # Overlapping everywhere: the latest overlap; else the first free one.
+                best, best_first = None, int(first.max()) if free == 0 else Tc - 1
                 for i, b in enumerate(cands):  # own lane first: it wins ties
-                    if i and leaves_road(b[None], seg_a, seg_b, self.token_dt, check)[0]:
+                    if (i or free) and leaves_road(b[None], seg_a, seg_b, self.token_dt, check)[0]:
                         continue
                     fb = brake_first_overlap(xy, b, *args)
                     if fb > best_first:
                         best, best_first = b, fb
+                        if free:
+                            break
                 if best is not None:
                     brake = from_frame(best, w.origin)
         K = min(self.num_modes, int(keep.sum()))
@@ -751,7 +758,8 @@ class ModelPolicy(PlanFollower):
             "chosen_mode": chosen_mode,
             "chosen": chosen,
             "free": free,
-            "braked": brake is not None,
+            "on_road": on_road,
+            "fallback": brake is not None,
         }
 
     def _previous_path(self, T: int) -> np.ndarray:
