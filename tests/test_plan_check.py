@@ -204,43 +204,62 @@ def test_braking_overlaps_later_than_driving_on_only_where_it_can_stop_short():
         assert brake_first_overlap(xy, b, f, v, DT) == want_brake
 
 
-def _stopped_car_factory(seed: int):
-    """16 rollouts that keep the ego's speed into modeled agent 1, stopped 2 s ahead."""
+def _factory(fill):
+    """A plan_fn factory: 16 rollouts, modeled agents 1-3 50 m aside, then `fill(xy, speed)`
+    (the ego's speed) sets the paths that matter."""
 
-    def plan_fn(batch):
-        speed = float(np.hypot(*batch["agent_feat"][0, 0, -1, 4:6]))
-        xy = np.zeros((16, A, T, 2))
-        xy[:, 1:, :, 1] = 50.0
-        xy[:, 0, :, 0] = speed * t
-        xy[:, 1, :, 0], xy[:, 1, :, 1] = 2.0 * speed, 0.0
-        return xy.astype(np.float32), np.zeros((16, A, T), np.int64)
+    def factory(seed: int):
+        def plan_fn(batch):
+            speed = float(np.hypot(*batch["agent_feat"][0, 0, -1, 4:6]))
+            xy = np.zeros((16, A, T, 2))
+            xy[:, 1:, :, 1] = 50.0
+            xy[:, 0, :, 0] = speed * t
+            fill(xy, speed)
+            return xy.astype(np.float32), np.zeros((16, A, T), np.int64)
 
-    return plan_fn
+        return plan_fn
+
+    return factory
 
 
-@pytest.mark.parametrize("brake", [None, 5.0])
-def test_checked_policy_brakes_when_every_proposal_runs_into_a_car(brake):
+def _stopped_car(xy, speed):  # every rollout keeps its speed into agent 1, stopped 2 s ahead
+    xy[:, 1, :, 0], xy[:, 1, :, 1] = 2.0 * speed, 0.0
+
+
+def _drifting(xy, speed):  # every rollout free, drifting 6 m/s aside: off a 4-lane road by 3 s
+    xy[:, 0, :, 1] = 6.0 * t * np.where(np.arange(16) % 2, 1.0, -1.0)[:, None]
+
+
+_stopped_car_factory = _factory(_stopped_car)
+
+
+def _first_plan(fill, brake):
+    """The checked policy's first plan (with `check_brake=brake`) on a 1-car highway, and the
+    ego's (ahead, aside) displacement to its end."""
     from motionlm.sim.env import make_env
 
     env = make_env("highway", {"vehicles_count": 1, "duration": 2})
     env.reset(seed=100001)
     p = ModelPolicy(
-        plan_fn_factory=_stopped_car_factory,
+        plan_fn_factory=_factory(fill),
         features=FeatureConfig(),
         plan_choice="checked",
         check_brake=brake,
     )
     p.reset(env, 100001)
     p.act(env)
-    plan = p.last_plan
     v = env.unwrapped.vehicle
+    return p.last_plan, p.last_plan["chosen"][-1] - v.position, float(v.speed)
+
+
+@pytest.mark.parametrize("brake", [None, 5.0])
+def test_checked_policy_brakes_when_every_proposal_runs_into_a_car(brake):
+    plan, (ahead, side), speed = _first_plan(_stopped_car, brake)
     assert plan["free"] == 0 and plan["fallback"] == (brake is not None)
     if brake is None:  # the latest-overlapping proposal: on at full speed
-        travelled = float(np.linalg.norm(plan["chosen"][-1] - v.position))
-        assert travelled == pytest.approx(v.speed * T * DT, rel=0.02)
+        assert np.hypot(ahead, side) == pytest.approx(speed * T * DT, rel=0.02)
     else:  # stops v^2 / (2 a) ahead (5 s at 5 m/s^2 from highway-env's 25 m/s), one lane over
-        ahead, side = plan["chosen"][-1] - v.position
-        assert ahead == pytest.approx(v.speed**2 / (2 * brake), rel=0.02)
+        assert ahead == pytest.approx(speed**2 / (2 * brake), rel=0.02)
         assert abs(side) == pytest.approx(4.0, abs=0.1)  # the car ahead is in its own lane
 
 
@@ -310,40 +329,12 @@ def test_brake_plans_follow_the_lane_into_lane_centres_whatever_the_heading():
     assert no_map[-1] == pytest.approx(last[:2] + 40.0 * np.array([np.cos(h), np.sin(h)]))
 
 
-def _drifting_factory(seed: int):
-    """16 free rollouts that all drift 6 m/s sideways, off any 4-lane road within 3 s."""
-
-    def plan_fn(batch):
-        speed = float(np.hypot(*batch["agent_feat"][0, 0, -1, 4:6]))
-        xy = np.zeros((16, A, T, 2))
-        xy[:, 1:, :, 1] = 50.0
-        xy[:, 0, :, 0] = speed * t
-        xy[:, 0, :, 1] = 6.0 * t * np.where(np.arange(16) % 2, 1.0, -1.0)[:, None]
-        return xy.astype(np.float32), np.zeros((16, A, T), np.int64)
-
-    return plan_fn
-
-
 @pytest.mark.parametrize("brake", [None, 5.0])
 def test_checked_policy_holds_its_lane_when_every_free_proposal_leaves_the_road(brake):
-    from motionlm.sim.env import make_env
-
-    env = make_env("highway", {"vehicles_count": 1, "duration": 2})
-    env.reset(seed=100001)
-    p = ModelPolicy(
-        plan_fn_factory=_drifting_factory,
-        features=FeatureConfig(),
-        plan_choice="checked",
-        check_brake=brake,
-    )
-    p.reset(env, 100001)
-    p.act(env)
-    plan = p.last_plan
-    v = env.unwrapped.vehicle
-    ahead, side = plan["chosen"][-1] - v.position
+    plan, (ahead, side), speed = _first_plan(_drifting, brake)
     assert plan["free"] == 16 and plan["on_road"] == 0 and plan["fallback"] == (brake is not None)
     if brake is None:  # a drifting proposal: 48 m sideways by 8 s
         assert abs(side) == pytest.approx(48.0, abs=0.5)
     else:  # holding its speed along its lane's centre (where highway-env spawns it)
-        assert ahead == pytest.approx(v.speed * T * DT, rel=0.01)
+        assert ahead == pytest.approx(speed * T * DT, rel=0.01)
         assert side == pytest.approx(0.0, abs=0.05)
