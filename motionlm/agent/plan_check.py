@@ -15,17 +15,18 @@ that remain (if every rollout overlaps, those whose first overlap comes latest; 
 collision-free one leaves the road, the collision-free ones). Cars are three discs along their
 length (radius half the width plus `margin_m`), oriented by their direction of motion.
 
-A braking fallback (`brake_plan`, the policy's `check_brake`): where every proposal overlaps,
+A fallback (`brake_plans`, the policy's `check_brake`): where every proposal overlaps,
 the ego may instead brake at a fixed deceleration along its lane, into the centre of that lane
-or of the lane to either side (`brake_plans`). Those that stay on the road are checked against
+or of the lane to either side. Those that stay on the road are checked against
 each rollout's prediction of the other cars; the one whose first overlap, in the worst
 rollout, comes latest is followed when that is later than the best proposal's. Where
 proposals are free but every free one leaves the road, it tries holding its speed back into
-its lane centre, then the braking plans, and follows the first that is free and on the road. `CheckConfig.braking_others` (the policy's
-`check_braking_others`) also checks every plan against the other cars braking on at the
-deceleration their history shows. This is a planner built on the
-model's proposals, not the model: evaluation reports name the plan choice, and the model's
-own numbers are the `mode` / `greedy` rows.
+its lane centre, then the braking plans, and follows the first that is free and on the road.
+`CheckConfig.braking_others` (the policy's `check_braking_others`) also checks every plan
+against the other cars braking on at the deceleration their history shows.
+
+This is a planner built on the model's proposals, not the model: evaluation reports name the
+plan choice, and the model's own numbers are the `mode` / `greedy` rows.
 """
 
 from __future__ import annotations
@@ -242,9 +243,9 @@ def brake_plan(
 ) -> np.ndarray:
     """(T, 2) the ego braking at `decel` m/s^2 (0: holding its speed) until it stops, from
     its last window state `ego_last` (F,) (x, y, cos h, sin h, vx, vy, ...), at token times
-    token_dt * (1..T): the same frame and clock as a sampled plan. It moves along `direction` (2,) (a lane's, see
-    `lane_axis`; None: the ego's heading) and `shift_m` sideways (+: to the left of it) on a
-    smoothstep over BRAKE_SHIFT_S."""
+    token_dt * (1..T): the same frame and clock as a sampled plan. It moves along `direction`
+    (2,) (a lane's, see `lane_axis`; None: the ego's heading) and `shift_m` sideways (+: to the
+    left of it) on a smoothstep over BRAKE_SHIFT_S."""
     if not decel >= 0:
         raise ValueError(f"brake_plan: decel must be >= 0, got {decel}")
     v0 = float(np.hypot(ego_last[_VX], ego_last[_VY]))

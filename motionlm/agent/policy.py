@@ -579,8 +579,9 @@ class ModelPolicy(PlanFollower):
             )
         self.mode_hysteresis = float(mode_hysteresis)
         self.hysteresis_tokens = int(hysteresis_tokens)
-        # "checked" only: where every proposal overlaps another car, brake straight ahead at
-        # check_brake m/s^2 instead if that overlaps later (None: off; see plan_check).
+        # "checked" only: where every proposal overlaps another car, brake at check_brake
+        # m/s^2 along the lane (own lane or either neighbour) if that overlaps later, and where
+        # every free proposal leaves the road, hold the lane (None: off; see plan_check).
         if check_brake is not None and (plan_choice != "checked" or not 0 < check_brake <= 6.0):
             raise PolicyError(
                 f"check_brake={check_brake}: needs plan_choice='checked' (got {plan_choice!r}) "
