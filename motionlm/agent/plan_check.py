@@ -101,14 +101,19 @@ def braking_decel(
     return np.where(ok, np.maximum(drop, 0.0), 0.0)
 
 
+def _braking_distance(v: np.ndarray, a: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Distance covered by t from speed v slowing at a >= 0 until it stops (v, a broadcast
+    against t)."""
+    stop = np.where(a > 0, v / np.maximum(a, 1e-9), np.inf)
+    tt = np.minimum(t, stop)
+    return v * tt - 0.5 * a * tt**2
+
+
 def braking_xy(last: np.ndarray, decel: np.ndarray, t: np.ndarray) -> np.ndarray:
     """(N, T, 2): cars from their last state (N, F) along their heading, slowing at `decel`
     (N,) m/s^2 until they stop, at times t (T,) (constant velocity where decel is 0)."""
     v = np.hypot(last[:, _VX], last[:, _VY]).astype(np.float64)[:, None]  # (N, 1)
-    a = np.asarray(decel, np.float64)[:, None]
-    stop = np.where(a > 0, v / np.maximum(a, 1e-9), np.inf)  # (N, 1)
-    tt = np.minimum(t[None, :], stop)  # (N, T)
-    s = v * tt - 0.5 * a * tt**2
+    s = _braking_distance(v, np.asarray(decel, np.float64)[:, None], t[None, :])  # (N, T)
     u = np.stack([last[:, _COS], last[:, _SIN]], -1).astype(np.float64)
     u /= np.maximum(np.linalg.norm(u, axis=-1, keepdims=True), 1e-9)
     return last[:, None, _X : _Y + 1].astype(np.float64) + s[..., None] * u[:, None, :]
@@ -250,8 +255,7 @@ def brake_plan(
         raise ValueError(f"brake_plan: decel must be >= 0, got {decel}")
     v0 = float(np.hypot(ego_last[_VX], ego_last[_VY]))
     tk = token_dt * np.arange(1, T + 1)
-    t = np.minimum(tk, v0 / decel) if decel > 0 else tk  # stopped after v0 / decel
-    s = v0 * t - 0.5 * decel * t**2  # (T,) distance along the direction
+    s = _braking_distance(np.asarray(v0), np.asarray(float(decel)), tk)  # (T,) along the direction
     r = np.clip(tk / BRAKE_SHIFT_S, 0.0, 1.0)
     side = float(shift_m) * r * r * (3.0 - 2.0 * r)  # (T,) smoothstep
     if direction is None:
@@ -270,17 +274,17 @@ def brake_plans(
     decel: float,
     seg_a: np.ndarray,
     seg_b: np.ndarray,
+    lanes: tuple[int, ...] = BRAKE_LANES,
 ) -> list[np.ndarray]:
-    """The fallback's candidates, (T, 2) each, own lane first: braking at `decel` (0: holding
-    the speed) along the lane into the centre of the ego's lane and of the lanes LANE_WIDTH_M
-    to either side (without a map: along the heading, straight and 4 m to either side)."""
+    """The fallback's candidates, (T, 2) each, one per entry of `lanes` (0: own, +1: the next
+    to the left, -1: to the right): braking at `decel` (0: holding the speed) along the lane
+    into the centre of that lane, LANE_WIDTH_M apart (without a map: along the heading,
+    straight and 4 m to either side)."""
     p = np.asarray(ego_last[_X : _Y + 1], np.float64)
     h = float(np.arctan2(ego_last[_SIN], ego_last[_COS]))
     axis = lane_axis(p, h, seg_a, seg_b)
     d, off = (None, 0.0) if axis is None else axis
-    return [
-        brake_plan(ego_last, T, token_dt, decel, k * LANE_WIDTH_M - off, d) for k in BRAKE_LANES
-    ]
+    return [brake_plan(ego_last, T, token_dt, decel, k * LANE_WIDTH_M - off, d) for k in lanes]
 
 
 def brake_first_overlap(

@@ -713,7 +713,8 @@ class ModelPolicy(PlanFollower):
                 ego, T = w.agent_feat[0, -1], xy.shape[2]
                 cands = brake_plans(ego, T, self.token_dt, self.check_brake, seg_a, seg_b)
                 if free:  # free proposals, all leaving the road: hold the lane first
-                    cands = [brake_plans(ego, T, self.token_dt, 0.0, seg_a, seg_b)[0], *cands]
+                    hold = brake_plans(ego, T, self.token_dt, 0.0, seg_a, seg_b, lanes=(0,))
+                    cands = [*hold, *cands]
                 # Overlapping everywhere: the latest overlap; else the first free one.
                 best, best_first = None, int(first.max()) if free == 0 else Tc - 1
                 for i, b in enumerate(cands):  # own lane first: it wins ties
