@@ -627,8 +627,25 @@ def test_plan_choice_reaches_the_learner_and_legacy_runs_resume_as_mode(tmp_path
     }
     with pytest.raises(DaggerError, match="top_p must be in"):
         _cfg(top_p=0.0)
+    # The checked planner with its fallback drives the rollouts as `motionlm eval` deploys it.
+    assert learner_kwargs(
+        _cfg(plan_choice="checked", check_brake=6.0, check_braking_others=True, top_p=0.5)
+    ) == {
+        "num_rollouts": 8,
+        "plan_choice": "checked",
+        "plan_start": "trained",
+        "top_p": 0.5,
+        "check_brake": 6.0,
+        "check_braking_others": True,
+    }
     with pytest.raises(DaggerError, match="plan_choice must be"):
         _cfg(plan_choice="best")
+    with pytest.raises(DaggerError, match="need plan_choice=checked"):
+        _cfg(check_brake=6.0)
+    with pytest.raises(DaggerError, match="need plan_choice=checked"):
+        _cfg(plan_choice="greedy", check_braking_others=True)
+    with pytest.raises(DaggerError, match=r"check_brake must be in \(0, 6\]"):
+        _cfg(plan_choice="checked", check_brake=7.0)
     with pytest.raises(DaggerError, match="plan_start must be"):
         _cfg(plan_start="past")
     with pytest.raises(DaggerError, match="plan_tokens must be >= 1"):
@@ -639,7 +656,15 @@ def test_plan_choice_reaches_the_learner_and_legacy_runs_resume_as_mode(tmp_path
     old = {
         k: v
         for k, v in json.loads(cfg_file.read_text()).items()
-        if k not in ("plan_choice", "plan_tokens", "plan_start", "top_p")
+        if k
+        not in (
+            "plan_choice",
+            "plan_tokens",
+            "plan_start",
+            "top_p",
+            "check_brake",
+            "check_braking_others",
+        )
     }
     cfg_file.write_text(json.dumps(old))  # a run from before the keys: it rolled out "mode"
     run_dagger(_cfg(rounds=2), "init-ckpt", b, hooks=Fakes().hooks())

@@ -66,8 +66,14 @@ class DaggerConfig:
     eval_init: bool = True  # also evaluate the --init checkpoint (row "init")
     num_rollouts: int = 8  # learner policy: sampled futures per replan
     # Learner plan choice in rollouts and round evaluation (motionlm.agent.policy.PLAN_CHOICES):
-    # "greedy" (argmax tokens, 1 rollout) visits the states the greedy policy drives into.
-    plan_choice: Literal["mode", "greedy", "sample"] = "mode"
+    # "greedy" (argmax tokens, 1 rollout) visits the states the greedy policy drives into;
+    # "checked" (with check_brake / check_braking_others, as `motionlm eval --plan-choice
+    # checked --check-brake A --check-braking-others`) drives as that planner is deployed, so
+    # the rollouts reach the states it ends in (e.g. stopped behind a blocked lane) instead of
+    # the crashes the model's own mode would have had there.
+    plan_choice: Literal["mode", "greedy", "sample", "checked"] = "mode"
+    check_brake: float | None = None  # "checked" only: the fallback's deceleration (m/s^2)
+    check_braking_others: bool = False  # "checked" only: other cars also brake on in the check
     # Learner decoding as `motionlm eval --plan-tokens / --plan-start` (None: all 16 tokens;
     # "trained": tokens start as the checkpoint's features.start_delta says).
     plan_tokens: int | None = None
@@ -133,10 +139,21 @@ class DaggerConfig:
             )
         if self.label_share is not None and not 0.0 < self.label_share < 1.0:
             raise DaggerError("DaggerConfig: label_share must be in (0, 1) or None")
-        if self.plan_choice not in ("mode", "greedy", "sample"):
+        if self.plan_choice not in ("mode", "greedy", "sample", "checked"):
             raise DaggerError(
-                f"DaggerConfig: plan_choice must be mode, greedy or sample, got "
+                f"DaggerConfig: plan_choice must be mode, greedy, sample or checked, got "
                 f"{self.plan_choice!r}"
+            )
+        if self.check_brake is not None and not 0.0 < self.check_brake <= 6.0:
+            raise DaggerError(
+                f"DaggerConfig: check_brake must be in (0, 6] m/s^2 or null, got {self.check_brake}"
+            )
+        if (self.check_brake is not None or self.check_braking_others) and (
+            self.plan_choice != "checked"
+        ):
+            raise DaggerError(
+                "DaggerConfig: check_brake and check_braking_others need plan_choice=checked, "
+                f"got plan_choice={self.plan_choice!r}"
             )
         if self.plan_tokens is not None and self.plan_tokens < 1:
             raise DaggerError(f"DaggerConfig: plan_tokens must be >= 1, got {self.plan_tokens}")
@@ -304,6 +321,10 @@ def learner_kwargs(cfg: DaggerConfig) -> dict[str, Any]:
     }
     if cfg.plan_tokens is not None:
         kw["plan_tokens"] = cfg.plan_tokens
+    if cfg.check_brake is not None:
+        kw["check_brake"] = cfg.check_brake
+    if cfg.check_braking_others:
+        kw["check_braking_others"] = True
     return kw
 
 
@@ -329,6 +350,8 @@ _LEGACY_CONFIG: dict[str, Any] = {
     "suite": None,
     "prior_labels": [],
     "offroad_end_s": None,
+    "check_brake": None,
+    "check_braking_others": False,
 }
 
 
