@@ -761,6 +761,38 @@ def test_drifting_expert_holds_heading_errors_the_expert_never_has():
         DriftingExpertPolicy(lapse_s=(2.0, 1.0))
 
 
+def test_stopping_expert_stands_still_and_pulls_away_where_the_expert_never_slows():
+    """The DART rollout policy for standing still: on the same seed the expert never drops
+    below 20 m/s, while the stopping expert brakes to exactly 0 (never reverses), stands for
+    its hold time and then pulls away under the expert again; both are seeded."""
+    import numpy as np
+
+    from motionlm.agent.policy import PolicyError, StoppingExpertPolicy, load_policy
+    from motionlm.eval.closed_loop import run_episode
+
+    env = {"lanes_count": 4, "vehicles_count": 5, "duration": 20}
+    stop = load_policy("stopping-expert")
+    assert isinstance(stop, StoppingExpertPolicy) and stop.ego_label == "learner"
+    paths = []
+    for _ in range(2):
+        row, ep = run_episode(stop, "highway", 500002, env, mix="none")
+        paths.append(ep.scene.tracks.xy[ep.scene.ego])
+    np.testing.assert_array_equal(paths[0], paths[1])
+    assert row["collision"] == 0.0 and stop.stand_steps >= 10
+    xy = paths[0]
+    v = np.linalg.norm(np.diff(xy, axis=0), axis=-1) / 0.1
+    assert v.min() < 0.05  # a standstill
+    assert (np.diff(xy[:, 0]) > -1e-6).all()  # never backwards
+    first_stand = int(np.argmax(v < 0.05))
+    assert v[first_stand:].max() > 15.0  # and away again
+    _, ep_x = run_episode(load_policy("expert"), "highway", 500002, env, mix="none")
+    vx = np.linalg.norm(np.diff(ep_x.scene.tracks.xy[ep_x.scene.ego], axis=0), axis=-1) / 0.1
+    assert vx.min() > 20.0
+    with pytest.raises(PolicyError, match="decel"):
+        StoppingExpertPolicy(decel=(4.0, 8.0))
+    assert _cfg(rollout_policy="stopping-expert").rollout_policy == "stopping-expert"
+
+
 def test_a_rollout_ends_once_the_ego_has_been_off_the_road_for_offroad_end_s(tmp_path):
     """highway-env drives on off the road; a round's rollout stops labelling 1 s after."""
     from motionlm.agent.policy import ExpertPolicy

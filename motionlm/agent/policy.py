@@ -94,6 +94,8 @@ BUILTIN_POLICIES: dict[str, str] = {
     "perturbed-expert": "perturbed-expert",
     # The expert with heading lapses (a DAgger rollout policy, DART for lateral drift).
     "drifting-expert": "drifting-expert",
+    # The expert with random stops to a standstill (a DAgger rollout policy: the restart).
+    "stopping-expert": "stopping-expert",
     # Log replay baselines (`motionlm.agent.baselines`): the logged ego continuation through
     # the plan interface, and IDM speed along the lane graph.
     "logged": "logged",
@@ -267,6 +269,72 @@ class DriftingExpertPolicy(ExpertPolicy):
         speed = max(float(veh.speed), 1.0)
         steer = (self._target - err) * float(veh.LENGTH) / (speed * self.tau)
         control[1] = float(np.clip(steer, -LAPSE_MAX_STEER, LAPSE_MAX_STEER))
+        return control
+
+
+class StoppingExpertPolicy(ExpertPolicy):
+    """The expert with random stops: DART (Laskey et al. 2017) for standing still.
+
+    Now and then (a Poisson process of rate `stop_rate_per_s`) it brakes at a deceleration
+    uniform in `decel` (m/s^2) down to a standstill, steering as the expert does, and stands
+    for a time uniform in `hold_s`; then the expert drives again. Logged drivers on a highway
+    never stand still, so a learner that has braked to a stop behind a car blocking its lane
+    (an NPC crash of the reckless mix) finds nothing in the data about pulling away: measured
+    on seeds 910013 and 910022 (docs/results.md), it stands for the rest of the episode, the
+    road ahead or the next lane free. As a DAgger `rollout_policy` the clean expert labels
+    every replan, the stops included: the labels are the restart (and the lane change around
+    a stopped car). Seeded by the episode seed.
+    """
+
+    ego_label = "learner"  # not good driving: never a fine-tuning centre agent
+
+    def __init__(
+        self,
+        name: str = "stopping-expert",
+        stop_rate_per_s: float = 1.0 / 12.0,
+        decel: tuple[float, float] = (3.0, 6.0),
+        hold_s: tuple[float, float] = (1.0, 5.0),
+    ) -> None:
+        super().__init__(name)
+        d0, d1 = decel
+        h0, h1 = hold_s
+        if not (stop_rate_per_s >= 0 and 0 < d0 <= d1 <= -ACC_RANGE[0] and 0 <= h0 <= h1):
+            raise PolicyError(
+                f"{name}: stop_rate_per_s >= 0, 0 < decel[0] <= decel[1] <= {-ACC_RANGE[0]} "
+                f"and 0 <= hold_s[0] <= hold_s[1] required, got {stop_rate_per_s}, {decel}, "
+                f"{hold_s}"
+            )
+        self.rate, self.decel, self.hold_s = float(stop_rate_per_s), (d0, d1), (h0, h1)
+        self._rng = np.random.default_rng(0)
+        self._braking = 0.0  # the current stop's deceleration (0: no stop under way)
+        self._hold = 0.0  # seconds left standing once stopped
+        self.stop_steps = 0  # frames braking or standing in a stop this episode
+        self.stand_steps = 0  # of those, frames at a standstill
+
+    def reset(self, env: Any, seed: int, recorder: Any = None) -> None:
+        super().reset(env, seed, recorder)
+        self._rng = np.random.default_rng([int(seed), 29])
+        self._braking, self._hold = 0.0, 0.0
+        self.stop_steps, self.stand_steps = 0, 0
+
+    def act(self, env: Any) -> np.ndarray:
+        control = super().act(env)
+        dt = 1.0 / float(env.unwrapped.config.get("policy_frequency", 10))
+        speed = float(env.unwrapped.vehicle.speed)
+        if self._braking <= 0.0 and self._rng.random() < 1.0 - math.exp(-self.rate * dt):
+            self._braking = float(self._rng.uniform(*self.decel))
+            self._hold = float(self._rng.uniform(*self.hold_s))
+        if self._braking <= 0.0:
+            return control
+        self.stop_steps += 1
+        if speed > 0.05:  # braking: never past zero speed (no reverse)
+            control[0] = -min(self._braking, speed / dt)
+            return control
+        self.stand_steps += 1
+        control[0] = -speed / dt
+        self._hold -= dt
+        if self._hold <= 0.0:
+            self._braking = 0.0
         return control
 
 
@@ -1016,6 +1084,8 @@ def load_policy(spec: str | Path, **kwargs: Any) -> Any:
         return PerturbedExpertPolicy()
     if kind == "drifting-expert":
         return DriftingExpertPolicy()
+    if kind == "stopping-expert":
+        return StoppingExpertPolicy()
     if kind in ("logged", "idm"):
         from motionlm.agent.baselines import LaneIDMPolicy, LoggedPolicy
 
