@@ -50,7 +50,8 @@ def add_cli(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--model",
         required=True,
-        help="expert | constant-velocity | perturbed-expert | expert-plan | expert-tokens | "
+        help="expert | constant-velocity | perturbed-expert | drifting-expert | stopping-expert | "
+        "expert-plan | expert-tokens | "
         "run/checkpoint dir | export dir",
     )
     parser.add_argument("--out", required=True, help="output directory")
