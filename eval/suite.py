@@ -19,6 +19,16 @@ SE treats the expert's mean as exact). Goals against the expert in the same cond
 (`GOALS`): collision rate at most 0.02 above the expert's, off-road rate no higher, progress at
 least 95 % of the expert's; a cell passes when all three hold.
 
+Paired comparison (`compare`, CLI `--compare POLICY`). Every cell drives the same seeds, so
+two policies can be compared episode by episode: per condition, the mean of the per-seed
+differences (collision and off-road as 0/1 per episode, progress as % of the expert's mean)
+and its standard error, the sample std of the differences / sqrt(n). That SE leaves out the
+start-to-start spread both policies share, so it is smaller than the cells' own SEs combined.
+A policy is "better" in a condition where some metric improves by more than 2 SE and none
+worsens by more than 2 SE ("worse" the other way round, "mixed" where one metric improves
+and another worsens, else "no difference"): "better than BC by more than two standard
+errors", measured on the same starts.
+
 Sampled config keys. `evaluate` takes one config per call and a contiguous seed range, so a
 condition whose keys are drawn per seed would need one call per episode, and the policies would
 still be compared on configurations that change from seed to seed. An eval suite therefore
@@ -77,6 +87,14 @@ GOALS: dict[str, float] = {
     "offroad_margin": 0.0,  # offroad_rate <= expert's
     "progress_pct": 95.0,  # progress >= 95 % of the expert's
 }
+# (episode row key, paired key, kind, sign): what `paired_stats` compares; sign +1 = higher is
+# better. Rates compare the per-episode 0/1 outcome; progress compares % of the expert's mean.
+PAIRED_METRICS: tuple[tuple[str, str, str, int], ...] = (
+    ("collision", "collision", "rate", -1),
+    ("offroad", "offroad", "rate", -1),
+    ("progress_m", "progress_pct", "mean", +1),
+)
+PAIRED_Z = 2.0  # standard errors a paired difference must exceed to count
 _EPS = 1e-9  # float slack in the goal comparisons (0.02 above the expert passes)
 # metrics.json "config" keys that decide a cell's episodes (workers / envs_per_worker do not).
 # The fingerprint keys (`policy_fingerprint`: the model files' digest and the resolved
@@ -161,6 +179,73 @@ def check_goals(cell: Mapping[str, Any], expert: Mapping[str, Any]) -> dict[str,
     }
     goals["pass"] = all(goals.values())
     return goals
+
+
+def paired_stats(
+    rows: Sequence[Mapping[str, Any]],
+    base_rows: Sequence[Mapping[str, Any]],
+    expert_progress_m: float,
+    where: str = "cell",
+) -> dict[str, Any]:
+    """`rows` against `base_rows` seed by seed -> {<paired key>: [mean diff, SE], ...,
+    "episodes": n, "verdict": "better" | "worse" | "mixed" | "no difference"}
+    (PAIRED_METRICS; diff = rows - base). Both must hold the same seeds (SuiteError naming
+    `where` otherwise). A metric whose differences are all equal has SE 0: any nonzero
+    difference then counts."""
+    base = {int(r["seed"]): r for r in base_rows}
+    seeds = [int(r["seed"]) for r in rows]
+    if sorted(seeds) != sorted(base) or len(set(seeds)) != len(seeds):
+        raise SuiteError(
+            f"{where}: paired cells must drive the same seeds, got {len(seeds)} and "
+            f"{len(base)} episodes with {len(set(seeds) ^ set(base))} seeds in only one"
+        )
+    ref = float(expert_progress_m)
+    out: dict[str, Any] = {"episodes": len(seeds)}
+    better = worse = False
+    for row_key, key, kind, sign in PAIRED_METRICS:
+        diffs = []
+        for r in rows:
+            a, b = r.get(row_key), base[int(r["seed"])].get(row_key)
+            if a is None or b is None or not (math.isfinite(a) and math.isfinite(b)):
+                continue
+            a, b = float(a), float(b)
+            if kind == "rate":
+                a, b = float(a > 0), float(b > 0)
+            elif key == "progress_pct":
+                if not (math.isfinite(ref) and ref > 0):
+                    continue
+                a, b = 100.0 * a / ref, 100.0 * b / ref
+            diffs.append(a - b)
+        d, se = mean_stats(diffs)
+        out[key] = [d, se]
+        if math.isfinite(d) and math.isfinite(se) and abs(d) > _EPS:
+            if sign * d > PAIRED_Z * se:
+                better = True
+            elif -sign * d > PAIRED_Z * se:
+                worse = True
+    out["verdict"] = (
+        "better"
+        if better and not worse
+        else "worse"
+        if worse and not better
+        else "mixed"
+        if better
+        else "no difference"
+    )
+    return out
+
+
+def _resolve_compare(compare: str | None, specs: Sequence[str], keys: Sequence[str]) -> str | None:
+    """--compare POLICY -> its result-dir key: a spec as given or its dir name."""
+    if compare is None:
+        return None
+    for spec, key in zip(specs, keys):
+        if compare in (spec, key) or _dirname(compare) == key:
+            return key
+    raise SuiteError(
+        f"--compare {compare!r} is not one of the suite's policies: {', '.join(keys)} "
+        "(give it with --model or --baselines)"
+    )
 
 
 # ------------------------------------------------------------------------------ running
@@ -286,6 +371,7 @@ def evaluate_suite(
     address: str | None = None,
     overwrite: bool = False,
     cell_reports: bool = False,
+    compare: str | None = None,
 ) -> dict[str, Any]:
     """Every policy (plus the expert) on every condition of `suite` -> the suite.json dict.
 
@@ -294,6 +380,8 @@ def evaluate_suite(
     `episodes` (default suite.episodes) per cell. `policy_kwargs` go to checkpoint / export
     specs (the replan period also to expert-plan / expert-tokens), as `motionlm eval` does.
     `cell_reports`: also write each cell's report.md and plots (about 5 s of plotting a cell).
+    `compare`: a policy (spec or dir name) every other policy but the expert is paired with,
+    episode by episode (`paired_stats`; suite.json "paired", a table in suite.md).
     Writes OUT/suite.json, suite.md and suite.png.
     """
     check_eval_suite(suite)
@@ -312,6 +400,7 @@ def evaluate_suite(
         clash = [s for s, k in zip(specs, keys) if k == dup[0]]
         raise SuiteError(f"policies {clash} would share the result dir {dup[0]!r}: rename one")
     ref_key = next(k for s, k in zip(specs, keys) if BUILTIN_POLICIES.get(s.lower()) == REFERENCE)
+    base_key = _resolve_compare(compare, specs, keys)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
@@ -332,6 +421,7 @@ def evaluate_suite(
     )
     cells: dict[str, dict[str, dict[str, Any]]] = {c.name: {} for c in suite.conditions}
     names: dict[str, str] = {}
+    cell_rows: dict[str, dict[str, list[dict]]] = {c.name: {} for c in suite.conditions}
     ran = 0
     for (cond, spec, key, cell_dir), rows in zip(plan, found):
         reused = rows is not None
@@ -361,6 +451,7 @@ def evaluate_suite(
         cell["dir"] = cell_dir.relative_to(out).as_posix()
         cell["reused"] = reused
         cells[cond.name][key] = cell
+        cell_rows[cond.name][key] = rows
     for cond in suite.conditions:
         ref = cells[cond.name][ref_key]
         for cell in cells[cond.name].values():
@@ -390,6 +481,24 @@ def evaluate_suite(
         },
         "wall_s": time.perf_counter() - t0,
     }
+    if base_key is not None:
+        result["paired"] = {
+            "against": base_key,
+            "z": PAIRED_Z,
+            "cells": {
+                c: {
+                    k: paired_stats(
+                        cell_rows[c][k],
+                        cell_rows[c][base_key],
+                        cells[c][ref_key]["progress_m"],
+                        f"{c}: {k} against {base_key}",
+                    )
+                    for k in keys
+                    if k not in (ref_key, base_key)
+                }
+                for c in cells
+            },
+        }
     save_json(_jsonable(result), out / "suite.json")
     atomic_write_text(out / "suite.md", suite_markdown(result) + "\n")
     plot_suite(result, out / "suite.png")
@@ -466,7 +575,31 @@ def suite_markdown(result: Mapping[str, Any]) -> str:
         md.append(
             "Conditions passed: " + ", ".join(f"`{k}` {passed[k]}/{nc}" for k in others) + "."
         )
+    if result.get("paired"):
+        md += ["", paired_table(result)]
     return "\n".join(md)
+
+
+def paired_table(result: Mapping[str, Any]) -> str:
+    """The paired comparison of a suite.json dict (its "paired" entry) as markdown."""
+    pr = result["paired"]
+    base, z = pr["against"], pr["z"]
+    lines = [
+        f"Paired against `{base}`, seed by seed: mean difference ± one SE of the per-seed "
+        f"differences; a verdict needs a difference beyond {z:g} SE.",
+        "",
+        "| condition | policy | Δ collision | Δ off-road | Δ progress (points of the expert's) "
+        "| verdict |",
+        "|---|---|---|---|---|---|",
+    ]
+    for cond, row in pr["cells"].items():
+        for key, p in row.items():
+            c, o, g = p["collision"], p["offroad"], p["progress_pct"]
+            lines.append(
+                f"| {cond} | `{key}` | {_pm(c[0], c[1], 3)} | {_pm(o[0], o[1], 3)} "
+                f"| {_pm(g[0], g[1], 1)} | {p['verdict']} |"
+            )
+    return "\n".join(lines)
 
 
 def plot_suite(result: Mapping[str, Any], path: str | Path) -> Path:

@@ -6,6 +6,7 @@ import json
 import math
 import os
 
+import numpy as np
 import pytest
 
 import motionlm.eval.suite as suite_mod
@@ -14,6 +15,7 @@ from motionlm.eval.suite import (
     check_goals,
     evaluate_suite,
     mean_stats,
+    paired_stats,
     rate_stats,
     suite_policies,
 )
@@ -128,6 +130,79 @@ def test_goals_against_the_expert():
     assert check_goals(cell(progress=949.0), expert)["progress"] is False  # 94.9 %
     assert check_goals({**cell(), "progress_pct": 94.9}, expert)["progress"] is False
     assert check_goals({**cell(), "collision_rate": float("nan")}, expert)["collision"] is False
+
+
+def _rows(collisions, progress, seed=910000):
+    return [
+        {"seed": seed + i, "collision": float(c), "offroad": 0.0, "progress_m": float(p)}
+        for i, (c, p) in enumerate(zip(collisions, progress))
+    ]
+
+
+def test_paired_differences_seed_by_seed():
+    """Differences per seed: the shared start-to-start spread cancels, so a 10 m gain on every
+    start counts although the cells' own SEs (about 130 m) overlap."""
+    base = _rows([1, 0, 0, 0], [100.0, 300.0, 500.0, 700.0])
+    better = _rows([0, 0, 0, 0], [110.0, 310.0, 510.0, 710.0])
+    p = paired_stats(better, base, expert_progress_m=1000.0)
+    assert p["episodes"] == 4
+    assert p["collision"][0] == -0.25 and p["collision"][1] == pytest.approx(0.25)  # 1 SE
+    assert p["offroad"] == [0.0, 0.0]
+    assert p["progress_pct"] == [pytest.approx(1.0), 0.0]  # +1 point on every seed
+    assert p["verdict"] == "better"
+    assert paired_stats(base, better, 1000.0)["verdict"] == "worse"
+    assert paired_stats(base, base, 1000.0)["verdict"] == "no difference"
+    # Seed order does not matter; a noisy gain within 2 SE is no difference.
+    noisy = _rows([1, 0, 0, 0], [140.0, 280.0, 530.0, 690.0])  # diffs +40 -20 +30 -10
+    q = paired_stats(list(reversed(noisy)), base, 1000.0)
+    assert q["progress_pct"][0] == pytest.approx(1.0)
+    assert q["progress_pct"][1] == pytest.approx(
+        float(np.std([4.0, -2.0, 3.0, -1.0], ddof=1)) / 2.0
+    )
+    assert q["verdict"] == "no difference"
+    # Fewer crashes but less progress beyond 2 SE on every seed: mixed.
+    mixed = _rows([0, 0, 0, 0], [90.0, 290.0, 490.0, 690.0])
+    base4 = _rows([1, 1, 1, 1], [100.0, 300.0, 500.0, 700.0])
+    assert paired_stats(mixed, base4, 1000.0)["verdict"] == "mixed"
+    with pytest.raises(SuiteError, match=r"merge: x against y.*same seeds"):
+        paired_stats(_rows([0], [1.0], seed=5), base, 1000.0, where="merge: x against y")
+
+
+def test_compare_pairs_every_policy_with_the_named_one(tiny, tmp_path):
+    """--compare: suite.json "paired" and a table in suite.md; the paired progress difference
+    is the mean of the per-seed differences in % of the expert's mean progress."""
+    import shutil
+
+    suite, out, _ = tiny
+    work = tmp_path / "copy"
+    shutil.copytree(out, work)  # the finished cells are reused; perturbed-expert runs
+    res = evaluate_suite(
+        ["constant-velocity", "perturbed-expert"],
+        suite,
+        work,
+        episodes=2,
+        progress=False,
+        compare="constant-velocity",
+    )
+    assert res["paired"]["against"] == "constant-velocity"
+    for cond in ("two-lanes", "merge"):
+        assert list(res["paired"]["cells"][cond]) == ["perturbed-expert"]  # never the expert
+
+        def rows(pol, cond=cond):
+            text = (work / cond / pol / "episodes.jsonl").read_text()
+            return {r["seed"]: r for r in map(json.loads, text.splitlines())}
+
+        a, b = rows("perturbed-expert"), rows("constant-velocity")
+        ref = res["cells"][cond]["expert"]["progress_m"]
+        want = [100.0 * (a[k]["progress_m"] - b[k]["progress_m"]) / ref for k in a]
+        got = res["paired"]["cells"][cond]["perturbed-expert"]["progress_pct"]
+        assert got[0] == pytest.approx(np.mean(want))
+        assert got[1] == pytest.approx(np.std(want, ddof=1) / math.sqrt(2))
+    md = (work / "suite.md").read_text()
+    assert "Paired against `constant-velocity`" in md and "| merge | `perturbed-expert` |" in md
+    assert "paired" not in evaluate_suite(["constant-velocity"], suite, work, episodes=2)
+    with pytest.raises(SuiteError, match="--compare 'runs/ft' is not one of"):
+        evaluate_suite(["constant-velocity"], suite, work, episodes=2, compare="runs/ft")
 
 
 def test_a_second_run_reuses_every_cell(tiny, monkeypatch):
@@ -346,3 +421,11 @@ def test_cli_suite_name_and_condition_errors(tmp_path, capsys):
     assert "has no condition 'moon'" in capsys.readouterr().err
     assert main(["eval", "--model", "expert", "--conditions", "merge", "--out", out]) == 2
     assert "--conditions is for --suite" in capsys.readouterr().err
+    assert main(["eval", "--model", "expert", "--compare", "expert", "--out", out]) == 2
+    assert "--compare is for --suite" in capsys.readouterr().err
+    argv = ["eval", "--suite", "default", "--model", "expert", "--compare", "runs/x", "--out", out]
+    assert main(argv) == 2
+    assert (
+        "--compare 'runs/x' is not one of the suite's policies: expert" in capsys.readouterr().err
+    )
+    assert not (tmp_path / "suite.json").exists()

@@ -266,6 +266,13 @@ def add_cli(parser: argparse.ArgumentParser) -> None:
         help="--suite: comma list of the conditions to run (default: all)",
     )
     parser.add_argument(
+        "--compare",
+        default=None,
+        metavar="POLICY",
+        help="--suite: pair every other policy with this one (a --model / --baselines spec "
+        "or its dir name) seed by seed: mean differences ± SE and a 2-SE verdict in suite.md",
+    )
+    parser.add_argument(
         "--overwrite",
         action="store_true",
         help="--suite: re-run cells whose OUT/<condition>/<policy>/metrics.json holds another "
@@ -289,7 +296,11 @@ def run_cli(args: argparse.Namespace) -> int:
     out = args.out
     if args.suite is not None:
         return _suite(args)
-    for flag, value in (("--conditions", args.conditions), ("--overwrite", args.overwrite)):
+    for flag, value in (
+        ("--conditions", args.conditions),
+        ("--overwrite", args.overwrite),
+        ("--compare", args.compare),
+    ):
         if value:
             raise ValueError(f"{flag} is for --suite")
     args.episodes = 10 if args.episodes is None else args.episodes
@@ -443,7 +454,7 @@ def _suite(args: argparse.Namespace) -> int:
             f"--suite sets the env, its config and the driver mix per condition: drop "
             f"{' / '.join(given)} (edit the suite's conditions, or pick some with --conditions)"
         )
-    from motionlm.eval.suite import evaluate_suite, suite_table
+    from motionlm.eval.suite import evaluate_suite, paired_table, suite_table
     from motionlm.sim.conditions import load_suite
 
     suite = load_suite(args.suite)
@@ -465,8 +476,11 @@ def _suite(args: argparse.Namespace) -> int:
         backend=args.backend,
         address=args.address,
         overwrite=args.overwrite,
+        compare=args.compare,
     )
     print(suite_table(res))
+    if res.get("paired"):
+        print("\n" + paired_table(res))
     reused = sum(c["reused"] for row in res["cells"].values() for c in row.values())
     print(
         f"\nwrote {args.out}/suite.json, suite.md, suite.png"
