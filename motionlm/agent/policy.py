@@ -282,8 +282,11 @@ class StoppingExpertPolicy(ExpertPolicy):
     (an NPC crash of the reckless mix) finds nothing in the data about pulling away: measured
     on seeds 910013 and 910022 (docs/results.md), it stands for the rest of the episode, the
     road ahead or the next lane free. As a DAgger `rollout_policy` the clean expert labels
-    every replan, the stops included: the labels are the restart (and the lane change around
-    a stopped car). Seeded by the episode seed.
+    every replan, the stops included: the labels are the restart. Seeded by the episode seed.
+
+    Measured (docs/results.md): one round of its labels on reckless traffic did not unstick
+    the learner behind a blocked lane. Its own stops are on an open lane, so its labels pull
+    straight away; the learner stands behind a stopped car, where the expert changes lanes.
     """
 
     ego_label = "learner"  # not good driving: never a fine-tuning centre agent
