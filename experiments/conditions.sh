@@ -1,14 +1,15 @@
 #!/usr/bin/env bash
 # The condition-suite table: BC on the stock recipe, BC continued on a covering collection, and
-# one DAgger round driven on the suite's conditions, each scored on the default suite with the
-# expert and constant velocity beside them.
+# one DAgger round on reckless drivers, each scored on the default suite with the checked
+# planner and its fallback, the expert and constant velocity beside them, and each paired
+# seed by seed with BC (--compare ft).
 #   bash experiments/conditions.sh [EPISODES] [CONDITIONS]
 #     EPISODES: held-out seeds per condition (default 100; the suite's seeds start at 910000)
 #     CONDITIONS: comma list of the default suite's conditions to score (default: all nine)
 # Needs the stock recipe's data/highway500 and runs/pre, runs/ft (experiments/reproduce.sh).
 # Steps already done (their output exists) are skipped and a suite evaluation keeps its
 # finished cells, so a rerun continues where it stopped. Wall times on the 2-core CPU, shared
-# with other jobs: collection 45 min, fine-tuning 11 min, the DAgger round 28 min.
+# with other jobs: collection 7-45 min, fine-tuning 7-11 min, the DAgger round 10 min.
 set -euo pipefail
 EP=${1:-100}
 COND=${2:-}
@@ -24,14 +25,17 @@ log() { echo "[$(date +%T)] $*"; }
 $M data verify $C
 # BC on the covering data: the stock BC fine-tuned on the stock data plus the covering scenes.
 [ -d runs/ft-cover/checkpoints ] || { log finetune; $M finetune --init runs/ft --data $D --data $C --out runs/ft-cover max_steps=300 warmup_steps=20 eval_every=150 save_every=150; }
-# One DAgger round from BC, the learner driving (beta 0), on the conditions BC fell short in.
-[ -f runs/dagger-suite/rounds/000/DONE ] || { log dagger; $M dagger --init runs/ft --data $D --suite default --conditions merge,roundabout,reckless-mix --out runs/dagger-suite --rounds 1 --episodes 9 --beta0 0 seed=350000 top_p=0.5 train_steps=400 eval_episodes=0 --rollout-workers 2; }
-DG=$(python3 -c "import json,sys; print(json.load(open(sys.argv[1]))['checkpoint'])" runs/dagger-suite/rounds/000/DONE)
-ln -sfn "$(cd "$(dirname "$DG")" && pwd)/$(basename "$DG")" runs/dagger-suite-r0
-$M dagger-probe runs/dagger-suite --data $D --out runs/dagger-suite/probe
+# One DAgger round from BC on reckless drivers, the learner driving (beta 0) with the checked
+# planner and its fallback, as it is evaluated below (docs/results.md, "Reckless drivers").
+CHECK=(--plan-choice checked --check-brake 6 --check-braking-others)
+R=runs/dagger-reckless
+[ -f $R/rounds/000/DONE ] || { log dagger; $M dagger --init runs/ft --data $D --suite default --conditions reckless-mix --out $R --rounds 1 --episodes 30 --beta0 0 seed=357000 top_p=0.5 num_rollouts=16 plan_choice=checked check_brake=6 check_braking_others=true train_steps=600 label_share=0.4 eval_episodes=0 --rollout-workers 2; }
+DG=$(python3 -c "import json,sys; print(json.load(open(sys.argv[1]))['checkpoint'])" $R/rounds/000/DONE)
+ln -sfn "$(cd "$(dirname "$DG")" && pwd)/$(basename "$DG")" $R-r0
+$M dagger-probe $R --data $D --out $R/probe
 
 CF=()
 [ -n "$COND" ] && CF=(--conditions "$COND")
 log suite
-$M eval --suite default "${CF[@]}" --model runs/dagger-suite-r0 \
-    --baselines constant-velocity,runs/ft,runs/ft-cover --episodes "$EP" --out "$S" --workers 2
+$M eval --suite default "${CF[@]}" --model $R-r0 --baselines constant-velocity,runs/ft,runs/ft-cover \
+    "${CHECK[@]}" --compare ft --episodes "$EP" --out "$S" --workers 2
