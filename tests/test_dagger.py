@@ -733,6 +733,19 @@ def test_prior_labels_join_every_round_of_a_new_run(tmp_path):
         )
 
 
+def _seeded_twice(policy, env, seed=500002):
+    """Two episodes of a seeded rollout policy on one seed: the ego's paths are identical.
+    Returns the second (row, episode)."""
+    from motionlm.eval.closed_loop import run_episode
+
+    paths = []
+    for _ in range(2):
+        row, ep = run_episode(policy, "highway", seed, env, mix="none")
+        paths.append(ep.scene.tracks.xy[ep.scene.ego])
+    np.testing.assert_array_equal(paths[0], paths[1])
+    return row, ep
+
+
 def test_drifting_expert_holds_heading_errors_the_expert_never_has():
     """The DART rollout policy for lateral drift: on the same seed the expert keeps its lane's
     heading (outside lane changes) while the drifting expert spends frames at a held heading
@@ -745,11 +758,7 @@ def test_drifting_expert_holds_heading_errors_the_expert_never_has():
     env = {"lanes_count": 4, "vehicles_count": 5, "duration": 12}
     drift = load_policy("drifting-expert")
     assert isinstance(drift, DriftingExpertPolicy) and drift.ego_label == "learner"
-    paths = []
-    for _ in range(2):
-        _, ep = run_episode(drift, "highway", 500002, env, mix="none")
-        paths.append(ep.scene.tracks.xy[ep.scene.ego])
-    np.testing.assert_array_equal(paths[0], paths[1])
+    _, ep = _seeded_twice(drift, env)
     assert drift.lapse_steps > 10
     tr, e = ep.scene.tracks, ep.scene.ego
     h = np.abs(tr.heading[e][tr.valid[e]])  # straight lanes along +x: the heading error
@@ -773,13 +782,9 @@ def test_stopping_expert_stands_still_and_pulls_away_where_the_expert_never_slow
     env = {"lanes_count": 4, "vehicles_count": 5, "duration": 20}
     stop = load_policy("stopping-expert")
     assert isinstance(stop, StoppingExpertPolicy) and stop.ego_label == "learner"
-    paths = []
-    for _ in range(2):
-        row, ep = run_episode(stop, "highway", 500002, env, mix="none")
-        paths.append(ep.scene.tracks.xy[ep.scene.ego])
-    np.testing.assert_array_equal(paths[0], paths[1])
+    row, ep = _seeded_twice(stop, env)
     assert row["collision"] == 0.0 and stop.stand_steps >= 10
-    xy = paths[0]
+    xy = ep.scene.tracks.xy[ep.scene.ego]
     v = np.linalg.norm(np.diff(xy, axis=0), axis=-1) / 0.1
     assert v.min() < 0.05  # a standstill
     assert (np.diff(xy[:, 0]) > -1e-6).all()  # never backwards
