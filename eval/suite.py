@@ -223,15 +223,8 @@ def paired_stats(
                 better = True
             elif -sign * d > PAIRED_Z * se:
                 worse = True
-    out["verdict"] = (
-        "better"
-        if better and not worse
-        else "worse"
-        if worse and not better
-        else "mixed"
-        if better
-        else "no difference"
-    )
+    verdicts = {(True, False): "better", (False, True): "worse", (True, True): "mixed"}
+    out["verdict"] = verdicts.get((better, worse), "no difference")
     return out
 
 

@@ -197,6 +197,12 @@ class PerturbedExpertPolicy(ExpertPolicy):
         return control
 
 
+def _event_starts(rng: np.random.Generator, rate_per_s: float, dt: float) -> bool:
+    """Whether a Poisson process of `rate_per_s` fires within one frame of `dt` seconds
+    (one uniform draw from `rng`): the lapses and stops of the DART rollout policies."""
+    return bool(rng.random() < 1.0 - math.exp(-rate_per_s * dt))
+
+
 LAPSE_MAX_STEER = 0.05  # rad: a lapse turns gently (the bicycle's 0.25 rad/s at 25 m/s)
 
 
@@ -250,7 +256,7 @@ class DriftingExpertPolicy(ExpertPolicy):
         control = super().act(env)
         dt = 1.0 / float(env.unwrapped.config.get("policy_frequency", 10))
         veh = env.unwrapped.vehicle
-        if self._left <= 0.0 and self._rng.random() < 1.0 - math.exp(-self.rate * dt):
+        if self._left <= 0.0 and _event_starts(self._rng, self.rate, dt):
             self._left = float(self._rng.uniform(*self.lapse_s))
             size = float(self._rng.uniform(*self.heading_rad))
             self._target = size if self._rng.random() < 0.5 else -size
@@ -324,7 +330,7 @@ class StoppingExpertPolicy(ExpertPolicy):
         control = super().act(env)
         dt = 1.0 / float(env.unwrapped.config.get("policy_frequency", 10))
         speed = float(env.unwrapped.vehicle.speed)
-        if self._braking <= 0.0 and self._rng.random() < 1.0 - math.exp(-self.rate * dt):
+        if self._braking <= 0.0 and _event_starts(self._rng, self.rate, dt):
             self._braking = float(self._rng.uniform(*self.decel))
             self._hold = float(self._rng.uniform(*self.hold_s))
         if self._braking <= 0.0:
