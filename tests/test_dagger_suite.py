@@ -163,8 +163,8 @@ def test_suite_lockstep_envs_match_one_at_a_time_and_worker_cache_is_bounded():
         np.testing.assert_array_equal(a.actions, b.actions)
         np.testing.assert_array_equal(a.scene.tracks.xy, b.scene.tracks.xy)
         assert len(a.labels) == len(b.labels) > 0
+    _rollout_close(two)  # the reverse order of init: each close restores what its init found
     _rollout_close(one)
-    _rollout_close(two)
     # Six highway configurations (vehicles_count 1..6), one episode each.
     six = {
         "suite": {"name": "six", "seed": 0},
@@ -185,6 +185,25 @@ def test_suite_lockstep_envs_match_one_at_a_time_and_worker_cache_is_bounded():
     (again,) = state.envs_for([200005])  # the newest configuration: cached, not rebuilt
     assert len(fakes.built) == 6 and again.unwrapped.config["vehicles_count"] == 6
     _rollout_close(state)
+
+
+def test_rollout_worker_runs_one_torch_thread_and_restores_the_count():
+    """A rollout worker steps its episodes on one intra-op thread (two workers with a thread
+    per core each oversubscribe a small CPU) and gives the process its count back on close."""
+    import torch
+
+    from motionlm.train.dagger.rounds import _rollout_close, _rollout_init
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(3)
+    try:
+        fakes = SuiteFakes()
+        state = _rollout_init(_cfg(episodes=2), "x", fakes.make_env, None, fakes.make_learner, 1)
+        assert torch.get_num_threads() == 1 and state.threads == 3
+        _rollout_close(state)
+        assert torch.get_num_threads() == 3
+    finally:
+        torch.set_num_threads(before)
 
 
 def test_suite_config_errors_name_the_fields():

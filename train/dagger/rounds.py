@@ -435,6 +435,7 @@ class _RolloutWorker:
     make_env: Callable[[DaggerConfig], Any] | None = None
     make_expert: Callable[[Any], Any] | None = None
     cached: OrderedDict[str, list[Any]] = field(default_factory=OrderedDict)
+    threads: int = 0  # the process's torch intra-op threads before `_rollout_init` (restored)
 
     def learner_factory(self) -> Any:
         return self.learner
@@ -484,12 +485,20 @@ def _rollout_init(
     make_learner: Callable[[str, DaggerConfig], Any] | None,
     envs_per_worker: int = 1,
 ) -> _RolloutWorker:
+    import torch
+
+    # One intra-op thread per rollout worker, as evaluation's episode workers: two spawned
+    # workers with a thread per core each oversubscribe a small CPU (a roundabout round's
+    # rollouts ran 10-15x slower than the same episodes under `motionlm eval`), and the
+    # rollouts must not depend on the worker count.
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
     envs = []
     if cfg.suite is None:
         envs = [(make_env or _make_env)(cfg) for _ in range(max(1, int(envs_per_worker)))]
     experts = {id(env): _make_expert(make_expert, env) for env in envs}
     learner = load_policy(cfg.rollout_policy) if make_learner is None else make_learner(ckpt, cfg)
-    return _RolloutWorker(cfg, envs, learner, experts, make_env, make_expert)
+    return _RolloutWorker(cfg, envs, learner, experts, make_env, make_expert, threads=threads)
 
 
 def _rollout_task(state: _RolloutWorker, item: tuple[list[int], float, int]) -> list[RolloutLog]:
@@ -507,8 +516,12 @@ def _rollout_task(state: _RolloutWorker, item: tuple[list[int], float, int]) -> 
 
 
 def _rollout_close(state: _RolloutWorker) -> None:
+    import torch
+
     for env in state.all_envs():
         env.close()
+    if state.threads:
+        torch.set_num_threads(state.threads)
 
 
 def _check_picklable(setup: RolloutSetup) -> None:
