@@ -233,13 +233,14 @@ def _drifting(xy, speed):  # every rollout free, drifting 6 m/s aside: off a 4-l
 _stopped_car_factory = _factory(_stopped_car)
 
 
-def _first_plan(fill, brake):
+def _first_plan(fill, brake, shift_y=0.0):
     """The checked policy's first plan (with `check_brake=brake`) on a 1-car highway, and the
-    ego's (ahead, aside) displacement to its end."""
+    ego's (ahead, aside) displacement to its end; `shift_y` moves the ego sideways first."""
     from motionlm.sim.env import make_env
 
     env = make_env("highway", {"vehicles_count": 1, "duration": 2})
     env.reset(seed=100001)
+    env.unwrapped.vehicle.position = env.unwrapped.vehicle.position + np.array([0.0, shift_y])
     p = ModelPolicy(
         plan_fn_factory=_factory(fill),
         features=FeatureConfig(),
@@ -329,6 +330,55 @@ def test_brake_plans_follow_the_lane_into_lane_centres_whatever_the_heading():
     assert no_map[-1] == pytest.approx(last[:2] + 40.0 * np.array([np.cos(h), np.sin(h)]))
 
 
+def _ring_road(radii=(20.0, 24.0), points=73):
+    """A RoadMap of two concentric circular lane centres about the origin (a roundabout's ring),
+    polylines every 5 degrees, counter-clockwise."""
+    from motionlm.scene import MAP_KINDS, RoadMap
+
+    ang = np.linspace(0.0, 2 * np.pi, points)
+    pts = np.stack([np.stack([r * np.cos(ang), r * np.sin(ang)], -1) for r in radii])
+    return RoadMap(
+        points=pts.astype(np.float32),
+        valid=np.ones((len(radii), points), bool),
+        kind=np.full(len(radii), MAP_KINDS.index("centre"), np.int8),
+        speed_limit=np.full(len(radii), 15.0, np.float32),
+    )
+
+
+def test_brake_plans_follow_a_curved_lane_where_a_straight_plan_leaves_the_road():
+    from motionlm.agent.plan_check import (
+        BRAKE_SHIFT_S,
+        _braking_distance,
+        brake_plan,
+        brake_plans,
+        lane_axis,
+        lane_centre_segments,
+        leaves_road,
+    )
+
+    a, b = lane_centre_segments(_ring_road(), np.zeros(3))
+    # On the inner ring (r = 20 m) at angle 0, 0.5 m outside its centre, moving
+    # counter-clockwise (+y) at 8 m/s.
+    last = np.array([20.5, 0.0, 0.0, 1.0, 0.0, 8.0, 5.0, 2.0])
+    d, off = lane_axis(last[:2], np.pi / 2, a, b)
+    hold = brake_plans(last, T, DT, 0.0, a, b, lanes=(0,))[0]
+    brake, left, right = brake_plans(last, T, DT, 3.0, a, b)
+    r = np.linalg.norm(hold, axis=-1)
+    # Polyline chords sag 0.08 m below the circle between points 5 degrees apart.
+    assert r[round(BRAKE_SHIFT_S / DT) - 1 :] == pytest.approx(20.0, abs=0.1)  # into the centre
+    angle = np.unwrap(np.arctan2(hold[:, 1], hold[:, 0]))
+    assert angle[-1] * 20.0 == pytest.approx(8.0 * T * DT, rel=0.02)  # 64 m of arc
+    stop = float(_braking_distance(np.asarray(8.0), np.asarray(3.0), np.asarray(10.0)))
+    b_angle = np.unwrap(np.arctan2(brake[:, 1], brake[:, 0]))
+    assert b_angle[-1] * 20.0 == pytest.approx(stop, rel=0.02)  # stops 10.7 m on, along the arc
+    # Counter-clockwise, left is toward the centre: the other lanes 4 m in and out.
+    assert np.linalg.norm(left[-1]) == pytest.approx(16.0, abs=0.1)
+    assert np.linalg.norm(right[-1]) == pytest.approx(24.0, abs=0.1)
+    assert not leaves_road(np.stack([hold, brake, right]), a, b, DT).any()
+    straight = brake_plan(last, T, DT, 0.0, -off, d)  # the lane's tangent, as before
+    assert leaves_road(straight[None], a, b, DT)[0]
+
+
 @pytest.mark.parametrize("brake", [None, 5.0])
 def test_checked_policy_holds_its_lane_when_every_free_proposal_leaves_the_road(brake):
     plan, (ahead, side), speed = _first_plan(_drifting, brake)
@@ -338,3 +388,18 @@ def test_checked_policy_holds_its_lane_when_every_free_proposal_leaves_the_road(
     else:  # holding its speed along its lane's centre (where highway-env spawns it)
         assert ahead == pytest.approx(speed * T * DT, rel=0.01)
         assert side == pytest.approx(0.0, abs=0.05)
+
+
+def test_checked_policy_steers_back_onto_the_road_from_just_off_it():
+    """From 2.8 m outside the outer lane's centre (0.8 m past the check's 2 m), holding back into
+    that lane counts as on the road once the move is done; proposals drifting further do not."""
+    from motionlm.sim.env import make_env
+
+    env = make_env("highway", {"vehicles_count": 1, "duration": 2})
+    env.reset(seed=100001)
+    y0 = float(env.unwrapped.vehicle.position[1])
+    outer = max(float(la.position(0, 0)[1]) for la in env.unwrapped.road.network.lanes_list())
+    plan, (ahead, side), speed = _first_plan(_drifting, 5.0, shift_y=outer + 2.8 - y0)
+    assert plan["free"] == 16 and plan["on_road"] == 0 and plan["fallback"]
+    assert side == pytest.approx(-2.8, abs=0.1)  # back to the centre of the lane it left
+    assert ahead == pytest.approx(speed * T * DT, rel=0.01)  # at its speed

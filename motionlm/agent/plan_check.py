@@ -17,7 +17,9 @@ length (radius half the width plus `margin_m`), oriented by their direction of m
 
 A fallback (`brake_plans`, the policy's `check_brake`): where every proposal overlaps,
 the ego may instead brake at a fixed deceleration along its lane, into the centre of that lane
-or of the lane to either side. Those that stay on the road are checked against
+or of the lane to either side. The plans follow the lane's centre line (`lane_path`), so on a
+curve (a roundabout's entry or ring) they stay in the lane where a straight plan along the
+lane's tangent would leave the road; on a straight lane the two are the same. Those that stay on the road are checked against
 each rollout's prediction of the other cars; the one whose first overlap, in the worst
 rollout, comes latest is followed when that is later than the best proposal's. Where
 proposals are free but every free one leaves the road, it tries holding its speed back into
@@ -283,8 +285,65 @@ def brake_plans(
     p = np.asarray(ego_last[_X : _Y + 1], np.float64)
     h = float(np.arctan2(ego_last[_SIN], ego_last[_COS]))
     axis = lane_axis(p, h, seg_a, seg_b)
-    d, off = (None, 0.0) if axis is None else axis
-    return [brake_plan(ego_last, T, token_dt, decel, k * LANE_WIDTH_M - off, d) for k in lanes]
+    if axis is None:  # no map: straight along the heading
+        return [brake_plan(ego_last, T, token_dt, decel, k * LANE_WIDTH_M) for k in lanes]
+    d, off = axis
+    v0 = float(np.hypot(ego_last[_VX], ego_last[_VY]))
+    tk = token_dt * np.arange(1, T + 1)
+    s = _braking_distance(np.asarray(v0), np.asarray(float(decel)), tk)  # (T,) arc length
+    centre, normal = lane_path(p - off * np.array([-d[1], d[0]]), d, seg_a, seg_b, s)
+    r = np.clip(tk / BRAKE_SHIFT_S, 0.0, 1.0)
+    smooth = r * r * (3.0 - 2.0 * r)  # (T,) smoothstep from the ego's offset to the target's
+    return [centre + (off + (k * LANE_WIDTH_M - off) * smooth)[:, None] * normal for k in lanes]
+
+
+LANE_STEP_M = 0.5  # lane_path's marching step along the centre line
+
+
+def lane_path(
+    start: np.ndarray,  # (2,) a point on a lane centre
+    direction: np.ndarray,  # (2,) unit, the lane's direction of travel there
+    seg_a: np.ndarray,  # (G, 2) lane-centre segment starts
+    seg_b: np.ndarray,  # (G, 2) ends
+    s: np.ndarray,  # (T,) arc lengths >= 0 to sample
+) -> tuple[np.ndarray, np.ndarray]:
+    """Points (T, 2) at arc lengths `s` along the lane centre from `start`, and the unit
+    normals (T, 2) to the left of the direction there. It marches LANE_STEP_M at a time along
+    the nearest lane-centre segment that points within 45 degrees of the current direction
+    (so it turns with a curve and carries on into the lane a joint leads to), and goes on
+    straight where no such segment is within a lane width (the map ends)."""
+    a, b = np.asarray(seg_a, np.float64), np.asarray(seg_b, np.float64)
+    seg = b - a
+    len2 = np.maximum((seg**2).sum(-1), 1e-9)
+    unit = seg / np.sqrt(len2)[:, None]
+    s = np.asarray(s, np.float64)
+    n_steps = int(np.ceil(float(s.max(initial=0.0)) / LANE_STEP_M)) + 1
+    pts = np.empty((n_steps + 1, 2))
+    dirs = np.empty((n_steps + 1, 2))
+    c, u = np.asarray(start, np.float64), np.asarray(direction, np.float64)
+    pts[0], dirs[0] = c, u
+    for i in range(1, n_steps + 1):
+        q = c + LANE_STEP_M * u
+        along = unit @ u  # (G,) signed agreement of each segment with the direction
+        w = np.clip(((q - a) * seg).sum(-1) / len2, 0.0, 1.0)
+        near = a + w[:, None] * seg
+        dist = np.linalg.norm(q - near, axis=-1)
+        dist = np.where(np.abs(along) > np.cos(np.pi / 4), dist, np.inf)
+        j = int(np.argmin(dist)) if len(dist) else -1
+        if j >= 0 and dist[j] < LANE_WIDTH_M / 2:
+            # back onto the segment's line (its extension past a lane that ends: straight on)
+            q = q - ((q - a[j]) @ np.array([-unit[j, 1], unit[j, 0]])) * np.array(
+                [-unit[j, 1], unit[j, 0]]
+            )
+            u = unit[j] * np.sign(along[j])
+        c = q
+        pts[i], dirs[i] = c, u
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=-1))])
+    x = np.interp(s, arc, pts[:, 0])
+    y = np.interp(s, arc, pts[:, 1])
+    k = np.clip(np.searchsorted(arc, s, side="right") - 1, 0, n_steps)
+    normal = np.stack([-dirs[k, 1], dirs[k, 0]], axis=-1)
+    return np.stack([x, y], axis=-1), normal
 
 
 def brake_first_overlap(

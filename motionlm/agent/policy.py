@@ -785,7 +785,11 @@ class ModelPolicy(PlanFollower):
             on_road = int((~off).sum())
             stays = bool(((first >= Tc) & ~off).any())
             if self.check_brake is not None and (free == 0 or not stays):
-                from motionlm.agent.plan_check import brake_first_overlap, brake_plans
+                from motionlm.agent.plan_check import (
+                    BRAKE_SHIFT_S,
+                    brake_first_overlap,
+                    brake_plans,
+                )
 
                 ego, T = w.agent_feat[0, -1], xy.shape[2]
                 cands = brake_plans(ego, T, self.token_dt, self.check_brake, seg_a, seg_b)
@@ -794,8 +798,13 @@ class ModelPolicy(PlanFollower):
                     cands = [*hold, *cands]
                 # Overlapping everywhere: the latest overlap; else the first free one.
                 best, best_first = None, int(first.max()) if free == 0 else Tc - 1
+                # A candidate counts as on the road once its move into a lane centre is done
+                # (BRAKE_SHIFT_S): from just off the road, the way back is one.
+                k0 = max(round(BRAKE_SHIFT_S / self.token_dt) - 1, 0)
                 for i, b in enumerate(cands):  # own lane first: it wins ties
-                    if (i or free) and leaves_road(b[None], seg_a, seg_b, self.token_dt, check)[0]:
+                    if (i or free) and leaves_road(
+                        b[None, k0:], seg_a, seg_b, self.token_dt, check
+                    )[0]:
                         continue
                     fb = brake_first_overlap(xy, b, *args)
                     if fb > best_first:
