@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
-# The condition-suite table: BC on the stock recipe, BC continued on a covering collection, and
-# one DAgger round on reckless drivers, each scored on the default suite with the checked
+# The condition-suite table: BC on the stock recipe, BC continued on a covering collection, one
+# DAgger round on reckless drivers, one on the roundabout and a run from it on dense and
+# reckless traffic, each scored on the default suite with the checked
 # planner and its fallback, the expert and constant velocity beside them, and each paired
 # seed by seed with BC (--compare ft).
 #   bash experiments/conditions.sh [EPISODES] [CONDITIONS]
@@ -9,7 +10,7 @@
 # Needs the stock recipe's data/highway500 and runs/pre, runs/ft (experiments/reproduce.sh).
 # Steps already done (their output exists) are skipped and a suite evaluation keeps its
 # finished cells, so a rerun continues where it stopped. Wall times on the 2-core CPU, shared
-# with other jobs: collection 7-45 min, fine-tuning 7-11 min, the DAgger round 10 min.
+# with other jobs: collection 7-45 min, fine-tuning 7-11 min, the DAgger rounds 10-23 min.
 set -euo pipefail
 EP=${1:-100}
 COND=${2:-}
@@ -34,8 +35,18 @@ DG=$(python3 -c "import json,sys; print(json.load(open(sys.argv[1]))['checkpoint
 ln -sfn "$(cd "$(dirname "$DG")" && pwd)/$(basename "$DG")" $R-r0
 $M dagger-probe $R --data $D --out $R/probe
 
+# A DAgger round from BC on the roundabout, then a run from it on dense and reckless traffic that
+# keeps the roundabout labels (docs/results.md, "The roundabout").
+RB=runs/dagger-roundabout
+[ -f $RB/rounds/000/DONE ] || { log dagger roundabout; $M dagger --init runs/ft --data $D --suite default --conditions roundabout --out $RB --rounds 1 --episodes 60 --beta0 0 seed=360000 top_p=0.5 num_rollouts=16 plan_choice=checked check_brake=6 check_braking_others=true train_steps=600 label_share=0.5 eval_episodes=0 --rollout-workers 2; }
+ln -sfn "$PWD/$(python3 -c "import json,sys; print(json.load(open(sys.argv[1]))['checkpoint'])" $RB/rounds/000/DONE)" $RB-r0
+MX=runs/dagger-mix
+[ -f $MX/rounds/000/DONE ] || { log dagger dense+reckless; $M dagger --init $RB-r0 --data $D --suite default --conditions density-2,reckless-mix --out $MX --rounds 1 --episodes 30 --beta0 0 seed=361000 top_p=0.5 num_rollouts=16 plan_choice=checked check_brake=6 check_braking_others=true train_steps=600 label_share=0.5 eval_episodes=0 "prior_labels=[\"$RB/rounds/000\"]" --rollout-workers 2; }
+ln -sfn "$PWD/$(python3 -c "import json,sys; print(json.load(open(sys.argv[1]))['checkpoint'])" $MX/rounds/000/DONE)" $MX-r0
+
 CF=()
 [ -n "$COND" ] && CF=(--conditions "$COND")
 log suite
-$M eval --suite default "${CF[@]}" --model $R-r0 --baselines constant-velocity,runs/ft,runs/ft-cover \
+$M eval --suite default "${CF[@]}" --model $MX-r0 \
+    --baselines constant-velocity,runs/ft,runs/ft-cover,$R-r0,$RB-r0 \
     "${CHECK[@]}" --compare ft --episodes "$EP" --out "$S" --workers 2
