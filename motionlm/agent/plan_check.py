@@ -19,11 +19,13 @@ A fallback (`brake_plans`, the policy's `check_brake`): where every proposal ove
 the ego may instead brake at a fixed deceleration along its lane, into the centre of that lane
 or of the lane to either side. The plans follow the lane's centre line (`lane_path`), so on a
 curve (a roundabout's entry or ring) they stay in the lane where a straight plan along the
-lane's tangent would leave the road; on a straight lane the two are the same. Those that stay on the road are checked against
-each rollout's prediction of the other cars; the one whose first overlap, in the worst
-rollout, comes latest is followed when that is later than the best proposal's. Where
-proposals are free but every free one leaves the road, it tries holding its speed back into
-its lane centre, then the braking plans, and follows the first that is free and on the road.
+lane's tangent would leave the road; on a straight lane the two are the same. Those that
+stay on the road are checked against each rollout's prediction of the other cars; the one
+whose first overlap, in the worst rollout, comes latest is followed when that is later than
+the best proposal's. From just off the road, a plan back into a lane centre counts as on the
+road once its move is done (`BRAKE_SHIFT_S`). Where proposals are free but every free one
+leaves the road, it tries holding its speed back into its lane centre, then the braking plans,
+and follows the first that is free and on the road.
 `CheckConfig.braking_others` (the policy's `check_braking_others`) also checks every plan
 against the other cars braking on at the deceleration their history shows.
 
