@@ -242,6 +242,12 @@ def lane_axis(
     return d, float((p - near[j]) @ n)
 
 
+def _shift_weight(tk: np.ndarray) -> np.ndarray:
+    """(T,) the share of a sideways move done at times tk: a smoothstep over BRAKE_SHIFT_S."""
+    r = np.clip(tk / BRAKE_SHIFT_S, 0.0, 1.0)
+    return r * r * (3.0 - 2.0 * r)
+
+
 def brake_plan(
     ego_last: np.ndarray,
     T: int,
@@ -260,8 +266,7 @@ def brake_plan(
     v0 = float(np.hypot(ego_last[_VX], ego_last[_VY]))
     tk = token_dt * np.arange(1, T + 1)
     s = _braking_distance(np.asarray(v0), np.asarray(float(decel)), tk)  # (T,) along the direction
-    r = np.clip(tk / BRAKE_SHIFT_S, 0.0, 1.0)
-    side = float(shift_m) * r * r * (3.0 - 2.0 * r)  # (T,) smoothstep
+    side = float(shift_m) * _shift_weight(tk)  # (T,)
     if direction is None:
         h = np.arctan2(ego_last[_SIN], ego_last[_COS])
         u = np.array([np.cos(h), np.sin(h)])
@@ -294,9 +299,8 @@ def brake_plans(
     tk = token_dt * np.arange(1, T + 1)
     s = _braking_distance(np.asarray(v0), np.asarray(float(decel)), tk)  # (T,) arc length
     centre, normal = lane_path(p - off * np.array([-d[1], d[0]]), d, seg_a, seg_b, s)
-    r = np.clip(tk / BRAKE_SHIFT_S, 0.0, 1.0)
-    smooth = r * r * (3.0 - 2.0 * r)  # (T,) smoothstep from the ego's offset to the target's
-    return [centre + (off + (k * LANE_WIDTH_M - off) * smooth)[:, None] * normal for k in lanes]
+    w = _shift_weight(tk)  # (T,) from the ego's offset to the target's
+    return [centre + (off + (k * LANE_WIDTH_M - off) * w)[:, None] * normal for k in lanes]
 
 
 LANE_STEP_M = 0.5  # lane_path's marching step along the centre line
@@ -334,9 +338,8 @@ def lane_path(
         j = int(np.argmin(dist)) if len(dist) else -1
         if j >= 0 and dist[j] < LANE_WIDTH_M / 2:
             # back onto the segment's line (its extension past a lane that ends: straight on)
-            q = q - ((q - a[j]) @ np.array([-unit[j, 1], unit[j, 0]])) * np.array(
-                [-unit[j, 1], unit[j, 0]]
-            )
+            left = np.array([-unit[j, 1], unit[j, 0]])
+            q = q - ((q - a[j]) @ left) * left
             u = unit[j] * np.sign(along[j])
         c = q
         pts[i], dirs[i] = c, u
