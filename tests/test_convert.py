@@ -292,6 +292,33 @@ def test_in_flight_records_are_bounded(src: Path, tmp_path: Path) -> None:
     assert 1 <= read <= window + 2 * cv.CHUNK + 1, read
 
 
+def test_stopped_decoding_lets_the_workers_exit_before_the_pool_is_torn_down(
+    src: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A consumer that stops early: the workers finish their queued chunks and exit on their
+    own (exit code 0) before the pool's terminate(), which then has nothing left to kill."""
+    import multiprocessing.pool as mpp
+
+    from motionlm.train import convert as cv
+
+    seen: list[list[int | None]] = []
+    original = mpp.Pool.terminate
+
+    def terminate(self: mpp.Pool) -> None:
+        seen.append([p.exitcode for p in self._pool])  # type: ignore[attr-defined]
+        original(self)
+
+    monkeypatch.setattr(mpp.Pool, "terminate", terminate)
+    refs = [RecordRef("fake", str(tmp_path / "marks" / f"{i}"), i) for i in range(200)]
+    (tmp_path / "marks").mkdir()
+    gen = cv._decoded(refs, 2, mark_read)
+    next(gen)
+    gen.close()
+    assert seen and seen[0] == [0, 0], seen
+    read = len(list((tmp_path / "marks").iterdir()))
+    assert read <= cv.IN_FLIGHT_PER_WORKER * 2 * cv.CHUNK + 2 * cv.CHUNK + 1, read
+
+
 def mark_read(ref: RecordRef) -> Scene:
     Path(ref.path).write_text("read")
     return fake_read(RecordRef("fake", "good.rec", ref.index))

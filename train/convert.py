@@ -183,6 +183,11 @@ def _decoded(
             stop.set()
             for _ in range(window):  # unblock the feeder so the pool can shut down
                 slots.release()
+            # Let the workers finish the few chunks already queued (at most `window` records)
+            # and exit, instead of the `with` block's terminate(): that kills workers mid-task
+            # and once stalled for minutes joining the pool's handler threads.
+            pool.close()
+            pool.join()
 
 
 # ------------------------------------------------------------------ progress files
