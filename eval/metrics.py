@@ -18,7 +18,11 @@ kinematics are not the policy's):
 - offroad: the ego's centre is off every lane at any valid step (`on_road`). Rate.
 - progress_m: distance travelled along the road: each step's displacement projected on the
   direction of the nearest lane-centre segment, summed (on highway-v0 this is the x
-  displacement). Without centre lines: projected on the ego's initial heading. Mean.
+  displacement). Without centre lines: projected on the ego's initial heading. Where the
+  road gives the ego a route (EpisodeLog.route_path; the roundabout's, to its north exit):
+  the furthest point of the route the ego reaches within ROUTE_REACH_M of it, in metres along
+  the route from where it started, so laps of a roundabout's ring past the exit add nothing
+  (`path_progress`). Mean.
 - mean_speed: mean logged ego speed over valid steps (m/s). Mean.
 - hard_brake: any active step with acceleration (logged speed difference / dt) below
   HARD_BRAKE_MPS2 = -4 m/s^2 (about 0.4 g, the usual telematics hard-braking threshold;
@@ -87,6 +91,8 @@ class EpisodeLog:
     route_valid: np.ndarray | None = field(default=None, repr=False)  # (T,) bool
     red_light: np.ndarray | None = field(default=None, repr=False)  # (T,) bool events
     source_scene: str = ""  # the replayed scene's id
+    # A road that gives the ego a destination (highway-env's roundabout: `episode_extras()`):
+    route_path: np.ndarray | None = field(default=None, repr=False)  # (P, 2) its route's centre
 
     @property
     def num_steps(self) -> int:
@@ -235,6 +241,8 @@ def progress_m(log: EpisodeLog) -> float:
     g = _ego(log)
     if log.route_xy is not None:
         return route_progress(log)
+    if log.route_path is not None:
+        return path_progress(log)
     ok = g.valid[1:] & g.valid[:-1]
     disp = np.diff(g.xy, axis=0)[ok]  # (S, 2)
     if disp.size == 0:
@@ -347,6 +355,35 @@ def route_progress(log: EpisodeLog) -> float:
         return float(s0[k] + t[k] * seg_len[k])
 
     return arc(g.xy[steps[-1]]) - arc(g.xy[steps[0]])
+
+
+ROUTE_REACH_M = 6.0  # 1.5 lane widths: a two-lane ring's route is on one lane, the ego on either
+
+
+def path_progress(log: EpisodeLog) -> float:
+    """Metres along EpisodeLog.route_path: the largest arc length, at the ego's nearest point
+    of the path, over the valid steps where the ego is within ROUTE_REACH_M of it, minus that
+    of its first valid step (0 if it never comes near the path)."""
+    g = _ego(log)
+    steps = np.flatnonzero(g.valid & policy_steps(log))
+    path = np.asarray(log.route_path, np.float64)
+    if len(path) < 2 or steps.size == 0:
+        return 0.0
+    seg = np.diff(path, axis=0)  # (G, 2)
+    seg_len = np.linalg.norm(seg, axis=-1)
+    keep = seg_len > 1e-6
+    a, seg, seg_len = path[:-1][keep], seg[keep], seg_len[keep]
+    s0 = np.concatenate([[0.0], np.cumsum(seg_len)[:-1]])
+    p = np.asarray(g.xy, np.float64)[steps]  # (S, 2)
+    rel = p[:, None] - a[None]  # (S, G, 2)
+    t = np.clip((rel * seg[None]).sum(-1) / seg_len**2, 0.0, 1.0)  # (S, G)
+    d = np.linalg.norm(rel - t[..., None] * seg[None], axis=-1)
+    k = np.argmin(d, axis=1)  # (S,) nearest segment of each step
+    near = d[np.arange(len(steps)), k] <= ROUTE_REACH_M
+    arc = s0[k] + t[np.arange(len(steps)), k] * seg_len[k]
+    if not near.any():
+        return 0.0
+    return float(arc[near].max() - arc[0])
 
 
 @register_metric("policy_ms_per_replan")

@@ -190,6 +190,36 @@ def test_progress_follows_a_curved_lane():
     assert m["kinematic_infeasibility"] == 0.0  # curvature 0.01 1/m
 
 
+def test_progress_along_a_route_does_not_count_laps_past_its_exit():
+    """A ring of radius 24 m whose route leaves it after a quarter turn, radially: an ego that
+    laps the ring 1.5 times is credited the quarter arc it shares with the route; one that takes
+    the exit, the quarter arc and the 50 m it drives out. Without a route, the laps count."""
+    import dataclasses
+
+    R = 24.0
+    ring = R * np.stack(
+        [np.cos(np.linspace(0, 2 * np.pi, 400)), np.sin(np.linspace(0, 2 * np.pi, 400))], -1
+    )
+    quarter = np.linspace(0, np.pi / 2, 100)
+    route = np.concatenate(
+        [
+            R * np.stack([np.cos(quarter), np.sin(quarter)], -1),
+            np.stack([np.zeros(51), R + np.arange(51.0)], -1),
+        ]
+    )
+    lap = np.arange(0.0, 3 * np.pi, 2.0 / R)  # 2 m per step
+    lapping = R * np.stack([np.cos(lap), np.sin(lap)], -1)
+    log = make_log(lapping, np.full(len(lap), 20.0), road_points=ring[None])
+    assert compute_metrics(log)["progress_m"] == pytest.approx(3 * np.pi * R, rel=0.01)
+    on_route = dataclasses.replace(log, route_path=route)
+    assert compute_metrics(on_route)["progress_m"] == pytest.approx(np.pi * R / 2, abs=0.5)
+    ego = route[::2]  # along the route, about 2 m a step
+    taking = dataclasses.replace(
+        make_log(ego, np.full(len(ego), 20.0), road_points=ring[None]), route_path=route
+    )
+    assert compute_metrics(taking)["progress_m"] == pytest.approx(np.pi * R / 2 + 50.0, abs=0.5)
+
+
 def test_kinematic_infeasibility_from_curvature_and_acceleration():
     T = 30
     # 1 m steps turning 0.4 rad each: curvature 0.4 1/m > 0.3.

@@ -291,6 +291,29 @@ def test_expert_yields_at_roundabout_entry() -> None:
         assert not out["crashed"] and out["steps"] == 50, seed
 
 
+def test_roundabout_route_runs_from_the_ego_lane_round_the_ring_and_out_the_north_exit() -> None:
+    """The route progress is measured along (eval.metrics.path_progress): from the start of
+    the ego's entry lane, round the ring's east side and out of the north exit to the end of
+    its road, each point on a lane centre; the straight highway has none."""
+    env = make_env("roundabout", {"duration": 2})
+    env.reset(seed=930000)
+    u = env.unwrapped
+    route = u.episode_extras()["route_path"]
+    step = np.linalg.norm(np.diff(route, axis=0), axis=-1)
+    # 1 m apart (up to 1.06 m on a sine lane) but at the ring's entry and exit joints:
+    # highway-env's entry lane ends 5.6 m before the outer ring lane starts, and so on out
+    assert (step > 1.1).sum() == 2 and step.max() < 6.0
+    assert route[0] == pytest.approx(u.vehicle.lane.position(0.0, 0.0))
+    assert route[-1] == pytest.approx([2.0, -170.0])  # the north exit road's end
+    r = np.linalg.norm(route, axis=-1)
+    ring = route[r < 30.0]
+    assert (ring[:, 0] > -1.0).all()  # round the east side (x > 0) only, a part turn
+    assert 300.0 < step.sum() < 400.0
+    hw = make_env("highway", {"duration": 2, "vehicles_count": 1})
+    hw.reset(seed=0)
+    assert hw.unwrapped.episode_extras() == {}
+
+
 def test_expert_yields_to_a_ring_car_that_would_reach_its_flank() -> None:
     """Seeds where the entry met a ring car side-on: the yield check counted only conflicts
     ahead of the ego (the ring car was beside it at the overlap), so the expert entered at

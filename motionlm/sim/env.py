@@ -25,6 +25,7 @@ The returned object is the highway-env environment itself (no gymnasium wrappers
 
 from __future__ import annotations
 
+import itertools
 import logging
 from typing import Any
 
@@ -91,6 +92,34 @@ class EgoStateObservation(ObservationType):
         )
 
 
+def route_centre_line(
+    network: Any, lane_index: tuple[str, str, int], destination: str, spacing: float = 1.0
+) -> np.ndarray:
+    """(P, 2) the centre line, `spacing` metres apart, of the route from the lane `lane_index`
+    (its start) through `destination` (highway-env's shortest path) and on along the road's
+    only continuation until it ends (roundabout: the exit, then its straight road out). Each
+    edge's lane is the one that starts nearest the previous lane's end (the start lane first),
+    so the line runs on without jumps where a ring has several lanes."""
+    origin, end, lane_id = lane_index
+    nodes = [origin, *network.shortest_path(end, destination)]
+    if len(nodes) < 3 or nodes[-1] != destination:
+        raise EnvConfigError(f"route_centre_line: no road from {lane_index} to {destination!r}")
+    while len(network.graph.get(nodes[-1], {})) == 1 and len(nodes) < 1000:
+        nodes.append(next(iter(network.graph[nodes[-1]])))
+    pts: list[np.ndarray] = []
+    for a, b in itertools.pairwise(nodes):
+        lanes = network.graph[a][b]
+        if not pts:
+            lane = lanes[min(int(lane_id), len(lanes) - 1)]
+        else:
+            lane = min(
+                lanes, key=lambda la: float(np.linalg.norm(la.position(0.0, 0.0) - pts[-1][-1]))
+            )
+        s = np.append(np.arange(0.0, float(lane.length), spacing), float(lane.length))
+        pts.append(np.array([lane.position(float(x), 0.0) for x in s], np.float64))
+    return np.concatenate(pts)
+
+
 class EnvConfigError(ValueError):
     """An env name or env config key is unknown. The message names it."""
 
@@ -132,8 +161,21 @@ class _MotionlmMixin:
         super()._reset()  # type: ignore[misc]
         ego = self.vehicle  # type: ignore[attr-defined]
         ego.target_speed = float(self.motionlm_ego_target_speed)
+        self._motionlm_route: np.ndarray | None = None
+        if self.motionlm_destination is not None:
+            road = self.road  # type: ignore[attr-defined]
+            self._motionlm_route = route_centre_line(
+                road.network, ego.lane_index, self.motionlm_destination
+            )
         if self.motionlm_mix is not None:
             populate(self, self.motionlm_mix)  # type: ignore[arg-type]
+
+    def episode_extras(self) -> dict[str, Any]:
+        """What the metrics need beyond the recorded scene (`eval.metrics.EpisodeLog`): the
+        centre line of the ego's route where the road gives it a destination (roundabout),
+        along which progress is measured (driving on round the ring past the exit adds none)."""
+        route = getattr(self, "_motionlm_route", None)
+        return {} if route is None else {"route_path": route}
 
     @property
     def step_count(self) -> int:
