@@ -403,3 +403,72 @@ def test_checked_policy_steers_back_onto_the_road_from_just_off_it():
     assert plan["free"] == 16 and plan["on_road"] == 0 and plan["fallback"]
     assert side == pytest.approx(-2.8, abs=0.1)  # back to the centre of the lane it left
     assert ahead == pytest.approx(speed * T * DT, rel=0.01)  # at its speed
+
+
+def test_lane_plans_take_the_routes_branch_at_a_fork_the_lane_carries_on_past():
+    """A straight lane along x and an exit leaving it at 30 degrees from x = 40, starting 2.5 m
+    to the left of its centre line (as highway-env's roundabout exits start off the ring's).
+    The lane's own line carries on straight; with a route that takes the exit, the plan does."""
+    from motionlm.agent.plan_check import lane_plans, route_path
+
+    main = np.stack([np.linspace(0.0, 150.0, 151), np.zeros(151)], -1)
+    k = np.linspace(0.0, 80.0, 81)
+    exit_ = np.array([40.0, 2.5]) + k[:, None] * np.array([np.cos(np.pi / 6), np.sin(np.pi / 6)])
+    a = np.concatenate([main[:-1], exit_[:-1]])
+    b = np.concatenate([main[1:], exit_[1:]])
+    last = np.array([20.0, 0.0, 1.0, 0.0, 10.0, 0.0, 5.0, 2.0])  # 10 m/s along +x
+    pace = 10.0 * t  # 80 m
+    lane = lane_plans(last, pace, DT, a, b, lanes=(0,))[0]
+    assert lane[-1] == pytest.approx([100.0, 0.0], abs=0.1)
+    route = np.concatenate([main[:41], exit_])
+    along = lane_plans(last, pace, DT, a, b, lanes=(0,), route=route)[0]
+    joint = float(np.linalg.norm(exit_[0] - main[40]))  # the 2.5 m step onto the exit
+    end = exit_[0] + (80.0 - 20.0 - joint) * np.array([np.cos(np.pi / 6), np.sin(np.pi / 6)])
+    assert along[-1] == pytest.approx(end, abs=0.1)
+    # 80 m of route; the 5-m samples' chords cut the joint's corner by less than a metre
+    steps = np.linalg.norm(np.diff(np.vstack([last[:2], along]), axis=0), axis=-1)
+    assert 79.0 < steps.sum() <= 80.0
+    # A route the ego is not on (7 m aside), or one it drives against, is not followed.
+    assert route_path(np.array([20.0, 7.0]), 0.0, route, pace) is None
+    assert route_path(np.array([20.0, 0.0]), np.pi, route, pace) is None
+    centre, normal, off = route_path(np.array([20.0, -1.5]), 0.0, route, pace)
+    assert centre[0] == pytest.approx([25.0, 0.0])  # 5 m on (pace 10 m/s x 0.5 s), on the route
+    assert off == pytest.approx(-1.5) and normal[0] == pytest.approx([0.0, 1.0])
+
+
+def _swerving(xy, speed):  # every rollout free, swerving 12 m/s aside: off a ring within 1 s
+    xy[:, 0, :, 1] = 12.0 * t * np.where(np.arange(16) % 2, 1.0, -1.0)[:, None]
+
+
+def test_checked_policy_leaves_the_roundabout_by_its_routes_exit():
+    """On the ring's last metres before the north exit, with every proposal free but drifting
+    off the road, the fallback follows the ego's route out of the exit; a policy that has no
+    route follows the ring on."""
+    from motionlm.sim.env import make_env
+
+    env = make_env("roundabout", {"duration": 2})
+    env.reset(seed=930000)
+    u = env.unwrapped
+    ring = u.road.network.get_lane(("ee", "nx", 1))
+    v = u.vehicle
+    v.lane_index, v.lane = ("ee", "nx", 1), ring
+    v.position = ring.position(ring.length - 6.0, 0.0)
+    v.heading, v.speed = ring.heading_at(ring.length - 6.0), 8.0
+    ends = {}
+    for with_route in (True, False):
+        if not with_route:
+            u._motionlm_route = None
+        p = ModelPolicy(
+            plan_fn_factory=_factory(_swerving),
+            features=FeatureConfig(),
+            plan_choice="checked",
+            check_brake=5.0,
+        )
+        p.reset(env, 930000)
+        p.act(env)
+        plan = p.last_plan
+        assert plan["free"] == 16 and plan["on_road"] == 0 and plan["fallback"]
+        ends[with_route] = np.asarray(plan["chosen"])[-1]
+    exit_road = ends[True]  # 8 s at 8 m/s: out along the exit's straight road
+    assert abs(exit_road[0] - 2.0) < 1.0 and exit_road[1] < -42.5
+    assert np.linalg.norm(ends[False]) == pytest.approx(24.0, abs=1.0)  # still on the ring

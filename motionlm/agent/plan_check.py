@@ -25,7 +25,10 @@ whose first overlap, in the worst rollout, comes latest is followed when that is
 the best proposal's. From just off the road, a plan back into a lane centre counts as on the
 road once its move is done (`BRAKE_SHIFT_S`). Where proposals are free but every free one
 leaves the road, it tries holding its speed back into its lane centre, then the braking plans,
-and follows the first that is free and on the road.
+and follows the first that is free and on the road. Where the road gives the ego a route (the policy's `route`: the
+roundabout's navigation route to its exit, never a model input) and the ego is on it, the
+fallback plans run along the route (`route_path`) rather than the lane's own line, which on
+a ring carries on round past the exit.
 `CheckConfig.braking_others` (the policy's `check_braking_others`) also checks every plan
 against the other cars braking on at the deceleration their history shows.
 
@@ -284,23 +287,85 @@ def brake_plans(
     seg_a: np.ndarray,
     seg_b: np.ndarray,
     lanes: tuple[int, ...] = BRAKE_LANES,
+    route: np.ndarray | None = None,
 ) -> list[np.ndarray]:
     """The fallback's candidates, (T, 2) each, one per entry of `lanes` (0: own, +1: the next
     to the left, -1: to the right): braking at `decel` (0: holding the speed) along the lane
-    into the centre of that lane, LANE_WIDTH_M apart (without a map: along the heading,
-    straight and 4 m to either side)."""
-    p = np.asarray(ego_last[_X : _Y + 1], np.float64)
-    h = float(np.arctan2(ego_last[_SIN], ego_last[_COS]))
-    axis = lane_axis(p, h, seg_a, seg_b)
-    if axis is None:  # no map: straight along the heading
-        return [brake_plan(ego_last, T, token_dt, decel, k * LANE_WIDTH_M) for k in lanes]
-    d, off = axis
+    (or the `route`, see `lane_plans`) into the centre of that lane, LANE_WIDTH_M apart
+    (without a map: along the heading, straight and 4 m to either side)."""
     v0 = float(np.hypot(ego_last[_VX], ego_last[_VY]))
     tk = token_dt * np.arange(1, T + 1)
     s = _braking_distance(np.asarray(v0), np.asarray(float(decel)), tk)  # (T,) arc length
-    centre, normal = lane_path(p - off * np.array([-d[1], d[0]]), d, seg_a, seg_b, s)
+    return lane_plans(ego_last, s, token_dt, seg_a, seg_b, lanes, route)
+
+
+def lane_plans(
+    ego_last: np.ndarray,
+    s: np.ndarray,  # (T,) distance travelled at token times token_dt * (1..T), non-decreasing
+    token_dt: float,
+    seg_a: np.ndarray,
+    seg_b: np.ndarray,
+    lanes: tuple[int, ...] = BRAKE_LANES,
+    route: np.ndarray | None = None,
+) -> list[np.ndarray]:
+    """(T, 2) plans, one per entry of `lanes`, that travel `s` along the lane's centre line
+    (`lane_path`) from the ego's last window state and move from its offset into the centre of
+    that lane (0: own, +1: the next to the left) on a smoothstep over BRAKE_SHIFT_S; without a
+    map, straight along the heading and 4 m to either side. With a `route` (P, 2) (the centre
+    line of the ego's way to its destination, same frame) that passes within ROUTE_REACH_M,
+    the plans run along the route instead, so at a fork (a roundabout's exit) they take the
+    route's branch where the lane's own line would carry on."""
+    p = np.asarray(ego_last[_X : _Y + 1], np.float64)
+    h = float(np.arctan2(ego_last[_SIN], ego_last[_COS]))
+    s = np.asarray(s, np.float64)
+    tk = token_dt * np.arange(1, len(s) + 1)
     w = _shift_weight(tk)  # (T,) from the ego's offset to the target's
+    along = None if route is None else route_path(p, h, route, s)
+    if along is not None:
+        centre, normal, off = along
+        return [centre + (off + (k * LANE_WIDTH_M - off) * w)[:, None] * normal for k in lanes]
+    axis = lane_axis(p, h, seg_a, seg_b)
+    if axis is None:  # no map: straight along the heading
+        u = np.array([np.cos(h), np.sin(h)])
+        n = np.array([-u[1], u[0]])
+        return [p + s[:, None] * u + (k * LANE_WIDTH_M * w)[:, None] * n for k in lanes]
+    d, off = axis
+    centre, normal = lane_path(p - off * np.array([-d[1], d[0]]), d, seg_a, seg_b, s)
     return [centre + (off + (k * LANE_WIDTH_M - off) * w)[:, None] * normal for k in lanes]
+
+
+ROUTE_REACH_M = 6.0  # a route this far from the ego is followed (a two-lane ring: either lane)
+
+
+def route_path(
+    p: np.ndarray, heading: float, route: np.ndarray, s: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, float] | None:
+    """Points (T, 2) at arc lengths `s` along the polyline `route` (P, 2) from p's nearest
+    point on it, the unit normals (T, 2) to the left there, and p's signed offset from the
+    route (+: left); None where the route is farther than ROUTE_REACH_M or runs against
+    `heading` there (the ego has left it, or drives the other way)."""
+    r = np.asarray(route, np.float64)
+    seg = np.diff(r, axis=0)
+    seg_len = np.linalg.norm(seg, axis=-1)
+    keep = seg_len > 1e-6
+    if keep.sum() == 0:
+        return None
+    a, seg, seg_len = r[:-1][keep], seg[keep], seg_len[keep]
+    t = np.clip(((p - a) * seg).sum(-1) / seg_len**2, 0.0, 1.0)
+    d = np.linalg.norm(a + t[:, None] * seg - p, axis=-1)
+    j = int(np.argmin(d))
+    u = seg / seg_len[:, None]
+    if d[j] > ROUTE_REACH_M or u[j] @ np.array([np.cos(heading), np.sin(heading)]) < 0.0:
+        return None
+    arc = np.concatenate([[0.0], np.cumsum(seg_len)])  # (G+1,) at the segment starts
+    s0 = arc[j] + t[j] * seg_len[j]
+    q = s0 + np.asarray(s, np.float64)
+    k = np.clip(np.searchsorted(arc, q, side="right") - 1, 0, len(seg) - 1)  # (T,) segments
+    frac = (q - arc[k]) / seg_len[k]  # past the route's end: on along its last segment
+    centre = a[k] + frac[:, None] * seg[k]
+    normal = np.stack([-u[k, 1], u[k, 0]], axis=-1)
+    n_j = np.array([-u[j, 1], u[j, 0]])
+    return centre, normal, float((p - (a[j] + t[j] * seg[j])) @ n_j)
 
 
 LANE_STEP_M = 0.5  # lane_path's marching step along the centre line

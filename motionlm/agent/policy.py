@@ -658,7 +658,8 @@ class ModelPolicy(PlanFollower):
         self.hysteresis_tokens = int(hysteresis_tokens)
         # "checked" only: where every proposal overlaps another car, brake at check_brake
         # m/s^2 along the lane (own lane or either neighbour) if that overlaps later, and where
-        # every free proposal leaves the road, hold the lane (None: off; see plan_check).
+        # every free proposal leaves the road, hold the lane (None: off; see plan_check); on
+        # a road with a route (`reset`), these plans follow the route.
         if check_brake is not None and (plan_choice != "checked" or not 0 < check_brake <= 6.0):
             raise PolicyError(
                 f"check_brake={check_brake}: needs plan_choice='checked' (got {plan_choice!r}) "
@@ -672,6 +673,7 @@ class ModelPolicy(PlanFollower):
                 f"check_braking_others needs plan_choice='checked' (got {plan_choice!r})"
             )
         self.check_braking_others = bool(check_braking_others)
+        self.route: np.ndarray | None = None  # (P, 2) world; set at reset (see reset)
         self.pretrained: Any = None  # set for eager checkpoints
         # Tokens sampled per replan (None: the model's full horizon, 16 = 8 s). Fewer tokens
         # cost proportionally less; the ego only follows the first replan_every_s of a plan.
@@ -714,6 +716,11 @@ class ModelPolicy(PlanFollower):
 
     def reset(self, env: Any, seed: int, recorder: Any = None) -> None:
         super().reset(env, seed, recorder)
+        # The ego's way to its destination, where the road gives one (the roundabout's
+        # navigation route, `ego_route()`: world (P, 2)): the checked planner's fallback
+        # follows it at forks. The model never sees it.
+        route_fn = getattr(env.unwrapped, "ego_route", None)
+        self.route = None if route_fn is None else route_fn()
         # One generator per episode: the same seed gives the same rollouts.
         gen_seed = self.base_seed * 1_000_003 + int(seed)
         if self.planner is not None:
@@ -748,7 +755,13 @@ class ModelPolicy(PlanFollower):
 
     def make_plan(self, env: Any, state: VehicleState) -> dict[str, Any]:
         from motionlm.aggregate import aggregate_modes
-        from motionlm.features import from_frame, make_window, stack_windows, with_velocity_start
+        from motionlm.features import (
+            from_frame,
+            make_window,
+            stack_windows,
+            to_frame,
+            with_velocity_start,
+        )
 
         if self._plan_fn is None:
             raise PolicyError(f"{self.name}: act() before reset()")
@@ -792,9 +805,12 @@ class ModelPolicy(PlanFollower):
                 )
 
                 ego, T = w.agent_feat[0, -1], xy.shape[2]
-                cands = brake_plans(ego, T, self.token_dt, self.check_brake, seg_a, seg_b)
+                route = None if self.route is None else to_frame(self.route, w.origin)
+                lanes = (seg_a, seg_b)
+                dt = self.token_dt
+                cands = brake_plans(ego, T, dt, self.check_brake, *lanes, route=route)
                 if free:  # free proposals, all leaving the road: hold the lane first
-                    hold = brake_plans(ego, T, self.token_dt, 0.0, seg_a, seg_b, lanes=(0,))
+                    hold = brake_plans(ego, T, dt, 0.0, *lanes, lanes=(0,), route=route)
                     cands = [*hold, *cands]
                 # Overlapping everywhere: the latest overlap; else the first free one.
                 best, best_first = None, int(first.max()) if free == 0 else Tc - 1

@@ -170,11 +170,16 @@ class _MotionlmMixin:
         if self.motionlm_mix is not None:
             populate(self, self.motionlm_mix)  # type: ignore[arg-type]
 
+    def ego_route(self) -> np.ndarray | None:
+        """(P, 2) world: the centre line of the ego's route where the road gives it a
+        destination (roundabout: to the north exit and out; `route_centre_line`), as a
+        navigation system would; None on roads without one."""
+        return getattr(self, "_motionlm_route", None)
+
     def episode_extras(self) -> dict[str, Any]:
         """What the metrics need beyond the recorded scene (`eval.metrics.EpisodeLog`): the
-        centre line of the ego's route where the road gives it a destination (roundabout),
-        along which progress is measured (driving on round the ring past the exit adds none)."""
-        route = getattr(self, "_motionlm_route", None)
+        ego's route, along which progress is measured (laps of a ring past the exit add none)."""
+        route = self.ego_route()
         return {} if route is None else {"route_path": route}
 
     @property
