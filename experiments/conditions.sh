@@ -4,9 +4,11 @@
 # reckless traffic, each scored on the default suite with the checked
 # planner and its fallback, the expert and constant velocity beside them, and each paired
 # seed by seed with BC (--compare ft).
-#   bash experiments/conditions.sh [EPISODES] [CONDITIONS]
-#     EPISODES: held-out seeds per condition (default 100; the suite's seeds start at 910000)
+#   bash experiments/conditions.sh [EPISODES] [CONDITIONS] [SEED]
+#     EPISODES: held-out seeds per condition (default 100)
 #     CONDITIONS: comma list of the default suite's conditions to score (default: all nine)
+#     SEED: the first episode's seed (default 910000, the suite's own; the 100-seed tables of
+#       docs/results.md use ranges no run had studied: 920000, 930000, 940000)
 # Needs the stock recipe's data/highway500 and runs/pre, runs/ft (experiments/reproduce.sh).
 # Steps already done (their output exists) are skipped and a suite evaluation keeps its
 # finished cells, so a rerun continues where it stopped. Wall times on the 2-core CPU, shared
@@ -14,11 +16,12 @@
 set -euo pipefail
 EP=${1:-100}
 COND=${2:-}
+SEED=${3:-910000}
 M=${MOTIONLM:-.venv/bin/motionlm}
 export OMP_NUM_THREADS=1
 D=data/highway500
 C=data/cover240
-S=runs/suite$EP
+S=runs/suite$EP-$SEED
 log() { echo "[$(date +%T)] $*"; }
 
 [ -d runs/ft/checkpoints ] || { echo "run experiments/reproduce.sh first (runs/ft)"; exit 1; }
@@ -49,4 +52,4 @@ CF=()
 log suite
 $M eval --suite default "${CF[@]}" --model $MX-r0 \
     --baselines constant-velocity,runs/ft,runs/ft-cover,$R-r0,$RB-r0 \
-    "${CHECK[@]}" --compare ft --episodes "$EP" --out "$S" --workers 2
+    "${CHECK[@]}" --compare ft --episodes "$EP" --seed "$SEED" --out "$S" --workers 2
