@@ -25,10 +25,10 @@ whose first overlap, in the worst rollout, comes latest is followed when that is
 the best proposal's. From just off the road, a plan back into a lane centre counts as on the
 road once its move is done (`BRAKE_SHIFT_S`). Where proposals are free but every free one
 leaves the road, it tries holding its speed back into its lane centre, then the braking plans,
-and follows the first that is free and on the road. Where the road gives the ego a route (the policy's `route`: the
-roundabout's navigation route to its exit, never a model input) and the ego is on it, the
-fallback plans run along the route (`route_path`) rather than the lane's own line, which on
-a ring carries on round past the exit.
+and follows the first that is free and on the road. Where the road gives the ego a route
+(the policy's `route`: the roundabout's navigation route to its exit, never a model input)
+and the ego is on it, the fallback plans run along the route (`route_path`) rather than the
+lane's own line, which on a ring carries on round past the exit.
 `CheckConfig.braking_others` (the policy's `check_braking_others`) also checks every plan
 against the other cars braking on at the deceleration their history shows.
 
