@@ -330,6 +330,26 @@ def log_divergence_m(log: EpisodeLog) -> float:
     return float(np.linalg.norm(g.xy[:n][ok] - np.asarray(log.route_xy)[:n][ok], axis=-1).mean())
 
 
+def _along_path(path: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """Each of `points` (S, 2) projected on the polyline `path` (P, 2): (arc length along
+    the path at the nearest point (S,), distance to it (S,)); None for a path without a
+    segment longer than 1 um."""
+    path = np.asarray(path, np.float64)
+    seg = np.diff(path, axis=0)  # (G, 2)
+    seg_len = np.linalg.norm(seg, axis=-1)
+    keep = seg_len > 1e-6
+    if not keep.any():
+        return None
+    a, seg, seg_len = path[:-1][keep], seg[keep], seg_len[keep]
+    s0 = np.concatenate([[0.0], np.cumsum(seg_len)[:-1]])
+    rel = np.asarray(points, np.float64)[:, None] - a[None]  # (S, G, 2)
+    t = np.clip((rel * seg[None]).sum(-1) / seg_len**2, 0.0, 1.0)  # (S, G)
+    d = np.linalg.norm(rel - t[..., None] * seg[None], axis=-1)
+    k = np.argmin(d, axis=1)  # (S,) nearest segment of each point
+    rows = np.arange(len(k))
+    return s0[k] + t[rows, k] * seg_len[k], d[rows, k]
+
+
 def route_progress(log: EpisodeLog) -> float:
     """Metres along the logged ego route (log replay's progress_m): the arc length of the
     ego's last valid position projected on the logged path from current_step on, minus that
@@ -340,21 +360,8 @@ def route_progress(log: EpisodeLog) -> float:
     steps = np.flatnonzero(g.valid)
     if len(route) < 2 or steps.size == 0:
         return 0.0
-    seg = np.diff(route, axis=0)
-    seg_len = np.linalg.norm(seg, axis=-1)
-    keep = seg_len > 1e-6
-    if not keep.any():
-        return 0.0
-    a, seg, seg_len = route[:-1][keep], seg[keep], seg_len[keep]
-    s0 = np.concatenate([[0.0], np.cumsum(seg_len)[:-1]])
-
-    def arc(p: np.ndarray) -> float:
-        t = np.clip(((p - a) * seg).sum(-1) / seg_len**2, 0.0, 1.0)
-        d = np.linalg.norm(a + t[:, None] * seg - p, axis=-1)
-        k = int(np.argmin(d))
-        return float(s0[k] + t[k] * seg_len[k])
-
-    return arc(g.xy[steps[-1]]) - arc(g.xy[steps[0]])
+    along = _along_path(route, g.xy[[steps[0], steps[-1]]])
+    return 0.0 if along is None else float(along[0][1] - along[0][0])
 
 
 ROUTE_REACH_M = 6.0  # 1.5 lane widths: a two-lane ring's route is on one lane, the ego on either
@@ -366,24 +373,14 @@ def path_progress(log: EpisodeLog) -> float:
     of its first valid step (0 if it never comes near the path)."""
     g = _ego(log)
     steps = np.flatnonzero(g.valid & policy_steps(log))
-    path = np.asarray(log.route_path, np.float64)
-    if len(path) < 2 or steps.size == 0:
+    if len(log.route_path) < 2 or steps.size == 0:
         return 0.0
-    seg = np.diff(path, axis=0)  # (G, 2)
-    seg_len = np.linalg.norm(seg, axis=-1)
-    keep = seg_len > 1e-6
-    a, seg, seg_len = path[:-1][keep], seg[keep], seg_len[keep]
-    s0 = np.concatenate([[0.0], np.cumsum(seg_len)[:-1]])
-    p = np.asarray(g.xy, np.float64)[steps]  # (S, 2)
-    rel = p[:, None] - a[None]  # (S, G, 2)
-    t = np.clip((rel * seg[None]).sum(-1) / seg_len**2, 0.0, 1.0)  # (S, G)
-    d = np.linalg.norm(rel - t[..., None] * seg[None], axis=-1)
-    k = np.argmin(d, axis=1)  # (S,) nearest segment of each step
-    near = d[np.arange(len(steps)), k] <= ROUTE_REACH_M
-    arc = s0[k] + t[np.arange(len(steps)), k] * seg_len[k]
-    if not near.any():
+    along = _along_path(log.route_path, g.xy[steps])
+    if along is None:
         return 0.0
-    return float(arc[near].max() - arc[0])
+    arc, dist = along
+    near = dist <= ROUTE_REACH_M
+    return float(arc[near].max() - arc[0]) if near.any() else 0.0
 
 
 @register_metric("policy_ms_per_replan")
