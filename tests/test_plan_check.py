@@ -380,14 +380,29 @@ def test_brake_plans_follow_a_curved_lane_where_a_straight_plan_leaves_the_road(
 
 
 @pytest.mark.parametrize("brake", [None, 5.0])
-def test_checked_policy_holds_its_lane_when_every_free_proposal_leaves_the_road(brake):
+def test_checked_policy_keeps_its_lane_when_every_free_proposal_leaves_the_road(brake):
     plan, (ahead, side), speed = _first_plan(_drifting, brake)
     assert plan["free"] == 16 and plan["on_road"] == 0 and plan["fallback"] == (brake is not None)
     if brake is None:  # a drifting proposal: 48 m sideways by 8 s
         assert abs(side) == pytest.approx(48.0, abs=0.5)
-    else:  # holding its speed along its lane's centre (where highway-env spawns it)
-        assert ahead == pytest.approx(speed * T * DT, rel=0.01)
+    else:  # along its lane's centre (where highway-env spawns it) at the proposals' pace:
+        # their path length, speed ahead and 6 m/s aside
+        assert ahead == pytest.approx(np.hypot(speed, 6.0) * T * DT, rel=0.01)
         assert side == pytest.approx(0.0, abs=0.05)
+
+
+def test_free_pace_is_the_median_path_length_of_the_plans():
+    from motionlm.agent.plan_check import free_pace
+
+    last = np.array([10.0, 5.0, 1.0, 0.0, 8.0, 0.0, 5.0, 2.0])
+    xy = np.zeros((3, T, 2))
+    for r, v in enumerate((6.0, 8.0, 20.0)):  # straight on at 6, 8, 20 m/s
+        xy[r] = last[:2] + np.stack([v * t, 0 * t], -1)
+    xy[2, :, 1] += 3.0 * t  # and the fastest drifting aside: longer still
+    assert free_pace(xy, last) == pytest.approx(8.0 * t)
+    ring = np.stack([20 * np.cos(t / 4), 20 * np.sin(t / 4)], -1)  # 5 m/s round a 20-m circle
+    pace = free_pace(ring[None], np.array([20.0, 0.0, 0.0, 1.0, 0.0, 5.0, 5.0, 2.0]))
+    assert pace == pytest.approx(5.0 * t, rel=1e-3)  # the arc, less the chords' sag
 
 
 def test_checked_policy_steers_back_onto_the_road_from_just_off_it():
@@ -402,7 +417,7 @@ def test_checked_policy_steers_back_onto_the_road_from_just_off_it():
     plan, (ahead, side), speed = _first_plan(_drifting, 5.0, shift_y=outer + 2.8 - y0)
     assert plan["free"] == 16 and plan["on_road"] == 0 and plan["fallback"]
     assert side == pytest.approx(-2.8, abs=0.1)  # back to the centre of the lane it left
-    assert ahead == pytest.approx(speed * T * DT, rel=0.01)  # at its speed
+    assert ahead == pytest.approx(np.hypot(speed, 6.0) * T * DT, rel=0.01)  # at their pace
 
 
 def test_lane_plans_take_the_routes_branch_at_a_fork_the_lane_carries_on_past():
@@ -472,3 +487,64 @@ def test_checked_policy_leaves_the_roundabout_by_its_routes_exit():
     exit_road = ends[True]  # 8 s at 8 m/s: out along the exit's straight road
     assert abs(exit_road[0] - 2.0) < 1.0 and exit_road[1] < -42.5
     assert np.linalg.norm(ends[False]) == pytest.approx(24.0, abs=1.0)  # still on the ring
+
+
+def test_other_cars_move_in_their_lanes_frame_round_a_ring_and_straight_on_a_straight_lane():
+    from motionlm.agent.plan_check import follow_lanes, lane_centre_segments
+
+    a, b = lane_centre_segments(_ring_road(), np.zeros(3))
+    # On the outer ring (r = 24 m) at angle 0, 0.5 m outside its centre, counter-clockwise
+    # (+y) at 10 m/s, drifting outwards at 0.2 m/s; and a car crossing the ring radially.
+    p = np.array([[24.5, 0.0], [0.0, 22.0]])
+    heading = np.array([np.pi / 2, np.pi / 2])
+    disp = np.stack([np.stack([0.2 * t, 10.0 * t], -1), np.stack([0 * t, 10.0 * t], -1)])
+    disp[1] = np.stack([0.0 * t, 10.0 * t], -1)
+    xy, h, on = follow_lanes(p, heading, disp, a, b)
+    assert on.tolist() == [True, False]  # the second points across its lanes: straight on
+    assert xy[1] == pytest.approx(p[1] + disp[1]) and h[1] == pytest.approx(np.pi / 2)
+    r = np.linalg.norm(xy[0], axis=-1)
+    assert r == pytest.approx(24.5 + 0.2 * t, abs=0.1)  # round the ring at its offset + drift
+    arc = np.unwrap(np.arctan2(xy[0, :, 1], xy[0, :, 0])) * 24.0
+    assert arc[-1] == pytest.approx(10.0 * T * DT, rel=0.02)  # 80 m along the ring
+    tangent = np.unwrap(np.arctan2(xy[0, :, 1], xy[0, :, 0])) + np.pi / 2
+    assert np.abs(np.angle(np.exp(1j * (h[0] - tangent)))).max() < np.radians(6.0)  # turns
+    # On straight lanes the lane frame is the straight motion itself.
+    xs = np.linspace(-100.0, 300.0, 81)
+    sa = np.concatenate([np.stack([xs[:-1], np.full(80, y)], -1) for y in (0.0, 4.0)])
+    sb = np.concatenate([np.stack([xs[1:], np.full(80, y)], -1) for y in (0.0, 4.0)])
+    q = np.array([[10.0, 1.2], [30.0, 3.7]])
+    hd = np.array([0.05, -0.1])
+    dq = np.stack([np.stack([25.0 * t, 1.0 * t], -1), np.stack([20.0 * t, -2.0 * t], -1)])
+    xy, h, on = follow_lanes(q, hd, dq, sa, sb)
+    assert on.all() and np.abs(xy - (q[:, None] + dq)).max() < 1e-9
+    assert h == pytest.approx(np.broadcast_to(hd[:, None], h.shape))
+
+
+def test_a_ring_car_is_checked_round_the_ring_not_off_it_along_its_tangent():
+    """The ego waits at the ring's edge (on the outer lane, at 90 degrees); a context car on the
+    outer lane at 30 degrees comes round counter-clockwise at 10 m/s and is on the ego within
+    3 s. At constant velocity along its heading it runs off the ring and misses."""
+    from motionlm.agent.plan_check import forecast_others, lane_centre_segments
+
+    lanes = lane_centre_segments(_ring_road(), np.zeros(3))
+    f = np.zeros((N, H, 8), np.float32)
+    v = np.zeros((N, H), bool)
+    f[..., 6], f[..., 7] = 5.0, 2.0
+    f[0, -1, :4] = [0.0, 24.0, 0.0, -1.0]  # the ego, stopped, facing the centre
+    v[0] = True
+    th = np.radians(30.0)
+    f[5, -1, :6] = [24 * np.cos(th), 24 * np.sin(th), -np.sin(th), np.cos(th), 0, 0]
+    f[5, -1, 4:6] = 10.0 * f[5, -1, 2:4]
+    v[5] = True
+    xy = np.zeros((1, A, T, 2))
+    xy[:, 0] = [0.0, 24.0]  # the ego's plan: stay
+    xy[:, 1:, :, 0] = 200.0
+    v[1:4] = False
+    assert first_overlap_step(xy, f, v, DT).tolist() == [6]  # straight: free
+    fc = forecast_others(f, v, A, 6, DT, lanes=lanes)
+    first = first_overlap_step(xy, f, v, DT, forecast=fc)
+    # Round the ring: 25.1 m of arc to the ego; its front disc (1.67 m ahead) comes within the
+    # discs' reach (2 x 1.3 m) of the ego's middle one after 20.8 m, past 2.0 s: the 2.5-s step.
+    assert first.tolist() == [4]
+    off = forecast_others(f, v, A, 6, DT, CheckConfig(along_lanes=False), lanes=lanes)
+    assert first_overlap_step(xy, f, v, DT, forecast=off).tolist() == [6]

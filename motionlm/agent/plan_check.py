@@ -58,6 +58,9 @@ class CheckConfig:
     # traffic predicts a hard-braking lead to ease off (see docs/results.md). False: off.
     braking_others: bool = False
     accel_frames: int = 2
+    # Move the other cars in their lanes' frames where the check is given the lanes
+    # (`forecast_others`): round a curve with their lane rather than off it along the tangent.
+    along_lanes: bool = True
 
     def __post_init__(self) -> None:
         if not self.horizon_s > 0 or self.margin_m < 0:
@@ -126,6 +129,69 @@ def braking_xy(last: np.ndarray, decel: np.ndarray, t: np.ndarray) -> np.ndarray
     return last[:, None, _X : _Y + 1].astype(np.float64) + s[..., None] * u[:, None, :]
 
 
+@dataclass(frozen=True)
+class OthersForecast:
+    """The check's futures of the cars a rollout does not predict, window frame, at the
+    checked steps: the context cars (window slots A..N-1) at constant velocity and, with
+    cfg.braking_others, every other car (slots 1..N-1) braking on (`braking_decel`)."""
+
+    cv_xy: np.ndarray  # (N-A, Tc, 2)
+    cv_h: np.ndarray  # (N-A, Tc) headings
+    brake_xy: np.ndarray | None  # (N-1, Tc, 2); None without cfg.braking_others
+    brake_h: np.ndarray | None  # (N-1, Tc)
+
+
+def forecast_others(
+    agent_feat: np.ndarray,  # (N, H, F) window agent features (slots 0..A-1 = modeled)
+    agent_valid: np.ndarray,  # (N, H) bool
+    num_modeled: int,  # A
+    num_steps: int,  # Tc, the checked steps
+    token_dt: float,
+    cfg: CheckConfig | None = None,
+    hist_dt: float = 0.1,
+    lanes: tuple[np.ndarray, np.ndarray] | None = None,
+    reach_m: float = np.inf,
+) -> OthersForecast:
+    """The other cars' futures the check uses beside a rollout's (see OthersForecast). With
+    `lanes` (lane-centre segment starts and ends, same frame) and cfg.along_lanes, each
+    motion runs in the car's lane frame (`follow_lanes`): on a ring, round the ring rather
+    than off it along the tangent; on a straight lane, the same motion. Only cars that could
+    come within `reach_m` of the ego's start (its plans' farthest reach) plus their own
+    travel are put on lanes; the rest keep the straight motion, which cannot reach it either."""
+    cfg = cfg or CheckConfig()
+    A, Tc = int(num_modeled), int(num_steps)
+    last_raw = agent_feat[:, -1]  # (N, F), as stored (float32): the straight motions from it
+    last = last_raw.astype(np.float64)
+    N = len(last)
+    start_h = np.arctan2(last_raw[:, _SIN], last_raw[:, _COS]).astype(np.float64)
+    t = token_dt * np.arange(1, Tc + 1)  # (Tc,)
+    cv_disp = t[None, :, None] * last[A:, None, _VX : _VY + 1]  # (N-A, Tc, 2)
+    cv_xy = last[A:, None, _X : _Y + 1] + cv_disp
+    cv_h = np.broadcast_to(start_h[A:, None], (N - A, Tc)).copy()
+    brake_xy = brake_h = None
+    if cfg.braking_others:
+        dec = braking_decel(agent_feat, agent_valid, hist_dt, cfg.accel_frames)[1:]
+        brake_xy = braking_xy(last_raw[1:], dec, t)  # (N-1, Tc, 2)
+        brake_h = np.broadcast_to(start_h[1:, None], (N - 1, Tc)).copy()
+    if lanes is None or not cfg.along_lanes or len(lanes[0]) == 0:
+        return OthersForecast(cv_xy, cv_h, brake_xy, brake_h)
+    travel = 1.5 * np.hypot(last[:, _VX], last[:, _VY]) * t[-1]  # lane frame: <= 1.5 x straight
+    gap = np.hypot(*(last[:, _X : _Y + 1] - last[0, _X : _Y + 1]).T) - last[:, _LEN]
+    near = agent_valid[:, -1] & (gap <= reach_m + travel + 10.0)  # 10 m: the cars' extents
+    groups = [(np.arange(A, N), cv_xy, cv_h)]
+    if brake_xy is not None and brake_h is not None:
+        groups.append((np.arange(1, N), brake_xy, brake_h))
+    for cars, xy, h in groups:
+        k = np.flatnonzero(near[cars])
+        if len(k) == 0:
+            continue
+        c = cars[k]
+        p = last[c, _X : _Y + 1]
+        lane_xy, lane_h, _ = follow_lanes(p, start_h[c], xy[k] - p[:, None, :], *lanes)
+        xy[k], h[k] = lane_xy, lane_h
+    return OthersForecast(cv_xy, cv_h, brake_xy, brake_h)
+
+
 def first_overlap_step(
     rollout_xy: np.ndarray,  # (R, A, T, 2) window frame, slot 0 = ego
     agent_feat: np.ndarray,  # (N, H, F) window agent features (slots 0..A-1 = modeled)
@@ -133,15 +199,19 @@ def first_overlap_step(
     token_dt: float,
     cfg: CheckConfig | None = None,
     hist_dt: float = 0.1,
+    forecast: OthersForecast | None = None,
 ) -> np.ndarray:
     """(R,) int: index of the first future step at which the rollout's ego overlaps another car
     (modeled agents as the rollout predicts them, the rest at constant velocity; with
     cfg.braking_others also every other car braking on as its history shows, `braking_decel`
-    over frames `hist_dt` s apart); T_check (the number of checked steps) where it does not
-    within cfg.horizon_s."""
+    over frames `hist_dt` s apart: `forecast_others`, straight along the cars' motion unless a
+    `forecast` made with the lanes is given); T_check (the number of checked steps) where it
+    does not within cfg.horizon_s."""
     cfg = cfg or CheckConfig()
     R, A, T, _ = rollout_xy.shape
     Tc = checked_steps(T, token_dt, cfg)
+    if forecast is None:
+        forecast = forecast_others(agent_feat, agent_valid, A, Tc, token_dt, cfg, hist_dt)
     last = agent_feat[:, -1]  # (N, F)
     here = agent_valid[:, -1]
     length = np.where(here, last[:, _LEN], 0.0).astype(np.float64)
@@ -153,17 +223,14 @@ def first_overlap_step(
     mod = _discs(xy, mod_h, np.broadcast_to(length[:A], (R, A)))  # (R, A, Tc, 3, 2)
     ego, mod = mod[:, 0], mod[:, 1:]  # (R, Tc, 3, 2), (R, A-1, Tc, 3, 2)
     N = len(last)
-    t = token_dt * np.arange(1, Tc + 1)  # (Tc,)
-    cv_xy = last[A:, None, _X : _Y + 1] + t[None, :, None] * last[A:, None, _VX : _VY + 1]
-    cv_h = np.broadcast_to(start_h[A:, None], (N - A, Tc))
-    cv = _discs(cv_xy.astype(np.float64), cv_h, length[A:])  # (N-A, Tc, 3, 2)
+    cv = _discs(forecast.cv_xy, forecast.cv_h, length[A:])  # (N-A, Tc, 3, 2)
     others = np.concatenate([mod, np.broadcast_to(cv[None], (R, *cv.shape))], axis=1)
     ok = np.broadcast_to(here[1:], (R, N - 1))
     reach = radius[0] + radius[1:]  # (N-1,)
     if cfg.braking_others:  # every other car once more, braking on (N-1 more "cars")
-        dec = braking_decel(agent_feat, agent_valid, hist_dt, cfg.accel_frames)[1:]
-        bxy = braking_xy(last[1:], dec, t)  # (N-1, Tc, 2)
-        br = _discs(bxy, np.broadcast_to(start_h[1:, None], (N - 1, Tc)), length[1:])
+        if forecast.brake_xy is None or forecast.brake_h is None:
+            raise ValueError("first_overlap_step: cfg.braking_others needs a braking forecast")
+        br = _discs(forecast.brake_xy, forecast.brake_h, length[1:])
         others = np.concatenate([others, np.broadcast_to(br[None], (R, *br.shape))], axis=1)
         ok = np.concatenate([ok, ok], axis=1)
         reach = np.concatenate([reach, reach])
@@ -334,6 +401,16 @@ def lane_plans(
     return [centre + (off + (k * LANE_WIDTH_M - off) * w)[:, None] * normal for k in lanes]
 
 
+def free_pace(ego_xy: np.ndarray, ego_last: np.ndarray) -> np.ndarray:
+    """(T,) the distance the ego travels by each token time in the median of the plans
+    `ego_xy` (R, T, 2) (their path lengths from the ego's last window state `ego_last` (F,),
+    step by step): the pace the model proposes, for a plan that keeps it along the lane."""
+    xy = np.asarray(ego_xy, np.float64)
+    start = np.broadcast_to(np.asarray(ego_last[_X : _Y + 1], np.float64), (len(xy), 1, 2))
+    steps = np.linalg.norm(np.diff(np.concatenate([start, xy], axis=1), axis=1), axis=-1)
+    return np.median(np.cumsum(steps, axis=1), axis=0)
+
+
 ROUTE_REACH_M = 6.0  # a route this far from the ego is followed (a two-lane ring: either lane)
 
 
@@ -379,41 +456,145 @@ def lane_path(
     s: np.ndarray,  # (T,) arc lengths >= 0 to sample
 ) -> tuple[np.ndarray, np.ndarray]:
     """Points (T, 2) at arc lengths `s` along the lane centre from `start`, and the unit
-    normals (T, 2) to the left of the direction there. It marches LANE_STEP_M at a time along
-    the nearest lane-centre segment that points within 45 degrees of the current direction
-    (so it turns with a curve and carries on into the lane a joint leads to), and goes on
-    straight where no such segment is within a lane width (the map ends)."""
+    normals (T, 2) to the left of the direction there: `lane_paths` for one start."""
+    xy, normal = lane_paths(
+        np.asarray(start, np.float64)[None],
+        np.asarray(direction, np.float64)[None],
+        seg_a,
+        seg_b,
+        np.asarray(s, np.float64)[None],
+    )
+    return xy[0], normal[0]
+
+
+def lane_paths(
+    start: np.ndarray,  # (M, 2) points on lane centres
+    direction: np.ndarray,  # (M, 2) unit, each lane's direction of travel there
+    seg_a: np.ndarray,  # (G, 2) lane-centre segment starts
+    seg_b: np.ndarray,  # (G, 2) ends
+    s: np.ndarray,  # (M, T) arc lengths >= 0 to sample
+) -> tuple[np.ndarray, np.ndarray]:
+    """Points (M, T, 2) at arc lengths `s` along the lane centres from `start`, and the unit
+    normals (M, T, 2) to the left of the direction there. Each path marches LANE_STEP_M at a
+    time along the nearest lane-centre segment that points within 45 degrees of its current
+    direction (so it turns with a curve and carries on into the lane a joint leads to), and
+    goes on straight where no such segment is within half a lane width (the map ends)."""
     a, b = np.asarray(seg_a, np.float64), np.asarray(seg_b, np.float64)
     seg = b - a
     len2 = np.maximum((seg**2).sum(-1), 1e-9)
     unit = seg / np.sqrt(len2)[:, None]
+    left_g = np.stack([-unit[:, 1], unit[:, 0]], axis=-1)  # (G, 2)
     s = np.asarray(s, np.float64)
+    M = len(s)
     n_steps = int(np.ceil(float(s.max(initial=0.0)) / LANE_STEP_M)) + 1
-    pts = np.empty((n_steps + 1, 2))
-    dirs = np.empty((n_steps + 1, 2))
-    c, u = np.asarray(start, np.float64), np.asarray(direction, np.float64)
-    pts[0], dirs[0] = c, u
+    pts = np.empty((M, n_steps + 1, 2))
+    dirs = np.empty((M, n_steps + 1, 2))
+    c = np.array(start, np.float64).reshape(M, 2)
+    u = np.array(direction, np.float64).reshape(M, 2)
+    pts[:, 0], dirs[:, 0] = c, u
+    rows = np.arange(M)
     for i in range(1, n_steps + 1):
-        q = c + LANE_STEP_M * u
-        along = unit @ u  # (G,) signed agreement of each segment with the direction
-        w = np.clip(((q - a) * seg).sum(-1) / len2, 0.0, 1.0)
-        near = a + w[:, None] * seg
-        dist = np.linalg.norm(q - near, axis=-1)
-        dist = np.where(np.abs(along) > np.cos(np.pi / 4), dist, np.inf)
-        j = int(np.argmin(dist)) if len(dist) else -1
-        if j >= 0 and dist[j] < LANE_WIDTH_M / 2:
+        q = c + LANE_STEP_M * u  # (M, 2)
+        if len(a):
+            along = u[:, None, 0] * unit[None, :, 0] + u[:, None, 1] * unit[None, :, 1]  # (M, G)
+            qa = q[:, None, :] - a[None]  # (M, G, 2)
+            w = np.clip((qa * seg[None]).sum(-1) / len2, 0.0, 1.0)
+            dist = np.linalg.norm(qa - w[..., None] * seg[None], axis=-1)
+            dist = np.where(np.abs(along) > np.cos(np.pi / 4), dist, np.inf)
+            j = np.argmin(dist, axis=1)  # (M,)
+            ok = dist[rows, j] < LANE_WIDTH_M / 2
             # back onto the segment's line (its extension past a lane that ends: straight on)
-            left = np.array([-unit[j, 1], unit[j, 0]])
-            q = q - ((q - a[j]) @ left) * left
-            u = unit[j] * np.sign(along[j])
+            back = (qa[rows, j] * left_g[j]).sum(-1)[:, None] * left_g[j]
+            q = np.where(ok[:, None], q - back, q)
+            u = np.where(ok[:, None], unit[j] * np.sign(along[rows, j])[:, None], u)
         c = q
-        pts[i], dirs[i] = c, u
-    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=-1))])
-    x = np.interp(s, arc, pts[:, 0])
-    y = np.interp(s, arc, pts[:, 1])
-    k = np.clip(np.searchsorted(arc, s, side="right") - 1, 0, n_steps)
-    normal = np.stack([-dirs[k, 1], dirs[k, 0]], axis=-1)
-    return np.stack([x, y], axis=-1), normal
+        pts[:, i], dirs[:, i] = c, u
+    step = np.linalg.norm(np.diff(pts, axis=1), axis=-1)  # (M, n_steps)
+    arc = np.concatenate([np.zeros((M, 1)), np.cumsum(step, axis=1)], axis=1)
+    out = np.empty((M, s.shape[1], 2))
+    normal = np.empty((M, s.shape[1], 2))
+    for m in range(M):
+        out[m, :, 0] = np.interp(s[m], arc[m], pts[m, :, 0])
+        out[m, :, 1] = np.interp(s[m], arc[m], pts[m, :, 1])
+        k = np.clip(np.searchsorted(arc[m], s[m], side="right") - 1, 0, n_steps)
+        normal[m] = np.stack([-dirs[m, k, 1], dirs[m, k, 0]], axis=-1)
+    return out, normal
+
+
+def _tangent(
+    a: np.ndarray, b: np.ndarray, unit: np.ndarray, j: np.ndarray, w: np.ndarray
+) -> np.ndarray:
+    """(M, 2) unit tangents of the polylines at fraction w (M,) along segments j (M,): the
+    segment's direction blended towards its neighbour's in the half nearer the joint (a
+    chord's direction is a curve's tangent only at its middle; 5-m chords of a 24-m ring are
+    12 degrees apart, enough to send a car 3 m sideways in 3 s)."""
+    # the neighbours: a segment ending where j starts / starting where j ends (a lane's next
+    # point, or the next lane's first at a joint), running the same way within 45 degrees
+    same_way = unit[j] @ unit.T > np.cos(np.pi / 4)  # (M, G)
+    to_prev = np.where(same_way, np.linalg.norm(b[None] - a[j][:, None], axis=-1), np.inf)
+    to_next = np.where(same_way, np.linalg.norm(a[None] - b[j][:, None], axis=-1), np.inf)
+    prev, nxt = to_prev.argmin(axis=1), to_next.argmin(axis=1)
+    rows = np.arange(len(j))
+    has_prev, has_next = to_prev[rows, prev] < 1e-3, to_next[rows, nxt] < 1e-3
+    k = np.where(w < 0.5, prev, nxt)
+    share = np.where(w < 0.5, (0.5 - w) * has_prev, (w - 0.5) * has_next)  # 0 .. 0.5
+    t = (1.0 - share)[:, None] * unit[j] + share[:, None] * unit[k]
+    return t / np.maximum(np.linalg.norm(t, axis=-1, keepdims=True), 1e-9)
+
+
+def follow_lanes(
+    p: np.ndarray,  # (M, 2) cars' positions
+    heading: np.ndarray,  # (M,) their headings
+    disp: np.ndarray,  # (M, T, 2) straight-line displacements from p (a motion model's)
+    seg_a: np.ndarray,  # (G, 2) lane-centre segment starts
+    seg_b: np.ndarray,  # (G, 2) ends
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The same motions in each car's lane frame: positions (M, T, 2), headings (M, T) and
+    (M,) bool, whether the car was put on a lane. A car on a lane (a lane-centre segment
+    within LANE_WIDTH_M whose direction is within 45 degrees of its heading) moves the
+    displacement's component along the lane's direction along the lane's centre line
+    (`lane_paths`) and the sideways component across it, from its own offset, keeping its
+    heading relative to the lane: on a straight lane that is the straight motion itself, on a
+    curve (a roundabout's ring) the car turns with its lane where the straight motion runs off
+    it. Cars on no lane, or moving backwards along theirs, keep the straight motion."""
+    p = np.asarray(p, np.float64)
+    heading = np.asarray(heading, np.float64)
+    disp = np.asarray(disp, np.float64)
+    xy = p[:, None, :] + disp
+    h = np.broadcast_to(heading[:, None], disp.shape[:2]).copy()
+    on = np.zeros(len(p), bool)
+    a, b = np.asarray(seg_a, np.float64), np.asarray(seg_b, np.float64)
+    if len(a) == 0 or len(p) == 0:
+        return xy, h, on
+    seg = b - a
+    len2 = np.maximum((seg**2).sum(-1), 1e-9)
+    unit = seg / np.sqrt(len2)[:, None]
+    hu = np.stack([np.cos(heading), np.sin(heading)], axis=-1)  # (M, 2)
+    along = hu @ unit.T  # (M, G)
+    pa = p[:, None, :] - a[None]
+    w = np.clip((pa * seg[None]).sum(-1) / len2, 0.0, 1.0)
+    near = a[None] + w[..., None] * seg[None]  # (M, G, 2)
+    dist = np.linalg.norm(p[:, None, :] - near, axis=-1)
+    dist = np.where(np.abs(along) > np.cos(np.pi / 4), dist, np.inf)
+    j = np.argmin(dist, axis=1)
+    rows = np.arange(len(p))
+    d = _tangent(a, b, unit, j, w[rows, j]) * np.sign(along[rows, j])[:, None]  # (M, 2)
+    n = np.stack([-d[:, 1], d[:, 0]], axis=-1)
+    long = (disp * d[:, None, :]).sum(-1)  # (M, T)
+    lat = (disp * n[:, None, :]).sum(-1)
+    on = (dist[rows, j] < LANE_WIDTH_M) & (long >= -1e-9).all(axis=1)
+    if not on.any():
+        return xy, h, on
+    idx = np.flatnonzero(on)
+    off = ((p[idx] - near[idx, j[idx]]) * n[idx]).sum(-1)  # (K,)
+    centre, normal = lane_paths(
+        near[idx, j[idx]], d[idx], a, b, np.maximum.accumulate(np.maximum(long[idx], 0.0), axis=1)
+    )
+    xy[idx] = centre + (off[:, None] + lat[idx])[..., None] * normal
+    lane_h = np.arctan2(-normal[..., 0], normal[..., 1])  # the direction is the normal's right
+    rel = heading[idx] - np.arctan2(d[idx, 1], d[idx, 0])
+    h[idx] = lane_h + rel[:, None]
+    return xy, h, on
 
 
 def brake_first_overlap(
@@ -424,12 +605,15 @@ def brake_first_overlap(
     token_dt: float,
     cfg: CheckConfig | None = None,
     hist_dt: float = 0.1,
+    forecast: OthersForecast | None = None,
 ) -> int:
     """The braking plan's first overlap step in the worst case over the rollouts' predictions
-    of the other modeled agents (the unmodeled ones at constant velocity, as for proposals)."""
+    of the other modeled agents (the unmodeled ones as `forecast` has them, as for proposals)."""
     xy = np.array(rollout_xy, np.float64, copy=True)
     xy[:, 0] = brake_xy
-    return int(first_overlap_step(xy, agent_feat, agent_valid, token_dt, cfg, hist_dt).min())
+    return int(
+        first_overlap_step(xy, agent_feat, agent_valid, token_dt, cfg, hist_dt, forecast).min()
+    )
 
 
 def safe_rollouts(

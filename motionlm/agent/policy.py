@@ -781,6 +781,7 @@ class ModelPolicy(PlanFollower):
                 CheckConfig,
                 checked_steps,
                 first_overlap_step,
+                forecast_others,
                 lane_centre_segments,
                 leaves_road,
                 safe_rollouts,
@@ -788,11 +789,28 @@ class ModelPolicy(PlanFollower):
 
             check = CheckConfig(braking_others=self.check_braking_others)
             hist_dt = self.token_dt / f.steps_per_token
-            args = (w.agent_feat, w.agent_valid, self.token_dt, check, hist_dt)
-            first = first_overlap_step(xy, *args)
             seg_a, seg_b = lane_centre_segments(scene.road, w.origin)
-            off = leaves_road(xy[:, 0], seg_a, seg_b, self.token_dt, check)
             Tc = checked_steps(xy.shape[2], self.token_dt, check)
+            # The ego's farthest reach within the check: its proposals' or holding its speed.
+            ego_last = w.agent_feat[0, -1].astype(np.float64)
+            reach = max(
+                float(np.linalg.norm(xy[:, 0, :Tc] - ego_last[:2], axis=-1).max(initial=0.0)),
+                float(np.hypot(ego_last[4], ego_last[5])) * Tc * self.token_dt,
+            )
+            forecast = forecast_others(
+                w.agent_feat,
+                w.agent_valid,
+                xy.shape[1],
+                Tc,
+                self.token_dt,
+                check,
+                hist_dt,
+                lanes=(seg_a, seg_b),
+                reach_m=reach,
+            )
+            args = (w.agent_feat, w.agent_valid, self.token_dt, check, hist_dt, forecast)
+            first = first_overlap_step(xy, *args)
+            off = leaves_road(xy[:, 0], seg_a, seg_b, self.token_dt, check)
             keep = safe_rollouts(first, Tc, off)
             free = int((first >= Tc).sum())
             on_road = int((~off).sum())
@@ -802,6 +820,8 @@ class ModelPolicy(PlanFollower):
                     BRAKE_SHIFT_S,
                     brake_first_overlap,
                     brake_plans,
+                    free_pace,
+                    lane_plans,
                 )
 
                 ego, T = w.agent_feat[0, -1], xy.shape[2]
@@ -809,9 +829,12 @@ class ModelPolicy(PlanFollower):
                 lanes = (seg_a, seg_b)
                 dt = self.token_dt
                 cands = brake_plans(ego, T, dt, self.check_brake, *lanes, route=route)
-                if free:  # free proposals, all leaving the road: hold the lane first
+                if free:  # free proposals, all leaving the road: keep their pace, in lane
                     hold = brake_plans(ego, T, dt, 0.0, *lanes, lanes=(0,), route=route)
-                    cands = [*hold, *cands]
+                    pace = lane_plans(
+                        ego, free_pace(xy[first >= Tc, 0], ego), dt, *lanes, (0,), route
+                    )
+                    cands = [*pace, *hold, *cands]
                 # Overlapping everywhere: the latest overlap; else the first free one.
                 best, best_first = None, int(first.max()) if free == 0 else Tc - 1
                 # A candidate counts as on the road once its move into a lane centre is done
