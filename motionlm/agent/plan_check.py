@@ -7,6 +7,10 @@ future overlaps another car within `horizon_s`:
 * the other modeled agents (window slots 1..A-1) move as the same rollout predicts them (the
   joint future the ego's plan was sampled with),
 * every other car of the window's context moves at constant velocity from its last state,
+  in its lane's frame where the check is given the scene's lanes (`forecast_others`,
+  `follow_lanes`): the motion's component along the lane runs along the lane's centre line
+  and the rest across it, so a car on a roundabout's ring is predicted round the ring, not off
+  it along its tangent; on a straight lane this is the straight motion itself,
 
 and, among the rest, the rollouts whose ego leaves the lanes (its centre farther than
 `lane_half_width_m` from every lane-centre polyline of the scene's road; highway-env lanes are
@@ -24,13 +28,15 @@ stay on the road are checked against each rollout's prediction of the other cars
 whose first overlap, in the worst rollout, comes latest is followed when that is later than
 the best proposal's. From just off the road, a plan back into a lane centre counts as on the
 road once its move is done (`BRAKE_SHIFT_S`). Where proposals are free but every free one
-leaves the road, it tries holding its speed back into its lane centre, then the braking plans,
+leaves the road, it tries keeping their pace (`free_pace`, the median distance they travel)
+along its lane back into the lane's centre, then holding its speed, then the braking plans,
 and follows the first that is free and on the road. Where the road gives the ego a route
 (the policy's `route`: the roundabout's navigation route to its exit, never a model input)
 and the ego is on it, the fallback plans run along the route (`route_path`) rather than the
 lane's own line, which on a ring carries on round past the exit.
 `CheckConfig.braking_others` (the policy's `check_braking_others`) also checks every plan
-against the other cars braking on at the deceleration their history shows.
+against the other cars braking on at the deceleration their history shows (in their lanes'
+frames too).
 
 This is a planner built on the model's proposals, not the model: evaluation reports name the
 plan choice, and the model's own numbers are the `mode` / `greedy` rows.

@@ -658,8 +658,8 @@ class ModelPolicy(PlanFollower):
         self.hysteresis_tokens = int(hysteresis_tokens)
         # "checked" only: where every proposal overlaps another car, brake at check_brake
         # m/s^2 along the lane (own lane or either neighbour) if that overlaps later, and where
-        # every free proposal leaves the road, hold the lane (None: off; see plan_check); on
-        # a road with a route (`reset`), these plans follow the route.
+        # every free proposal leaves the road, keep the lane at their pace (None: off; see
+        # plan_check); on a road with a route (`reset`), these plans follow the route.
         if check_brake is not None and (plan_choice != "checked" or not 0 < check_brake <= 6.0):
             raise PolicyError(
                 f"check_brake={check_brake}: needs plan_choice='checked' (got {plan_choice!r}) "

@@ -203,8 +203,8 @@ def add_cli(parser: argparse.ArgumentParser) -> None:
         metavar="A",
         help="--plan-choice checked: where every proposal runs into another car within 3 s, "
         "brake at A m/s^2 (0 < A <= 6) along the lane into its centre or a neighbour's if "
-        "that runs into it later; where every free proposal leaves the road, hold the lane "
-        "(on a road with a route, the roundabout's: the route) (default: off)",
+        "that runs into it later; where every free proposal leaves the road, keep the lane at "
+        "their pace (on a road with a route, the roundabout's: the route) (default: off)",
     )
     parser.add_argument(
         "--check-braking-others",
