@@ -548,3 +548,22 @@ def test_a_ring_car_is_checked_round_the_ring_not_off_it_along_its_tangent():
     assert first.tolist() == [4]
     off = forecast_others(f, v, A, 6, DT, CheckConfig(along_lanes=False), lanes=lanes)
     assert first_overlap_step(xy, f, v, DT, forecast=off).tolist() == [6]
+
+
+def test_followers_are_the_cars_behind_in_the_egos_line_and_the_fallback_leaves_them_out():
+    from motionlm.agent.plan_check import brake_first_overlap, brake_plan, followers
+
+    f, v, base = straight_road(lead_gap=None)
+    for slot, (x, y, h) in {5: (-9.0, 0.5, 0.0), 6: (-9.0, 4.0, 0.0), 7: (20.0, 0.0, 0.0)}.items():
+        f[slot, -1, :6] = [x, y, np.cos(h), np.sin(h), 20.0 * np.cos(h), 0.0]
+        v[slot] = True
+    f[8, -1, :6] = [-9.0, 0.0, -1.0, 0.0, -20.0, 0.0]  # behind, the other way
+    v[8] = True
+    who = followers(f, v)
+    assert np.flatnonzero(who).tolist() == [5]  # not the next lane's, the lead, the oncoming
+    # Braking at 6 m/s^2 from 20 m/s with a car 9 m behind at 20 m/s: it drives into the ego.
+    xy = np.repeat(base, 1, axis=0)
+    b = brake_plan(f[0, -1].astype(np.float64), T, DT, 6.0)
+    f[7, -1, 0] = 200.0  # the lead out of the way
+    assert brake_first_overlap(xy, b, f, v, DT) < 6
+    assert brake_first_overlap(xy, b, f, v, DT, ignore=who) == 6

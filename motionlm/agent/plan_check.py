@@ -24,7 +24,10 @@ the ego may instead brake at a fixed deceleration along its lane, into the centr
 or of the lane to either side. The plans follow the lane's centre line (`lane_path`), so on a
 curve (a roundabout's entry or ring) they stay in the lane where a straight plan along the
 lane's tangent would leave the road; on a straight lane the two are the same. Those that
-stay on the road are checked against each rollout's prediction of the other cars; the one
+stay on the road are checked against each rollout's prediction of the other cars (but not
+the ego's followers, `followers`, left to react to it as highway-env's drivers brake for the
+car ahead: checked as driving on, a follower rear-ends every braking plan and the fallback
+never yields); the one
 whose first overlap, in the worst rollout, comes latest is followed when that is later than
 the best proposal's. From just off the road, a plan back into a lane centre counts as on the
 road once its move is done (`BRAKE_SHIFT_S`). Where proposals are free but every free one
@@ -198,6 +201,24 @@ def forecast_others(
     return OthersForecast(cv_xy, cv_h, brake_xy, brake_h)
 
 
+def followers(agent_feat: np.ndarray, agent_valid: np.ndarray) -> np.ndarray:
+    """(N,) bool: the cars following the ego (window slot 0): behind its centre along its
+    heading, within FOLLOWER_ASIDE_M of that line, heading within 45 degrees of it."""
+    last = agent_feat[:, -1].astype(np.float64)
+    u = np.array([last[0, _COS], last[0, _SIN]])
+    u /= max(float(np.linalg.norm(u)), 1e-9)
+    d = last[:, _X : _Y + 1] - last[0, _X : _Y + 1]
+    along, aside = d @ u, d @ np.array([-u[1], u[0]])
+    h = last[:, _COS : _SIN + 1]
+    same_way = h @ u > np.cos(np.pi / 4) * np.linalg.norm(h, axis=-1)
+    out = agent_valid[:, -1] & (along < 0) & (np.abs(aside) < FOLLOWER_ASIDE_M) & same_way
+    out[0] = False
+    return out
+
+
+FOLLOWER_ASIDE_M = 3.0  # a follower's centre this close to the line behind the ego
+
+
 def first_overlap_step(
     rollout_xy: np.ndarray,  # (R, A, T, 2) window frame, slot 0 = ego
     agent_feat: np.ndarray,  # (N, H, F) window agent features (slots 0..A-1 = modeled)
@@ -206,20 +227,21 @@ def first_overlap_step(
     cfg: CheckConfig | None = None,
     hist_dt: float = 0.1,
     forecast: OthersForecast | None = None,
+    ignore: np.ndarray | None = None,
 ) -> np.ndarray:
     """(R,) int: index of the first future step at which the rollout's ego overlaps another car
     (modeled agents as the rollout predicts them, the rest at constant velocity; with
     cfg.braking_others also every other car braking on as its history shows, `braking_decel`
     over frames `hist_dt` s apart: `forecast_others`, straight along the cars' motion unless a
     `forecast` made with the lanes is given); T_check (the number of checked steps) where it
-    does not within cfg.horizon_s."""
+    does not within cfg.horizon_s. Cars marked in `ignore` (N,) bool are not checked."""
     cfg = cfg or CheckConfig()
     R, A, T, _ = rollout_xy.shape
     Tc = checked_steps(T, token_dt, cfg)
     if forecast is None:
         forecast = forecast_others(agent_feat, agent_valid, A, Tc, token_dt, cfg, hist_dt)
     last = agent_feat[:, -1]  # (N, F)
-    here = agent_valid[:, -1]
+    here = agent_valid[:, -1] if ignore is None else agent_valid[:, -1] & ~ignore
     length = np.where(here, last[:, _LEN], 0.0).astype(np.float64)
     radius = np.where(here, 0.5 * last[:, _WID], 0.0).astype(np.float64) + cfg.margin_m
     start_h = np.arctan2(last[:, _SIN], last[:, _COS]).astype(np.float64)
@@ -612,13 +634,16 @@ def brake_first_overlap(
     cfg: CheckConfig | None = None,
     hist_dt: float = 0.1,
     forecast: OthersForecast | None = None,
+    ignore: np.ndarray | None = None,
 ) -> int:
     """The braking plan's first overlap step in the worst case over the rollouts' predictions
     of the other modeled agents (the unmodeled ones as `forecast` has them, as for proposals)."""
     xy = np.array(rollout_xy, np.float64, copy=True)
     xy[:, 0] = brake_xy
     return int(
-        first_overlap_step(xy, agent_feat, agent_valid, token_dt, cfg, hist_dt, forecast).min()
+        first_overlap_step(
+            xy, agent_feat, agent_valid, token_dt, cfg, hist_dt, forecast, ignore
+        ).min()
     )
 
 

@@ -820,6 +820,7 @@ class ModelPolicy(PlanFollower):
                     BRAKE_SHIFT_S,
                     brake_first_overlap,
                     brake_plans,
+                    followers,
                     free_pace,
                     lane_plans,
                 )
@@ -840,12 +841,16 @@ class ModelPolicy(PlanFollower):
                 # A candidate counts as on the road once its move into a lane centre is done
                 # (BRAKE_SHIFT_S): from just off the road, the way back is one.
                 k0 = max(round(BRAKE_SHIFT_S / self.token_dt) - 1, 0)
+                # A follower is left to react to the fallback (highway-env's drivers brake for
+                # the car ahead): checked as the rollouts or the forecasts have it drive on, it
+                # rear-ends every braking plan, and the fallback never yields.
+                behind = followers(w.agent_feat, w.agent_valid)
                 for i, b in enumerate(cands):  # own lane first: it wins ties
                     if (i or free) and leaves_road(
                         b[None, k0:], seg_a, seg_b, self.token_dt, check
                     )[0]:
                         continue
-                    fb = brake_first_overlap(xy, b, *args)
+                    fb = brake_first_overlap(xy, b, *args, ignore=behind)
                     if fb > best_first:
                         best, best_first = b, fb
                         if free:
