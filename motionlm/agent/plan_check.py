@@ -19,18 +19,17 @@ that remain (if every rollout overlaps, those whose first overlap comes latest; 
 collision-free one leaves the road, the collision-free ones). Cars are three discs along their
 length (radius half the width plus `margin_m`), oriented by their direction of motion.
 
-A fallback (`brake_plans`, the policy's `check_brake`): where every proposal overlaps,
-the ego may instead brake at a fixed deceleration along its lane, into the centre of that lane
-or of the lane to either side. The plans follow the lane's centre line (`lane_path`), so on a
-curve (a roundabout's entry or ring) they stay in the lane where a straight plan along the
-lane's tangent would leave the road; on a straight lane the two are the same. Those that
-stay on the road are checked against each rollout's prediction of the other cars (but not
-the ego's followers, `followers`, left to react to it as highway-env's drivers brake for the
-car ahead: checked as driving on, a follower rear-ends every braking plan and the fallback
-never yields); the one
-whose first overlap, in the worst rollout, comes latest is followed when that is later than
-the best proposal's. From just off the road, a plan back into a lane centre counts as on the
-road once its move is done (`BRAKE_SHIFT_S`). Where proposals are free but every free one
+A fallback (`brake_plans`, the policy's `check_brake`): where every proposal overlaps, the ego
+may instead brake at a fixed deceleration along its lane, into the centre of that lane or of
+the lane to either side. The plans follow the lane's centre line (`lane_path`), so on a curve
+(a roundabout's entry or ring) they stay in the lane where a straight plan along the lane's
+tangent would leave the road; on a straight lane the two are the same. Those that stay on the
+road are checked against each rollout's prediction of the other cars (but not the ego's
+followers, `followers`, left to react to it as highway-env's drivers brake for the car ahead:
+checked as driving on, a follower rear-ends every braking plan and the fallback never yields);
+the one whose first overlap, in the worst rollout, comes latest is followed when that is later
+than the best proposal's. From just off the road, a plan back into a lane centre counts as on
+the road once its move is done (`BRAKE_SHIFT_S`). Where proposals are free but every free one
 leaves the road, it tries keeping their pace (`free_pace`, the median distance they travel)
 along its lane back into the lane's centre, then holding its speed, then the braking plans,
 and follows the first that is free and on the road. Where the road gives the ego a route
