@@ -140,13 +140,17 @@ def braking_xy(last: np.ndarray, decel: np.ndarray, t: np.ndarray) -> np.ndarray
 @dataclass(frozen=True)
 class OthersForecast:
     """The check's futures of the cars a rollout does not predict, window frame, at the
-    checked steps: the context cars (window slots A..N-1) at constant velocity and, with
-    cfg.braking_others, every other car (slots 1..N-1) braking on (`braking_decel`)."""
+    checked steps, one row per (car, motion): the context cars (window slots A..N-1) at
+    constant velocity, with cfg.braking_others every other car (slots 1..N-1) braking on
+    (`braking_decel`), and with the lanes the same motions in the cars' lanes' frames where
+    those differ. A car appears once per motion; the check counts an overlap with any."""
 
-    cv_xy: np.ndarray  # (N-A, Tc, 2)
-    cv_h: np.ndarray  # (N-A, Tc) headings
-    brake_xy: np.ndarray | None  # (N-1, Tc, 2); None without cfg.braking_others
-    brake_h: np.ndarray | None  # (N-1, Tc)
+    cars: np.ndarray  # (K,) int window slots
+    xy: np.ndarray  # (K, Tc, 2)
+    heading: np.ndarray  # (K, Tc)
+
+
+LANE_FRAME_DIFF_M = 0.5  # a lane-frame motion this far from the straight one is checked too
 
 
 def forecast_others(
@@ -162,10 +166,13 @@ def forecast_others(
 ) -> OthersForecast:
     """The other cars' futures the check uses beside a rollout's (see OthersForecast). With
     `lanes` (lane-centre segment starts and ends, same frame) and cfg.along_lanes, each
-    motion runs in the car's lane frame (`follow_lanes`): on a ring, round the ring rather
-    than off it along the tangent; on a straight lane, the same motion. Only cars that could
-    come within `reach_m` of the ego's start (its plans' farthest reach) plus their own
-    travel are put on lanes; the rest keep the straight motion, which cannot reach it either."""
+    straight motion is also moved into the car's lane frame (`follow_lanes`) and checked
+    beside it where the two part by more than LANE_FRAME_DIFF_M: on a ring the straight motion
+    runs off along the tangent and the lane-frame one round the ring; on a merge ramp the
+    straight one heads into the main road, where the car is going, and the lane-frame one
+    along the ramp. On straight lanes they are the same, and only the straight one is checked.
+    Only cars that could come within `reach_m` of the ego's start (its plans' farthest reach)
+    plus their own travel are put on lanes."""
     cfg = cfg or CheckConfig()
     A, Tc = int(num_modeled), int(num_steps)
     last_raw = agent_feat[:, -1]  # (N, F), as stored (float32): the straight motions from it
@@ -173,31 +180,31 @@ def forecast_others(
     N = len(last)
     start_h = np.arctan2(last_raw[:, _SIN], last_raw[:, _COS]).astype(np.float64)
     t = token_dt * np.arange(1, Tc + 1)  # (Tc,)
-    cv_disp = t[None, :, None] * last[A:, None, _VX : _VY + 1]  # (N-A, Tc, 2)
-    cv_xy = last[A:, None, _X : _Y + 1] + cv_disp
-    cv_h = np.broadcast_to(start_h[A:, None], (N - A, Tc)).copy()
-    brake_xy = brake_h = None
+    cars = [np.arange(A, N)]
+    xy = [last[A:, None, _X : _Y + 1] + t[None, :, None] * last[A:, None, _VX : _VY + 1]]
     if cfg.braking_others:
         dec = braking_decel(agent_feat, agent_valid, hist_dt, cfg.accel_frames)[1:]
-        brake_xy = braking_xy(last_raw[1:], dec, t)  # (N-1, Tc, 2)
-        brake_h = np.broadcast_to(start_h[1:, None], (N - 1, Tc)).copy()
-    if lanes is None or not cfg.along_lanes or len(lanes[0]) == 0:
-        return OthersForecast(cv_xy, cv_h, brake_xy, brake_h)
-    travel = 1.5 * np.hypot(last[:, _VX], last[:, _VY]) * t[-1]  # lane frame: <= 1.5 x straight
-    gap = np.hypot(*(last[:, _X : _Y + 1] - last[0, _X : _Y + 1]).T) - last[:, _LEN]
-    near = agent_valid[:, -1] & (gap <= reach_m + travel + 10.0)  # 10 m: the cars' extents
-    groups = [(np.arange(A, N), cv_xy, cv_h)]
-    if brake_xy is not None and brake_h is not None:
-        groups.append((np.arange(1, N), brake_xy, brake_h))
-    for cars, xy, h in groups:
-        k = np.flatnonzero(near[cars])
-        if len(k) == 0:
-            continue
-        c = cars[k]
-        p = last[c, _X : _Y + 1]
-        lane_xy, lane_h, _ = follow_lanes(p, start_h[c], xy[k] - p[:, None, :], *lanes)
-        xy[k], h[k] = lane_xy, lane_h
-    return OthersForecast(cv_xy, cv_h, brake_xy, brake_h)
+        cars.append(np.arange(1, N))
+        xy.append(braking_xy(last_raw[1:], dec, t))  # (N-1, Tc, 2)
+    heading = [np.broadcast_to(start_h[c, None], (len(c), Tc)) for c in cars]
+    if lanes is not None and cfg.along_lanes and len(lanes[0]) > 0:
+        travel = 1.5 * np.hypot(last[:, _VX], last[:, _VY]) * t[-1]  # lane frame: <= 1.5 x
+        gap = np.hypot(*(last[:, _X : _Y + 1] - last[0, _X : _Y + 1]).T) - last[:, _LEN]
+        near = agent_valid[:, -1] & (gap <= reach_m + travel + 10.0)  # 10 m: the cars' extents
+        for c, straight in list(zip(cars, xy, strict=True)):
+            k = np.flatnonzero(near[c])
+            if len(k) == 0:
+                continue
+            p = last[c[k], _X : _Y + 1]
+            lane_xy, lane_h, on = follow_lanes(p, start_h[c[k]], straight[k] - p[:, None], *lanes)
+            apart = np.linalg.norm(lane_xy - straight[k], axis=-1).max(axis=1) > LANE_FRAME_DIFF_M
+            m = on & apart
+            cars.append(c[k][m])
+            xy.append(lane_xy[m])
+            heading.append(lane_h[m])
+    return OthersForecast(
+        np.concatenate(cars).astype(np.int64), np.concatenate(xy), np.concatenate(heading)
+    )
 
 
 def followers(agent_feat: np.ndarray, agent_valid: np.ndarray) -> np.ndarray:
@@ -249,18 +256,10 @@ def first_overlap_step(
     mod_h = _headings(xy, start_xy, np.broadcast_to(start_h[:A], (R, A)))
     mod = _discs(xy, mod_h, np.broadcast_to(length[:A], (R, A)))  # (R, A, Tc, 3, 2)
     ego, mod = mod[:, 0], mod[:, 1:]  # (R, Tc, 3, 2), (R, A-1, Tc, 3, 2)
-    N = len(last)
-    cv = _discs(forecast.cv_xy, forecast.cv_h, length[A:])  # (N-A, Tc, 3, 2)
-    others = np.concatenate([mod, np.broadcast_to(cv[None], (R, *cv.shape))], axis=1)
-    ok = np.broadcast_to(here[1:], (R, N - 1))
-    reach = radius[0] + radius[1:]  # (N-1,)
-    if cfg.braking_others:  # every other car once more, braking on (N-1 more "cars")
-        if forecast.brake_xy is None or forecast.brake_h is None:
-            raise ValueError("first_overlap_step: cfg.braking_others needs a braking forecast")
-        br = _discs(forecast.brake_xy, forecast.brake_h, length[1:])
-        others = np.concatenate([others, np.broadcast_to(br[None], (R, *br.shape))], axis=1)
-        ok = np.concatenate([ok, ok], axis=1)
-        reach = np.concatenate([reach, reach])
+    fc = _discs(forecast.xy, forecast.heading, length[forecast.cars])  # (K, Tc, 3, 2)
+    others = np.concatenate([mod, np.broadcast_to(fc[None], (R, *fc.shape))], axis=1)
+    ok = np.broadcast_to(np.concatenate([here[1:A], here[forecast.cars]]), (R, others.shape[1]))
+    reach = radius[0] + np.concatenate([radius[1:A], radius[forecast.cars]])  # (N',)
     # (R, N', Tc, 3, 3) pairwise disc distances -> overlap per (R, N', Tc)
     d = np.linalg.norm(ego[:, None, :, :, None, :] - others[:, :, :, None, :, :], axis=-1)
     hit = (d < reach[None, :, None, None, None]).any(axis=(-1, -2)) & ok[:, :, None]
