@@ -542,6 +542,7 @@ def test_a_ring_car_is_checked_round_the_ring_not_off_it_along_its_tangent():
     v[1:4] = False
     assert first_overlap_step(xy, f, v, DT).tolist() == [6]  # straight: free
     fc = forecast_others(f, v, A, 6, DT, lanes=lanes)
+    assert (fc.cars == 5).sum() == 2  # the straight motion and, beside it, the lane-frame one
     first = first_overlap_step(xy, f, v, DT, forecast=fc)
     # Round the ring: 25.1 m of arc to the ego; its front disc (1.67 m ahead) comes within the
     # discs' reach (2 x 1.3 m) of the ego's middle one after 20.8 m, past 2.0 s: the 2.5-s step.
@@ -567,3 +568,18 @@ def test_followers_are_the_cars_behind_in_the_egos_line_and_the_fallback_leaves_
     f[7, -1, 0] = 200.0  # the lead out of the way
     assert brake_first_overlap(xy, b, f, v, DT) < 6
     assert brake_first_overlap(xy, b, f, v, DT, ignore=who) == 6
+
+
+def test_on_straight_lanes_the_forecast_is_the_straight_motion_alone():
+    from motionlm.agent.plan_check import forecast_others
+
+    f, v, _ = straight_road(lead_gap=30.0)
+    f[5, -1, 5] = 1.0  # the lead drifting sideways, 1 m/s
+    xs = np.linspace(-100.0, 300.0, 81)
+    sa = np.concatenate([np.stack([xs[:-1], np.full(80, y)], -1) for y in (0.0, 4.0)])
+    sb = np.concatenate([np.stack([xs[1:], np.full(80, y)], -1) for y in (0.0, 4.0)])
+    cfg = CheckConfig(braking_others=True)
+    with_lanes = forecast_others(f, v, A, 6, DT, cfg, lanes=(sa, sb))
+    straight = forecast_others(f, v, A, 6, DT, cfg)
+    assert len(with_lanes.cars) == len(straight.cars) == (N - A) + (N - 1)
+    assert np.array_equal(with_lanes.xy, straight.xy)
